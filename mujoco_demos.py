@@ -1,0 +1,430 @@
+"""Stochastic MuJoCo, shipped SAC experts and expert demonstrations.
+
+This module is the one place that defines *which* environment the experts and the IRL learner
+see (paper, Section 5 "MuJoCo Experiment Setup": agent-unknown Gaussian noise, mean 0, std 0.5,
+added to the interaction steps) and how demonstrations are stored.
+
+Command line:
+    python mujoco_demos.py collect  --env-id Hopper-v4 --noise-std 0.5 --num-trajs 10 --seed 0
+    python mujoco_demos.py evaluate --env-id Hopper-v4 --noise-std 0.5 --episodes 50
+
+From Python (what meirl_mujoco.py uses):
+    demos = get_demonstrations("Hopper-v4", noise_std=0.5, num_trajs=10, seed=0)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+
+ROOT = Path(__file__).resolve().parent
+EXPERT_DIR = ROOT / "experts"
+MANIFEST = EXPERT_DIR / "manifest.json"
+DEMO_DIR = ROOT / "demos"
+SUPPORTED_ENVS = (
+    "InvertedPendulum-v4",
+    "InvertedDoublePendulum-v4",
+    "Hopper-v4",
+    "HalfCheetah-v4",
+    "Walker2d-v4",
+)
+DEMO_FORMAT_VERSION = 1
+NoiseMode = Literal["action", "state"]
+
+
+class DemoError(ValueError):
+    """Raised for bad demonstration files or arguments; its message is one line for the user."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Stochastic dynamics
+# ----------------------------------------------------------------------------------------------
+class GaussianDynamicsNoise(gym.Wrapper):
+    """Agent-unknown Gaussian noise on every interaction step (paper, Section 5).
+
+    mode="action" (default): the executed action is clip(a + eps, low, high), eps ~ N(0, std^2 I).
+        The agent only ever sees the action it chose, so from its point of view the transition
+        T(s'|s,a) becomes stochastic. This is the most common reading of "noise added to the
+        environmental interaction steps" and keeps the noise scale comparable across tasks,
+        because every task but InvertedPendulum has actions in [-1, 1].
+    mode="state": the action is executed as chosen, then eps ~ N(0, std^2 I) scaled by the
+        simulator timestep is added to the joint velocities (process noise), and the observation
+        is recomputed. Offered because the paper's sentence reads as naturally this way.
+
+    The generator is seeded from the seed given to reset(), so a seeded run is reproducible;
+    std = 0 returns the wrapped env's transitions unchanged and draws no random numbers.
+    """
+
+    def __init__(self, env: gym.Env, std: float, mode: NoiseMode = "action"):
+        super().__init__(env)
+        if not np.isfinite(std) or std < 0:
+            raise DemoError(f"noise std must be a finite number >= 0, got {std}")
+        if mode not in ("action", "state"):
+            raise DemoError(f"noise mode must be 'action' or 'state', got {mode!r}")
+        self.std, self.mode = float(std), mode
+        self.noise_rng = np.random.default_rng()
+        self.last_noise = None
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            # an independent stream: the noise must not be correlated with the env's own RNG
+            self.noise_rng = np.random.default_rng([seed, 0x5EED])
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if self.std == 0.0:
+            return self.env.step(action)
+        if self.mode == "action":
+            self.last_noise = self.noise_rng.normal(0.0, self.std, size=action.shape)
+            low, high = self.action_space.low, self.action_space.high
+            return self.env.step(np.clip(action + self.last_noise, low, high))
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        sim = self.env.unwrapped
+        self.last_noise = self.noise_rng.normal(0.0, self.std, size=sim.data.qvel.shape)
+        sim.set_state(sim.data.qpos.copy(), sim.data.qvel + self.last_noise * sim.dt)
+        return sim._get_obs(), reward, terminated, truncated, info
+
+
+def check_env_id(env_id: str) -> None:
+    if env_id not in SUPPORTED_ENVS:
+        raise DemoError(f"unknown env id {env_id!r}; supported: {', '.join(SUPPORTED_ENVS)}")
+
+
+def make_env(env_id: str, noise_std: float = 0.5, noise_mode: NoiseMode = "action") -> gym.Env:
+    """The paper's stochastic task: gymnasium's v4 env (TimeLimit 1000) plus dynamics noise."""
+    check_env_id(env_id)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # v4 deprecation warning: the paper uses v4 on purpose
+        env = gym.make(env_id)
+    return GaussianDynamicsNoise(env, noise_std, noise_mode)
+
+
+# ----------------------------------------------------------------------------------------------
+# Expert actor (the architecture sac_expert.py trains and ships)
+# ----------------------------------------------------------------------------------------------
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class Actor(nn.Module):
+    """CleanRL's SAC actor: tanh-squashed Gaussian, rescaled to the action bounds."""
+
+    def __init__(self, obs_dim: int, act_dim: int, low, high, hidden: int = 256):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, hidden
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()
+        )
+        self.mean = nn.Linear(hidden, act_dim)
+        self.log_std = nn.Linear(hidden, act_dim)
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        self.register_buffer("action_scale", (high - low) / 2.0)
+        self.register_buffer("action_bias", (high + low) / 2.0)
+
+    def forward(self, obs):
+        h = self.net(obs)
+        log_std = torch.tanh(self.log_std(h))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+        return self.mean(h), log_std
+
+    def get_action(self, obs):
+        mean, log_std = self(obs)
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        x = normal.rsample()
+        y = torch.tanh(x)
+        action = y * self.action_scale + self.action_bias
+        log_prob = normal.log_prob(x) - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)
+        return action, log_prob.sum(1, keepdim=True), torch.tanh(mean) * self.action_scale + self.action_bias
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action (the tanh of the mean), the one used for evaluation and demos."""
+        o = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        mean, _ = self(o)
+        return (torch.tanh(mean) * self.action_scale + self.action_bias)[0].numpy()
+
+
+def expert_filename(env_id: str, noise_std: float) -> str:
+    return f"{env_id}__std{noise_std:g}.pt"
+
+
+def save_actor(actor: Actor, path: Path, meta: dict) -> None:
+    blob = {
+        "state_dict": actor.state_dict(),
+        "obs_dim": actor.obs_dim,
+        "act_dim": actor.act_dim,
+        "hidden": actor.hidden,
+        "meta": json.dumps(meta),
+    }
+    atomic_torch_save(blob, path)
+
+
+def load_actor(path: Path) -> tuple[Actor, dict]:
+    if not Path(path).is_file():
+        raise DemoError(f"expert weights not found: {path}")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    actor = Actor(blob["obs_dim"], blob["act_dim"], np.zeros(blob["act_dim"]), np.ones(blob["act_dim"]), blob["hidden"])
+    actor.load_state_dict(blob["state_dict"])
+    actor.eval()
+    return actor, json.loads(blob["meta"])
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """Write to a temporary file and rename, so an interruption never leaves a broken file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(fd)
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def read_manifest() -> dict:
+    return json.loads(MANIFEST.read_text()) if MANIFEST.is_file() else {}
+
+
+def update_manifest(key: str, entry: dict) -> None:
+    import fcntl
+
+    MANIFEST.parent.mkdir(parents=True, exist_ok=True)
+    with open(MANIFEST.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        manifest = read_manifest()
+        manifest[key] = entry
+        tmp = MANIFEST.with_suffix(".tmp")
+        tmp.write_text(json.dumps(dict(sorted(manifest.items())), indent=2) + "\n")
+        os.replace(tmp, MANIFEST)
+
+
+def shipped_expert(env_id: str, noise_std: float) -> Path:
+    check_env_id(env_id)
+    path = EXPERT_DIR / expert_filename(env_id, noise_std)
+    if not path.is_file():
+        have = sorted(read_manifest())
+        raise DemoError(
+            f"no shipped expert for {env_id} with noise std {noise_std:g} (shipped: {', '.join(have) or 'none'});"
+            f" train one with: python sac_expert.py --env-id {env_id} --noise-std {noise_std:g}"
+        )
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollouts, evaluation and collection
+# ----------------------------------------------------------------------------------------------
+def rollout(actor: Actor, env: gym.Env, seed: int) -> dict:
+    """One episode with the deterministic expert action; the env's noise stays hidden from it."""
+    obs, _ = env.reset(seed=seed)
+    traj = {k: [] for k in ("observations", "actions", "next_observations", "rewards", "terminated", "truncated")}
+    done = False
+    while not done:
+        action = actor.act(obs)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for k, v in zip(traj, (obs, action, next_obs, reward, terminated, truncated)):
+            traj[k].append(v)
+        obs, done = next_obs, terminated or truncated
+    return {k: np.asarray(v) for k, v in traj.items()}
+
+
+def evaluate_actor(actor: Actor, env_id: str, noise_std: float, episodes: int, seed: int,
+                   noise_mode: NoiseMode = "action") -> np.ndarray:
+    env = make_env(env_id, noise_std, noise_mode)
+    returns = [float(rollout(actor, env, seed + i)["rewards"].sum()) for i in range(episodes)]
+    env.close()
+    return np.asarray(returns)
+
+
+def demo_path(env_id: str, noise_std: float, num_trajs: int, seed: int, noise_mode: NoiseMode = "action") -> Path:
+    mode = "" if noise_mode == "action" else f"__{noise_mode}"
+    return DEMO_DIR / f"{env_id}__std{noise_std:g}{mode}__n{num_trajs}__seed{seed}.npz"
+
+
+def package_versions() -> dict:
+    import mujoco
+
+    return {"numpy": np.__version__, "torch": torch.__version__, "gymnasium": gym.__version__,
+            "mujoco": mujoco.__version__, "python": sys.version.split()[0]}
+
+
+def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expert: Path | None = None,
+                  out: Path | None = None, noise_mode: NoiseMode = "action", progress: bool = True) -> Path:
+    """Roll out the expert for num_trajs episodes (seeds seed, seed+1, ...) into one .npz file.
+
+    Format (all arrays concatenated over episodes, N transitions in total):
+      observations, next_observations [N, obs_dim] float32; actions [N, act_dim] float32 (the action
+      the expert chose; the dynamics noise is not recorded because the learner must not see it);
+      rewards [N] float32 (true env reward, for evaluation only); terminated, truncated [N] bool;
+      episode_starts [num_trajs] int64 (index of each episode's first transition);
+      episode_returns [num_trajs] float64; meta: a JSON string (env id, noise, expert, seed, versions).
+    """
+    check_env_id(env_id)
+    if not 1 <= num_trajs <= 100_000:
+        raise DemoError(f"num_trajs must be between 1 and 100000, got {num_trajs}")
+    expert = Path(expert) if expert is not None else shipped_expert(env_id, noise_std)
+    actor, expert_meta = load_actor(expert)
+    env = make_env(env_id, noise_std, noise_mode)
+    if actor.obs_dim != env.observation_space.shape[0] or actor.act_dim != env.action_space.shape[0]:
+        raise DemoError(f"expert {expert.name} has obs/act dims {actor.obs_dim}/{actor.act_dim}, "
+                        f"{env_id} has {env.observation_space.shape[0]}/{env.action_space.shape[0]}")
+    from tqdm import tqdm
+
+    trajs = [rollout(actor, env, seed + i) for i in tqdm(range(num_trajs), desc=f"collect {env_id}", disable=not progress)]
+    env.close()
+    lengths = np.array([len(t["rewards"]) for t in trajs])
+    data = {k: np.concatenate([t[k] for t in trajs]) for k in trajs[0]}
+    for k in ("observations", "actions", "next_observations", "rewards"):
+        data[k] = data[k].astype(np.float32)
+    data["episode_starts"] = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    data["episode_returns"] = np.array([t["rewards"].sum(dtype=np.float64) for t in trajs])
+    meta = {
+        "format_version": DEMO_FORMAT_VERSION, "env_id": env_id, "noise_std": float(noise_std),
+        "noise_mode": noise_mode, "num_trajs": num_trajs, "seed": seed, "expert_file": expert.name,
+        "expert_return_mean": float(data["episode_returns"].mean()),
+        "expert_return_std": float(data["episode_returns"].std()),
+        "expert_manifest_return": expert_meta.get("eval_return_mean"), "versions": package_versions(),
+    }
+    data["meta"] = np.array(json.dumps(meta))
+    out = Path(out) if out is not None else demo_path(env_id, noise_std, num_trajs, seed, noise_mode)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".npz")
+    os.close(fd)
+    np.savez_compressed(tmp, **data)
+    os.replace(tmp, out)
+    return out
+
+
+REQUIRED = {"observations": 2, "actions": 2, "next_observations": 2, "rewards": 1, "terminated": 1,
+            "truncated": 1, "episode_starts": 1, "episode_returns": 1}
+
+
+def load_demos(path, env_id: str | None = None, noise_std: float | None = None,
+               obs_dim: int | None = None, act_dim: int | None = None) -> dict:
+    """Load a demonstration file and check it against what the caller expects; one-line DemoError."""
+    path = Path(path)
+    if not path.is_file():
+        raise DemoError(f"demonstration file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        meta = json.loads(str(data.pop("meta")))
+    except Exception as e:  # zip/npz/json corruption all end here
+        raise DemoError(f"{path.name} is not a readable demonstration file ({type(e).__name__})") from None
+    missing = sorted(set(REQUIRED) - set(data))
+    if missing:
+        raise DemoError(f"{path.name} lacks arrays: {', '.join(missing)}")
+    for k, nd in REQUIRED.items():
+        if data[k].ndim != nd:
+            raise DemoError(f"{path.name}: {k} has {data[k].ndim} dims, expected {nd}")
+    n = len(data["observations"])
+    for k in ("actions", "next_observations", "rewards", "terminated", "truncated"):
+        if len(data[k]) != n:
+            raise DemoError(f"{path.name}: {k} has {len(data[k])} rows, observations has {n}")
+    if data["observations"].shape != data["next_observations"].shape:
+        raise DemoError(f"{path.name}: observations and next_observations differ in shape")
+    for k in ("observations", "actions", "next_observations", "rewards"):
+        if not np.issubdtype(data[k].dtype, np.floating):
+            raise DemoError(f"{path.name}: {k} has dtype {data[k].dtype}, expected float")
+        if not np.all(np.isfinite(data[k])):
+            raise DemoError(f"{path.name}: {k} contains NaN or inf")
+    if env_id is not None and meta.get("env_id") != env_id:
+        raise DemoError(f"{path.name} holds demonstrations for {meta.get('env_id')}, not {env_id}")
+    if noise_std is not None and not np.isclose(meta.get("noise_std", -1), noise_std):
+        raise DemoError(f"{path.name} was recorded with noise std {meta.get('noise_std')}, not {noise_std:g}")
+    if obs_dim is not None and data["observations"].shape[1] != obs_dim:
+        raise DemoError(f"{path.name}: observation dim {data['observations'].shape[1]}, env has {obs_dim}")
+    if act_dim is not None and data["actions"].shape[1] != act_dim:
+        raise DemoError(f"{path.name}: action dim {data['actions'].shape[1]}, env has {act_dim}")
+    data["meta"] = meta
+    return data
+
+
+def get_demonstrations(env_id: str, noise_std: float = 0.5, num_trajs: int = 10, seed: int = 0,
+                       noise_mode: NoiseMode = "action", path: str | None = None) -> dict:
+    """Demonstrations for a run: a user file if given, else the cached or freshly collected rollouts
+    of the shipped expert for (env_id, noise_std). Cached under demos/ by (env, noise, N, seed)."""
+    check_env_id(env_id)
+    env = make_env(env_id, noise_std, noise_mode)
+    dims = dict(obs_dim=env.observation_space.shape[0], act_dim=env.action_space.shape[0])
+    env.close()
+    if path is not None:
+        return load_demos(path, env_id, noise_std, **dims)
+    cached = demo_path(env_id, noise_std, num_trajs, seed, noise_mode)
+    if not cached.is_file():
+        collect_demos(env_id, noise_std, num_trajs, seed, noise_mode=noise_mode)
+    return load_demos(cached, env_id, noise_std, **dims)
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Collect:
+    """Roll out an expert into an .npz demonstration file."""
+
+    env_id: str = "Hopper-v4"
+    """one of the five MuJoCo v4 tasks"""
+    noise_std: float = 0.5
+    """std of the agent-unknown dynamics noise (0 = deterministic)"""
+    noise_mode: NoiseMode = "action"
+    """where the noise enters: the executed action (default) or the joint velocities"""
+    num_trajs: int = 10
+    """number of expert trajectories"""
+    seed: int = 0
+    """seed of the first episode (episode i uses seed + i)"""
+    expert: str | None = None
+    """expert weights (default: the shipped expert for env and noise)"""
+    out: str | None = None
+    """output file (default: demos/<env>__std<s>__n<N>__seed<seed>.npz)"""
+
+
+@dataclasses.dataclass
+class Evaluate:
+    """Evaluate an expert's deterministic policy."""
+
+    env_id: str = "Hopper-v4"
+    """one of the five MuJoCo v4 tasks"""
+    noise_std: float = 0.5
+    """std of the dynamics noise (0 = deterministic)"""
+    episodes: int = 50
+    """number of evaluation episodes"""
+    seed: int = 100_000
+    """seed of the first episode"""
+    expert: str | None = None
+    """expert weights (default: the shipped expert for env and noise)"""
+
+
+def main(argv=None) -> int:
+    import tyro
+
+    cmd = tyro.extras.subcommand_cli_from_dict({"collect": Collect, "evaluate": Evaluate}, args=argv)
+    try:
+        if isinstance(cmd, Collect):
+            out = collect_demos(cmd.env_id, cmd.noise_std, cmd.num_trajs, cmd.seed,
+                                Path(cmd.expert) if cmd.expert else None,
+                                Path(cmd.out) if cmd.out else None, cmd.noise_mode)
+            meta = load_demos(out)["meta"]
+            print(f"wrote {out} ({cmd.num_trajs} trajectories, return {meta['expert_return_mean']:.1f} "
+                  f"+- {meta['expert_return_std']:.1f})")
+        else:
+            actor, _ = load_actor(Path(cmd.expert) if cmd.expert else shipped_expert(cmd.env_id, cmd.noise_std))
+            r = evaluate_actor(actor, cmd.env_id, cmd.noise_std, cmd.episodes, cmd.seed)
+            print(f"{cmd.env_id} noise {cmd.noise_std:g}: return {r.mean():.1f} +- {r.std():.1f} over {len(r)} episodes")
+    except DemoError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

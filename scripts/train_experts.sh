@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Train and ship the SAC experts, one queue per CPU core; safe to rerun: a queue entry whose
+# checkpoint exists is resumed (and, if it already reached its budget, only re-shipped).
+#   nohup bash scripts/train_experts.sh A > runs/experts_A.log 2>&1 &
+#   nohup bash scripts/train_experts.sh B > runs/experts_B.log 2>&1 &
+# Budgets are what two CPU cores allow in one session (about 80 env steps/s per core).
+set -u
+cd "$(dirname "$0")/.."
+PY=${PY:-python}
+run() {  # env noise steps [extra args]
+  local env=$1 std=$2 steps=$3; shift 3
+  local dir="runs/experts/${env}__std${std}__seed1"
+  local resume=""; [ -f "$dir/checkpoint.pt" ] && resume="--resume"
+  $PY sac_expert.py --env-id "$env" --noise-std "$std" --seed 1 --total-timesteps "$steps" $resume "$@"
+}
+case "${1:-A}" in
+  A)
+    run InvertedPendulum-v4 0.5 20000 --learning-starts 1000 --eval-every 2000
+    run InvertedPendulum-v4 0 20000 --learning-starts 1000 --eval-every 2000
+    run InvertedDoublePendulum-v4 0.5 30000 --learning-starts 1000 --eval-every 2000
+    run InvertedDoublePendulum-v4 0 80000 --learning-starts 1000
+    run HalfCheetah-v4 0.5 100000
+    run HalfCheetah-v4 0 100000
+    ;;
+  B)
+    run Hopper-v4 0.5 150000
+    run Walker2d-v4 0.5 150000
+    run Hopper-v4 0 100000
+    run Walker2d-v4 0 100000
+    ;;
+esac

@@ -127,9 +127,12 @@ class ReplayBuffer:
 
     def load(self, s):
         n = len(s["obs"])
+        if n > self.capacity:
+            raise ValueError(f"checkpoint buffer holds {n} transitions, more than --buffer-size {self.capacity}")
         for k in ("obs", "next_obs", "actions", "rewards", "dones"):
             getattr(self, k)[:n] = s[k]
-        self.pos, self.full = s["pos"], s["full"]
+        # a buffer saved exactly full continues in a larger one by appending, not by overwriting
+        self.pos, self.full = (s["pos"], True) if n == self.capacity else (n, False)
 
 
 def validate(args: Args) -> None:
@@ -171,7 +174,7 @@ def main(args: Args) -> int:
     log_alpha = torch.zeros(1, requires_grad=True)
     a_opt = torch.optim.Adam([log_alpha], lr=args.q_lr)
     alpha = log_alpha.exp().item() if args.autotune else args.alpha
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim)
 
     start_step, episodes, best_return = 0, 0, -np.inf
     nets = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_t": qf1_t, "qf2_t": qf2_t,
@@ -183,8 +186,6 @@ def main(args: Args) -> int:
         with torch.no_grad():
             log_alpha.copy_(ck["log_alpha"])
         alpha = log_alpha.exp().item() if args.autotune else args.alpha
-        if len(ck["buffer"]["obs"]) > rb.capacity:
-            rb = ReplayBuffer(len(ck["buffer"]["obs"]), obs_dim, act_dim)
         rb.load(ck["buffer"])
         start_step, episodes, best_return = ck["step"], ck["episodes"], ck["best_return"]
         rng.bit_generator.state = ck["np_rng"]

@@ -3,7 +3,8 @@
 # checkpoint exists is resumed (and, if it already reached its budget, only re-shipped).
 #   nohup bash scripts/train_experts.sh A > runs/experts_A.log 2>&1 &
 #   nohup bash scripts/train_experts.sh B > runs/experts_B.log 2>&1 &
-# Budgets are what two CPU cores allow in one session (about 80 env steps/s per core).
+# Budgets are what two CPU cores shared with the rest of the session's work allowed (15-40 env
+# steps/s per queue while other jobs ran; about 80 on an idle core).
 set -u
 cd "$(dirname "$0")/.."
 PY=${PY:-python}
@@ -18,14 +19,14 @@ case "${1:-A}" in
     run InvertedPendulum-v4 0.5 20000 --learning-starts 1000 --eval-every 2000
     run InvertedPendulum-v4 0 20000 --learning-starts 1000 --eval-every 2000
     run InvertedDoublePendulum-v4 0.5 30000 --learning-starts 1000 --eval-every 2000
-    run InvertedDoublePendulum-v4 0 80000 --learning-starts 1000
-    run HalfCheetah-v4 0.5 100000
-    run HalfCheetah-v4 0 100000
+    run HalfCheetah-v4 0.5 60000
+    run InvertedDoublePendulum-v4 0 60000 --learning-starts 1000
+    run HalfCheetah-v4 0 60000
     ;;
   B)
-    run Hopper-v4 0.5 150000
-    run Walker2d-v4 0.5 150000
-    run Hopper-v4 0 100000
-    run Walker2d-v4 0 100000
+    run Hopper-v4 0.5 80000
+    run Walker2d-v4 0.5 60000
+    run Hopper-v4 0 50000
+    run Walker2d-v4 0 50000
     ;;
 esac

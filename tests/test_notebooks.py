@@ -1,0 +1,153 @@
+"""The notebooks of issue 6 run top to bottom, stay small on disk, and show what they claim.
+
+Each notebook is executed once (cached per module, failures included) with nbclient, kernel
+`python3` (the venv's ipykernel), cwd = notebooks/, one BLAS thread. The time budget is checked on
+the kernels' CPU time, which is what two idle cores would take, so a busy shared machine does not
+make the test flaky; the per-cell timeout only guards against hangs. The planted-failure tests prove
+the runner reports a failing cell and the checks flag saved outputs and missing conclusions.
+"""
+
+import re
+import time
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+from nbclient.exceptions import CellExecutionError
+
+ROOT = Path(__file__).resolve().parents[1]
+NB_DIR = ROOT / "notebooks"
+CELL_TIMEOUT_S = 900  # hang guard only: wall time on a loaded machine can be many times CPU time
+TOTAL_CPU_BUDGET_S = 180  # both notebooks together (issue 6: under 3 minutes on two cores)
+# appended to the executed copy only: the kernel reports its own CPU time (all threads)
+CPU_PROBE = "import resource\n_ru = resource.getrusage(resource.RUSAGE_SELF)\nprint(f'KERNEL_CPU_S {_ru.ru_utime + _ru.ru_stime:.3f}')"
+# minimum number of inline figures each notebook must draw
+MIN_FIGURES = {"walkthrough.ipynb": 3, "theorems.ipynb": 4}
+# every result of the paper the theorems notebook checks must end in a printed, computed conclusion
+THEOREMS = ("Theorem 1", "Proposition 1", "Theorem 2", "Theorem 3")
+
+_executed: dict = {}
+
+
+def execute(nb, cwd: Path = NB_DIR):
+    """Run every cell of nb in a fresh python3 kernel with cwd; raises CellExecutionError on error."""
+    NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3", resources={"metadata": {"path": str(cwd)}}).execute()
+    return nb
+
+
+def cells_with_outputs(nb) -> list:
+    """Indices of code cells saved with outputs or an execution count (notebooks ship stripped)."""
+    return [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and (c.outputs or c.execution_count is not None)]
+
+
+def printed_text(nb) -> str:
+    return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "stream")
+
+
+def missing_conclusions(nb) -> list:
+    """The results in THEOREMS with no printed "CONCLUSION <result>:" line in nb's outputs."""
+    text = printed_text(nb)
+    return [r for r in THEOREMS if f"CONCLUSION {r}:" not in text]
+
+
+def figure_count(nb) -> int:
+    return sum("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+
+
+def kernel_cpu_seconds(nb) -> float:
+    """The CPU time printed by CPU_PROBE in the last cell of an executed notebook."""
+    found = re.findall(r"KERNEL_CPU_S ([0-9.]+)", printed_text(nb))
+    if not found:
+        raise ValueError("executed notebook has no KERNEL_CPU_S line: was CPU_PROBE appended?")
+    return float(found[-1])
+
+
+def executed(name: str):
+    """(executed notebook, wall seconds, kernel CPU seconds), run once per test session; a failed
+    run is cached too, so one broken notebook does not run again for every test."""
+    if name not in _executed:
+        nb = nbformat.read(NB_DIR / name, as_version=4)
+        nb.cells.append(nbformat.v4.new_code_cell(CPU_PROBE))
+        with pytest.MonkeyPatch.context() as mp:
+            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                mp.setenv(var, "1")  # the kernel inherits the environment: no BLAS thread fights
+            t0 = time.perf_counter()
+            try:
+                execute(nb)
+                _executed[name] = (nb, time.perf_counter() - t0, kernel_cpu_seconds(nb))
+            except Exception as e:  # noqa: BLE001 - re-raised below, for every test that needs it
+                _executed[name] = e
+    if isinstance(_executed[name], Exception):
+        raise _executed[name]
+    return _executed[name]
+
+
+@pytest.mark.parametrize("name", sorted(MIN_FIGURES))
+def test_notebook_is_committed_stripped_and_valid(name):
+    nb = nbformat.read(NB_DIR / name, as_version=4)
+    nbformat.validate(nb)
+    assert cells_with_outputs(nb) == [], f"{name} is saved with outputs: strip them before committing"
+    assert (NB_DIR / name).stat().st_size < 100_000
+
+
+@pytest.mark.parametrize("name", sorted(MIN_FIGURES))
+def test_notebook_runs_top_to_bottom_with_figures(name):
+    nb, _, _ = executed(name)
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
+    assert errors == []
+    assert figure_count(nb) >= MIN_FIGURES[name]
+
+
+def test_theorems_notebook_prints_a_computed_conclusion_per_result():
+    nb, _, _ = executed("theorems.ipynb")
+    assert missing_conclusions(nb) == []
+    # the conclusions are printed by code, not typed into markdown
+    markdown = "".join(c.source for c in nb.cells if c.cell_type == "markdown")
+    assert [r for r in THEOREMS if f"CONCLUSION {r}:" in markdown] == []
+
+
+def test_walkthrough_shows_the_equilibrium_and_the_mujoco_section():
+    nb, _, _ = executed("walkthrough.ipynb")
+    text = printed_text(nb)
+    assert "Theorem 1 holds here to solver precision" in text
+    assert "log:" in text or "no MuJoCo CSV log found" in text
+
+
+def test_both_notebooks_within_budget():
+    runs = [executed(name) for name in sorted(MIN_FIGURES)]
+    cpu, wall = sum(r[2] for r in runs), sum(r[1] for r in runs)
+    assert cpu < TOTAL_CPU_BUDGET_S, f"notebooks used {cpu:.0f} s CPU ({wall:.0f} s wall), budget {TOTAL_CPU_BUDGET_S} s"
+
+
+# ----------------------------------------------------------------------------- planted failures
+
+
+def test_planted_failing_cell_is_reported(tmp_path):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell("x = 1"), nbformat.v4.new_code_cell("assert x == 2, 'planted failure'")]
+    with pytest.raises(CellExecutionError, match="planted failure"):
+        execute(nb, cwd=tmp_path)
+
+
+def test_planted_saved_outputs_are_flagged():
+    nb = nbformat.read(NB_DIR / "walkthrough.ipynb", as_version=4)
+    code = [i for i, c in enumerate(nb.cells) if c.cell_type == "code"]
+    nb.cells[code[0]].outputs = [nbformat.v4.new_output("stream", name="stdout", text="left over\n")]
+    nb.cells[code[1]].execution_count = 3
+    assert cells_with_outputs(nb) == code[:2]
+
+
+def test_planted_missing_cpu_probe_is_an_error():
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell("print(1)")]
+    nb.cells[0].outputs = [nbformat.v4.new_output("stream", name="stdout", text="1\n")]
+    with pytest.raises(ValueError, match="KERNEL_CPU_S"):
+        kernel_cpu_seconds(nb)
+
+
+def test_planted_missing_conclusion_is_detected():
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell("print(...)"), nbformat.v4.new_markdown_cell("CONCLUSION Theorem 2: typed")]
+    nb.cells[0].outputs = [nbformat.v4.new_output("stream", name="stdout", text="CONCLUSION Theorem 1: x\nTheorem 3\n")]
+    assert missing_conclusions(nb) == ["Proposition 1", "Theorem 2", "Theorem 3"]

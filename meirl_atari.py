@@ -1,0 +1,904 @@
+"""Model-Enhanced IRL on sticky-action Atari with a Dreamer-v2 RSSM (paper Sec. 5 "Stochastic Atari
+Task", Supplementary "Atari Experiment Details", RSSM hyper-parameter table). CleanRL-style, one file.
+
+    python meirl_atari.py --game SpaceInvaders --preset small
+    python meirl_atari.py --game SpaceInvaders --preset small --method cnn-airl
+    python meirl_atari.py --game BattleZone --preset paper            # table sizes; for GPUs
+    python meirl_atari.py --game SpaceInvaders --preset small --resume
+
+Method (--method meirl). A Dreamer-v2 RSSM (LayerNorm GRU with update-gate bias -1, 32x32
+straight-through categorical latents, KL balancing 0.8, free nats 1.0 on the averaged KL, KL
+scale 1) is trained on real sequences (agent replay and expert demos). Its filtered posterior
+state s_t = (h_t, z_t) is the state of the IRL problem. The transition-aware shaped reward
+(paper Eq. "reward shaping", Def. of f_theta) is computed in latent space,
+
+    f(s_t, a_t) = R_theta(s_t, a_t) + gamma (1 - d) E_{z' ~ prior(h')}[phi_theta(h', z')] - phi_theta(s_t),
+    h' = GRU(h_t, z_t, a_t),
+
+i.e. the expectation over the next state is taken under the RSSM prior (the learned transition
+model), never the single observed next frame. D = exp(f) / (exp(f) + pi(a|s)) (paper Eq.
+"discriminator"), trained by cross-entropy (expert = 1, policy = 0); the policy reward is
+log D - log(1 - D) = f - log pi(a|s).
+
+Policy optimisation: discrete SAC (Christodoulou 2019, CleanRL `sac_atari.py`) on the detached
+latent features, with the expectation over actions taken exactly (categorical actor). Why: the
+paper's method is an off-policy SAC learner fed from a replay buffer; discrete SAC keeps that
+structure (same losses, exact sums over the |A| actions instead of reparameterisation), while
+Dreamer-style actor-critic in imagination would change the learner as well as the reward.
+
+Baseline (--method cnn-airl, Tucker et al. 2018 / Fu et al. 2018): no world model; a CNN
+discriminator on 4 stacked frames with f = g(s, a) + gamma (1 - d) h(s') - h(s) using the observed
+next frame stack s', and discrete SAC with CNN encoders on the same stacks.
+
+Design choices where the paper is silent (see docs/meirl_atari.md): grayscale 64x64 frames (the
+shipped demonstrations are grayscale); at a termination d = 1 drops the potential of the
+absorbing next state (as AIRL implementations do); E_prior is a Monte-Carlo mean over
+--num-prior-samples latent samples; no synthetic model rollouts feed the policy (the model enters
+only through E_prior[phi]); one world-model, one discriminator and one SAC update every
+--train-every env steps.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+from pathlib import Path
+
+import ale_py
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+gym.register_envs(ale_py)
+
+GAMES = ("SpaceInvaders", "BattleZone")
+METHODS = ("meirl", "cnn-airl")
+REWARD_FORMS = ("log-d", "f")
+
+# Sizes per preset. "paper" is the RSSM table (Supplementary, "RSSM hyper-parameters for Atari
+# experiments") with Dreamer-v2's Atari batch 16 x 50 and the Atari100k budget of 100k agent steps
+# (400k frames). "small" keeps the Atari100k budget with networks that run at 50-90 agent steps
+# per CPU second (measured, see docs/meirl_atari.md): 20-35 CPU minutes; "tiny" is for tests only.
+PRESETS = {
+    "paper": dict(cnn_multiplier=48, dense_units=400, recurrent_size=600, hidden_size=600,
+                  stochastic_size=32, discrete_size=32, mlp_layers=4, batch_size=16,
+                  sequence_length=50, total_steps=100_000, learning_starts=5_000, train_every=5,
+                  buffer_size=100_000, eval_every=10_000, eval_episodes=10, checkpoint_every=10_000),
+    "small": dict(cnn_multiplier=4, dense_units=128, recurrent_size=128, hidden_size=128,
+                  stochastic_size=16, discrete_size=16, mlp_layers=2, batch_size=4,
+                  sequence_length=16, total_steps=100_000, learning_starts=2_000, train_every=16,
+                  buffer_size=100_000, eval_every=10_000, eval_episodes=5, checkpoint_every=10_000),
+    "tiny": dict(cnn_multiplier=2, dense_units=16, recurrent_size=16, hidden_size=16,
+                 stochastic_size=4, discrete_size=4, mlp_layers=1, batch_size=2,
+                 sequence_length=6, total_steps=48, learning_starts=16, train_every=8,
+                 buffer_size=64, eval_every=48, eval_episodes=1, checkpoint_every=24),
+}
+
+
+@dataclasses.dataclass
+class Args:
+    game: str = "SpaceInvaders"
+    """Atari game, one of SpaceInvaders, BattleZone (env ALE/<game>-v5: frameskip 4, sticky 0.25)"""
+    method: str = "meirl"
+    """meirl (RSSM, transition-aware shaping) or cnn-airl (the paper's baseline)"""
+    preset: str = "small"
+    """paper | small | tiny: fills every size/budget field left unset below"""
+    seed: int = 1
+    """seed of torch, numpy, python and the envs"""
+    demo_dir: str | None = None
+    """directory of expert traj_*.npz (default experts/atari/<game>-v5)"""
+    num_demos: int = 10
+    """expert trajectories to use (the paper uses 10)"""
+    run_dir: str | None = None
+    """logs and checkpoints (default runs/meirl_atari/<game>__<method>__<preset>__seed<seed>)"""
+    resume: bool = False
+    """continue from run_dir/checkpoint.pt"""
+    threads: int = 1
+    """torch CPU threads"""
+    device: str = "cpu"
+    """torch device (cuda for the paper preset on a GPU)"""
+    # ---- sizes and budgets (None = from --preset)
+    cnn_multiplier: int | None = None
+    """CNN channel multiplier m (channels m, 2m, 4m, 8m; paper 48)"""
+    dense_units: int | None = None
+    """width of the RSSM input layer and of all MLP heads (paper 400)"""
+    recurrent_size: int | None = None
+    """GRU state size (paper 600)"""
+    hidden_size: int | None = None
+    """hidden width of the transition (prior) and representation (posterior) models (paper 600)"""
+    stochastic_size: int | None = None
+    """number of categorical latents (paper 32)"""
+    discrete_size: int | None = None
+    """classes per categorical latent (paper 32)"""
+    mlp_layers: int | None = None
+    """hidden layers of every MLP head (paper 4)"""
+    batch_size: int | None = None
+    """sequences per batch, for the agent replay and for the demos each (Dreamer-v2: 16)"""
+    sequence_length: int | None = None
+    """steps per training sequence (Dreamer-v2: 50)"""
+    total_steps: int | None = None
+    """agent steps to run (x4 frames; Atari100k = 100k)"""
+    learning_starts: int | None = None
+    """uniform random actions before any update"""
+    train_every: int | None = None
+    """one world-model + discriminator + SAC update every this many agent steps"""
+    buffer_size: int | None = None
+    """agent replay capacity in steps (circular)"""
+    eval_every: int | None = None
+    """evaluate the policy every this many agent steps"""
+    eval_episodes: int | None = None
+    """episodes per evaluation"""
+    checkpoint_every: int | None = None
+    """atomic full checkpoint every this many agent steps"""
+    # ---- fixed hyper-parameters
+    kl_balance: float = 0.8
+    """KL balancing alpha: weight of KL(sg(post) || prior) (Dreamer-v2; paper table 0.8)"""
+    free_nats: float = 1.0
+    """free nats, applied to the batch-averaged KL (paper table: 1.0 averaged)"""
+    kl_scale: float = 1.0
+    """KL regulariser scale (paper table 1.0)"""
+    wm_lr: float = 2e-4
+    """world-model Adam learning rate (Dreamer-v2 Atari)"""
+    wm_grad_clip: float = 100.0
+    """world-model gradient norm clip (Dreamer-v2)"""
+    disc_lr: float = 3e-4
+    """discriminator (R_theta, phi_theta / g, h) learning rate"""
+    policy_lr: float = 3e-4
+    """actor learning rate"""
+    q_lr: float = 3e-4
+    """critic learning rate"""
+    gamma: float = 0.99
+    """discount factor of the shaping and of SAC"""
+    tau: float = 0.005
+    """critic target smoothing"""
+    target_entropy_scale: float = 0.89
+    """target entropy = scale * log|A| (CleanRL sac_atari)"""
+    num_prior_samples: int = 8
+    """Monte-Carlo samples of z' ~ prior for E_RSSM[phi(z')]"""
+    reward_form: str = "log-d"
+    """log-d: policy reward log D - log(1-D) = f - log pi (paper); f: reward f only"""
+    frame_stack: int = 4
+    """stacked frames for the CNN-AIRL baseline"""
+    eval_max_steps: int = 27_000
+    """cap on an evaluation episode (agent steps; ALE's own cap is 27k)"""
+
+
+# ---------------------------------------------------------------- small helpers
+class UsageError(ValueError):
+    """Bad input: reported as one line on stderr, exit status 2."""
+
+
+def resolve(args: Args) -> Args:
+    if args.game not in GAMES:
+        raise UsageError(f"unknown game {args.game!r}; choose one of {', '.join(GAMES)}")
+    if args.method not in METHODS:
+        raise UsageError(f"unknown method {args.method!r}; choose one of {', '.join(METHODS)}")
+    if args.preset not in PRESETS:
+        raise UsageError(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
+    if args.reward_form not in REWARD_FORMS:
+        raise UsageError(f"unknown reward form {args.reward_form!r}; choose one of {', '.join(REWARD_FORMS)}")
+    filled = {k: (v if getattr(args, k) is None else getattr(args, k)) for k, v in PRESETS[args.preset].items()}
+    args = dataclasses.replace(args, **filled)
+    if args.sequence_length < 2 or args.batch_size < 1 or args.num_demos < 1:
+        raise UsageError("need --sequence-length >= 2, --batch-size >= 1, --num-demos >= 1")
+    if not args.sequence_length <= args.learning_starts <= args.buffer_size:
+        raise UsageError("need --sequence-length <= --learning-starts <= --buffer-size")
+    if args.total_steps < 1 or args.train_every < 1 or args.eval_every < 1 or args.checkpoint_every < 1:
+        raise UsageError("--total-steps, --train-every, --eval-every, --checkpoint-every must be >= 1")
+    return args
+
+
+def save_atomic(obj, path: Path) -> None:
+    """Write then rename, so a crash never leaves a half-written checkpoint."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def mlp(inp: int, out: int, width: int, layers: int) -> nn.Sequential:
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, width), nn.ELU()]
+        d = width
+    return nn.Sequential(*mods, nn.Linear(d, out))
+
+
+# ---------------------------------------------------------------- env
+def make_env(game: str, seed: int) -> gym.Env:
+    """ALE v5 defaults: frameskip 4, sticky actions 0.25 (the stochasticity of the task)."""
+    env = gym.make(f"ALE/{game}-v5", obs_type="grayscale")
+    env.action_space.seed(seed)
+    return env
+
+
+def preprocess(frame: np.ndarray) -> np.ndarray:
+    """210x160 grayscale -> 64x64 uint8 by area interpolation (Dreamer's cv2.INTER_AREA)."""
+    x = torch.as_tensor(frame, dtype=torch.float32)[None, None]
+    x = F.interpolate(x, size=(64, 64), mode="area")
+    return x[0, 0].round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+# ---------------------------------------------------------------- data
+class SequenceBuffer:
+    """Flat circular store in Dreamer's layout: row t holds obs_t, the action that led to it,
+    is_first_t and is_terminal_t. Transitions are (row t, row t+1) with is_first_{t+1} = 0."""
+
+    def __init__(self, capacity: int):
+        self.capacity, self.size, self.pos = capacity, 0, 0
+        self.obs = np.zeros((capacity, 64, 64), np.uint8)
+        self.prev_action = np.zeros(capacity, np.int64)
+        self.is_first = np.zeros(capacity, np.bool_)
+        self.is_terminal = np.zeros(capacity, np.bool_)
+
+    def add(self, obs, prev_action, is_first, is_terminal) -> None:
+        i = self.pos
+        self.obs[i], self.prev_action[i] = obs, prev_action
+        self.is_first[i], self.is_terminal[i] = is_first, is_terminal
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def _order(self, idx: np.ndarray) -> np.ndarray:
+        """Logical index (0 = oldest row) -> physical row."""
+        start = self.pos if self.size == self.capacity else 0
+        return (start + idx) % self.capacity
+
+    def sample_sequences(self, batch: int, length: int, rng: np.random.Generator) -> dict:
+        """(T, B) arrays of `length` consecutive rows; episode starts inside are marked is_first."""
+        starts = rng.integers(0, self.size - length + 1, size=batch)
+        rows = self._order(starts[None, :] + np.arange(length)[:, None])
+        out = dict(obs=self.obs[rows], prev_action=self.prev_action[rows],
+                   is_first=self.is_first[rows].copy(), is_terminal=self.is_terminal[rows])
+        out["is_first"][0] = True  # no context before a sequence: start from the initial state
+        return out
+
+    def stacked(self, rows: np.ndarray, k: int) -> np.ndarray:
+        """(N, k, 64, 64) frame stacks ending at physical `rows`, repeating an episode's first frame."""
+        oldest = self._order(np.zeros(1, np.int64))[0]
+        cols, cur = [rows], rows.copy()
+        for _ in range(k - 1):
+            back = (cur - 1) % self.capacity
+            cur = np.where(self.is_first[cur] | (cur == oldest), cur, back)
+            cols.append(cur)
+        return self.obs[np.stack(cols[::-1], axis=1)]
+
+    def sample_transitions(self, batch: int, rng: np.random.Generator) -> np.ndarray:
+        """Physical rows t with a valid successor t+1 (same episode)."""
+        out = []
+        while sum(len(o) for o in out) < batch:
+            logical = rng.integers(0, self.size - 1, size=2 * batch)
+            rows = self._order(logical)
+            nxt = self._order(logical + 1)
+            out.append(rows[~self.is_first[nxt]])
+        return np.concatenate(out)[:batch]
+
+    def state(self) -> dict:
+        return dict(obs=self.obs[: self.size], prev_action=self.prev_action[: self.size],
+                    is_first=self.is_first[: self.size], is_terminal=self.is_terminal[: self.size],
+                    pos=self.pos, size=self.size)
+
+    def load(self, s: dict) -> None:
+        n = s["size"]
+        self.obs[:n], self.prev_action[:n] = s["obs"], s["prev_action"]
+        self.is_first[:n], self.is_terminal[:n] = s["is_first"], s["is_terminal"]
+        self.pos, self.size = s["pos"], n
+
+
+def load_demos(demo_dir: Path, game: str, n_actions: int, num: int) -> SequenceBuffer:
+    """Expert npz files (scripts/atari_expert.py) -> a SequenceBuffer; any mismatch is a UsageError."""
+    files = sorted(demo_dir.glob("traj_*.npz"))
+    if not files:
+        raise UsageError(f"no traj_*.npz demonstrations in {demo_dir}")
+    if len(files) < num:
+        raise UsageError(f"{demo_dir} holds {len(files)} demonstrations, --num-demos asks for {num}")
+    trajs = []
+    for f in files[:num]:
+        try:
+            d = np.load(f)
+            frames, actions, demo_game = d["frames"], d["actions"], str(d["game"])
+            terminated = bool(d["terminated"])
+            demo_actions = int(d["n_actions"])
+        except (KeyError, ValueError, OSError) as e:
+            raise UsageError(f"{f} is not a demonstration file ({e})") from None
+        if demo_game != game:
+            raise UsageError(f"{f} holds {demo_game} demonstrations, not {game}")
+        if demo_actions != n_actions:
+            raise UsageError(f"{f} has {demo_actions} actions, ALE/{game}-v5 has {n_actions}")
+        if frames.dtype != np.uint8 or frames.ndim != 3 or frames.shape[1:] != (64, 64):
+            raise UsageError(f"{f}: frames must be uint8 (T+1, 64, 64), got {frames.dtype} {frames.shape}")
+        if actions.ndim != 1 or len(frames) != len(actions) + 1 or len(actions) < 1:
+            raise UsageError(f"{f}: need len(frames) == len(actions) + 1, got {len(frames)} and {len(actions)}")
+        if actions.min() < 0 or actions.max() >= n_actions:
+            raise UsageError(f"{f}: actions outside 0..{n_actions - 1}")
+        trajs.append((frames, actions, terminated))
+    buf = SequenceBuffer(sum(len(t[0]) for t in trajs))
+    for frames, actions, terminated in trajs:
+        T = len(actions)
+        for t in range(T + 1):
+            buf.add(frames[t], actions[t - 1] if t > 0 else 0, t == 0, terminated and t == T)
+    return buf
+
+
+# ---------------------------------------------------------------- RSSM maths (Dreamer-v2)
+def straight_through_sample(logits: torch.Tensor) -> torch.Tensor:
+    """One-hot sample of each categorical latent (last dim = classes); the gradient of the
+    probabilities passes straight through the sampling (Dreamer-v2 Sec. 2, Alg. 1)."""
+    probs = logits.softmax(-1)
+    index = torch.distributions.Categorical(logits=logits).sample()
+    one_hot = F.one_hot(index, logits.shape[-1]).to(probs.dtype)
+    return one_hot + probs - probs.detach()
+
+
+def categorical_kl(p_logits: torch.Tensor, q_logits: torch.Tensor) -> torch.Tensor:
+    """KL(p || q) of independent categoricals (..., latents, classes), summed over latents."""
+    p_log, q_log = p_logits.log_softmax(-1), q_logits.log_softmax(-1)
+    return (p_log.exp() * (p_log - q_log)).sum(-1).sum(-1)
+
+
+def kl_balanced_loss(post_logits, prior_logits, alpha: float, free_nats: float):
+    """Dreamer-v2 KL balancing: alpha KL(sg(post)||prior) + (1-alpha) KL(post||sg(prior)), free nats
+    applied to each batch-averaged term (paper table: "1.0 (averaged)"). Returns (loss, mean KL)."""
+    lhs = categorical_kl(post_logits.detach(), prior_logits).mean()
+    rhs = categorical_kl(post_logits, prior_logits.detach()).mean()
+    free = torch.tensor(free_nats, dtype=lhs.dtype, device=lhs.device)
+    loss = alpha * torch.maximum(lhs, free) + (1 - alpha) * torch.maximum(rhs, free)
+    return loss, lhs.detach()
+
+
+class LayerNormGRUCell(nn.Module):
+    """Dreamer-v2 GRU: one linear map of [x, h], LayerNorm, update gate biased by -1 so that the
+    state is kept by default early in training."""
+
+    def __init__(self, inp: int, hidden: int, update_bias: float = -1.0):
+        super().__init__()
+        self.linear = nn.Linear(inp + hidden, 3 * hidden, bias=False)
+        self.norm = nn.LayerNorm(3 * hidden)
+        self.update_bias = update_bias
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        reset, cand, update = self.norm(self.linear(torch.cat([x, h], -1))).chunk(3, -1)
+        reset = torch.sigmoid(reset)
+        cand = torch.tanh(reset * cand)
+        update = torch.sigmoid(update + self.update_bias)
+        return update * cand + (1 - update) * h
+
+
+class RSSM(nn.Module):
+    """Recurrent state-space model: h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}]), prior p(z_t | h_t),
+    posterior q(z_t | h_t, e_t). is_first resets h, z and the action to zero inside a sequence."""
+
+    def __init__(self, n_actions, embed_dim, stoch, discrete, recurrent, dense, hidden):
+        super().__init__()
+        self.n_actions, self.stoch, self.discrete, self.recurrent = n_actions, stoch, discrete, recurrent
+        self.inp = nn.Sequential(nn.Linear(stoch * discrete + n_actions, dense), nn.ELU())
+        self.gru = LayerNormGRUCell(dense, recurrent)
+        self.prior_net = nn.Sequential(nn.Linear(recurrent, hidden), nn.ELU(), nn.Linear(hidden, stoch * discrete))
+        self.post_net = nn.Sequential(nn.Linear(recurrent + embed_dim, hidden), nn.ELU(),
+                                      nn.Linear(hidden, stoch * discrete))
+
+    @property
+    def feature_dim(self) -> int:
+        return self.recurrent + self.stoch * self.discrete
+
+    def initial(self, batch: int, device=None):
+        return (torch.zeros(batch, self.recurrent, device=device),
+                torch.zeros(batch, self.stoch * self.discrete, device=device))
+
+    def recurrent_step(self, h, z, a_onehot):
+        return self.gru(self.inp(torch.cat([z, a_onehot], -1)), h)
+
+    def prior_logits(self, h):
+        return self.prior_net(h).view(*h.shape[:-1], self.stoch, self.discrete)
+
+    def observe_step(self, h, z, a_onehot, embed, is_first):
+        keep = 1.0 - is_first.float()[:, None]
+        h, z, a_onehot = h * keep, z * keep, a_onehot * keep
+        h = self.recurrent_step(h, z, a_onehot)
+        prior = self.prior_logits(h)
+        post = self.post_net(torch.cat([h, embed], -1)).view(-1, self.stoch, self.discrete)
+        z = straight_through_sample(post).flatten(1)
+        return h, z, post, prior
+
+    def observe(self, embeds, actions_onehot, is_first):
+        """Filter a (T, B) sequence; returns h, z, posterior and prior logits stacked over T."""
+        h, z = self.initial(embeds.shape[1], embeds.device)
+        hs, zs, posts, priors = [], [], [], []
+        for t in range(embeds.shape[0]):
+            h, z, post, prior = self.observe_step(h, z, actions_onehot[t], embeds[t], is_first[t])
+            hs.append(h), zs.append(z), posts.append(post), priors.append(prior)
+        return torch.stack(hs), torch.stack(zs), torch.stack(posts), torch.stack(priors)
+
+
+class Encoder(nn.Module):
+    """Dreamer-v2 pixel encoder: 4 convs, kernel 4, stride 2, channels m-2m-4m-8m, ELU."""
+
+    def __init__(self, m: int, in_ch: int = 1):
+        super().__init__()
+        layers, c = [], in_ch
+        for mult in (1, 2, 4, 8):
+            layers += [nn.Conv2d(c, mult * m, 4, 2), nn.ELU()]
+            c = mult * m
+        self.net = nn.Sequential(*layers, nn.Flatten())
+        self.out_dim = 8 * m * 2 * 2
+
+    def forward(self, obs_u8: torch.Tensor) -> torch.Tensor:
+        x = obs_u8.float() / 255.0 - 0.5
+        return self.net(x if x.dim() == 4 else x[:, None])
+
+
+class Decoder(nn.Module):
+    """Dreamer-v2 pixel decoder: dense to 32m, transposed convs kernels 5-5-6-6 -> 64x64 mean."""
+
+    def __init__(self, feat: int, m: int):
+        super().__init__()
+        self.m = m
+        self.fc = nn.Linear(feat, 32 * m)
+        self.net = nn.Sequential(
+            nn.ConvTranspose2d(32 * m, 4 * m, 5, 2), nn.ELU(),
+            nn.ConvTranspose2d(4 * m, 2 * m, 5, 2), nn.ELU(),
+            nn.ConvTranspose2d(2 * m, m, 6, 2), nn.ELU(),
+            nn.ConvTranspose2d(m, 1, 6, 2),
+        )
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.net(self.fc(feat).view(-1, 32 * self.m, 1, 1))[:, 0]
+
+
+class WorldModel(nn.Module):
+    def __init__(self, n_actions: int, a: Args):
+        super().__init__()
+        self.encoder = Encoder(a.cnn_multiplier)
+        self.rssm = RSSM(n_actions, self.encoder.out_dim, a.stochastic_size, a.discrete_size,
+                         a.recurrent_size, a.dense_units, a.hidden_size)
+        self.decoder = Decoder(self.rssm.feature_dim, a.cnn_multiplier)
+        self.continue_head = mlp(self.rssm.feature_dim, 1, a.dense_units, a.mlp_layers)  # discount model
+
+
+def world_model_loss(wm: WorldModel, batch: dict, n_actions: int, a: Args):
+    """Dreamer-v2 loss on real sequences: image NLL (unit Gaussian) + continue NLL + KL term.
+    Returns (loss, metrics, h, z) with h, z the filtered posterior states (T, B, .)."""
+    T, B = batch["obs"].shape[:2]
+    embed = wm.encoder(batch["obs"].flatten(0, 1)).view(T, B, -1)
+    actions = F.one_hot(batch["prev_action"], n_actions).float()
+    h, z, post, prior = wm.rssm.observe(embed, actions, batch["is_first"])
+    feat = torch.cat([h, z], -1)
+    recon = wm.decoder(feat.flatten(0, 1)).view(T, B, 64, 64)
+    target = batch["obs"].float() / 255.0 - 0.5
+    image_nll = 0.5 * ((recon - target) ** 2).sum((-1, -2)).mean()
+    cont_logits = wm.continue_head(feat).squeeze(-1)
+    cont_nll = F.binary_cross_entropy_with_logits(cont_logits, 1.0 - batch["is_terminal"].float())
+    kl_loss, kl = kl_balanced_loss(post, prior, a.kl_balance, a.free_nats)
+    loss = image_nll + cont_nll + a.kl_scale * kl_loss
+    return loss, dict(image_nll=image_nll.item(), cont_nll=cont_nll.item(), kl=kl.item()), h, z
+
+
+def latent_transitions(h, z, batch: dict) -> dict:
+    """(T, B) filtered states of one batch -> flat transitions (t, t+1) inside an episode; the
+    action of transition t is the one stored with row t+1 (Dreamer layout)."""
+    valid = ~batch["is_first"][1:]
+    feat = torch.cat([h, z], -1)
+    return dict(feat=feat[:-1][valid], h=h[:-1][valid], z=z[:-1][valid], feat_next=feat[1:][valid],
+                a=batch["prev_action"][1:][valid], done=batch["is_terminal"][1:][valid].float())
+
+
+# ---------------------------------------------------------------- shaping and discriminator
+def shaped_reward_f(R_sa, phi_s, phi_next, done, gamma):
+    """f = R(s,a) + gamma (1 - d) E[phi(s')] - phi(s) (paper, transition-aware shaping)."""
+    return R_sa + gamma * (1.0 - done) * phi_next - phi_s
+
+
+def airl_logit(f, log_pi):
+    """logit of D = exp(f) / (exp(f) + pi(a|s)); it is also log D - log(1 - D), the policy reward."""
+    return f - log_pi
+
+
+def discriminator_loss(logit_expert, logit_policy):
+    """Cross-entropy of D (paper Eq. "disc_loss"): expert labelled 1, policy labelled 0."""
+    return (F.binary_cross_entropy_with_logits(logit_expert, torch.ones_like(logit_expert))
+            + F.binary_cross_entropy_with_logits(logit_policy, torch.zeros_like(logit_policy)))
+
+
+class LatentShaping(nn.Module):
+    """R_theta(s, a) (one output per action) and phi_theta(s) on latent features s = (h, z)."""
+
+    def __init__(self, feat: int, n_actions: int, width: int, layers: int):
+        super().__init__()
+        self.R = mlp(feat, n_actions, width, layers)
+        self.phi = mlp(feat, 1, width, layers)
+
+
+@torch.no_grad()
+def prior_next_features(rssm: RSSM, h, z, a_onehot, k: int):
+    """K samples of s' = (h', z'), h' = GRU(h, z, a), z' ~ prior(h'): shape (K, N, feat)."""
+    h_next = rssm.recurrent_step(h, z, a_onehot)
+    logits = rssm.prior_logits(h_next)
+    idx = torch.distributions.Categorical(logits=logits).sample((k,))
+    z_next = F.one_hot(idx, rssm.discrete).float().flatten(2)
+    return torch.cat([h_next.expand(k, *h_next.shape), z_next], -1)
+
+
+def latent_f(shaping: LatentShaping, rssm: RSSM, feat, h, z, actions, done, a: Args, n_actions: int):
+    """f on latent transitions, with E_RSSM[phi(s')] as a Monte-Carlo mean over the prior."""
+    onehot = F.one_hot(actions, n_actions).float()
+    R_sa = shaping.R(feat).gather(-1, actions[:, None]).squeeze(-1)
+    phi_s = shaping.phi(feat).squeeze(-1)
+    phi_next = shaping.phi(prior_next_features(rssm, h, z, onehot, a.num_prior_samples)).squeeze(-1).mean(0)
+    return shaped_reward_f(R_sa, phi_s, phi_next, done, a.gamma)
+
+
+class CNNAIRLDisc(nn.Module):
+    """CNN-AIRL: f = g(s, a) + gamma (1 - d) h(s') - h(s) on stacked frames, observed s'."""
+
+    def __init__(self, n_actions: int, a: Args):
+        super().__init__()
+        self.enc = Encoder(a.cnn_multiplier, a.frame_stack)
+        self.g = mlp(self.enc.out_dim, n_actions, a.dense_units, a.mlp_layers)
+        self.h = mlp(self.enc.out_dim, 1, a.dense_units, a.mlp_layers)
+
+    def f(self, s, actions, s_next, done, gamma):
+        e, e_next = self.enc(s), self.enc(s_next)
+        g_sa = self.g(e).gather(-1, actions[:, None]).squeeze(-1)
+        return shaped_reward_f(g_sa, self.h(e).squeeze(-1), self.h(e_next).squeeze(-1), done, gamma)
+
+
+# ---------------------------------------------------------------- discrete SAC
+class DiscreteSAC(nn.Module):
+    """Actor and twin critics over |A| actions; `encoder` maps inputs to features (identity on
+    latent features, a CNN per network on frame stacks for CNN-AIRL, as CleanRL sac_atari)."""
+
+    def __init__(self, feat_dim: int, n_actions: int, width: int, layers: int, make_encoder=None):
+        super().__init__()
+        enc = make_encoder or (lambda: nn.Identity())
+        self.actor_enc, self.critic_enc, self.target_enc = enc(), enc(), enc()
+        self.actor = mlp(feat_dim, n_actions, width, layers)
+        self.q1, self.q2 = mlp(feat_dim, n_actions, width, layers), mlp(feat_dim, n_actions, width, layers)
+        self.q1_t, self.q2_t = mlp(feat_dim, n_actions, width, layers), mlp(feat_dim, n_actions, width, layers)
+        self.target_enc.load_state_dict(self.critic_enc.state_dict())
+        self.q1_t.load_state_dict(self.q1.state_dict())
+        self.q2_t.load_state_dict(self.q2.state_dict())
+        self.log_alpha = nn.Parameter(torch.zeros(()))
+
+    def policy(self, x):
+        """(probs, log_probs) of the categorical actor."""
+        logits = self.actor(self.actor_enc(x))
+        return logits.softmax(-1), logits.log_softmax(-1)
+
+    def critic_params(self):
+        return [*self.critic_enc.parameters(), *self.q1.parameters(), *self.q2.parameters()]
+
+    def actor_params(self):
+        return [*self.actor_enc.parameters(), *self.actor.parameters()]
+
+    def soft_update(self, tau: float):
+        for net, tgt in ((self.critic_enc, self.target_enc), (self.q1, self.q1_t), (self.q2, self.q2_t)):
+            for p, pt in zip(net.parameters(), tgt.parameters()):
+                pt.data.mul_(1 - tau).add_(tau * p.data)
+
+
+def sac_losses(sac: DiscreteSAC, s, actions, reward, s_next, done, gamma, target_entropy):
+    """Discrete SAC (Christodoulou 2019): expectations over actions are exact sums."""
+    alpha = sac.log_alpha.exp().detach()
+    with torch.no_grad():
+        p_next, logp_next = sac.policy(s_next)
+        e_next = sac.target_enc(s_next)
+        q_next = torch.min(sac.q1_t(e_next), sac.q2_t(e_next))
+        v_next = (p_next * (q_next - alpha * logp_next)).sum(-1)
+        target = reward + gamma * (1.0 - done) * v_next
+    e = sac.critic_enc(s)
+    q1, q2 = sac.q1(e), sac.q2(e)
+    q_loss = (F.mse_loss(q1.gather(-1, actions[:, None]).squeeze(-1), target)
+              + F.mse_loss(q2.gather(-1, actions[:, None]).squeeze(-1), target))
+    p, logp = sac.policy(s)
+    with torch.no_grad():
+        q_min = torch.min(q1, q2)
+    actor_loss = (p * (alpha * logp - q_min)).sum(-1).mean()
+    entropy = -(p.detach() * logp.detach()).sum(-1)
+    alpha_loss = (sac.log_alpha * (entropy - target_entropy)).mean()
+    return q_loss, actor_loss, alpha_loss, entropy.mean()
+
+
+# ---------------------------------------------------------------- agent wrapper for acting
+class Actor:
+    """Keeps the online state (RSSM posterior or frame stack) while playing one env."""
+
+    def __init__(self, method, wm, sac, n_actions, frame_stack, device):
+        self.method, self.wm, self.sac, self.n_actions, self.k, self.device = method, wm, sac, n_actions, frame_stack, device
+
+    def reset(self, frame):
+        self.prev_action, self.first = 0, True
+        if self.method == "meirl":
+            self.h, self.z = self.wm.rssm.initial(1, self.device)
+        else:
+            self.stack = [frame] * self.k
+
+    @torch.no_grad()
+    def act(self, frame, rng: np.random.Generator | None = None) -> int:
+        if self.method == "meirl":
+            embed = self.wm.encoder(torch.as_tensor(frame, device=self.device)[None])
+            a = F.one_hot(torch.tensor([self.prev_action], device=self.device), self.n_actions).float()
+            first = torch.tensor([self.first], device=self.device)
+            self.h, self.z, _, _ = self.wm.rssm.observe_step(self.h, self.z, a, embed, first)
+            x = torch.cat([self.h, self.z], -1)
+        else:
+            self.stack = self.stack[1:] + [frame]
+            x = torch.as_tensor(np.stack(self.stack), device=self.device)[None]
+        self.first = False
+        if rng is not None:  # uniform exploration before learning starts (state still tracked)
+            action = int(rng.integers(self.n_actions))
+        else:
+            probs, _ = self.sac.policy(x)
+            action = int(torch.multinomial(probs[0], 1))
+        self.prev_action = action
+        return action
+
+
+def evaluate(actor: Actor, game: str, seed: int, episodes: int, max_steps: int) -> list[float]:
+    """Game score of the stochastic policy on fresh sticky-action episodes."""
+    env, returns = make_env(game, seed), []
+    for ep in range(episodes):
+        frame, _ = env.reset(seed=seed + ep)
+        f = preprocess(frame)
+        actor.reset(f)
+        ret, done, t = 0.0, False, 0
+        while not done and t < max_steps:
+            frame, r, term, trunc, _ = env.step(actor.act(f))
+            f, ret, done, t = preprocess(frame), ret + r, term or trunc, t + 1
+        returns.append(ret)
+    env.close()
+    return returns
+
+
+# ---------------------------------------------------------------- main
+def main(args: Args) -> None:
+    args = resolve(args)
+    torch.set_num_threads(args.threads)
+    dev = torch.device(args.device)
+    root = Path(__file__).resolve().parent
+    demo_dir = Path(args.demo_dir) if args.demo_dir else root / "experts" / "atari" / f"{args.game}-v5"
+    run_dir = Path(args.run_dir or root / "runs" / "meirl_atari" /
+                   f"{args.game}__{args.method}__{args.preset}__seed{args.seed}")
+    ckpt_path = run_dir / "checkpoint.pt"
+    if args.resume and not ckpt_path.exists():
+        raise UsageError(f"--resume given but {ckpt_path} does not exist")
+    if not args.resume and run_dir.exists() and any(run_dir.iterdir()):
+        raise UsageError(f"{run_dir} is not empty; pass --resume or choose another --run-dir")
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    env = make_env(args.game, args.seed)
+    n_actions = int(env.action_space.n)
+    demos = load_demos(demo_dir, args.game, n_actions, args.num_demos)
+    if demos.size < args.sequence_length:
+        raise UsageError(f"demonstrations hold {demos.size} steps, fewer than --sequence-length")
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    # ---- networks and optimisers
+    target_entropy = args.target_entropy_scale * float(np.log(n_actions))
+    if args.method == "meirl":
+        wm = WorldModel(n_actions, args).to(dev)
+        feat = wm.rssm.feature_dim
+        disc = LatentShaping(feat, n_actions, args.dense_units, args.mlp_layers).to(dev)
+        sac = DiscreteSAC(feat, n_actions, args.dense_units, args.mlp_layers).to(dev)
+        wm_opt = torch.optim.Adam(wm.parameters(), lr=args.wm_lr, eps=1e-5)
+    else:
+        wm, wm_opt = None, None
+        disc = CNNAIRLDisc(n_actions, args).to(dev)
+        enc_dim = Encoder(args.cnn_multiplier, args.frame_stack).out_dim
+        sac = DiscreteSAC(enc_dim, n_actions, args.dense_units, args.mlp_layers,
+                          make_encoder=lambda: Encoder(args.cnn_multiplier, args.frame_stack)).to(dev)
+    disc_opt = torch.optim.Adam(disc.parameters(), lr=args.disc_lr)
+    q_opt = torch.optim.Adam(sac.critic_params(), lr=args.q_lr)
+    actor_opt = torch.optim.Adam(sac.actor_params(), lr=args.policy_lr)
+    alpha_opt = torch.optim.Adam([sac.log_alpha], lr=args.q_lr)
+    modules = dict(disc=disc, sac=sac, disc_opt=disc_opt, q_opt=q_opt, actor_opt=actor_opt, alpha_opt=alpha_opt)
+    if wm is not None:
+        modules.update(wm=wm, wm_opt=wm_opt)
+    buffer = SequenceBuffer(args.buffer_size)
+    actor = Actor(args.method, wm, sac, n_actions, args.frame_stack, dev)
+
+    global_step, episodes, elapsed_before = 0, 0, 0.0
+    if args.resume:
+        ck = torch.load(ckpt_path, weights_only=False, map_location=dev)
+        fixed = ("game", "method", "seed", *PRESETS["paper"].keys() - {"total_steps", "eval_every", "checkpoint_every",
+                                                                        "eval_episodes", "learning_starts"})
+        changed = sorted(k for k in fixed if ck["args"][k] != getattr(args, k))
+        if changed:
+            raise UsageError(f"--resume with different {', '.join(changed)} than {ckpt_path}")
+        for k, m in modules.items():
+            m.load_state_dict(ck[k])
+        buffer.load(ck["buffer"])
+        global_step, episodes, elapsed_before = ck["global_step"], ck["episodes"], ck["elapsed"]
+        random.setstate(ck["py_rng"])
+        np.random.set_state(ck["np_rng"])
+        torch.set_rng_state(ck["torch_rng"])
+        rng = ck["rng"]
+        print(f"resumed {run_dir} at step {global_step}")
+
+    def checkpoint():
+        save_atomic(dict({k: m.state_dict() for k, m in modules.items()}, buffer=buffer.state(),
+                         global_step=global_step, episodes=episodes, elapsed=elapsed_before + time.time() - t0,
+                         py_rng=random.getstate(), np_rng=np.random.get_state(),
+                         torch_rng=torch.get_rng_state(), rng=rng, args=dataclasses.asdict(args)), ckpt_path)
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir / "tb"))
+    (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+    eval_new = not (run_dir / "eval.csv").exists()
+    eval_file = open(run_dir / "eval.csv", "a", newline="")
+    eval_csv = csv.writer(eval_file)
+    if eval_new:
+        eval_csv.writerow(["global_step", "frames", "wall_s", "return_mean", "return_std", "returns"])
+    prog_new = not (run_dir / "progress.csv").exists()
+    prog_file = open(run_dir / "progress.csv", "a", newline="")
+    prog_csv = csv.writer(prog_file)
+    if prog_new:
+        prog_csv.writerow(["global_step", "wall_s", "sps", "episode_return", "disc_loss", "q_loss",
+                           "actor_loss", "entropy", "alpha", "reward_mean", "wm_loss", "kl"])
+
+    def to_dev(batch: dict) -> dict:
+        return {k: torch.as_tensor(v, device=dev) for k, v in batch.items()}
+
+    # ---- one update of world model, discriminator and policy
+    def update() -> dict:
+        m = {}
+        if args.method == "meirl":
+            agent_b = to_dev(buffer.sample_sequences(args.batch_size, args.sequence_length, rng))
+            exp_b = to_dev(demos.sample_sequences(args.batch_size, args.sequence_length, rng))
+            both = {k: torch.cat([agent_b[k], exp_b[k]], 1) for k in agent_b}
+            wm_loss, wm_m, h, z = world_model_loss(wm, both, n_actions, args)
+            wm_opt.zero_grad()
+            wm_loss.backward()
+            nn.utils.clip_grad_norm_(wm.parameters(), args.wm_grad_clip)
+            wm_opt.step()
+            m.update(wm_m, wm_loss=wm_loss.item())
+            # latent transitions (t, t+1) inside the sequences; features are detached so the
+            # adversarial losses never shape the world model
+            h, z, B = h.detach(), z.detach(), args.batch_size
+            pol = latent_transitions(h[:, :B], z[:, :B], agent_b)
+            exp = latent_transitions(h[:, B:], z[:, B:], exp_b)
+
+            def f_of(p):
+                return latent_f(disc, wm.rssm, p["feat"], p["h"], p["z"], p["a"], p["done"], args, n_actions)
+
+            s, s_next = pol["feat"], pol["feat_next"]
+        else:
+            rows_p = buffer.sample_transitions(args.batch_size * args.sequence_length, rng)
+            rows_e = demos.sample_transitions(args.batch_size * args.sequence_length, rng)
+
+            def trans(buf, rows):
+                nxt = (rows + 1) % buf.capacity
+                return dict(s=torch.as_tensor(buf.stacked(rows, args.frame_stack), device=dev),
+                            s_next=torch.as_tensor(buf.stacked(nxt, args.frame_stack), device=dev),
+                            a=torch.as_tensor(buf.prev_action[nxt], device=dev),
+                            done=torch.as_tensor(buf.is_terminal[nxt], device=dev).float())
+
+            pol, exp = trans(buffer, rows_p), trans(demos, rows_e)
+
+            def f_of(p):
+                return disc.f(p["s"], p["a"], p["s_next"], p["done"], args.gamma)
+
+            s, s_next = pol["s"], pol["s_next"]
+        # discriminator: D = exp(f) / (exp(f) + pi(a|s)), pi from the current actor
+        with torch.no_grad():
+            logpi_p = sac.policy(s)[1].gather(-1, pol["a"][:, None]).squeeze(-1)
+            exp_in = exp["feat"] if args.method == "meirl" else exp["s"]
+            logpi_e = sac.policy(exp_in)[1].gather(-1, exp["a"][:, None]).squeeze(-1)
+        d_loss = discriminator_loss(airl_logit(f_of(exp), logpi_e), airl_logit(f_of(pol), logpi_p))
+        disc_opt.zero_grad()
+        d_loss.backward()
+        disc_opt.step()
+        # policy reward from the updated discriminator
+        with torch.no_grad():
+            f_p = f_of(pol)
+            reward = airl_logit(f_p, logpi_p) if args.reward_form == "log-d" else f_p
+        q_loss, actor_loss, alpha_loss, entropy = sac_losses(sac, s, pol["a"], reward, s_next, pol["done"],
+                                                             args.gamma, target_entropy)
+        q_opt.zero_grad()
+        q_loss.backward()
+        q_opt.step()
+        actor_opt.zero_grad()
+        actor_loss.backward()
+        actor_opt.step()
+        alpha_opt.zero_grad()
+        alpha_loss.backward()
+        alpha_opt.step()
+        sac.soft_update(args.tau)
+        m.update(disc_loss=d_loss.item(), q_loss=q_loss.item(), actor_loss=actor_loss.item(),
+                 entropy=entropy.item(), alpha=sac.log_alpha.exp().item(), reward_mean=reward.mean().item())
+        return m
+
+    # ---- main loop
+    t0, step0 = time.time(), global_step
+    frame, _ = env.reset(seed=args.seed + 7919 * episodes)
+    f = preprocess(frame)
+    actor.reset(f)
+    buffer.add(f, 0, True, False)
+    ep_ret, last_ret, metrics = 0.0, float("nan"), {}
+    learn_t0, learn_cpu0, learn_step0 = None, None, None  # learning-phase SPS for summary.json
+    eval_s, eval_cpu = 0.0, 0.0
+    while global_step < args.total_steps:
+        explore = rng if global_step < args.learning_starts else None
+        action = actor.act(f, explore)
+        frame, r, term, trunc, _ = env.step(action)
+        f = preprocess(frame)
+        ep_ret += r
+        global_step += 1
+        buffer.add(f, action, False, term)
+        if term or trunc:
+            episodes += 1
+            last_ret = ep_ret
+            writer.add_scalar("charts/episodic_return", ep_ret, global_step)
+            frame, _ = env.reset(seed=args.seed + 7919 * episodes)
+            f = preprocess(frame)
+            actor.reset(f)
+            buffer.add(f, 0, True, False)
+            ep_ret = 0.0
+        if global_step >= args.learning_starts and global_step % args.train_every == 0:
+            metrics = update()
+            if learn_t0 is None:  # window opens after the first update: k steps then hold k/train_every updates
+                learn_t0, learn_cpu0, learn_step0 = time.time(), time.process_time(), global_step
+        if global_step % 100 == 0 or global_step == args.total_steps:
+            sps = (global_step - step0) / max(time.time() - t0, 1e-9)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            for k, v in metrics.items():
+                writer.add_scalar(f"losses/{k}", v, global_step)
+            prog_csv.writerow([global_step, round(elapsed_before + time.time() - t0, 1), round(sps, 2), last_ret]
+                              + [metrics.get(k, "") for k in ("disc_loss", "q_loss", "actor_loss", "entropy",
+                                                              "alpha", "reward_mean", "wm_loss", "kl")])
+            prog_file.flush()
+            if global_step % 1000 == 0 or global_step == args.total_steps:
+                print(f"step {global_step} SPS {sps:.1f} last_return {last_ret:.1f} "
+                      + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()), flush=True)
+        if global_step % args.eval_every == 0 or global_step == args.total_steps:
+            eval_t0, eval_c0 = time.time(), time.process_time()
+            eval_actor = Actor(args.method, wm, sac, n_actions, args.frame_stack, dev)
+            rets = evaluate(eval_actor, args.game, args.seed + 100_000 + global_step, args.eval_episodes,
+                            args.eval_max_steps)
+            eval_csv.writerow([global_step, 4 * global_step, round(elapsed_before + time.time() - t0, 1),
+                               float(np.mean(rets)), float(np.std(rets)), " ".join(f"{x:g}" for x in rets)])
+            eval_file.flush()
+            writer.add_scalar("eval/return", float(np.mean(rets)), global_step)
+            print(f"eval step {global_step}: return {np.mean(rets):.1f} +- {np.std(rets):.1f}", flush=True)
+            if learn_t0 is not None:
+                eval_s, eval_cpu = eval_s + time.time() - eval_t0, eval_cpu + time.process_time() - eval_c0
+        if global_step % args.checkpoint_every == 0 or global_step == args.total_steps:
+            checkpoint()
+    # agent steps per second while learning (acting + updates, evaluation excluded): per wall-clock
+    # second (depends on the machine's load) and per CPU second of this process (what one core gives)
+    n_learn = global_step - learn_step0 if learn_t0 is not None else 0
+    summary = dict(global_step=global_step, frames=4 * global_step, wall_s=round(time.time() - t0, 1),
+                   learning_steps=n_learn, learning_updates=n_learn // args.train_every,
+                   learning_sps_wall=n_learn / max(time.time() - learn_t0 - eval_s, 1e-9) if n_learn else None,
+                   learning_sps_cpu=n_learn / max(time.process_time() - learn_cpu0 - eval_cpu, 1e-9) if n_learn else None,
+                   threads=args.threads, device=args.device, preset=args.preset, method=args.method)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"done: {global_step} steps, learning-phase SPS {summary['learning_sps_wall']} (wall), "
+          f"{summary['learning_sps_cpu']} (per CPU second)")
+    writer.close()
+    eval_file.close()
+    prog_file.close()
+    env.close()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """Entry point: bad input -> one line on stderr and exit status 2."""
+    try:
+        main(tyro.cli(Args, args=argv))
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,104 @@
+"""Collect the Atari figures (issue 7) from run directories into results/atari/ and print markdown tables.
+
+    python scripts/atari_results.py --throughput RUN_DIR [RUN_DIR ...] --returns RUN_DIR [RUN_DIR ...]
+
+--throughput: run dirs with a summary.json (meirl_atari.py); their learning-phase SPS are tabulated.
+--returns: run dirs with an eval.csv; the last evaluation is put next to the paper's atari rows
+(/work/shared/paper/results.csv or --paper-csv) and the shipped expert (experts/atari/manifest.json).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass
+class Args:
+    throughput: list[str] = dataclasses.field(default_factory=list)
+    """run directories holding summary.json"""
+    returns: list[str] = dataclasses.field(default_factory=list)
+    """run directories holding eval.csv and args.json"""
+    paper_csv: str = "/work/shared/paper/results.csv"
+    """the paper's numbers"""
+    out_dir: str = "results/atari"
+    """where throughput.csv and returns.csv are written"""
+
+
+def fail(msg: str) -> None:
+    print(f"error: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+def main(a: Args) -> None:
+    out = ROOT / a.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    if a.throughput:
+        rows = []
+        for d in map(Path, a.throughput):
+            if not (d / "summary.json").exists():
+                fail(f"{d} has no summary.json")
+            s = json.loads((d / "summary.json").read_text())
+            rows.append(dict(preset=s["preset"], method=s["method"], device=s["device"], threads=s["threads"],
+                             learning_steps=s["learning_steps"], learning_updates=s["learning_updates"],
+                             sps_wall=round(s["learning_sps_wall"], 3), sps_per_cpu_second=round(s["learning_sps_cpu"], 3)))
+        with open(out / "throughput.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print("| preset | method | learning steps (updates) | SPS (wall) | SPS per CPU second |")
+        print("|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['preset']} | {r['method']} | {r['learning_steps']} ({r['learning_updates']}) "
+                  f"| {r['sps_wall']} | {r['sps_per_cpu_second']} |")
+    if a.returns:
+        paper = {}
+        with open(a.paper_csv) as f:
+            for r in csv.DictReader(f):
+                if r["table"] == "atari":
+                    paper[(r["env_id"], r["method"])] = (float(r["mean"]), float(r["std"]), r["env_steps"])
+        manifest_path = ROOT / "experts" / "atari" / "manifest.json"
+        manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+        rows = []
+        for game, m in manifest.items():
+            env_id = f"ALE/{game}-v5"
+            p = paper.get((env_id, "Expert"), (None, None, ""))
+            rows.append(dict(env_id=env_id, method="Expert", algorithm=m["algorithm"].split(" ")[0],
+                             frames=m["frames"], mean=round(m["return_mean"], 1), std=round(m["return_std"], 1),
+                             episodes=len(m["returns"]), paper_mean=p[0], paper_std=p[1], paper_frames=p[2]))
+        for d in map(Path, a.returns):
+            if not (d / "eval.csv").exists() or not (d / "args.json").exists():
+                fail(f"{d} has no eval.csv / args.json")
+            args = json.loads((d / "args.json").read_text())
+            with open(d / "eval.csv") as f:
+                evals = list(csv.DictReader(f))
+            if not evals:
+                fail(f"{d}/eval.csv holds no evaluation")
+            last = evals[-1]
+            env_id = f"ALE/{args['game']}-v5"
+            method = "Ours" if args["method"] == "meirl" else "CNN-AIRL"
+            p = paper.get((env_id, method), (None, None, ""))
+            rows.append(dict(env_id=env_id, method=method, algorithm=f"{args['method']} preset {args['preset']}",
+                             frames=int(last["frames"]), mean=round(float(last["return_mean"]), 1),
+                             std=round(float(last["return_std"]), 1), episodes=len(last["returns"].split()),
+                             paper_mean=p[0], paper_std=p[1], paper_frames=p[2]))
+        with open(out / "returns.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print("\n| env | method | this repo: return (episodes) | frames | paper | paper frames |")
+        print("|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['env_id']} | {r['method']} ({r['algorithm']}) | {r['mean']} +- {r['std']} ({r['episodes']}) "
+                  f"| {r['frames']} | {r['paper_mean']} +- {r['paper_std']} | {r['paper_frames']} |")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

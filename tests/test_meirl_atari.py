@@ -1,0 +1,373 @@
+"""Issue 7: meirl_atari.py (RSSM maths, shaping, data layout, smoke runs, bad input) and the PPO expert."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import meirl_atari as ma
+from conftest import ROOT
+
+
+
+def load_script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look the module up while the file runs
+    spec.loader.exec_module(module)
+    return module
+
+
+atari_expert = load_script("atari_expert")
+atari_results = load_script("atari_results")
+
+
+def tiny_args(**kw):
+    return ma.resolve(ma.Args(preset="tiny", **kw))
+
+
+def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0):
+    path.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        np.savez_compressed(
+            path / f"traj_{i:02d}.npz", frames=rng.integers(0, 255, (T + 1, *shape), dtype=np.uint8),
+            actions=rng.integers(0, n_actions, T), rewards=np.zeros(T, np.float32),
+            terminated=np.bool_(i == 0), game=np.str_(game), n_actions=np.int64(n_actions))
+    return path
+
+
+# ---------------------------------------------------------------- preprocessing
+def test_preprocess_matches_expert_and_shape():
+    frame = np.random.default_rng(0).integers(0, 256, (210, 160), dtype=np.uint8)
+    out = ma.preprocess(frame)
+    assert out.shape == (64, 64) and out.dtype == np.uint8
+    np.testing.assert_array_equal(out, atari_expert.preprocess(frame))
+    # area interpolation keeps a constant image constant (a nearest/strided resize would too, but
+    # this also catches a float / 0..1 output)
+    assert (ma.preprocess(np.full((210, 160), 77, np.uint8)) == 77).all()
+
+
+# ---------------------------------------------------------------- RSSM maths
+def has_grad_through(sample_fn):
+    logits = torch.randn(3, 4, 5, requires_grad=True)
+    out = (sample_fn(logits) * torch.randn(3, 4, 5)).sum()
+    if not out.requires_grad:
+        return False
+    out.backward()
+    return logits.grad is not None and logits.grad.abs().sum() > 0
+
+
+def test_straight_through_sample_is_one_hot_with_gradient():
+    torch.manual_seed(0)
+    s = ma.straight_through_sample(torch.randn(7, 32, 32))
+    assert s.shape == (7, 32, 32)
+    assert torch.allclose(s.sum(-1), torch.ones(7, 32))
+    assert torch.allclose(s, s.round(), atol=1e-6)  # forward value one-hot (up to p - sg(p) rounding)
+    assert has_grad_through(ma.straight_through_sample)
+    # planted failure: a plain one-hot sample has no gradient, and the check says so
+    hard = lambda lg: F.one_hot(torch.distributions.Categorical(logits=lg).sample(), lg.shape[-1]).float()
+    assert not has_grad_through(hard)
+
+
+def make_rssm(n_actions=3, embed=10, stoch=4, discrete=5, rec=8, dense=6, hidden=7):
+    torch.manual_seed(0)
+    return ma.RSSM(n_actions, embed, stoch, discrete, rec, dense, hidden)
+
+
+def test_rssm_shapes_and_gradients_flow_through_latents():
+    rssm = make_rssm()
+    T, B = 6, 2
+    embed = torch.randn(T, B, 10, requires_grad=True)
+    acts = F.one_hot(torch.randint(0, 3, (T, B)), 3).float()
+    first = torch.zeros(T, B, dtype=torch.bool)
+    first[0] = True
+    h, z, post, prior = rssm.observe(embed, acts, first)
+    assert h.shape == (T, B, 8) and z.shape == (T, B, 20)
+    assert post.shape == prior.shape == (T, B, 4, 5)
+    assert rssm.feature_dim == 8 + 20
+    assert torch.allclose(z.view(T, B, 4, 5).sum(-1), torch.ones(T, B, 4))
+    # a loss on the last latent reaches the first embedding: through z_0 (straight-through) and the GRU
+    (z[-1] * torch.randn(B, 20)).sum().backward()
+    assert embed.grad[0].abs().sum() > 0
+    assert all(p.grad is not None for p in rssm.gru.parameters())
+
+
+def test_layernorm_gru_update_bias():
+    cell = ma.LayerNormGRUCell(3, 4)
+    assert cell.update_bias == -1.0
+    # with all pre-activations zero the update gate is sigmoid(-1): h' = 0.269 cand + 0.731 h
+    torch.nn.init.zeros_(cell.linear.weight)
+    h = torch.ones(1, 4)
+    assert torch.allclose(cell(torch.zeros(1, 3), h), (1 - torch.sigmoid(torch.tensor(-1.0))) * h)
+
+
+def test_is_first_resets_state_inside_a_sequence():
+    rssm = make_rssm()
+    T, B, k = 5, 1, 3
+    acts = F.one_hot(torch.randint(0, 3, (T, B)), 3).float()
+    tail = torch.randn(T - k, B, 10)
+
+    def h_at_k(prefix_seed, reset):
+        torch.manual_seed(prefix_seed)
+        embed = torch.cat([torch.randn(k, B, 10) * 3, tail])
+        first = torch.zeros(T, B, dtype=torch.bool)
+        first[0] = True
+        first[k] = reset
+        h, _, post, _ = rssm.observe(embed, acts, first)
+        return h[k], post[k]
+
+    h1, p1 = h_at_k(1, True)
+    h2, p2 = h_at_k(2, True)
+    assert torch.allclose(h1, h2) and torch.allclose(p1, p2)
+    # the state right after a reset is the GRU applied to zeros, whatever came before
+    h0 = rssm.recurrent_step(*rssm.initial(1), torch.zeros(1, 3))
+    assert torch.allclose(h1, h0)
+    # planted failure: without is_first the prefix leaks into h_k
+    h1n, _ = h_at_k(1, False)
+    h2n, _ = h_at_k(2, False)
+    assert not torch.allclose(h1n, h2n)
+
+
+def hand_kl(p, q):
+    return float(np.sum(p * (np.log(p) - np.log(q))))
+
+
+def test_kl_balancing_against_hand_computation():
+    a_post, a_prior = np.array([2.0, -1.0, 0.5]), np.array([-0.5, 1.0, 0.0])
+    p, q = np.exp(a_post) / np.exp(a_post).sum(), np.exp(a_prior) / np.exp(a_prior).sum()
+    kl = hand_kl(p, q)
+    post = torch.tensor(a_post, requires_grad=True)
+    prior = torch.tensor(a_prior, requires_grad=True)
+    assert np.isclose(ma.categorical_kl(post[None, None], prior[None, None]).item(), kl)
+    alpha = 0.8
+    loss, kl_value = ma.kl_balanced_loss(post[None, None], prior[None, None], alpha, free_nats=0.0)
+    loss.backward()
+    assert np.isclose(loss.item(), kl) and np.isclose(kl_value.item(), kl)
+    # d KL(p||q) / d prior-logits = q - p ; the prior gets weight alpha
+    np.testing.assert_allclose(prior.grad.numpy(), alpha * (q - p), rtol=1e-6)
+    # d KL(p||q) / d post-logits = p * (log p - log q - KL) ; the posterior gets weight 1 - alpha
+    np.testing.assert_allclose(post.grad.numpy(), (1 - alpha) * p * (np.log(p) - np.log(q) - kl), rtol=1e-6)
+    # planted failure: the swapped weighting (0.2 on the prior) is told apart by the same check
+    prior2 = torch.tensor(a_prior, requires_grad=True)
+    ma.kl_balanced_loss(torch.tensor(a_post)[None, None], prior2[None, None], 0.2, 0.0)[0].backward()
+    assert not np.allclose(prior2.grad.numpy(), alpha * (q - p), rtol=1e-3)
+
+
+def test_free_nats_apply_to_the_averaged_kl():
+    post = torch.tensor([[[2.0, -1.0]], [[0.0, 0.0]]], requires_grad=True)  # KL > 1 and KL = 0
+    prior = torch.tensor([[[-2.0, 1.0]], [[0.0, 0.0]]], requires_grad=True)
+    kls = ma.categorical_kl(post, prior)
+    assert kls[0] > 2.0 and kls[1].abs() < 1e-9
+    loss, mean = ma.kl_balanced_loss(post, prior, 0.8, free_nats=1.0)
+    assert np.isclose(mean.item(), kls.mean().item())  # averaged over the batch first, then clipped
+    assert np.isclose(loss.item(), max(kls.mean().item(), 1.0))
+    big = ma.kl_balanced_loss(post, prior, 0.8, free_nats=10.0)[0]
+    assert np.isclose(big.item(), 10.0)
+    big.backward()
+    assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0  # under free nats: no gradient
+
+
+# ---------------------------------------------------------------- shaping and discriminator
+def test_shaped_reward_and_discriminator_identities():
+    R, phi_s, phi_n = torch.tensor([1.0, 0.5]), torch.tensor([0.2, -0.3]), torch.tensor([2.0, 4.0])
+    done = torch.tensor([0.0, 1.0])
+    f = ma.shaped_reward_f(R, phi_s, phi_n, done, 0.9)
+    assert torch.allclose(f, torch.tensor([1.0 + 0.9 * 2.0 - 0.2, 0.5 + 0.3]))  # terminal drops phi(s')
+    pi = torch.tensor([0.3, 0.6])
+    logit = ma.airl_logit(f, pi.log())
+    D = f.exp() / (f.exp() + pi)
+    assert torch.allclose(torch.sigmoid(logit), D)
+    assert torch.allclose(logit, D.log() - (1 - D).log())  # the policy reward log D - log(1 - D)
+    # cross-entropy: expert labelled 1, policy labelled 0
+    loss = ma.discriminator_loss(torch.tensor([3.0]), torch.tensor([-3.0]))
+    assert np.isclose(loss.item(), 2 * np.log1p(np.exp(-3.0)), rtol=1e-6)
+    assert ma.discriminator_loss(torch.tensor([-3.0]), torch.tensor([3.0])) > loss
+
+
+def test_latent_f_uses_the_rssm_prior_expectation():
+    rssm = make_rssm()
+    args = tiny_args(num_prior_samples=4000)
+    shaping = ma.LatentShaping(rssm.feature_dim, 3, 8, 1)
+    h, z = torch.randn(2, 8), ma.straight_through_sample(torch.randn(2, 4, 5)).flatten(1).detach()
+    feat, a, done = torch.cat([h, z], -1), torch.tensor([0, 2]), torch.zeros(2)
+    nxt = ma.prior_next_features(rssm, h, z, F.one_hot(a, 3).float(), 5)
+    assert nxt.shape == (5, 2, rssm.feature_dim)
+    assert torch.allclose(nxt[0, :, :8], rssm.recurrent_step(h, z, F.one_hot(a, 3).float()))
+    torch.manual_seed(0)
+    f = ma.latent_f(shaping, rssm, feat, h, z, a, done, args, 3)
+    # exact expectation for a potential linear in z: E[phi] = phi evaluated at the prior's mean
+    lin = ma.LatentShaping(rssm.feature_dim, 3, 8, 0)
+    torch.manual_seed(0)
+    f_lin = ma.latent_f(lin, rssm, feat, h, z, a, done, args, 3)
+    with torch.no_grad():
+        h2 = rssm.recurrent_step(h, z, F.one_hot(a, 3).float())
+        mean_feat = torch.cat([h2, rssm.prior_logits(h2).softmax(-1).flatten(1)], -1)
+        exact = (lin.R(feat).gather(-1, a[:, None]).squeeze(-1) + args.gamma * lin.phi(mean_feat).squeeze(-1)
+                 - lin.phi(feat).squeeze(-1))
+    assert torch.allclose(f_lin, exact, atol=0.02)
+    assert f.shape == (2,)
+
+
+# ---------------------------------------------------------------- data layout
+def test_sequence_buffer_layout_stacks_and_transitions():
+    buf = ma.SequenceBuffer(10)
+    for t in range(4):  # episode A: rows 0..3, terminal at 3
+        buf.add(np.full((64, 64), t, np.uint8), t, t == 0, t == 3)
+    for t in range(3):  # episode B: rows 4..6
+        buf.add(np.full((64, 64), 10 + t, np.uint8), t, t == 0, False)
+    st = buf.stacked(np.array([1, 5]), 4)
+    assert st.shape == (2, 4, 64, 64)
+    assert st[0, :, 0, 0].tolist() == [0, 0, 0, 1]  # repeats the episode's first frame
+    assert st[1, :, 0, 0].tolist() == [10, 10, 10, 11]  # never reaches back into episode A
+    rows = buf.sample_transitions(200, np.random.default_rng(0))
+    assert not buf.is_first[(rows + 1) % 10].any() and 3 not in rows
+    seq = buf.sample_sequences(5, 4, np.random.default_rng(1))
+    assert seq["obs"].shape == (4, 5, 64, 64) and seq["is_first"][0].all()
+
+
+def test_sequence_buffer_wraps_around():
+    buf = ma.SequenceBuffer(5)
+    for t in range(8):
+        buf.add(np.full((64, 64), t, np.uint8), 0, t == 0, False)
+    seq = buf.sample_sequences(20, 5, np.random.default_rng(0))
+    assert (seq["obs"][:, :, 0, 0].T == np.arange(3, 8)).all()  # oldest to newest, in order
+    # the oldest stored row has no history left: stacks stop there instead of wrapping to the newest
+    assert buf.stacked(np.array([3]), 3)[0, :, 0, 0].tolist() == [3, 3, 3]
+
+
+def test_load_demos_layout(tmp_path):
+    d = write_demos(tmp_path / "d", T=5, n=2)
+    buf = ma.load_demos(d, "SpaceInvaders", 6, 2)
+    assert buf.size == 12
+    assert buf.is_first.nonzero()[0].tolist() == [0, 6]
+    assert buf.is_terminal.nonzero()[0].tolist() == [5]  # only trajectory 0 ends by termination
+    raw = np.load(d / "traj_00.npz")
+    assert buf.prev_action[1:6].tolist() == raw["actions"].tolist()
+
+
+def test_paper_preset_sizes():
+    args = ma.resolve(ma.Args(preset="paper"))
+    wm = ma.WorldModel(6, args)
+    assert wm.encoder.out_dim == 1536  # 48-96-192-384 channels on 2x2
+    assert wm.rssm.feature_dim == 600 + 32 * 32
+    assert wm.decoder(torch.zeros(1, wm.rssm.feature_dim)).shape == (1, 64, 64)
+    assert (args.batch_size, args.sequence_length, args.total_steps) == (16, 50, 100_000)
+
+
+# ---------------------------------------------------------------- smoke runs
+@pytest.mark.parametrize("method", ["meirl", "cnn-airl"])
+def test_smoke_run(tmp_path, method):
+    demos = write_demos(tmp_path / "demos")
+    run = tmp_path / "run"
+    rc = ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-demos", "2",
+                 "--run-dir", str(run), "--eval-max-steps", "30"])
+    assert rc == 0
+    rows = (run / "eval.csv").read_text().splitlines()
+    assert rows[0].startswith("global_step") and rows[-1].startswith("48,")
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["global_step"] == 48 and ck["buffer"]["size"] == 49  # 48 steps + the first frame
+    assert ("wm" in ck) == (method == "meirl")
+    summary = json.loads((run / "summary.json").read_text())
+    # first update at step 16 opens the window: 32 steps holding 4 updates
+    assert summary["global_step"] == 48 and summary["learning_steps"] == 32 and summary["learning_updates"] == 4
+    assert summary["learning_sps_wall"] > 0 and summary["learning_sps_cpu"] > 0
+    # the results collector puts the run next to the paper's row
+    paper = tmp_path / "paper.csv"
+    paper.write_text("table,setting,env_id,num_expert_trajs,method,mean,std,env_steps\n"
+                     "atari,stochastic,ALE/SpaceInvaders-v5,10,Ours,323.0,181.5,400000\n"
+                     "atari,stochastic,ALE/SpaceInvaders-v5,10,CNN-AIRL,148.0,73.2,400000\n")
+    atari_results.main(atari_results.Args(throughput=[str(run)], returns=[str(run)], paper_csv=str(paper),
+                                          out_dir=str(tmp_path / "res")))
+    ret = [r for r in (tmp_path / "res" / "returns.csv").read_text().splitlines() if "preset tiny" in r]
+    assert len(ret) == 1 and ret[0].split(",")[3] == "192"  # 48 agent steps = 192 frames
+    assert ("323.0" in ret[0]) == (method == "meirl") and ("148.0" in ret[0]) == (method == "cnn-airl")
+    assert "tiny" in (tmp_path / "res" / "throughput.csv").read_text()
+
+
+def test_resume_continues(tmp_path):
+    demos = write_demos(tmp_path / "demos")
+    run = tmp_path / "run"
+    base = ["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+            "--eval-max-steps", "10"]
+    assert ma.cli(base + ["--total-steps", "24", "--eval-every", "24"]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 24
+    assert ma.cli(base + ["--total-steps", "40", "--eval-every", "40", "--resume"]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 40
+    steps = [r.split(",")[0] for r in (run / "eval.csv").read_text().splitlines()[1:]]
+    assert steps == ["24", "40"]
+    # resuming with another method or size is refused in one line
+    assert ma.cli(base + ["--total-steps", "56", "--method", "cnn-airl", "--resume"]) == 2
+
+
+# ---------------------------------------------------------------- bad input
+def one_line_error(capsys, argv):
+    rc = ma.cli(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("error:") and "\n" not in err, err
+    return err
+
+
+def test_bad_input_one_line(tmp_path, capsys):
+    good = write_demos(tmp_path / "si")
+    assert "unknown game" in one_line_error(capsys, ["--game", "Pong", "--preset", "tiny"])
+    assert "unknown method" in one_line_error(capsys, ["--method", "gail", "--preset", "tiny"])
+    bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
+    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-demos", "2",
+                                  "--run-dir", str(tmp_path / "r1")])
+    assert "BattleZone" in err and "SpaceInvaders" in err
+    odd = write_demos(tmp_path / "odd", shape=(84, 84))
+    assert "64, 64" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(odd), "--num-demos", "2",
+                                               "--run-dir", str(tmp_path / "r2")])
+    assert "holds 2" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good),
+                                                "--run-dir", str(tmp_path / "r3")])
+    assert "no traj_" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(tmp_path / "none")])
+    # a non-empty run dir is never overwritten without --resume
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "eval.csv").write_text("keep\n")
+    assert "not empty" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-demos", "2",
+                                                  "--run-dir", str(used)])
+    assert (used / "eval.csv").read_text() == "keep\n"
+    # planted failure: a good command passes the same helper's rc check only when it really fails
+    with pytest.raises(AssertionError):
+        one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-demos", "2",
+                                "--run-dir", str(tmp_path / "ok"), "--total-steps", "16", "--eval-every", "16",
+                                "--eval-max-steps", "5"])
+
+
+def test_bad_game_exit_status_subprocess():
+    p = subprocess.run([sys.executable, "meirl_atari.py", "--game", "Pong"], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and "unknown game" in p.stderr, p.stderr
+
+
+def test_expert_bad_game_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        atari_expert.main(atari_expert.Args(game="Pong"))
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "unknown game" in err and "\n" not in err
+
+
+# ---------------------------------------------------------------- expert script
+def test_expert_script_trains_ships_and_demos_load(tmp_path):
+    out = tmp_path / "experts"
+    args = atari_expert.Args(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8, update_epochs=1,
+                             num_trajectories=2, max_trajectory_steps=20, run_dir=str(tmp_path / "run"),
+                             out_dir=str(out))
+    atari_expert.main(args)
+    man = json.loads((out / "manifest.json").read_text())["SpaceInvaders"]
+    assert man["agent_steps"] == 32 and man["num_trajectories"] == 2 and len(man["returns"]) == 2
+    assert man["paper_expert_return"] == [445.5, 129.0]
+    weights = torch.load(out / "SpaceInvaders-v5" / "ppo_agent.pt")
+    assert weights["actor.weight"].shape == (6, 256)
+    buf = ma.load_demos(out / "SpaceInvaders-v5", "SpaceInvaders", 6, 2)
+    assert buf.size == sum(man["trajectory_lengths"]) + 2
+    # shipped trajectories are not overwritten by a second run
+    with pytest.raises(SystemExit):
+        atari_expert.main(args)

@@ -11,6 +11,9 @@ PY=${PY:-python}
 run() {  # env noise steps [extra args]
   local env=$1 std=$2 steps=$3; shift 3
   local dir="runs/experts/${env}__std${std}__seed1"
+  # already shipped at this budget: nothing to do
+  $PY -c "import json,sys; m=json.load(open('experts/manifest.json')); e=m.get('${env}__std${std}.pt');
+sys.exit(0 if e and e['trained_steps'] >= $steps else 1)" 2>/dev/null && return
   local resume=""; [ -f "$dir/checkpoint.pt" ] && resume="--resume"
   $PY sac_expert.py --env-id "$env" --noise-std "$std" --seed 1 --total-timesteps "$steps" $resume "$@"
 }
@@ -20,13 +23,13 @@ case "${1:-A}" in
     run InvertedPendulum-v4 0 20000 --learning-starts 1000 --eval-every 2000
     run InvertedDoublePendulum-v4 0.5 30000 --learning-starts 1000 --eval-every 2000
     run HalfCheetah-v4 0.5 60000
-    run InvertedDoublePendulum-v4 0 60000 --learning-starts 1000
-    run HalfCheetah-v4 0 60000
+    run InvertedDoublePendulum-v4 0 20000 --learning-starts 1000
+    run HalfCheetah-v4 0 40000
     ;;
   B)
     run Hopper-v4 0.5 80000
     run Walker2d-v4 0.5 60000
-    run Hopper-v4 0 50000
-    run Walker2d-v4 0 50000
+    run Hopper-v4 0 40000
+    run Walker2d-v4 0 40000
     ;;
 esac

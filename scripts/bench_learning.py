@@ -1,0 +1,213 @@
+"""ME-IRL vs the DAC flag on stochastic MuJoCo: runs, a table next to the paper's numbers, and plots.
+
+    python scripts/bench_learning.py                         # the paper budget: 100k steps, seeds 0 5 10
+    nohup python scripts/bench_learning.py --total-timesteps 5000 --seeds 0 5 \
+        --envs InvertedPendulum-v4 InvertedDoublePendulum-v4 > runs/bench_learning.log 2>&1 &
+    python scripts/bench_learning.py --aggregate-only        # only rebuild table and plots
+
+Runs go one after another (two CPU cores), each `python meirl_mujoco.py` in its own process under
+--runs-root/<env>/<method>/seed<k>/; rerunning the command resumes unfinished runs from their
+checkpoints and skips finished ones, so it can be stopped and restarted at any time. A task whose
+shipped expert is missing is skipped with a message. Methods:
+  ME-IRL: the defaults of meirl_mujoco.py (transition-aware shaping, model rollouts, action mixing);
+  DAC:    --reward-shaping none --no-model-rollouts --model-action-ratio 0 (R(s,a) only, plain SAC).
+Table: best evaluation return (the paper's "best performance") and last evaluation return, mean and
+std over seeds, next to the paper's stochastic_main rows (10 expert trajectories) of results.csv.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import mujoco_demos as md  # noqa: E402
+
+PAPER_CSV = ROOT.parent / "shared" / "paper" / "results.csv"
+METHODS = {
+    "ME-IRL": [],
+    "DAC": ["--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0"],
+}
+PAPER_NAME = {"ME-IRL": "Ours", "DAC": "DAC"}
+
+
+@dataclasses.dataclass
+class Bench:
+    envs: tuple[str, ...] = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4")
+    """tasks, run in this order"""
+    methods: tuple[str, ...] = ("ME-IRL", "DAC")
+    """methods (see METHODS)"""
+    seeds: tuple[int, ...] = (0, 5, 10)
+    """seeds (the paper's table: 0, 5, 10)"""
+    total_timesteps: int = 100_000
+    """env steps per run for the pendulums (paper: 100k)"""
+    hopper_timesteps: int = 100_000
+    """env steps per run for Hopper-v4 (paper: 1M)"""
+    noise_std: float = 0.5
+    """dynamics noise of the stochastic setting"""
+    num_expert_trajs: int = 10
+    """expert trajectories"""
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    eval_every: int | None = None
+    """steps between evaluations (default: meirl_mujoco's, the paper's 1k pendulums / 10k others)"""
+    runs_root: str = "runs/bench_learning"
+    """where the runs go"""
+    out_dir: str = "results/mujoco"
+    """where learning.csv, learning.md and learning_<env>.png go"""
+    aggregate_only: bool = False
+    """skip training, only rebuild table and plots from existing runs"""
+
+
+def steps_for(b: Bench, env_id: str) -> int:
+    return b.hopper_timesteps if env_id == "Hopper-v4" else b.total_timesteps
+
+
+def run_dir(b: Bench, env_id: str, method: str, seed: int) -> Path:
+    return ROOT / b.runs_root / env_id / method / f"seed{seed}"
+
+
+def read_eval(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def train(b: Bench) -> None:
+    for env_id in b.envs:
+        try:
+            md.shipped_expert(env_id, b.noise_std)
+        except md.DemoError as e:
+            print(f"skip {env_id}: {e}", flush=True)
+            continue
+        for method in b.methods:
+            for seed in b.seeds:
+                d = run_dir(b, env_id, method, seed)
+                total = steps_for(b, env_id)
+                rows = read_eval(d / "eval.csv")
+                if rows and rows[-1]["step"] >= total:
+                    print(f"done already: {d}", flush=True)
+                    continue
+                resume = ["--resume"] if (d / "checkpoint.pt").is_file() else []
+                if not resume and d.exists():
+                    print(f"skip {d}: exists without a checkpoint (remove it to rerun)", flush=True)
+                    continue
+                cmd = [sys.executable, str(ROOT / "meirl_mujoco.py"), "--env-id", env_id, "--seed", str(seed),
+                       "--noise-std", str(b.noise_std), "--num-expert-trajs", str(b.num_expert_trajs),
+                       "--total-timesteps", str(total), "--eval-episodes", str(b.eval_episodes),
+                       "--checkpoint-every", "1000" if env_id != "Hopper-v4" else "10000",
+                       "--run-dir", str(d), *METHODS[method], *resume,
+                       *(["--eval-every", str(b.eval_every)] if b.eval_every else [])]
+                print("run:", " ".join(cmd[1:]), flush=True)
+                r = subprocess.run(cmd, cwd=ROOT)
+                if r.returncode != 0:
+                    print(f"run failed with exit code {r.returncode}: {d}", flush=True)
+
+
+def paper_numbers(num_trajs: int) -> dict:
+    out = {}
+    if PAPER_CSV.is_file():
+        with open(PAPER_CSV, newline="") as f:
+            for r in csv.DictReader(f):
+                if r["table"] == "stochastic_main" and int(r["num_expert_trajs"]) == num_trajs:
+                    out[(r["env_id"], r["method"])] = (float(r["mean"]), float(r["std"]), r["env_steps"])
+    return out
+
+
+def aggregate(b: Bench) -> None:
+    paper = paper_numbers(b.num_expert_trajs)
+    out = ROOT / b.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    table = []
+    curves = {}
+    for env_id in b.envs:
+        for method in b.methods:
+            runs = {s: read_eval(run_dir(b, env_id, method, s) / "eval.csv") for s in b.seeds}
+            runs = {s: r for s, r in runs.items() if r}
+            if not runs:
+                continue
+            common = int(min(r[-1]["step"] for r in runs.values()))  # compare seeds at the same budget
+            best = [max(x["return_mean"] for x in r if x["step"] <= common) for r in runs.values()]
+            final = [next(x["return_mean"] for x in r if x["step"] == common) for r in runs.values()]
+            corr = [next(x["reward_corr"] for x in r if x["step"] == common) for r in runs.values()]
+            p = paper.get((env_id, PAPER_NAME[method]), (float("nan"), float("nan"), ""))
+            e = paper.get((env_id, "Expert"), (float("nan"), float("nan"), ""))
+            table.append({"env_id": env_id, "method": method, "seeds": " ".join(map(str, runs)), "env_steps": common,
+                          "best_return_mean": np.mean(best), "best_return_std": np.std(best),
+                          "last_return_mean": np.mean(final), "last_return_std": np.std(final),
+                          "reward_corr_last": np.nanmean(corr) if np.isfinite(corr).any() else float("nan"),
+                          "paper_mean": p[0], "paper_std": p[1], "paper_env_steps": p[2],
+                          "paper_expert_mean": e[0], "paper_expert_std": e[1]})
+            steps = [x["step"] for x in next(iter(runs.values())) if x["step"] <= common]
+            ys = np.array([[x["return_mean"] for x in r if x["step"] <= common][: len(steps)] for r in runs.values()])
+            curves.setdefault(env_id, {})[method] = (np.array(steps), ys.mean(0), ys.std(0), p[0])
+    if not table:
+        print("no runs to aggregate yet")
+        return
+    with open(out / "learning.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(table[0]))
+        w.writeheader()
+        w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()} for r in table)
+    lines = [f"Stochastic MuJoCo (noise std {b.noise_std:g}), {b.num_expert_trajs} expert trajectories; "
+             "mean +- std over seeds; measured on a shared 2-core CPU.", "",
+             "| env | method | seeds | env steps | best return | last return | reward corr | paper (steps) | paper expert |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in table:
+        lines.append(f"| {r['env_id']} | {r['method']} | {r['seeds']} | {r['env_steps']} | "
+                     f"{r['best_return_mean']:.1f} +- {r['best_return_std']:.1f} | "
+                     f"{r['last_return_mean']:.1f} +- {r['last_return_std']:.1f} | {r['reward_corr_last']:.2f} | "
+                     f"{r['paper_mean']:.1f} +- {r['paper_std']:.1f} ({r['paper_env_steps']}) | "
+                     f"{r['paper_expert_mean']:.1f} +- {r['paper_expert_std']:.1f} |")
+    (out / "learning.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"ME-IRL": "tab:red", "DAC": "tab:green"}
+    for env_id, by_method in curves.items():
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for method, (x, m, s, paper_final) in by_method.items():
+            c = colours.get(method)
+            ax.plot(x, m, color=c, label=f"{method} (ours, measured)")
+            ax.fill_between(x, m - s, m + s, color=c, alpha=0.2)
+            if np.isfinite(paper_final):
+                ax.axhline(paper_final, color=c, ls="--", lw=1, label=f"{method}: paper best")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("eval return (deterministic policy)")
+        ax.set_title(f"{env_id}, std {b.noise_std:g}, {b.num_expert_trajs} trajs")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / f"learning_{env_id}.png", dpi=80)
+        plt.close(fig)
+
+
+def main(b: Bench) -> int:
+    unknown = [m for m in b.methods if m not in METHODS]
+    if unknown or b.total_timesteps <= 0 or b.hopper_timesteps <= 0 or not b.seeds:
+        print(f"error: unknown methods {unknown} or empty seeds / non-positive budget", file=sys.stderr)
+        return 2
+    try:
+        for env_id in b.envs:
+            md.check_env_id(env_id)
+    except md.DemoError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not b.aggregate_only:
+        train(b)
+    aggregate(b)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Bench)))

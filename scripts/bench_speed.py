@@ -1,0 +1,106 @@
+"""Env steps per second of ME-IRL vs plain SAC (same networks, same batch), in one process, one run.
+
+    python scripts/bench_speed.py                       # Hopper-v4, 1,000 measured steps per variant
+    python scripts/bench_speed.py --env-id InvertedPendulum-v4 --steps 500
+
+Each variant runs meirl_mujoco.main for --starting-step pre-training steps plus --steps training steps;
+only the training phase (after STARTING_STEP, where ME-IRL does all its work) is timed, evaluation and
+checkpoints excluded. Plain SAC is meirl_mujoco's --plain-sac path: the same actor [64, 64], critics
+[128, 128], batch 128 and optimisers, trained on the true reward, no model and no discriminator.
+Demonstrations come from a randomly initialised actor (speed does not depend on their quality), so
+the benchmark needs no shipped expert. Writes results/mujoco/bench_speed.{csv,md} (or --out).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import platform
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import meirl_mujoco as mm  # noqa: E402
+import mujoco_demos as md  # noqa: E402
+
+VARIANTS = {
+    "plain SAC": {"plain_sac": True},
+    "ME-IRL (paper settings)": {},
+    "ME-IRL --rollout-every 10": {"rollout_every": 10},
+    "ME-IRL --rollout-every 10 --model-train-every 4": {"rollout_every": 10, "model_train_every": 4},
+    "DAC (--reward-shaping none --no-model-rollouts --model-action-ratio 0)": {
+        "reward_shaping": "none", "model_rollouts": False, "model_action_ratio": 0.0},
+}
+
+
+@dataclasses.dataclass
+class Bench:
+    env_id: str = "Hopper-v4"
+    """task to time"""
+    steps: int = 1000
+    """timed training steps per variant (after STARTING_STEP)"""
+    starting_step: int = 500
+    """untimed pre-training steps per variant (fills D_env, trains the model)"""
+    seed: int = 0
+    """seed of every variant"""
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    """which variants to run (names as in VARIANTS)"""
+    out: str = "results/mujoco/bench_speed"
+    """output path without extension (.csv and .md are written)"""
+
+
+def random_actor_demos(env_id: str, folder: Path) -> Path:
+    env = md.make_env(env_id, 0.5)
+    torch.manual_seed(0)
+    actor = md.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
+                     env.action_space.high, hidden=16)
+    md.save_actor(actor, folder / "actor.pt", {})
+    return md.collect_demos(env_id, 0.5, 10, 0, expert=folder / "actor.pt", out=folder / "demo.npz", progress=False)
+
+
+def main(b: Bench) -> int:
+    unknown = [v for v in b.variants if v not in VARIANTS]
+    if unknown or b.steps <= 0 or b.starting_step <= 0:
+        print(f"error: unknown variants {unknown} or non-positive --steps/--starting-step", file=sys.stderr)
+        return 2
+    md.check_env_id(b.env_id)
+    torch.set_num_threads(1)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        demo = random_actor_demos(b.env_id, tmp)
+        for i, name in enumerate(b.variants):
+            args = mm.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=b.starting_step + b.steps,
+                           starting_step=b.starting_step, eval_every=10**9, eval_episodes=1, log_every=10**9,
+                           checkpoint_every=10**9, run_dir=str(tmp / f"run{i}"), **VARIANTS[name])
+            out = mm.main(args)
+            rows.append({"variant": name, "env_id": b.env_id, "timed_steps": out["train_steps"],
+                         "sps": round(out["train_sps"], 1)})
+            print(f"{name}: {out['train_sps']:.1f} env steps/s over {out['train_steps']} training steps", flush=True)
+    base = next((r["sps"] for r in rows if r["variant"] == "plain SAC"), float("nan"))
+    for r in rows:
+        r["cost_vs_plain_sac"] = round(base / r["sps"], 2) if r["sps"] else float("nan")
+    out = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    machine = f"{platform.machine()} CPU, torch {torch.__version__}, 1 torch thread, load-shared 2-core machine"
+    lines = [f"Speed on {b.env_id}: {b.steps} timed steps after {b.starting_step} pre-training steps, seed {b.seed}; "
+             f"{machine}.", "", "| variant | env steps/s | time per step vs plain SAC |", "|---|---:|---:|"]
+    lines += [f"| {r['variant']} | {r['sps']} | {r['cost_vs_plain_sac']}x |" for r in rows]
+    text = "\n".join(lines) + "\n"
+    out.with_suffix(".md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Bench)))

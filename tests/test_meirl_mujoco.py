@@ -1,0 +1,356 @@
+"""Tests of meirl_mujoco.py: the paper's maths against hand values, the ensemble, and tiny runs.
+
+Tiny demonstrations come from a randomly initialised actor (no shipped expert needed); every run
+uses InvertedPendulum-v4 with budgets of a few dozen steps.
+"""
+
+import csv
+import dataclasses
+import math
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import meirl_mujoco as mm
+import mujoco_demos as md
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = "InvertedPendulum-v4"
+
+
+# ---- fixtures ----
+def make_demo(folder: Path, env_id=ENV, num_trajs=2, mutate=None) -> Path:
+    env = md.make_env(env_id, 0.5)
+    torch.manual_seed(0)
+    actor = md.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
+                     env.action_space.high, hidden=8)
+    md.save_actor(actor, folder / f"{env_id}_actor.pt", {})
+    out = md.collect_demos(env_id, 0.5, num_trajs, 0, expert=folder / f"{env_id}_actor.pt",
+                           out=folder / f"{env_id}_demo.npz", progress=False)
+    if mutate is not None:
+        with np.load(out) as f:
+            data = {k: f[k] for k in f.files}
+        mutate(data)
+        out = folder / f"{env_id}_mutated.npz"
+        np.savez(out, **data)
+    return out
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    return make_demo(tmp_path_factory.mktemp("demo"))
+
+
+def tiny_args(demo_file, run_dir, **kw):
+    base = dict(env_id=ENV, demo_path=str(demo_file), num_expert_trajs=2, total_timesteps=40, starting_step=20,
+                batch_size=16, model_batch_size=16, model_hidden=16, ensemble_size=3, num_elites=2,
+                policy_hidden=16, critic_hidden=16, disc_hidden=16, rollout_batch_size=4, elite_every=10,
+                eval_every=20, eval_episodes=1, log_every=10**6, checkpoint_every=20, run_dir=str(run_dir),
+                model_action_ratio=0.5)
+    base.update(kw)
+    return mm.Args(**base)
+
+
+def read_eval(run_dir):
+    with open(Path(run_dir) / "eval.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ---- the paper's formulas against hand-computed values ----
+def test_shaping_term_and_logit_hand_values():
+    R, phi_s, next_phi, gamma, log_pi = torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0), 0.9, torch.tensor(-0.5)
+    assert mm.shaping_term(phi_s, next_phi, gamma).item() == pytest.approx(0.9 * 3 - 2)
+    f = mm.shaped_reward(R, phi_s, next_phi, gamma)
+    assert f.item() == pytest.approx(1.0 + 2.7 - 2.0)
+    logit = mm.discriminator_logit(f, log_pi)
+    assert logit.item() == pytest.approx(1.7 + 0.5)
+    # D = exp(f) / (exp(f) + pi) of eq. (equation::discriminator), directly
+    D = math.exp(1.7) / (math.exp(1.7) + math.exp(-0.5))
+    assert torch.sigmoid(logit).item() == pytest.approx(D)
+    # the loss of eq. (disc_loss) from logits equals -log D - log(1 - D') computed by hand
+    loss = mm.disc_loss(logit.view(1), torch.tensor([0.3]))
+    assert loss.item() == pytest.approx(-math.log(D) - math.log(1 - 1 / (1 + math.exp(-0.3))), rel=1e-6)
+    # planted failure: a wrong gamma gives a different value, so the check above can fail
+    assert mm.shaped_reward(R, phi_s, next_phi, 0.5).item() != pytest.approx(f.item())
+
+
+def test_disc_loss_stable_for_extreme_logits():
+    loss = mm.disc_loss(torch.tensor([-200.0]), torch.tensor([200.0]))
+    assert torch.isfinite(loss) and loss.item() == pytest.approx(400.0)
+
+
+def test_zero_potential_reduces_to_R():
+    R = torch.randn(5, 1)
+    zero = torch.zeros(5, 1)
+    assert torch.equal(mm.shaped_reward(R, zero, zero, 0.99), R)
+    assert not torch.allclose(mm.shaped_reward(R, zero + 1.0, zero, 0.99), R)  # planted: phi != 0 changes f
+
+
+def test_terminal_next_state_has_zero_potential():
+    phi_next = torch.full((2, 3, 1), 5.0)
+    terminal = torch.tensor([[True, False, False], [True, True, False]])
+    e = mm.expected_next_potential(phi_next, terminal)
+    assert e.squeeze(-1).tolist() == pytest.approx([0.0, 2.5, 5.0])
+
+
+def test_critic_target_terminal_vs_truncated():
+    r, q_next = torch.tensor([[1.0], [1.0]]), torch.tensor([[10.0], [10.0]])
+    terminated = torch.tensor([[False], [True]])  # row 0 may be a truncation: it still bootstraps
+    v_abs = mm.absorbing_value(torch.tensor([-0.5]), 0.9)
+    assert v_abs.item() == pytest.approx(-5.0)
+    t = mm.critic_target(r, q_next, terminated, 0.9, v_abs)
+    assert t.squeeze(-1).tolist() == pytest.approx([1 + 9.0, 1 - 4.5])
+    t_mask = mm.critic_target(r, q_next, terminated, 0.9, torch.zeros(1))
+    assert t_mask.squeeze(-1).tolist() == pytest.approx([10.0, 1.0])
+
+
+def test_policy_reward_equals_logit():
+    f, log_pi = torch.randn(100, 1), torch.randn(100, 1)
+    logit = mm.discriminator_logit(f, log_pi)
+    D = torch.exp(f) / (torch.exp(f) + torch.exp(log_pi))
+    log_d_ratio = torch.log(D) - torch.log(1 - D)
+    assert torch.allclose(mm.policy_reward_from_logit(logit, f, "logit"), log_d_ratio, atol=1e-4)
+    # planted failure: the alternative reward f is not the logit
+    assert not torch.allclose(mm.policy_reward_from_logit(logit, f, "f"), log_d_ratio, atol=1e-4)
+
+
+def test_expert_log_probs_finite_at_action_bounds():
+    low, high = -np.ones(2, np.float32) * 3, np.ones(2, np.float32) * 3
+    actor = mm.Actor(4, 2, low, high, 8)
+    mean, log_std = actor(torch.randn(3, 4))
+    bounds = torch.tensor([[3.0, -3.0], [-3.0, 3.0], [0.0, 3.0]])
+    lp = actor.log_prob(mean, log_std, bounds)
+    assert torch.isfinite(lp).all()
+    # planted failure: without clipping before atanh the same actions give an infinite log-prob
+    x = torch.atanh((bounds - actor.action_bias) / actor.action_scale)
+    assert not torch.isfinite(mm.squashed_gaussian_log_prob(x, mean, log_std, actor.action_scale)).all()
+
+
+def test_squashed_log_prob_matches_change_of_variables():
+    torch.manual_seed(0)
+    actor = mm.Actor(3, 1, np.array([-2.0], np.float32), np.array([2.0], np.float32), 8)
+    mean, log_std = actor(torch.randn(4, 3))
+    a, lp = actor.sample(mean, log_std)
+    # log pi(a) = log N(x) - log |da/dx|, da/dx = scale (1 - tanh(x)^2)
+    x = torch.atanh(a / 2.0)
+    ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(2.0 * (1 - torch.tanh(x) ** 2))
+    assert torch.allclose(lp, ref, atol=1e-3)
+    assert torch.allclose(actor.log_prob(mean, log_std, a), lp, atol=1e-3)
+
+
+# ---- the ensemble ----
+def linear_gaussian_data(n, sigma, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    s = torch.randn(n, 2, generator=g)
+    a = torch.rand(n, 1, generator=g) * 2 - 1
+    A = torch.tensor([[0.1, -0.2], [0.3, 0.05]])
+    b = torch.tensor([[0.5, -0.4]])
+    s2 = s + s @ A.T + a * b + sigma * torch.randn(n, 2, generator=g)
+    return s, a, s2
+
+
+def fit_ensemble(sigma, steps=400):
+    torch.manual_seed(0)
+    s, a, s2 = linear_gaussian_data(2000, sigma)
+    model = mm.GaussianEnsemble(3, 2, 1, 32, 2)
+    model.input_norm.set(torch.cat([s, a], -1))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    g = torch.Generator().manual_seed(1)
+    for _ in range(steps):
+        idx = torch.randint(0, 2000, (3, 64), generator=g)
+        loss = model.loss(s[idx], a[idx], s2[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    s_t, a_t, _ = linear_gaussian_data(500, sigma, seed=2)
+    _, log_var = model(s_t.expand(3, -1, -1), a_t.expand(3, -1, -1))
+    return model, losses, (0.5 * log_var).exp().mean().item()
+
+
+def test_ensemble_nll_falls_and_recovers_noise_scale():
+    _, losses, std = fit_ensemble(0.3)
+    assert np.mean(losses[-50:]) < np.mean(losses[:50]) - 1.0
+    assert std == pytest.approx(0.3, rel=0.25)
+    # planted failure: data with another noise scale gives a clearly different estimate
+    _, _, std_small = fit_ensemble(0.05)
+    assert std_small != pytest.approx(0.3, rel=0.25)
+
+
+def test_elites_are_lowest_heldout_error_and_sampling_uses_only_elites():
+    model, _, _ = fit_ensemble(0.3, steps=200)
+    with torch.no_grad():
+        model.weights[-1][1].add_(5.0)  # ruin member 1
+    s, a, s2 = linear_gaussian_data(300, 0.3, seed=3)
+    err = model.heldout_mse(s[None], a[None], s2[None])
+    elites = mm.select_elites(err, 2)
+    assert sorted(elites.tolist()) == [0, 2]
+    assert mm.select_elites(torch.tensor([3.0, 1.0, 2.0, 0.5]), 2).tolist() == [3, 1]
+    model.elites.copy_(elites)
+    model.weights_changed()
+    samples = model.sample_next(s, a, num_samples=3)
+    assert samples.shape == (3, 300, 2)
+    assert ((samples - s2).abs().mean() < 2.0).item()  # member 1 would be off by about 5 in every row
+    model.elites.copy_(torch.tensor([1, 1]))  # planted failure: the ruined member is visibly off
+    model.weights_changed()
+    assert ((model.sample_next(s, a, 1) - s2).abs().mean() > 2.0).item()
+
+
+def test_elite_weight_cache_follows_optimiser_steps():
+    torch.manual_seed(0)
+    model = mm.GaussianEnsemble(3, 2, 1, 8, 2)
+    opt = torch.optim.Adam(model.parameters(), lr=0.5, fused=True)
+    s, a, s2 = linear_gaussian_data(64, 0.3)
+    first = [w.clone() for w, _ in model.elite_params()]
+    model.loss(s.expand(3, -1, -1), a.expand(3, -1, -1), s2.expand(3, -1, -1)).backward()
+    opt.step()
+    assert torch.equal(model.elite_params()[0][0], first[0])  # cached until told
+    model.weights_changed()
+    after = [w for w, _ in model.elite_params()]
+    assert not torch.equal(first[0], after[0])  # a stale cache would return the old weights
+    assert torch.equal(after[0], model.weights[0][model.elites])
+    model.elites.copy_(torch.tensor([2, 0]))
+    model.weights_changed()
+    assert torch.equal(model.elite_params()[0][0], model.weights[0][torch.tensor([2, 0])])
+
+
+def test_terminal_fn_matches_env():
+    for env_id in ("InvertedDoublePendulum-v4", "Hopper-v4", "InvertedPendulum-v4"):
+        env = md.make_env(env_id, 0.5)
+        fn = mm.terminal_fn(env_id)
+        rng = np.random.default_rng(0)
+        o, _ = env.reset(seed=0)
+        seen = 0
+        for i in range(400):
+            o, _, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+            assert bool(fn(torch.as_tensor(o, dtype=torch.float32))) == term, env_id
+            seen += term
+            if term or trunc:
+                o, _ = env.reset(seed=i + 1)
+        assert seen > 0
+
+
+# ---- tiny runs ----
+COMBOS = [dict(reward_shaping=sh, model_rollouts=ro, policy_reward=pr)
+          for sh in ("transition-aware", "none", "state-only", "sampled-next-state")
+          for ro in (True, False) for pr in ("logit", "f")]
+COMBOS += [dict(plain_sac=True), dict(terminal_handling="mask"), dict(grad_penalty=10.0, num_next_state_samples=3, noise_std=0.0),
+           dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0, model_train_every=3)]
+
+
+@pytest.mark.parametrize("flags", COMBOS, ids=lambda d: "-".join(f"{k}={v}" for k, v in d.items()))
+def test_smoke_every_flag_combination(demo, tmp_path, flags):
+    if flags.get("noise_std") == 0.0:
+        demo = make_demo(tmp_path, num_trajs=2, mutate=lambda d: d.update(meta=np.array(
+            str(d["meta"]).replace('"noise_std": 0.5', '"noise_std": 0.0'))))
+    out = mm.main(tiny_args(demo, tmp_path / "run", **flags))
+    rows = read_eval(tmp_path / "run")
+    assert [int(r["step"]) for r in rows] == [20, 40]
+    assert all(math.isfinite(float(r["return_mean"])) for r in rows)
+    if not flags.get("plain_sac"):
+        assert math.isfinite(float(rows[-1]["disc_loss"]))
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 40 and out["steps"] == 40
+
+
+def test_same_seed_same_run(demo, tmp_path):
+    for name in ("a", "b"):
+        mm.main(tiny_args(demo, tmp_path / name, total_timesteps=60, eval_every=20))
+    keys = ("return_mean", "disc_loss", "model_error", "expert_D")
+    a, b = read_eval(tmp_path / "a"), read_eval(tmp_path / "b")
+    assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
+    mm.main(tiny_args(demo, tmp_path / "c", total_timesteps=60, eval_every=20, seed=1))
+    assert [r["disc_loss"] for r in read_eval(tmp_path / "c")] != [r["disc_loss"] for r in a]  # planted
+
+
+def test_resume_continues_where_it_stopped(demo, tmp_path):
+    run = tmp_path / "run"
+    mm.main(tiny_args(demo, run, total_timesteps=40))
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 40
+    before = (run / "args.json").read_text()
+    with pytest.raises(ValueError, match="already holds a run"):
+        mm.main(tiny_args(demo, run, total_timesteps=80))
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 40  # nothing overwritten
+    out = mm.main(tiny_args(demo, run, total_timesteps=80, resume=True))
+    assert out["steps"] == 40  # only the 40 new steps ran
+    assert [int(r["step"]) for r in read_eval(run)] == [20, 40, 60, 80]
+    ck2 = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck2["step"] == 80 and ck2["rb"]["size"] == 80
+    assert (run / "args.json").read_text() == before
+    with pytest.raises(ValueError, match="different reward_shaping"):
+        mm.main(tiny_args(demo, run, total_timesteps=100, resume=True, reward_shaping="none"))
+
+
+# ---- bad input ----
+def bad_args_cases(demo, tmp_path):
+    other = make_demo(tmp_path, env_id="InvertedDoublePendulum-v4", num_trajs=1)
+    nan = make_demo(tmp_path, mutate=lambda d: d["observations"].__setitem__((0, 0), np.nan))
+    return [
+        (dict(env_id="Pendulum-v9"), "unknown env id"),
+        (dict(demo_path=str(other)), "holds demonstrations for InvertedDoublePendulum-v4"),
+        (dict(env_id="InvertedDoublePendulum-v4", demo_path=str(demo)), "holds demonstrations for"),
+        (dict(demo_path=str(nan)), "NaN or inf"),
+        (dict(num_elites=5, ensemble_size=3), "cannot exceed"),
+        (dict(noise_std=-0.1), "noise-std"),
+        (dict(horizon=0), "horizon"),
+        (dict(num_expert_trajs=5), "hold 2 trajectories"),
+        (dict(demo_path=str(tmp_path / "missing.npz")), "not found"),
+        (dict(starting_step=40), "starting-step"),
+    ]
+
+
+def test_bad_input_one_clear_error_and_nothing_written(demo, tmp_path):
+    for i, (kw, msg) in enumerate(bad_args_cases(demo, tmp_path)):
+        run = tmp_path / f"bad{i}"
+        with pytest.raises(ValueError, match=msg) as e:
+            mm.main(tiny_args(demo, run, **kw))
+        assert "\n" not in str(e.value)
+        assert not run.exists(), kw
+
+
+def test_obs_shape_mismatch_is_rejected(demo, tmp_path):
+    bad = make_demo(tmp_path, mutate=lambda d: d.update(observations=np.zeros((len(d["observations"]), 3), np.float32),
+                                                       next_observations=np.zeros((len(d["observations"]), 3), np.float32)))
+    with pytest.raises(ValueError, match="observation dim 3"):
+        mm.main(tiny_args(demo, tmp_path / "run", demo_path=str(bad)))
+
+
+def test_cli_bad_input_exits_nonzero_with_one_line(tmp_path):
+    with warnings.catch_warnings():
+        r = subprocess.run([sys.executable, str(ROOT / "meirl_mujoco.py"), "--env-id", "Nope-v0",
+                            "--run-dir", str(tmp_path / "r")], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("error: unknown env id") and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()
+
+
+def test_every_arg_has_a_docstring():
+    import ast
+
+    tree = ast.parse((ROOT / "meirl_mujoco.py").read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
+    body = cls.body
+    missing = [s.target.id for s, nxt in zip(body, body[1:] + [None]) if isinstance(s, ast.AnnAssign)
+               and not (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str))]
+    assert missing == []
+    assert len([s for s in body if isinstance(s, ast.AnnAssign)]) == len(dataclasses.fields(mm.Args))
+
+
+def test_buffer_state_survives_wrap_and_larger_capacity():
+    rb = mm.ReplayBuffer(5, 1, 1)
+    for i in range(7):  # wraps: holds items 2..6
+        rb.add_batch(np.array([[i]]), np.array([[0.0]]), np.array([[i + 1]]), [0.0], [False])
+    big = mm.ReplayBuffer(10, 1, 1)
+    big.load(rb.state())
+    assert big.obs[:5, 0].tolist() == [2, 3, 4, 5, 6]
+    newest = big.get(big.recent_indices(2, 50, np.random.default_rng(0)))[0]
+    assert set(newest[:, 0].tolist()) == {5.0, 6.0}
+    with pytest.raises(ValueError, match="more than the capacity"):
+        mm.ReplayBuffer(3, 1, 1).load(rb.state())

@@ -73,8 +73,9 @@ class Args:
     terminal_handling: Literal["absorbing", "mask"] = "absorbing"
     """after a termination: absorbing = DAC's absorbing state, whose reward (a learned discriminator logit)
     the critic bootstraps as r_abs / (1 - gamma); mask = no bootstrap, zero reward (survival bias, NOTES.md)"""
-    absorbing_lr: float = 3e-2
-    """learning rate of the absorbing state's logit (one scalar; disc_lr lets it move only ~3e-4 per step)"""
+    absorbing_lr: float = 3e-4
+    """learning rate of the absorbing state's logit (one scalar; 3e-2 was tried against the InvertedPendulum
+    collapse and did not prevent it, see docs/meirl_mujoco.md)"""
     policy_reward: Literal["logit", "f"] = "logit"
     """SAC reward: logit = log D - log(1-D) = f - log pi (paper, Section 4.1), or f alone"""
     plain_sac: bool = False
@@ -630,8 +631,8 @@ def main(args: Args) -> dict:
     use_absorbing = use_disc and args.terminal_handling == "absorbing"
     disc_params = (list(reward_net.parameters()) + (list(potential_net.parameters()) if use_phi else [])
                    + ([absorbing.logit] if use_absorbing else []))
-    # the absorbing logit is one scalar: at disc_lr Adam moves it about 3e-4 per step, far too slow for
-    # the critic's r_abs / (1 - gamma) to keep termination worse than surviving on a negative reward
+    # the absorbing logit is one scalar, so Adam moves it by about its learning rate per step: its own
+    # param group lets that rate be raised without touching R and phi
     disc_groups = [{"params": [p for p in disc_params if p is not absorbing.logit]}]
     if use_absorbing:
         disc_groups.append({"params": [absorbing.logit], "lr": args.absorbing_lr})

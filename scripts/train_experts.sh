@@ -27,7 +27,7 @@ case "${1:-A}" in
     run HalfCheetah-v4 0 40000
     ;;
   B)
-    run Hopper-v4 0.5 80000
+    run Hopper-v4 0.5 130000   # ran to 80k in the queue, then resumed to 130k at the end of the session
     run Walker2d-v4 0.5 60000
     run Hopper-v4 0 40000
     run Walker2d-v4 0 40000

@@ -43,7 +43,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 import tyro
 
 gym.register_envs(ale_py)
@@ -104,19 +103,11 @@ class Args:
     """torch CPU threads"""
 
 
-# ---------------------------------------------------------------- env (same as meirl_atari.py)
-def make_env(game: str, seed: int) -> gym.Env:
-    """ALE v5 defaults (frameskip 4, sticky actions 0.25), grayscale observations."""
-    env = gym.make(f"ALE/{game}-v5", obs_type="grayscale")
-    env.action_space.seed(seed)
-    return env
-
-
-def preprocess(frame: np.ndarray) -> np.ndarray:
-    """210x160 grayscale -> 64x64 uint8 by area interpolation (Dreamer's cv2.INTER_AREA)."""
-    x = torch.as_tensor(frame, dtype=torch.float32)[None, None]
-    x = F.interpolate(x, size=(64, 64), mode="area")
-    return x[0, 0].round().clamp(0, 255).to(torch.uint8).numpy()
+# ---------------------------------------------------------------- env
+# the env and the frame preprocessing are meirl_atari.py's own, so the shipped demonstrations are
+# exactly what the IRL agent sees
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from meirl_atari import make_env, preprocess  # noqa: E402
 
 
 # ---------------------------------------------------------------- network

@@ -61,7 +61,8 @@ gym.register_envs(ale_py)
 
 GAMES = ("SpaceInvaders", "BattleZone")
 METHODS = ("meirl", "cnn-airl")
-REWARD_FORMS = ("log-d", "f")
+REWARD_FORMS = ("soft-log-d", "log-d", "f")
+DISC_NEGATIVES = ("policy-actions", "replay")
 
 # Sizes per preset. "paper" is the RSSM table (Supplementary, "RSSM hyper-parameters for Atari
 # experiments") with Dreamer-v2's Atari batch 16 x 50 and the Atari100k budget of 100k agent steps
@@ -163,8 +164,13 @@ class Args:
     """target entropy = scale * log|A| (CleanRL sac_atari)"""
     num_prior_samples: int = 8
     """Monte-Carlo samples of z' ~ prior for E_RSSM[phi(z')]"""
-    reward_form: str = "log-d"
-    """log-d: policy reward log D - log(1-D) = f - log pi (paper); f: reward f only"""
+    reward_form: str = "soft-log-d"
+    """soft-log-d: the paper's log D - log(1-D) = f - log pi as reward f at SAC temperature alpha + 1 (the same
+    objective, no log pi of stale replay actions; see meirl_mujoco.extra_temperature); log-d: f - log pi(a|s) per
+    stored pair (literal); f: reward f at temperature alpha"""
+    disc_negatives: str = "policy-actions"
+    """discriminator's policy side: replay states with actions drawn from the current pi (policy-actions), or the
+    stored actions (replay, the literal reading); cnn-airl's f needs the observed s' of the stored action: always replay"""
     frame_stack: int = 4
     """stacked frames for the CNN-AIRL baseline"""
     eval_max_steps: int = 27_000
@@ -185,6 +191,8 @@ def resolve(args: Args) -> Args:
         raise UsageError(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
     if args.reward_form not in REWARD_FORMS:
         raise UsageError(f"unknown reward form {args.reward_form!r}; choose one of {', '.join(REWARD_FORMS)}")
+    if args.disc_negatives not in DISC_NEGATIVES:
+        raise UsageError(f"unknown --disc-negatives {args.disc_negatives!r}; choose one of {', '.join(DISC_NEGATIVES)}")
     filled = {k: (v if getattr(args, k) is None else getattr(args, k)) for k, v in PRESETS[args.preset].items()}
     args = dataclasses.replace(args, **filled)
     if args.sequence_length < 2 or args.batch_size < 1 or args.num_demos < 1:
@@ -582,9 +590,10 @@ class DiscreteSAC(nn.Module):
                 pt.data.mul_(1 - tau).add_(tau * p.data)
 
 
-def sac_losses(sac: DiscreteSAC, s, actions, reward, s_next, done, gamma, target_entropy):
-    """Discrete SAC (Christodoulou 2019): expectations over actions are exact sums."""
-    alpha = sac.log_alpha.exp().detach()
+def sac_losses(sac: DiscreteSAC, s, actions, reward, s_next, done, gamma, target_entropy, extra_temperature=0.0):
+    """Discrete SAC (Christodoulou 2019): expectations over actions are exact sums. extra_temperature is added to
+    alpha in the soft value and the actor loss (1 for soft-log-d: reward f - log pi == reward f at alpha + 1)."""
+    alpha = sac.log_alpha.exp().detach() + extra_temperature
     with torch.no_grad():
         p_next, logp_next = sac.policy(s_next)
         e_next = sac.target_enc(s_next)
@@ -788,12 +797,18 @@ def main(args: Args) -> None:
                 return disc.f(p["s"], p["a"], p["s_next"], p["done"], args.gamma)
 
             s, s_next = pol["s"], pol["s_next"]
-        # discriminator: D = exp(f) / (exp(f) + pi(a|s)), pi from the current actor
+        # discriminator: D = exp(f) / (exp(f) + pi(a|s)), pi from the current actor; its policy side takes actions
+        # drawn from this pi (a density ratio against the current generator, see meirl_mujoco.negative_samples)
         with torch.no_grad():
-            logpi_p = sac.policy(s)[1].gather(-1, pol["a"][:, None]).squeeze(-1)
+            p_s, logp_s = sac.policy(s)
+            logpi_p = logp_s.gather(-1, pol["a"][:, None]).squeeze(-1)
             exp_in = exp["feat"] if args.method == "meirl" else exp["s"]
             logpi_e = sac.policy(exp_in)[1].gather(-1, exp["a"][:, None]).squeeze(-1)
-        d_loss = discriminator_loss(airl_logit(f_of(exp), logpi_e), airl_logit(f_of(pol), logpi_p))
+            neg = pol
+            if args.disc_negatives == "policy-actions" and args.method == "meirl":
+                neg = dict(pol, a=torch.distributions.Categorical(probs=p_s).sample())
+            logpi_neg = logp_s.gather(-1, neg["a"][:, None]).squeeze(-1)
+        d_loss = discriminator_loss(airl_logit(f_of(exp), logpi_e), airl_logit(f_of(neg), logpi_neg))
         disc_opt.zero_grad()
         d_loss.backward()
         disc_opt.step()
@@ -802,7 +817,8 @@ def main(args: Args) -> None:
             f_p = f_of(pol)
             reward = airl_logit(f_p, logpi_p) if args.reward_form == "log-d" else f_p
         q_loss, actor_loss, alpha_loss, entropy = sac_losses(sac, s, pol["a"], reward, s_next, pol["done"],
-                                                             args.gamma, target_entropy)
+                                                             args.gamma, target_entropy,
+                                                             1.0 if args.reward_form == "soft-log-d" else 0.0)
         q_opt.zero_grad()
         q_loss.backward()
         q_opt.step()

@@ -73,11 +73,17 @@ class Args:
     terminal_handling: Literal["absorbing", "mask"] = "absorbing"
     """after a termination: absorbing = DAC's absorbing state, whose reward (a learned discriminator logit)
     the critic bootstraps as r_abs / (1 - gamma); mask = no bootstrap, zero reward (survival bias, NOTES.md)"""
-    absorbing_lr: float = 3e-4
-    """learning rate of the absorbing state's logit (one scalar; 3e-2 was tried against the InvertedPendulum
-    collapse and did not prevent it, see docs/meirl_mujoco.md)"""
-    policy_reward: Literal["logit", "f"] = "logit"
-    """SAC reward: logit = log D - log(1-D) = f - log pi (paper, Section 4.1), or f alone"""
+    absorbing_lr: float = 3e-2
+    """learning rate of the absorbing state's logit (one scalar, so Adam moves it about this much per step; at 3e-4
+    it stayed above the policy's per-step logits and dying paid, see docs/meirl_mujoco.md)"""
+    disc_negatives: Literal["policy-actions", "replay"] = "policy-actions"
+    """the discriminator's policy samples: D_env states with actions drawn from the current pi (policy-actions),
+    or the stored D_env actions of older policies (replay; the literal reading of Algorithm 1, which makes the
+    optimal f depend on pi / pi_old and blow up, see docs/meirl_mujoco.md). sampled-next-state always uses replay"""
+    policy_reward: Literal["logit", "soft-logit", "f"] = "soft-logit"
+    """SAC reward: logit = log D - log(1-D) = f - log pi(a|s) per stored (s, a) (paper, Section 4.1); soft-logit =
+    the same objective with its -log pi taken as one more unit of SAC temperature (reward f, temperature alpha + 1);
+    f = f alone, temperature alpha (the entropy counted once, NOTES.md)"""
     plain_sac: bool = False
     """train SAC on the true env reward: no discriminator, no model (speed baseline, oracle)"""
     # ---- SAC (hyper-parameter table) ----
@@ -265,10 +271,28 @@ def disc_loss(logit_expert, logit_policy):
     return -F.logsigmoid(logit_expert).mean() - F.logsigmoid(-logit_policy).mean()
 
 
+def negative_samples(actor, mean, log_std, stored_actions, kind: str):
+    """Actions and log pi(a|s) of the discriminator's policy side on D_env states. AIRL's D = exp(f) / (exp(f) +
+    pi) is optimal at f* = log rho_E(s,a) / rho(s) only if its negatives come from this pi; with stored actions of
+    older policies pi_old, f* = log rho_E(s,a) + log pi(a|s) - log rho(s) pi_old(a|s), which diverges as pi
+    sharpens (docs/meirl_mujoco.md: the InvertedPendulum collapse)."""
+    if kind == "policy-actions":
+        return actor.sample(mean, log_std)
+    return stored_actions, actor.log_prob(mean, log_std, stored_actions)
+
+
 def policy_reward_from_logit(logit, f, kind: str):
-    """Section 4.1: log D - log(1 - D) = logit = f - log pi; the 'f' variant drops the -log pi that
-    SAC's own entropy bonus already provides (NOTES.md: entropy counted twice)."""
+    """Section 4.1: log D - log(1 - D) = logit = f - log pi; 'soft-logit' moves the -log pi into SAC's temperature
+    (see extra_temperature) and 'f' drops it (NOTES.md: entropy counted twice), so both pay f per step."""
     return logit if kind == "logit" else f
+
+
+def extra_temperature(kind: str) -> float:
+    """Temperature added to SAC's alpha. With reward f - log pi(a|s) for the current pi, the soft Bellman backup
+    of SAC at temperature alpha equals that of reward f at temperature alpha + 1 (Q' = Q + log pi), so
+    'soft-logit' optimises the paper's objective without evaluating log pi at stale replay actions, where
+    -log pi is huge and biases the critic towards actions pi has abandoned."""
+    return 1.0 if kind == "soft-logit" else 0.0
 
 
 def absorbing_value(r_abs, gamma):
@@ -600,6 +624,10 @@ def main(args: Args) -> dict:
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     expert = None if args.plain_sac else load_expert(args, obs_dim, act_dim)  # validated before run_dir exists
+    # seeded again: collecting uncached demonstrations draws from the global RNGs, and the same seed must give
+    # the same networks whether or not demos/ already held them
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
     is_terminal = terminal_fn(args.env_id)
     run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -612,11 +640,12 @@ def main(args: Args) -> dict:
     qf2_t.load_state_dict(qf2.state_dict())
     q_params = list(qf1.parameters()) + list(qf2.parameters())
     q_target_params = list(qf1_t.parameters()) + list(qf2_t.parameters())
-    q_opt = torch.optim.Adam(q_params, lr=args.q_lr, foreach=True)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, foreach=True)
+    # fused Adam: one kernel per step instead of a dozen per tensor (it was a third of the model step's time)
+    q_opt = torch.optim.Adam(q_params, lr=args.q_lr, fused=True)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True)
     target_entropy = -float(act_dim)
     log_alpha = torch.zeros(1, requires_grad=True)
-    alpha_opt = torch.optim.Adam([log_alpha], lr=args.alpha_lr, foreach=True)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True)
 
     use_disc = not args.plain_sac
     use_phi = use_disc and args.reward_shaping in ("transition-aware", "sampled-next-state")
@@ -629,6 +658,8 @@ def main(args: Args) -> dict:
     absorbing = nn.Module()
     absorbing.logit = nn.Parameter(torch.zeros(1))
     use_absorbing = use_disc and args.terminal_handling == "absorbing"
+    resample_negatives = (use_disc and args.disc_negatives == "policy-actions"
+                          and args.reward_shaping != "sampled-next-state")
     disc_params = (list(reward_net.parameters()) + (list(potential_net.parameters()) if use_phi else [])
                    + ([absorbing.logit] if use_absorbing else []))
     # the absorbing logit is one scalar, so Adam moves it by about its learning rate per step: its own
@@ -636,13 +667,13 @@ def main(args: Args) -> dict:
     disc_groups = [{"params": [p for p in disc_params if p is not absorbing.logit]}]
     if use_absorbing:
         disc_groups.append({"params": [absorbing.logit], "lr": args.absorbing_lr})
-    disc_opt = torch.optim.Adam(disc_groups, lr=args.disc_lr, foreach=True)
+    disc_opt = torch.optim.Adam(disc_groups, lr=args.disc_lr, fused=True)
     # R and phi see states normalised by the expert data's statistics: fixed for the whole run
     disc_norm = Normaliser(obs_dim)
     if expert is not None:
         disc_norm.set(expert["obs"])
     model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites)
-    model_opt = torch.optim.Adam(model.parameters(), lr=args.model_lr, foreach=True)
+    model_opt = torch.optim.Adam(model.parameters(), lr=args.model_lr, fused=True)
 
     # ---- buffers: D_env (with a held-out split for the model), D_gen ----
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
@@ -822,7 +853,7 @@ def main(args: Args) -> dict:
             model_loss = model.loss(o, a, o2)
             model_opt.zero_grad(set_to_none=True)
             model_loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
+            nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm, foreach=True)
             model_opt.step()
             model.weights_changed()
             last["model_loss"] = model_loss.detach()
@@ -871,26 +902,36 @@ def main(args: Args) -> dict:
             if use_disc:
                 with torch.no_grad():
                     log_pi = actor.log_prob(mean, log_std, all_a)
+                    f_o, f_a, f_o2, f_d = all_o, all_a, all_o2, all_d
+                    disc_rows = torch.arange(2 * B)
+                    if resample_negatives:
+                        # D = exp(f) / (exp(f) + pi): its negatives must be drawn from this pi, or the optimal f
+                        # absorbs log pi / pi_old of stale replay actions; appended as rows [.. | env B fresh]
+                        a_neg, log_pi_neg = negative_samples(actor, mean[B:2 * B], log_std[B:2 * B], env_a,
+                                                             args.disc_negatives)
+                        f_o, f_a = torch.cat([all_o, env_o]), torch.cat([all_a, a_neg])
+                        f_o2, f_d = torch.cat([all_o2, env_o2]), torch.cat([all_d, env_d])
+                        log_pi = torch.cat([log_pi, log_pi_neg])
+                        disc_rows = torch.cat([torch.arange(B), torch.arange(len(all_o), len(all_o) + B)])
                     # E_T samples for every (s, a) that needs f this step, in one model forward
-                    next_s, next_term = next_states_for_f(all_o, all_a, all_o2, all_d)
+                    next_s, next_term = next_states_for_f(f_o, f_a, f_o2, f_d)
 
                 # ---- Step 2: discriminator, eq. (disc_loss), expert vs D_env ----
-                disc_rows = slice(0, 2 * B)
-                f = shaped_f(all_o[disc_rows], all_a[disc_rows], next_s[:, disc_rows], next_term[:, disc_rows])
+                f = shaped_f(f_o[disc_rows], f_a[disc_rows], next_s[:, disc_rows], next_term[:, disc_rows])
                 logit = discriminator_logit(f, log_pi[disc_rows])
                 if use_absorbing:
                     # each terminated transition also visits the absorbing state, with the same label
-                    l_abs = absorbing.logit.expand(2 * B)[all_d[disc_rows].squeeze(-1)]
-                    is_exp = torch.arange(2 * B)[all_d[disc_rows].squeeze(-1)] < B
+                    l_abs = absorbing.logit.expand(2 * B)[f_d[disc_rows].squeeze(-1)]
+                    is_exp = torch.arange(2 * B)[f_d[disc_rows].squeeze(-1)] < B
                     d_loss = disc_loss(torch.cat([logit[:B].squeeze(-1), l_abs[is_exp]]),
                                        torch.cat([logit[B:].squeeze(-1), l_abs[~is_exp]]))
                 else:
                     d_loss = disc_loss(logit[:B], logit[B:])
                 if args.grad_penalty > 0:
-                    d_loss = d_loss + args.grad_penalty * gradient_penalty(all_o[disc_rows], all_a[disc_rows], B)
+                    d_loss = d_loss + args.grad_penalty * gradient_penalty(f_o[disc_rows], f_a[disc_rows], B)
                 disc_opt.zero_grad(set_to_none=True)
                 d_loss.backward()
-                nn.utils.clip_grad_norm_(disc_params, args.max_grad_norm)
+                nn.utils.clip_grad_norm_(disc_params, args.max_grad_norm, foreach=True)
                 disc_opt.step()
                 last["disc_loss"] = d_loss.detach()
                 last["expert_D"] = torch.sigmoid(logit[:B].detach()).mean()
@@ -905,7 +946,7 @@ def main(args: Args) -> dict:
                 sac_r = env_r
 
             # ---- Step 3 (cont.): SAC on the mixed batch; terminated s' do not bootstrap ----
-            alpha = log_alpha.detach().exp()
+            alpha = log_alpha.detach().exp() + (extra_temperature(args.policy_reward) if use_disc else 0.0)
             with torch.no_grad():
                 a2, log_pi2 = actor.sample(*actor(sac_o2))
                 q_next = torch.min(qf1_t(sac_o2, a2), qf2_t(sac_o2, a2)) - alpha * log_pi2
@@ -914,13 +955,13 @@ def main(args: Args) -> dict:
             q_loss = F.mse_loss(qf1(sac_o, sac_a), target) + F.mse_loss(qf2(sac_o, sac_a), target)
             q_opt.zero_grad(set_to_none=True)
             q_loss.backward()
-            nn.utils.clip_grad_norm_(q_params, args.max_grad_norm)
+            nn.utils.clip_grad_norm_(q_params, args.max_grad_norm, foreach=True)
             q_opt.step()
             pi, log_pi = actor.sample(sac_mean, sac_log_std)
             actor_loss = (alpha * log_pi - torch.min(qf1(sac_o, pi), qf2(sac_o, pi))).mean()
             actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
-            nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+            nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm, foreach=True)
             actor_opt.step()
             alpha_loss = -(log_alpha * (log_pi.detach() + target_entropy)).mean()
             alpha_opt.zero_grad(set_to_none=True)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import os
 import random
 import sys
@@ -205,7 +206,9 @@ def main(args: Args) -> int:
     env.action_space.seed(args.seed + episodes)
     obs, _ = env.reset(seed=args.seed + episodes)
     ep_ret, t0, t0_step = 0.0, time.time(), start_step
+    learn_time, learn_steps = 0.0, 0  # env steps of the learning phase and their time, for scripts/bench_speed.py
     for global_step in range(start_step, args.total_timesteps):
+        t_iter = time.perf_counter()
         # ---- act: uniform random warm-up, then a sample from the squashed Gaussian ----
         if global_step < args.learning_starts:
             action = env.action_space.sample()
@@ -255,6 +258,8 @@ def main(args: Args) -> int:
                                  list(qf1_t.parameters()) + list(qf2_t.parameters())):
                     pt.mul_(1 - args.tau).add_(args.tau * p)
 
+        if global_step >= args.learning_starts:
+            learn_time, learn_steps = learn_time + time.perf_counter() - t_iter, learn_steps + 1
         step = global_step + 1
         if step % args.eval_every == 0:
             rets = md.evaluate_actor(actor, args.env_id, args.noise_std, args.eval_episodes,
@@ -271,6 +276,8 @@ def main(args: Args) -> int:
             checkpoint(step)
     final_step = max(start_step, args.total_timesteps)
     checkpoint(final_step)
+    (run_dir / "timing.json").write_text(json.dumps({"learning_steps": learn_steps, "learning_seconds": learn_time,
+                                                     "learning_sps": learn_steps / max(learn_time, 1e-9)}) + "\n")
     log_file.close()
     if args.ship:
         ship(args, run_dir, final_step)

@@ -82,14 +82,17 @@ def read_eval(path: Path) -> list[dict]:
 
 
 def train(b: Bench) -> None:
+    envs = []
     for env_id in b.envs:
         try:
             md.shipped_expert(env_id, b.noise_std)
+            envs.append(env_id)
         except md.DemoError as e:
             print(f"skip {env_id}: {e}", flush=True)
-            continue
-        for method in b.methods:
-            for seed in b.seeds:
+    # seed-major order: a stopped benchmark leaves whole seeds (every task and method), not a missing task
+    for seed in b.seeds:
+        for env_id in envs:
+            for method in b.methods:
                 d = run_dir(b, env_id, method, seed)
                 total = steps_for(b, env_id)
                 rows = read_eval(d / "eval.csv")

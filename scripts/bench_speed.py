@@ -3,10 +3,13 @@
     python scripts/bench_speed.py                       # Hopper-v4, 1,000 measured steps per variant
     python scripts/bench_speed.py --env-id InvertedPendulum-v4 --steps 500
 
-Each variant runs meirl_mujoco.main for --starting-step pre-training steps plus --steps training steps;
-only the training phase (after STARTING_STEP, where ME-IRL does all its work) is timed, evaluation and
-checkpoints excluded. Plain SAC is meirl_mujoco's --plain-sac path: the same actor [64, 64], critics
-[128, 128], batch 128 and optimisers, trained on the true reward, no model and no discriminator.
+Each variant runs for --starting-step pre-training steps plus --steps training steps; only the training
+phase (after STARTING_STEP, where ME-IRL does all its work) is timed, evaluation and checkpoints excluded.
+Two plain-SAC baselines, both on the true reward:
+  * "plain SAC (sac_expert.py)": the experts' SAC, the baseline the issue names: CleanRL's settings
+    ([256, 256] actor and critics, batch 256, actor updated twice every second step);
+  * "plain SAC (meirl_mujoco --plain-sac)": meirl_mujoco's own SAC at the paper's sizes (actor [64, 64],
+    critics [128, 128], batch 128): exactly the SAC inside ME-IRL, so the ratio to it is ME-IRL's overhead.
 Demonstrations come from a randomly initialised actor (speed does not depend on their quality), so
 the benchmark needs no shipped expert. Writes results/mujoco/bench_speed.{csv,md} (or --out).
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import platform
 import sys
 import tempfile
@@ -28,9 +32,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402
+import sac_expert  # noqa: E402
 
+EXPERT_SAC = "plain SAC (sac_expert.py)"
+SMALL_SAC = "plain SAC (meirl_mujoco --plain-sac)"
 VARIANTS = {
-    "plain SAC": {"plain_sac": True},
+    EXPERT_SAC: None,
+    SMALL_SAC: {"plain_sac": True},
     "ME-IRL (paper settings)": {},
     "ME-IRL --rollout-every 10": {"rollout_every": 10},
     "ME-IRL --rollout-every 10 --model-train-every 4": {"rollout_every": 10, "model_train_every": 4},
@@ -51,6 +59,8 @@ class Bench:
     """seed of every variant"""
     variants: tuple[str, ...] = tuple(VARIANTS)
     """which variants to run (names as in VARIANTS)"""
+    machine_note: str = "2-core machine"
+    """free text about the machine's load, written under the table"""
     out: str = "results/mujoco/bench_speed"
     """output path without extension (.csv and .md are written)"""
 
@@ -76,6 +86,17 @@ def main(b: Bench) -> int:
         tmp = Path(tmp)
         demo = random_actor_demos(b.env_id, tmp)
         for i, name in enumerate(b.variants):
+            if VARIANTS[name] is None:
+                se_args = sac_expert.Args(env_id=b.env_id, seed=b.seed, total_timesteps=b.starting_step + b.steps,
+                                          learning_starts=b.starting_step, eval_every=10**9, checkpoint_every=10**9,
+                                          run_dir=str(tmp / f"run{i}"), ship=False)
+                sac_expert.main(se_args)
+                t = json.loads((tmp / f"run{i}" / "timing.json").read_text())
+                rows.append({"variant": name, "env_id": b.env_id, "timed_steps": t["learning_steps"],
+                             "sps": round(t["learning_sps"], 1)})
+                print(f"{name}: {t['learning_sps']:.1f} env steps/s over {t['learning_steps']} training steps",
+                      flush=True)
+                continue
             args = mm.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=b.starting_step + b.steps,
                            starting_step=b.starting_step, eval_every=10**9, eval_episodes=1, log_every=10**9,
                            checkpoint_every=10**9, run_dir=str(tmp / f"run{i}"), **VARIANTS[name])
@@ -83,19 +104,22 @@ def main(b: Bench) -> int:
             rows.append({"variant": name, "env_id": b.env_id, "timed_steps": out["train_steps"],
                          "sps": round(out["train_sps"], 1)})
             print(f"{name}: {out['train_sps']:.1f} env steps/s over {out['train_steps']} training steps", flush=True)
-    base = next((r["sps"] for r in rows if r["variant"] == "plain SAC"), float("nan"))
-    for r in rows:
-        r["cost_vs_plain_sac"] = round(base / r["sps"], 2) if r["sps"] else float("nan")
+    for key, ref in (("cost_vs_expert_sac", EXPERT_SAC), ("cost_vs_small_sac", SMALL_SAC)):
+        base = next((r["sps"] for r in rows if r["variant"] == ref), float("nan"))
+        for r in rows:
+            r[key] = round(base / r["sps"], 2) if r["sps"] else float("nan")
     out = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    machine = f"{platform.machine()} CPU, torch {torch.__version__}, 1 torch thread, load-shared 2-core machine"
+    machine = (f"{platform.machine()} CPU, torch {torch.__version__}, 1 torch thread, {b.machine_note}")
     lines = [f"Speed on {b.env_id}: {b.steps} timed steps after {b.starting_step} pre-training steps, seed {b.seed}; "
-             f"{machine}.", "", "| variant | env steps/s | time per step vs plain SAC |", "|---|---:|---:|"]
-    lines += [f"| {r['variant']} | {r['sps']} | {r['cost_vs_plain_sac']}x |" for r in rows]
+             f"{machine}.", "", "| variant | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC |",
+             "|---|---:|---:|---:|"]
+    lines += [f"| {r['variant']} | {r['sps']} | {r['cost_vs_expert_sac']}x | {r['cost_vs_small_sac']}x |"
+              for r in rows]
     text = "\n".join(lines) + "\n"
     out.with_suffix(".md").write_text(text)
     print(text)

@@ -290,6 +290,28 @@ def test_smoke_run(tmp_path, method):
     assert "tiny" in (tmp_path / "res" / "throughput.csv").read_text()
 
 
+@pytest.mark.parametrize("flags", [["--reward-form", "log-d", "--disc-negatives", "replay"], ["--reward-form", "f"]])
+def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
+    demos = write_demos(tmp_path / "demos")
+    run = tmp_path / "run"
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+                   "--eval-max-steps", "10", "--total-steps", "32", "--eval-every", "32", *flags]) == 0
+    assert json.loads((run / "args.json").read_text())["reward_form"] == flags[1]
+
+
+def test_soft_log_d_is_log_d_at_one_more_temperature():
+    # the soft value of discrete SAC: reward f - log pi at alpha equals reward f at alpha + 1, for every state
+    torch.manual_seed(0)
+    logp = torch.randn(6, 4).log_softmax(-1)
+    f = torch.randn(6, 4)
+    alpha = 0.2
+    literal = (logp.exp() * (ma.airl_logit(f, logp) - alpha * logp)).sum(-1)
+    soft = (logp.exp() * (f - (alpha + 1.0) * logp)).sum(-1)
+    once = (logp.exp() * (f - alpha * logp)).sum(-1)
+    torch.testing.assert_close(literal, soft)
+    assert (literal - once).abs().min() > 1e-3  # planted: counting the entropy once is a different objective
+
+
 def test_resume_continues(tmp_path):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
@@ -317,6 +339,7 @@ def test_bad_input_one_line(tmp_path, capsys):
     good = write_demos(tmp_path / "si")
     assert "unknown game" in one_line_error(capsys, ["--game", "Pong", "--preset", "tiny"])
     assert "unknown method" in one_line_error(capsys, ["--method", "gail", "--preset", "tiny"])
+    assert "unknown --disc-negatives" in one_line_error(capsys, ["--disc-negatives", "old", "--preset", "tiny"])
     bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
     err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-demos", "2",
                                   "--run-dir", str(tmp_path / "r1")])

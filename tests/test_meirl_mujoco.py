@@ -119,6 +119,36 @@ def test_policy_reward_equals_logit():
     assert not torch.allclose(mm.policy_reward_from_logit(logit, f, "f"), log_d_ratio, atol=1e-4)
 
 
+def test_soft_logit_is_the_logit_objective_at_one_more_temperature():
+    # soft value of one state with 5 actions: reward f - log pi at temperature alpha == reward f at alpha + 1
+    rng = np.random.default_rng(0)
+    pi = torch.as_tensor(rng.dirichlet(np.ones(5)))
+    f = torch.as_tensor(rng.normal(size=5))
+    alpha = 0.3
+    logit_form = (pi * (mm.policy_reward_from_logit(f - pi.log(), f, "logit") - alpha * pi.log())).sum()
+    for kind, equal in (("soft-logit", True), ("f", False)):
+        t = alpha + mm.extra_temperature(kind)
+        other = (pi * (mm.policy_reward_from_logit(f - pi.log(), f, kind) - t * pi.log())).sum()
+        assert torch.isclose(logit_form, other).item() == equal, kind
+    assert mm.extra_temperature("logit") == 0.0
+
+
+def test_negative_samples_come_from_the_current_policy():
+    torch.manual_seed(0)
+    actor = mm.Actor(3, 2, -2 * np.ones(2, np.float32), 2 * np.ones(2, np.float32), 16)
+    obs = torch.randn(4000, 3)
+    mean, log_std = actor(obs)
+    stored = torch.full((4000, 2), 1.9)  # an old policy's actions, far from this one's mode
+    with torch.no_grad():
+        a, lp = mm.negative_samples(actor, mean, log_std, stored, "policy-actions")
+        assert not torch.equal(a, stored)
+        torch.testing.assert_close(lp, actor.log_prob(mean, log_std, a), atol=2e-3, rtol=1e-4)
+        a_r, lp_r = mm.negative_samples(actor, mean, log_std, stored, "replay")
+        assert torch.equal(a_r, stored)
+        # the point of resampling: stale actions are far less likely under pi than pi's own
+        assert lp_r.mean() < lp.mean() - 1.0
+
+
 def test_expert_log_probs_finite_at_action_bounds():
     low, high = -np.ones(2, np.float32) * 3, np.ones(2, np.float32) * 3
     actor = mm.Actor(4, 2, low, high, 8)
@@ -241,7 +271,9 @@ COMBOS = [dict(reward_shaping=sh, model_rollouts=ro, policy_reward=pr)
           for sh in ("transition-aware", "none", "state-only", "sampled-next-state")
           for ro in (True, False) for pr in ("logit", "f")]
 COMBOS += [dict(plain_sac=True), dict(terminal_handling="mask"), dict(grad_penalty=10.0, num_next_state_samples=3, noise_std=0.0),
-           dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0, model_train_every=3)]
+           dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0, model_train_every=3),
+           dict(disc_negatives="replay"), dict(disc_negatives="replay", reward_shaping="none", grad_penalty=1.0),
+           dict(policy_reward="soft-logit"), dict(policy_reward="soft-logit", reward_shaping="none", model_rollouts=False)]
 
 
 @pytest.mark.parametrize("flags", COMBOS, ids=lambda d: "-".join(f"{k}={v}" for k, v in d.items()))
@@ -267,6 +299,18 @@ def test_same_seed_same_run(demo, tmp_path):
     assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
     mm.main(tiny_args(demo, tmp_path / "c", total_timesteps=60, eval_every=20, seed=1))
     assert [r["disc_loss"] for r in read_eval(tmp_path / "c")] != [r["disc_loss"] for r in a]  # planted
+
+
+def test_same_seed_same_networks_whether_or_not_demos_were_cached(tmp_path, monkeypatch):
+    monkeypatch.setattr(md, "DEMO_DIR", tmp_path / "demos")  # collects from the shipped expert on first use
+    runs = []
+    for name in ("miss", "hit"):
+        args = tiny_args(None, tmp_path / name, demo_path=None, num_expert_trajs=1, total_timesteps=30)
+        mm.main(args)
+        runs.append(torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)["actor"])
+    assert len(list((tmp_path / "demos").glob("*.npz"))) == 1
+    for k in runs[0]:
+        torch.testing.assert_close(runs[0][k], runs[1][k], rtol=0, atol=0)
 
 
 def test_resume_continues_where_it_stopped(demo, tmp_path):

@@ -227,6 +227,8 @@ def test_sac_expert_trains_checkpoints_and_resumes(tmp_path):
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 300 and len(ck["buffer"]["obs"]) == 300
     assert (run / "best_actor.pt").is_file()
+    timing = json.loads((run / "timing.json").read_text())
+    assert timing["learning_steps"] == 200 and timing["learning_sps"] > 0  # steps 100..299 learn
     with pytest.raises(md.DemoError, match="--resume"):
         sac_expert.main(_sac_args(run, 450))  # never silently overwrites an existing run
     sac_expert.main(_sac_args(run, 450, resume=True))
@@ -235,6 +237,7 @@ def test_sac_expert_trains_checkpoints_and_resumes(tmp_path):
     np.testing.assert_array_equal(ck2["buffer"]["obs"][:300], ck["buffer"]["obs"])
     rows = list(csv.DictReader(open(run / "progress.csv")))
     assert [int(r["step"]) for r in rows if r["kind"] == "eval"] == [150, 300, 450]
+    assert json.loads((run / "timing.json").read_text())["learning_steps"] == 150  # this invocation only
 
 
 def test_sac_expert_is_seeded(tmp_path):

@@ -1,0 +1,59 @@
+"""Table of the InvertedPendulum-v4 ablations behind docs/meirl_mujoco.md "Follow-up 3" (DAC path, seed 0).
+
+    python scripts/ablation_table.py            # reads results/mujoco/diagnostics/*.csv, prints markdown
+
+Each CSV is the eval.csv of one `python meirl_mujoco.py --env-id InvertedPendulum-v4 --seed 0 --reward-shaping
+none --no-model-rollouts --model-action-ratio 0 ...` run with the flags listed in RUNS (copied from runs/ablate/).
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DIAG = ROOT / "results" / "mujoco" / "diagnostics"
+# file stem -> (--disc-negatives, --absorbing-lr, --grad-penalty, --policy-reward)
+RUNS = {
+    "InvertedPendulum-v4_dac_replay_abs3e-2": ("replay", "3e-2", "0", "logit"),
+    "InvertedPendulum-v4_dac_gp10": ("replay", "3e-4", "10", "logit"),
+    "InvertedPendulum-v4_dac_gp10_abs3e-2": ("replay", "3e-2", "10", "logit"),
+    "InvertedPendulum-v4_dac_gp1_abs3e-2": ("replay", "3e-2", "1", "logit"),
+    "InvertedPendulum-v4_dac_pa_abs3e-4": ("policy-actions", "3e-4", "0", "logit"),
+    "InvertedPendulum-v4_dac_pa_abs3e-2_logit": ("policy-actions", "3e-2", "0", "logit"),
+    "InvertedPendulum-v4_dac_pa_abs3e-2_gp1": ("policy-actions", "3e-2", "1", "logit"),
+    "InvertedPendulum-v4_dac_pa_abs3e-2_gp10": ("policy-actions", "3e-2", "10", "logit"),
+    "InvertedPendulum-v4_dac_pa_abs3e-2_f": ("policy-actions", "3e-2", "0", "f"),
+    "InvertedPendulum-v4_dac_pa_abs3e-2_softlogit": ("policy-actions", "3e-2", "0", "soft-logit"),
+    "InvertedPendulum-v4_dac_replay_abs3e-2_softlogit": ("replay", "3e-2", "0", "soft-logit"),
+    "InvertedPendulum-v4_dac_pa_abs3e-4_softlogit": ("policy-actions", "3e-4", "0", "soft-logit"),
+}
+
+
+def summarise(path: Path) -> dict:
+    rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(path, newline=""))]
+    best = max(rows, key=lambda r: r["return_mean"])
+    first_1000 = next((int(r["step"]) for r in rows if r["return_mean"] >= 1000), None)
+    return {"steps": int(rows[-1]["step"]), "best": best["return_mean"], "best_step": int(best["step"]),
+            "last": rows[-1]["return_mean"], "first_1000": first_1000, "policy_D": rows[-1]["policy_D"],
+            "abs": rows[-1]["absorbing_logit"]}
+
+
+def main() -> int:
+    lines = ["| --disc-negatives | --absorbing-lr | --grad-penalty | --policy-reward | steps | best (at step) | last "
+             "| first step at 1000 | last policy D | last absorbing logit |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for stem, flags in RUNS.items():
+        path = DIAG / f"{stem}.csv"
+        if not path.is_file():
+            print(f"missing {path.relative_to(ROOT)}", file=sys.stderr)
+            continue
+        s = summarise(path)
+        lines.append(f"| {' | '.join(flags)} | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | {s['last']:.1f} | "
+                     f"{s['first_1000'] or 'never'} | {s['policy_D']:.3g} | {s['abs']:.2f} |")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

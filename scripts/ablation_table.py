@@ -8,9 +8,10 @@ none --no-model-rollouts --model-action-ratio 0 ...` run with the flags listed i
 
 from __future__ import annotations
 
-import csv
 import sys
 from pathlib import Path
+
+from bench_learning import read_eval  # the eval.csv reader of the learning benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 DIAG = ROOT / "results" / "mujoco" / "diagnostics"
@@ -32,7 +33,7 @@ RUNS = {
 
 
 def summarise(path: Path) -> dict:
-    rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(path, newline=""))]
+    rows = read_eval(path)
     best = max(rows, key=lambda r: r["return_mean"])
     first_1000 = next((int(r["step"]) for r in rows if r["return_mean"] >= 1000), None)
     return {"steps": int(rows[-1]["step"]), "best": best["return_mean"], "best_step": int(best["step"]),

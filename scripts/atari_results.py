@@ -37,6 +37,13 @@ def fail(msg: str) -> None:
     sys.exit(2)
 
 
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
 def main(a: Args) -> None:
     out = ROOT / a.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -49,10 +56,7 @@ def main(a: Args) -> None:
             rows.append(dict(preset=s["preset"], method=s["method"], device=s["device"], threads=s["threads"],
                              learning_steps=s["learning_steps"], learning_updates=s["learning_updates"],
                              sps_wall=round(s["learning_sps_wall"], 3), sps_per_cpu_second=round(s["learning_sps_cpu"], 3)))
-        with open(out / "throughput.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(out / "throughput.csv", rows)
         print("| preset | method | learning steps (updates) | SPS (wall) | SPS per CPU second |")
         print("|---|---|---|---|---|")
         for r in rows:
@@ -89,10 +93,7 @@ def main(a: Args) -> None:
                              frames=int(last["frames"]), mean=round(float(last["return_mean"]), 1),
                              std=round(float(last["return_std"]), 1), episodes=len(last["returns"].split()),
                              paper_mean=p[0], paper_std=p[1], paper_frames=p[2]))
-        with open(out / "returns.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(out / "returns.csv", rows)
         print("\n| env | method | this repo: return (episodes) | frames | paper | paper frames |")
         print("|---|---|---|---|---|---|")
         for r in rows:

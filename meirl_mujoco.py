@@ -140,6 +140,8 @@ class Args:
     """model rollouts started from D_env states per step (the paper gives no number)"""
     rollout_every: int = 1
     """start rollout_every * rollout_batch_size rollouts every rollout_every steps (same data rate, fewer calls)"""
+    rollout_sampling: Literal["sample", "mean"] = "sample"
+    """synthetic s': a sample of a random elite's Gaussian (MBPO), or that elite's mean (no sampled noise)"""
     max_synthetic_ratio: float = 0.5
     """final share of D_gen data in SAC batches (grows linearly from 0 after STARTING_STEP)"""
     gen_buffer_size: int = 1_000_000
@@ -481,7 +483,7 @@ class GaussianEnsemble(nn.Module):
         return ((obs + mean - next_obs) ** 2).mean((1, 2))
 
     @torch.no_grad()
-    def sample_next(self, obs, act, num_samples=1):
+    def sample_next(self, obs, act, num_samples=1, noise=True):
         """s' ~ T_hat(.|s,a) from the elite mixture: [K, B, obs]. The K*B rows are shuffled and split into
         equal groups, one per elite, so each row gets a uniformly random elite and the whole batch costs
         one member-forward per row, in one batched matmul per layer (no loop over members)."""
@@ -499,7 +501,8 @@ class GaussianEnsemble(nn.Module):
         idx = torch.cat([perm, perm[:pad]]) if pad else perm
         o, a = obs_k[idx].view(g, per, -1), act_k[idx].view(g, per, -1)
         mean, log_var = self(o, a, params)
-        s2 = (o + mean + (0.5 * log_var).exp() * torch.randn_like(mean)).reshape(g * per, -1)[:n]
+        s2 = o + mean + (0.5 * log_var).exp() * torch.randn_like(mean) if noise else o + mean
+        s2 = s2.reshape(g * per, -1)[:n]
         out = torch.empty_like(obs_k)
         out[perm] = s2  # row j of s2 was computed for input row perm[j]
         return out.view(k, b, -1)
@@ -594,7 +597,7 @@ RESUME_MUST_MATCH = ("env_id", "noise_std", "noise_mode", "seed", "reward_shapin
                      "policy_reward", "plain_sac", "num_expert_trajs", "ensemble_size", "model_hidden",
                      "terminal_handling")
 EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr", "R_corr", "model_error",
-               "disc_loss", "expert_D", "policy_D", "absorbing_logit", "alpha", "synthetic_ratio", "sps", "wall_s"]
+               "disc_loss", "expert_D", "policy_D", "absorbing_logit", "alpha", "synthetic_ratio", "entropy_real", "entropy_gen", "sps", "wall_s"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -782,7 +785,8 @@ def main(args: Args) -> dict:
     eval_env = make_env(args)
     last = {"disc_loss": torch.tensor(float("nan")), "expert_D": torch.tensor(float("nan")),
             "policy_D": torch.tensor(float("nan")), "model_loss": torch.tensor(float("nan")),
-            "q_loss": torch.tensor(float("nan")), "return": float("nan"), "model_error": float("nan")}
+            "q_loss": torch.tensor(float("nan")), "return": float("nan"), "model_error": float("nan"),
+            "entropy_real": torch.tensor(float("nan")), "entropy_gen": torch.tensor(float("nan"))}
 
     def evaluate(step):
         """Deterministic policy on the true (noisy) env; learned-vs-true reward correlation on these rollouts."""
@@ -867,7 +871,7 @@ def main(args: Args) -> dict:
                     synthetic = []
                     for _ in range(args.horizon):
                         a = actor.sample(*actor(s))[0]
-                        s2 = model.sample_next(s, a)[0]
+                        s2 = model.sample_next(s, a, noise=args.rollout_sampling == "sample")[0]
                         term = is_terminal(s2)
                         ok = torch.isfinite(s2).all(-1)  # a diverged prediction is dropped, never stored
                         synthetic.append((s[ok], a[ok], s2[ok], term[ok]))
@@ -969,6 +973,9 @@ def main(args: Args) -> dict:
             alpha_opt.step()
             with torch.no_grad():
                 torch._foreach_lerp_(q_target_params, q_params, args.tau)
+                # entropy estimates on real and on synthetic states (diagnostic: is the temperature driven by D_gen?)
+                last["entropy_real"] = -log_pi[:n_real].detach().mean()
+                last["entropy_gen"] = -log_pi[n_real:].detach().mean() if n_gen else torch.tensor(float("nan"))
             last["q_loss"] = q_loss.detach()
         dt = time.perf_counter() - t_iter
         env_step_time += dt
@@ -989,6 +996,7 @@ def main(args: Args) -> dict:
                    "policy_D": float(last["policy_D"]),
                    "absorbing_logit": float(absorbing.logit.detach()) if use_absorbing else float("nan"),
                    "alpha": float(log_alpha.detach().exp()), "synthetic_ratio": ratio,
+                   "entropy_real": float(last["entropy_real"]), "entropy_gen": float(last["entropy_gen"]),
                    "sps": sps, "wall_s": time.time() - t_start}
             eval_log.writerow([f"{row[k]:.6g}" if isinstance(row[k], float) else row[k] for k in EVAL_FIELDS])
             eval_file.flush()

@@ -10,7 +10,8 @@ Runs go one after another (two CPU cores), each `python meirl_mujoco.py` in its 
 checkpoints and skips finished ones, so it can be stopped and restarted at any time. A task whose
 shipped expert is missing is skipped with a message. Methods:
   ME-IRL: the defaults of meirl_mujoco.py (transition-aware shaping, model rollouts, action mixing);
-  DAC:    --reward-shaping none --no-model-rollouts --model-action-ratio 0 (R(s,a) only, plain SAC).
+  DAC:    --reward-shaping none --no-model-rollouts --model-action-ratio 0 (R(s,a) only, plain SAC);
+  no-rollouts / no-shaping / no-mixing: ME-IRL without one of its model uses (component ablation).
 Table: best evaluation return (the paper's "best performance") and last evaluation return, mean and
 std over seeds, next to the paper's stochastic_main rows (10 expert trajectories) of results.csv.
 """
@@ -34,6 +35,10 @@ PAPER_CSV = ROOT.parent / "shared" / "paper" / "results.csv"
 METHODS = {
     "ME-IRL": [],
     "DAC": ["--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0"],
+    # component ablations: ME-IRL with one of its three model uses removed
+    "no-rollouts": ["--no-model-rollouts"],  # the paper's mbirl_sac: no synthetic data in the SAC batch
+    "no-shaping": ["--reward-shaping", "none"],  # DAC's reward R(s,a), with rollouts and action mixing
+    "no-mixing": ["--model-action-ratio", "0"],  # no Section 4.2 action mixing
 }
 PAPER_NAME = {"ME-IRL": "Ours", "DAC": "DAC"}
 
@@ -141,7 +146,7 @@ def aggregate(b: Bench) -> None:
             best = [max(x["return_mean"] for x in r if x["step"] <= common) for r in runs.values()]
             final = [next(x["return_mean"] for x in r if x["step"] == common) for r in runs.values()]
             corr = [next(x["reward_corr"] for x in r if x["step"] == common) for r in runs.values()]
-            p = paper.get((env_id, PAPER_NAME[method]), (float("nan"), float("nan"), ""))
+            p = paper.get((env_id, PAPER_NAME.get(method, "")), (float("nan"), float("nan"), ""))
             e = paper.get((env_id, "Expert"), (float("nan"), float("nan"), ""))
             table.append({"env_id": env_id, "method": method, "seeds": " ".join(map(str, runs)), "env_steps": common,
                           "best_return_mean": np.mean(best), "best_return_std": np.std(best),

@@ -232,6 +232,20 @@ def test_elites_are_lowest_heldout_error_and_sampling_uses_only_elites():
     assert ((model.sample_next(s, a, 1) - s2).abs().mean() > 2.0).item()
 
 
+def test_mean_rollouts_are_the_elite_mean_without_noise():
+    model, _, _ = fit_ensemble(0.3, steps=200)
+    s, a, _ = linear_gaussian_data(300, 0.3, seed=3)
+    model.elites.copy_(torch.tensor([0, 0]))  # one member: its mean is the only possible answer
+    model.weights_changed()
+    with torch.no_grad():
+        mean, _ = model(s.expand(1, -1, -1), a.expand(1, -1, -1), [(w[:1], b[:1]) for w, b in model.elite_params()])
+        det = model.sample_next(s, a, noise=False)[0]
+        noisy = model.sample_next(s, a)[0]
+    assert torch.allclose(det, s + mean[0], atol=1e-5)
+    # planted failure: the sampled version differs by about the learned noise scale (0.3)
+    assert (noisy - det).std().item() == pytest.approx(0.3, rel=0.3)
+
+
 def test_elite_weight_cache_follows_optimiser_steps():
     torch.manual_seed(0)
     model = mm.GaussianEnsemble(3, 2, 1, 8, 2)
@@ -273,7 +287,7 @@ COMBOS = [dict(reward_shaping=sh, model_rollouts=ro, policy_reward=pr)
 COMBOS += [dict(plain_sac=True), dict(terminal_handling="mask"), dict(grad_penalty=10.0, num_next_state_samples=3, noise_std=0.0),
            dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0, model_train_every=3),
            dict(disc_negatives="replay"), dict(disc_negatives="replay", reward_shaping="none", grad_penalty=1.0),
-           dict(policy_reward="soft-logit"), dict(policy_reward="soft-logit", reward_shaping="none", model_rollouts=False)]
+           dict(policy_reward="soft-logit"), dict(rollout_sampling="mean"), dict(policy_reward="soft-logit", reward_shaping="none", model_rollouts=False)]
 
 
 @pytest.mark.parametrize("flags", COMBOS, ids=lambda d: "-".join(f"{k}={v}" for k, v in d.items()))

@@ -11,7 +11,8 @@ checkpoints and skips finished ones, so it can be stopped and restarted at any t
 shipped expert is missing is skipped with a message. Methods:
   ME-IRL: the defaults of meirl_mujoco.py (transition-aware shaping, model rollouts, action mixing);
   DAC:    --reward-shaping none --no-model-rollouts --model-action-ratio 0 (R(s,a) only, plain SAC);
-  no-rollouts / no-shaping / no-mixing: ME-IRL without one of its model uses (component ablation).
+  no-rollouts / no-shaping / no-mixing: ME-IRL without one of its model uses (component ablation);
+  ME-IRL-H1, ME-IRL-GP10, ME-IRL-H1-GP10, DAC-GP10: deviations from the paper's table (see METHODS).
 Table: best evaluation return (the paper's "best performance") and last evaluation return, mean and
 std over seeds, next to the paper's stochastic_main rows (10 expert trajectories) of results.csv.
 """
@@ -39,8 +40,14 @@ METHODS = {
     "no-rollouts": ["--no-model-rollouts"],  # the paper's mbirl_sac: no synthetic data in the SAC batch
     "no-shaping": ["--reward-shaping", "none"],  # DAC's reward R(s,a), with rollouts and action mixing
     "no-mixing": ["--model-action-ratio", "0"],  # no Section 4.2 action mixing
+    # session-3 settings that deviate from the paper's table (README, "ME-IRL on MuJoCo")
+    "ME-IRL-H1": ["--horizon", "1"],  # 1-step synthetic rollouts instead of H = 4
+    "ME-IRL-GP10": ["--grad-penalty", "10"],  # DAC's gradient penalty (lambda 10) on the discriminator
+    "ME-IRL-H1-GP10": ["--horizon", "1", "--grad-penalty", "10"],
+    "DAC-GP10": ["--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0",
+                 "--grad-penalty", "10"],  # DAC with its own paper's gradient penalty (lambda 10)
 }
-PAPER_NAME = {"ME-IRL": "Ours", "DAC": "DAC"}
+PAPER_NAME = {"ME-IRL": "Ours", "DAC": "DAC", "ME-IRL-H1": "Ours", "ME-IRL-GP10": "Ours", "ME-IRL-H1-GP10": "Ours", "DAC-GP10": "DAC"}
 
 
 @dataclasses.dataclass
@@ -65,6 +72,8 @@ class Bench:
     """steps between evaluations (default: meirl_mujoco's, the paper's 1k pendulums / 10k others)"""
     runs_root: str = "runs/bench_learning"
     """where the runs go"""
+    extra_runs_roots: tuple[str, ...] = ()
+    """read-only roots searched after runs_root when aggregating (e.g. an earlier session's committed logs)"""
     out_dir: str = "results/mujoco"
     """where learning.csv, learning.md and learning_<env>.png go"""
     aggregate_only: bool = False
@@ -132,13 +141,15 @@ def paper_numbers(num_trajs: int) -> dict:
 
 def aggregate(b: Bench) -> None:
     paper = paper_numbers(b.num_expert_trajs)
+    roots = [ROOT / b.runs_root, *(ROOT / r for r in b.extra_runs_roots)]
     out = ROOT / b.out_dir
     out.mkdir(parents=True, exist_ok=True)
     table = []
     curves = {}
     for env_id in b.envs:
         for method in b.methods:
-            runs = {s: read_eval(run_dir(b, env_id, method, s) / "eval.csv") for s in b.seeds}
+            runs = {s: next((r for r in (read_eval(d / env_id / method / f"seed{s}" / "eval.csv") for d in roots) if r), [])
+                    for s in b.seeds}
             runs = {s: r for s, r in runs.items() if r}
             if not runs:
                 continue
@@ -185,12 +196,14 @@ def aggregate(b: Bench) -> None:
     colours = {"ME-IRL": "tab:red", "DAC": "tab:green"}
     for env_id, by_method in curves.items():
         fig, ax = plt.subplots(figsize=(5, 3.5))
+        drawn = set()
         for method, (x, m, s, paper_final) in by_method.items():
-            c = colours.get(method)
-            ax.plot(x, m, color=c, label=f"{method} (ours, measured)")
-            ax.fill_between(x, m - s, m + s, color=c, alpha=0.2)
-            if np.isfinite(paper_final):
-                ax.axhline(paper_final, color=c, ls="--", lw=1, label=f"{method}: paper best")
+            line = ax.plot(x, m, color=colours.get(method), label=f"{method} (ours, measured)")[0]
+            ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2)
+            name = PAPER_NAME.get(method)
+            if np.isfinite(paper_final) and name not in drawn:  # one line per paper row
+                drawn.add(name)
+                ax.axhline(paper_final, color=line.get_color(), ls="--", lw=1, label=f"paper {name}: best")
         ax.set_xlabel("env steps")
         ax.set_ylabel("eval return (deterministic policy)")
         ax.set_title(f"{env_id}, std {b.noise_std:g}, {b.num_expert_trajs} trajs")

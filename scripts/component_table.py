@@ -1,0 +1,60 @@
+"""Table of the session-3 component ablation behind docs/meirl_mujoco.md "Follow-up 5" (seed 0).
+
+    python scripts/component_table.py           # reads results/mujoco/components/*.csv, prints markdown
+
+Which of ME-IRL's three uses of the model makes it worse than DAC on the stochastic pendulums? Each CSV
+is the eval.csv of one `python meirl_mujoco.py --env-id <env> --seed 0 --noise-std 0.5` run with the flags
+in RUNS (copied from runs/ablation/ and runs/probe/; the bench_learning.py method names are given where a
+run came from `scripts/bench_learning.py --methods ...`).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+from bench_learning import read_eval  # the eval.csv reader of the learning benchmark
+
+ROOT = Path(__file__).resolve().parents[1]
+DIR = ROOT / "results" / "mujoco" / "components"
+# file stem -> (what differs from the defaults, flags)
+RUNS = {
+    "InvertedDoublePendulum-v4_ME-IRL": ("ME-IRL, paper defaults (H = 4)", ""),
+    "InvertedDoublePendulum-v4_no-rollouts": ("no synthetic data in SAC batches", "--no-model-rollouts"),
+    "InvertedDoublePendulum-v4_no-shaping": ("DAC reward R(s,a), rollouts and mixing kept", "--reward-shaping none"),
+    "InvertedDoublePendulum-v4_h1": ("1-step rollouts", "--horizon 1"),
+    "InvertedDoublePendulum-v4_ratio01": ("synthetic share up to 0.1, not 0.5", "--max-synthetic-ratio 0.1"),
+    "InvertedDoublePendulum-v4_mean": ("rollouts on the elite mean, no sampled noise", "--rollout-sampling mean"),
+    "InvertedPendulum-v4_no-rollouts": ("no synthetic data in SAC batches", "--no-model-rollouts"),
+}
+
+
+def summarise(path: Path) -> dict:
+    rows = read_eval(path)
+    best = max(rows, key=lambda r: r["return_mean"])
+    at = {int(r["step"]): r for r in rows}
+    finite = [r["alpha"] for r in rows if math.isfinite(r["alpha"])]
+    return {"steps": int(rows[-1]["step"]), "best": best["return_mean"], "best_step": int(best["step"]),
+            "r10k": at[10000]["return_mean"] if 10000 in at else float("nan"), "last": rows[-1]["return_mean"],
+            "alpha_max": max(finite), "ent": rows[-1]["entropy_real"]}
+
+
+def main() -> int:
+    lines = ["| env | run | flags | steps | best (at step) | return at 10k | last | max alpha | last entropy (real s) |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for stem, (what, flags) in RUNS.items():
+        path = DIR / f"{stem}.csv"
+        if not path.is_file():
+            print(f"missing {path.relative_to(ROOT)}", file=sys.stderr)
+            continue
+        s = summarise(path)
+        env = stem.split("_")[0].replace("-v4", "")
+        lines.append(f"| {env} | {what} | `{flags}` | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | {s['r10k']:.1f} | "
+                     f"{s['last']:.1f} | {s['alpha_max']:.2f} | {s['ent']:.2f} |")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -41,15 +41,20 @@ def summarise(path: Path) -> dict:
             "abs": rows[-1]["absorbing_logit"]}
 
 
-def main() -> int:
-    lines = ["| --disc-negatives | --absorbing-lr | --grad-penalty | --policy-reward | steps | best (at step) | last "
-             "| first step at 1000 | last policy D | last absorbing logit |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
-    for stem, flags in RUNS.items():
-        path = DIAG / f"{stem}.csv"
+def summaries(directory: Path, runs: dict, summarise):
+    """(stem, RUNS entry, summary) for each run whose directory/<stem>.csv exists; a missing one is reported."""
+    for stem, entry in runs.items():
+        path = directory / f"{stem}.csv"
         if not path.is_file():
             print(f"missing {path.relative_to(ROOT)}", file=sys.stderr)
             continue
-        s = summarise(path)
+        yield stem, entry, summarise(path)
+
+
+def main() -> int:
+    lines = ["| --disc-negatives | --absorbing-lr | --grad-penalty | --policy-reward | steps | best (at step) | last "
+             "| first step at 1000 | last policy D | last absorbing logit |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for _, flags, s in summaries(DIAG, RUNS, summarise):
         lines.append(f"| {' | '.join(flags)} | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | {s['last']:.1f} | "
                      f"{s['first_1000'] or 'never'} | {s['policy_D']:.3g} | {s['abs']:.2f} |")
     print("\n".join(lines))

@@ -33,9 +33,10 @@ sys.path.insert(0, str(ROOT))
 import mujoco_demos as md  # noqa: E402
 
 PAPER_CSV = ROOT.parent / "shared" / "paper" / "results.csv"
+DAC_FLAGS = ["--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0"]
 METHODS = {
     "ME-IRL": [],
-    "DAC": ["--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0"],
+    "DAC": DAC_FLAGS,
     # component ablations: ME-IRL with one of its three model uses removed
     "no-rollouts": ["--no-model-rollouts"],  # the paper's mbirl_sac: no synthetic data in the SAC batch
     "no-shaping": ["--reward-shaping", "none"],  # DAC's reward R(s,a), with rollouts and action mixing
@@ -44,8 +45,7 @@ METHODS = {
     "ME-IRL-H1": ["--horizon", "1"],  # 1-step synthetic rollouts instead of H = 4
     "ME-IRL-GP10": ["--grad-penalty", "10"],  # DAC's gradient penalty (lambda 10) on the discriminator
     "ME-IRL-H1-GP10": ["--horizon", "1", "--grad-penalty", "10"],
-    "DAC-GP10": ["--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0",
-                 "--grad-penalty", "10"],  # DAC with its own paper's gradient penalty (lambda 10)
+    "DAC-GP10": [*DAC_FLAGS, "--grad-penalty", "10"],  # DAC with its own paper's gradient penalty (lambda 10)
 }
 PAPER_NAME = {"ME-IRL": "Ours", "DAC": "DAC", "ME-IRL-H1": "Ours", "ME-IRL-GP10": "Ours", "ME-IRL-H1-GP10": "Ours", "DAC-GP10": "DAC"}
 
@@ -84,8 +84,9 @@ def steps_for(b: Bench, env_id: str) -> int:
     return b.hopper_timesteps if env_id == "Hopper-v4" else b.total_timesteps
 
 
-def run_dir(b: Bench, env_id: str, method: str, seed: int) -> Path:
-    return ROOT / b.runs_root / env_id / method / f"seed{seed}"
+def run_dir(b: Bench, env_id: str, method: str, seed: int, root: Path | None = None) -> Path:
+    """A run's directory under root (default: the runs_root that training writes to)."""
+    return (root or ROOT / b.runs_root) / env_id / method / f"seed{seed}"
 
 
 def read_eval(path: Path) -> list[dict]:
@@ -148,8 +149,8 @@ def aggregate(b: Bench) -> None:
     curves = {}
     for env_id in b.envs:
         for method in b.methods:
-            runs = {s: next((r for r in (read_eval(d / env_id / method / f"seed{s}" / "eval.csv") for d in roots) if r), [])
-                    for s in b.seeds}
+            runs = {s: next((r for r in (read_eval(run_dir(b, env_id, method, s, d) / "eval.csv") for d in roots) if r),
+                            []) for s in b.seeds}
             runs = {s: r for s, r in runs.items() if r}
             if not runs:
                 continue

@@ -14,6 +14,7 @@ import math
 import sys
 from pathlib import Path
 
+from ablation_table import summaries  # the same loop over RUNS as the session-2 ablation table
 from bench_learning import read_eval  # the eval.csv reader of the learning benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,12 +44,7 @@ def summarise(path: Path) -> dict:
 def main() -> int:
     lines = ["| env | run | flags | steps | best (at step) | return at 10k | last | max alpha | last entropy (real s) |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|"]
-    for stem, (what, flags) in RUNS.items():
-        path = DIR / f"{stem}.csv"
-        if not path.is_file():
-            print(f"missing {path.relative_to(ROOT)}", file=sys.stderr)
-            continue
-        s = summarise(path)
+    for stem, (what, flags), s in summaries(DIR, RUNS, summarise):
         env = stem.split("_")[0].replace("-v4", "")
         lines.append(f"| {env} | {what} | `{flags}` | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | {s['r10k']:.1f} | "
                      f"{s['last']:.1f} | {s['alpha_max']:.2f} | {s['ent']:.2f} |")

@@ -171,6 +171,11 @@ class Args:
     disc_negatives: str = "policy-actions"
     """discriminator's policy side: replay states with actions drawn from the current pi (policy-actions), or the
     stored actions (replay, the literal reading); cnn-airl's f needs the observed s' of the stored action: always replay"""
+    wm_updates: int = 1
+    """world-model gradient steps per update (meirl); the extra ones use fresh sequences, the last one's
+    features feed the discriminator (a CPU-budget knob: the small preset's RSSM is under-trained, docs/meirl_atari.md)"""
+    disc_updates: int = 1
+    """discriminator gradient steps per update on the same batch (both methods)"""
     frame_stack: int = 4
     """stacked frames for the CNN-AIRL baseline"""
     eval_max_steps: int = 27_000
@@ -201,6 +206,8 @@ def resolve(args: Args) -> Args:
         raise UsageError("need --sequence-length <= --learning-starts <= --buffer-size")
     if args.total_steps < 1 or args.train_every < 1 or args.eval_every < 1 or args.checkpoint_every < 1:
         raise UsageError("--total-steps, --train-every, --eval-every, --checkpoint-every must be >= 1")
+    if args.wm_updates < 1 or args.disc_updates < 1:
+        raise UsageError("--wm-updates and --disc-updates must be >= 1")
     return args
 
 
@@ -761,14 +768,15 @@ def main(args: Args) -> None:
     def update() -> dict:
         m = {}
         if args.method == "meirl":
-            agent_b = to_dev(buffer.sample_sequences(args.batch_size, args.sequence_length, rng))
-            exp_b = to_dev(demos.sample_sequences(args.batch_size, args.sequence_length, rng))
-            both = {k: torch.cat([agent_b[k], exp_b[k]], 1) for k in agent_b}
-            wm_loss, wm_m, h, z = world_model_loss(wm, both, n_actions, args)
-            wm_opt.zero_grad()
-            wm_loss.backward()
-            nn.utils.clip_grad_norm_(wm.parameters(), args.wm_grad_clip)
-            wm_opt.step()
+            for _ in range(args.wm_updates):
+                agent_b = to_dev(buffer.sample_sequences(args.batch_size, args.sequence_length, rng))
+                exp_b = to_dev(demos.sample_sequences(args.batch_size, args.sequence_length, rng))
+                both = {k: torch.cat([agent_b[k], exp_b[k]], 1) for k in agent_b}
+                wm_loss, wm_m, h, z = world_model_loss(wm, both, n_actions, args)
+                wm_opt.zero_grad()
+                wm_loss.backward()
+                nn.utils.clip_grad_norm_(wm.parameters(), args.wm_grad_clip)
+                wm_opt.step()
             m.update(wm_m, wm_loss=wm_loss.item())
             # latent transitions (t, t+1) inside the sequences; features are detached so the
             # adversarial losses never shape the world model
@@ -808,10 +816,11 @@ def main(args: Args) -> None:
             if args.disc_negatives == "policy-actions" and args.method == "meirl":
                 neg = dict(pol, a=torch.distributions.Categorical(probs=p_s).sample())
             logpi_neg = logp_s.gather(-1, neg["a"][:, None]).squeeze(-1)
-        d_loss = discriminator_loss(airl_logit(f_of(exp), logpi_e), airl_logit(f_of(neg), logpi_neg))
-        disc_opt.zero_grad()
-        d_loss.backward()
-        disc_opt.step()
+        for _ in range(args.disc_updates):
+            d_loss = discriminator_loss(airl_logit(f_of(exp), logpi_e), airl_logit(f_of(neg), logpi_neg))
+            disc_opt.zero_grad()
+            d_loss.backward()
+            disc_opt.step()
         # policy reward from the updated discriminator
         with torch.no_grad():
             f_p = f_of(pol)

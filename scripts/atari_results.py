@@ -5,6 +5,8 @@
 --throughput: run dirs with a summary.json (meirl_atari.py); their learning-phase SPS are tabulated.
 --returns: run dirs with an eval.csv; the last evaluation is put next to the paper's atari rows
 (/work/shared/paper/results.csv or --paper-csv) and the shipped expert (experts/atari/manifest.json).
+--disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean and
+median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of agent steps.
 """
 
 from __future__ import annotations
@@ -26,6 +28,10 @@ class Args:
     """run directories holding summary.json"""
     returns: list[str] = dataclasses.field(default_factory=list)
     """run directories holding eval.csv and args.json"""
+    disc_bce: list[str] = dataclasses.field(default_factory=list)
+    """progress.csv files whose discriminator loss is summarised per --bce-windows"""
+    bce_windows: tuple[int, ...] = (0, 10_000, 20_000, 40_000, 60_000, 80_000, 100_000)
+    """window edges in agent steps for --disc-bce (a window is (lo, hi])"""
     paper_csv: str = "/work/shared/paper/results.csv"
     """the paper's numbers"""
     out_dir: str = "results/atari"
@@ -62,6 +68,27 @@ def main(a: Args) -> None:
         for r in rows:
             print(f"| {r['preset']} | {r['method']} | {r['learning_steps']} ({r['learning_updates']}) "
                   f"| {r['sps_wall']} | {r['sps_per_cpu_second']} |")
+    if a.disc_bce:
+        rows = []
+        for path in map(Path, a.disc_bce):
+            if not path.exists():
+                fail(f"{path} does not exist")
+            with open(path) as f:
+                logged = [r for r in csv.DictReader(f) if r.get("disc_loss")]
+            for lo, hi in zip(a.bce_windows[:-1], a.bce_windows[1:]):
+                win = [r for r in logged if lo < int(r["global_step"]) <= hi]
+                if win:
+                    bce = sorted(float(r["disc_loss"]) for r in win)
+                    rows.append(dict(log=str(path), steps=f"{lo}-{hi}", rows=len(win),
+                                     bce_mean=round(sum(bce) / len(bce), 3), bce_median=round(bce[len(bce) // 2], 3),
+                                     entropy_mean=round(sum(float(r["entropy"]) for r in win) / len(win), 3)))
+        if not rows:
+            fail("no discriminator loss in the --disc-bce files")
+        write_csv(out / "disc_bce.csv", rows)
+        print("| log | agent steps | BCE mean | BCE median | policy entropy |")
+        print("|---|---|---:|---:|---:|")
+        for r in rows:
+            print(f"| {Path(r['log']).name} | {r['steps']} | {r['bce_mean']} | {r['bce_median']} | {r['entropy_mean']} |")
     if a.returns:
         paper = {}
         with open(a.paper_csv) as f:

@@ -299,6 +299,23 @@ def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     assert json.loads((run / "args.json").read_text())["reward_form"] == flags[1]
 
 
+@pytest.mark.parametrize("wm_updates,disc_updates", [(1, 1), (3, 2)])
+def test_extra_world_model_and_discriminator_steps(tmp_path, wm_updates, disc_updates):
+    # 48 tiny steps hold 5 updates (steps 16, 24, ..., 48); each takes --wm-updates Adam steps of the RSSM and --disc-updates of D
+    demos = write_demos(tmp_path / "demos")
+    run = tmp_path / "run"
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+                   "--eval-max-steps", "5", "--wm-updates", str(wm_updates), "--disc-updates", str(disc_updates)]) == 0
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+
+    def adam_steps(opt_state):
+        return {int(v["step"]) for v in opt_state["state"].values()}
+
+    assert adam_steps(ck["wm_opt"]) == {5 * wm_updates}
+    assert adam_steps(ck["disc_opt"]) == {5 * disc_updates}
+    assert adam_steps(ck["q_opt"]) == {5}
+
+
 def test_soft_log_d_is_log_d_at_one_more_temperature():
     # the soft value of discrete SAC: reward f - log pi at alpha equals reward f at alpha + 1, for every state
     torch.manual_seed(0)
@@ -340,6 +357,7 @@ def test_bad_input_one_line(tmp_path, capsys):
     assert "unknown game" in one_line_error(capsys, ["--game", "Pong", "--preset", "tiny"])
     assert "unknown method" in one_line_error(capsys, ["--method", "gail", "--preset", "tiny"])
     assert "unknown --disc-negatives" in one_line_error(capsys, ["--disc-negatives", "old", "--preset", "tiny"])
+    assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"])
     bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
     err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-demos", "2",
                                   "--run-dir", str(tmp_path / "r1")])
@@ -394,3 +412,60 @@ def test_expert_script_trains_ships_and_demos_load(tmp_path):
     # shipped trajectories are not overwritten by a second run
     with pytest.raises(SystemExit):
         atari_expert.main(args)
+
+
+# ---------------------------------------------------------------- latent-discriminator probe
+probe = load_script("probe_latent_disc")
+
+
+def test_probe_classifier_separates_only_separable_inputs():
+    g = torch.Generator().manual_seed(0)
+    same_a, same_e = torch.randn(600, 8, generator=g), torch.randn(600, 8, generator=g)
+    apart = torch.randn(600, 8, generator=g) + 2.0
+    chance, _ = probe.held_out_bce(same_a, same_e, 32, 1, 300, 3e-3, 0)
+    separable, separable_train = probe.held_out_bce(same_a, apart, 32, 1, 300, 3e-3, 0)
+    assert chance > 1.3 and separable < 0.3 and separable_train < 0.3, (chance, separable)
+
+
+def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
+    demos = write_demos(tmp_path / "demos")
+    run = tmp_path / "run"
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+                   "--eval-max-steps", "5"]) == 0
+    before = (run / "checkpoint.pt").read_bytes()
+    out = tmp_path / "probe.csv"
+    assert probe.cli(["--run-dir", str(run), "--out", str(out), "--extra-wm-updates", "0", "2",
+                      "--probe-batches", "1", "--classifier-steps", "3"]) == 0
+    rows = out.read_text().splitlines()
+    assert rows[0].startswith("extra_wm_updates") and [r.split(",")[0] for r in rows[1:]] == ["0", "2"]
+    assert (run / "checkpoint.pt").read_bytes() == before  # the run is only read
+    assert probe.cli(["--run-dir", str(run), "--out", str(out)]) == 2  # never overwrites without --force
+    assert "exists" in capsys.readouterr().err
+    cnn = tmp_path / "cnn"
+    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-demos", "2",
+                   "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-steps", "24", "--eval-every", "24"]) == 0
+    capsys.readouterr()
+    assert probe.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "p2.csv")]) == 2
+    assert "cnn-airl run" in capsys.readouterr().err
+
+
+def test_probe_trajectory_split_holds_out_whole_demonstrations(tmp_path):
+    demos = ma.load_demos(write_demos(tmp_path / "d", n=5, T=20), "SpaceInvaders", 6, 5)
+    agent = ma.SequenceBuffer(30_000)
+    for t in range(26_000):
+        agent.add(np.full((64, 64), t % 251, np.uint8), t % 6, t % 1000 == 0, False)
+    a_tr, a_te, e_tr, e_te = probe.split_buffers(agent, demos)
+    assert (e_tr.size, e_te.size) == (4 * 21, 21)  # 4 whole demonstrations train, the fifth is held out
+    assert e_tr.is_first[: e_tr.size].sum() == 4 and e_te.is_first[0]
+    assert (a_tr.size, a_te.size) == (21_000, 5_000)  # block 4 of 0..5 (rows 20k-25k) is held out
+    assert a_te.is_first[0] and (a_te.obs[: a_te.size, 0, 0] == np.arange(20_000, 25_000) % 251).all()
+
+
+def test_results_collector_summarises_discriminator_loss(tmp_path):
+    log = tmp_path / "progress.csv"
+    log.write_text("global_step,disc_loss,entropy\n100,,\n5000,1.0,1.5\n10000,2.0,1.5\n15000,0.5,1.0\n")
+    atari_results.main(atari_results.Args(disc_bce=[str(log)], bce_windows=(0, 10_000, 20_000),
+                                          out_dir=str(tmp_path / "res")))
+    rows = (tmp_path / "res" / "disc_bce.csv").read_text().splitlines()
+    assert rows[1].split(",")[1:] == ["0-10000", "2", "1.5", "2.0", "1.5"]  # the row without a loss is skipped
+    assert rows[2].split(",")[1:] == ["10000-20000", "1", "0.5", "0.5", "1.0"]

@@ -1,0 +1,246 @@
+"""Can the RSSM features of a meirl_atari.py run separate expert from agent transitions at all?
+
+    python scripts/probe_latent_disc.py --run-dir runs/meirl_atari/SI_meirl_small_100k_seed2 \
+        --extra-wm-updates 0 1000 3000 6000 --out results/atari/session5/probe_seed2_100k.csv
+
+ME-IRL's online discriminator (R_theta, phi_theta on RSSM features (h, z)) stays close to chance on
+SpaceInvaders at the small preset while CNN-AIRL's (on frames) separates the two. This probe loads
+a run's checkpoint (world model, replay buffer) and its demonstrations, freezes features, and
+trains fresh MLP classifiers offline (the discriminator's width and depth, Adam at --lr, the same
+cross-entropy), reporting the held-out cross-entropy (chance: 2 ln 2 = 1.386). By default the
+held-out part is whole demonstrations (the last 20%) and every fifth 5000-row block of the replay,
+so memorising the 10 demonstrations does not count as separation (--split transitions: random
+transitions instead). Inputs: the full feature (h, z), feature + one-hot action, z alone, the
+action alone, and, as the pixel reference, a CNN-AIRL-sized CNN on 4 stacked frames (state only). It
+then continues training the run's world model on the same replay + demos for --extra-wm-updates
+gradient steps (the run's batch and learning rate) and probes again. Lower held-out BCE with more
+world-model training means the features, not the discriminator, limit separation.
+
+The checkpoint is only read. Numbers are seeded (--seed) and reproducible on one machine.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import meirl_atari as ma  # noqa: E402
+
+CHANCE = 2 * float(np.log(2))
+
+
+@dataclasses.dataclass
+class Args:
+    run_dir: str
+    """a meirl_atari.py run directory of method meirl (reads checkpoint.pt only)"""
+    out: str = "runs/probe_latent_disc.csv"
+    """CSV to write (refused if it exists, unless --force)"""
+    extra_wm_updates: tuple[int, ...] = (0, 1000, 3000)
+    """probe after this many further world-model gradient steps (ascending; 0 = the run's own model)"""
+    probe_batches: int = 30
+    """16-sequence batches of each side per probe (features of their in-episode transitions)"""
+    classifier_steps: int = 3000
+    """Adam steps of each fresh classifier (64 expert + 64 agent transitions per step)"""
+    lr: float = 3e-4
+    """classifier learning rate (meirl_atari's --disc-lr default)"""
+    split: str = "trajectories"
+    """held-out split: trajectories (expert: the last 20% of the demonstrations; agent: every fifth block of
+    5000 replay rows), or transitions (random transitions of the same sequences: neighbouring frames leak)"""
+    frames_classifier: bool = True
+    """also train a CNN-AIRL-sized CNN on 4 stacked frames (state only) at the first probe point"""
+    seed: int = 0
+    """seed of torch and numpy"""
+    force: bool = False
+    """overwrite --out"""
+
+
+def slice_buffer(buf, ranges):
+    """A new SequenceBuffer of the logical row ranges [lo, hi) of buf, each range starting an episode."""
+    n = sum(hi - lo for lo, hi in ranges)
+    out = ma.SequenceBuffer(max(n, 1))
+    for lo, hi in ranges:
+        rows = buf._order(np.arange(lo, hi))
+        for k, r in enumerate(rows):
+            out.add(buf.obs[r], buf.prev_action[r], bool(buf.is_first[r]) or k == 0, bool(buf.is_terminal[r]))
+    return out
+
+
+def split_buffers(agent, expert, block=5000):
+    """(agent_train, agent_test, expert_train, expert_test) split by whole demonstrations / replay blocks."""
+    starts = list(np.flatnonzero(expert.is_first[: expert.size])) + [expert.size]
+    n_traj = len(starts) - 1
+    n_train = max(1, min(n_traj - 1, round(0.8 * n_traj)))
+    if n_traj < 2:
+        raise ma.UsageError("the trajectory split needs at least 2 demonstrations")
+    e_train, e_test = slice_buffer(expert, [(starts[0], starts[n_train])]), slice_buffer(expert, [(starts[n_train], starts[-1])])
+    blocks = [(lo, min(lo + block, agent.size)) for lo in range(0, agent.size, block)]
+    test = [b for i, b in enumerate(blocks) if i % 5 == 4] or blocks[-1:]
+    train = [b for b in blocks if b not in test] or blocks[:1]
+    return slice_buffer(agent, train), slice_buffer(agent, test), e_train, e_test
+
+
+def frame_transitions(buf, n, k, rng):
+    rows = buf.sample_transitions(n, rng)
+    return torch.as_tensor(buf.stacked(rows, k))
+
+
+def held_out_bce_frames(train_a, test_a, train_e, test_e, a, steps, lr, seed):
+    """CNN-AIRL-sized state classifier (Encoder on --frame-stack frames + MLP), trained and tested like
+    held_out_bce (2000 transitions per side for each BCE)."""
+    torch.manual_seed(seed)
+    enc = ma.Encoder(a.cnn_multiplier, a.frame_stack)
+    net = torch.nn.Sequential(enc, ma.mlp(enc.out_dim, 1, a.dense_units, a.mlp_layers))
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        xe, xp = frame_transitions(train_e, 64, a.frame_stack, rng), frame_transitions(train_a, 64, a.frame_stack, rng)
+        loss = ma.discriminator_loss(net(xe).squeeze(-1), net(xp).squeeze(-1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        bce = []
+        for e_buf, a_buf in ((test_e, test_a), (train_e, train_a)):
+            xe, xp = frame_transitions(e_buf, 2000, a.frame_stack, rng), frame_transitions(a_buf, 2000, a.frame_stack, rng)
+            bce.append(ma.discriminator_loss(net(xe).squeeze(-1), net(xp).squeeze(-1)).item())
+        return tuple(bce)
+
+
+def features(wm, buf, a, n_actions, batches, rng):
+    out = []
+    for _ in range(batches):
+        batch = {k: torch.as_tensor(v) for k, v in buf.sample_sequences(16, a.sequence_length, rng).items()}
+        with torch.no_grad():
+            _, _, h, z = ma.world_model_loss(wm, batch, n_actions, a)
+        out.append(ma.latent_transitions(h, z, batch))
+    return {k: torch.cat([o[k] for o in out]) for k in out[0]}
+
+
+def held_out_bce(x_agent, x_expert, width, layers, steps, lr, seed, n_p=None, n_e=None):
+    """Fresh MLP classifier, expert = 1, trained on the first n_p / n_e rows of each side (default 80%).
+    Returns (BCE on the rest, BCE on the training rows)."""
+    torch.manual_seed(seed)
+    n_p = len(x_agent) * 4 // 5 if n_p is None else n_p
+    n_e = len(x_expert) * 4 // 5 if n_e is None else n_e
+    net = ma.mlp(x_agent.shape[1], 1, width, layers)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    for _ in range(steps):
+        i, j = torch.randint(0, n_p, (64,)), torch.randint(0, n_e, (64,))
+        loss = ma.discriminator_loss(net(x_expert[j]).squeeze(-1), net(x_agent[i]).squeeze(-1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        train = ma.discriminator_loss(net(x_expert[:n_e]).squeeze(-1), net(x_agent[:n_p]).squeeze(-1)).item()
+        return ma.discriminator_loss(net(x_expert[n_e:]).squeeze(-1), net(x_agent[n_p:]).squeeze(-1)).item(), train
+
+
+def main(args: Args) -> list[dict]:
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise ma.UsageError(f"{out} exists; pass --force to replace it")
+    ck_path = Path(args.run_dir) / "checkpoint.pt"
+    if not ck_path.exists():
+        raise ma.UsageError(f"{ck_path} does not exist")
+    if args.split not in ("trajectories", "transitions"):
+        raise ma.UsageError(f"unknown --split {args.split!r}; choose trajectories or transitions")
+    if list(args.extra_wm_updates) != sorted(args.extra_wm_updates) or min(args.extra_wm_updates) < 0:
+        raise ma.UsageError("--extra-wm-updates must be ascending and >= 0")
+    ck = torch.load(ck_path, weights_only=False, map_location="cpu")
+    if ck["args"]["method"] != "meirl":
+        raise ma.UsageError(f"{ck_path} is a {ck['args']['method']} run; the probe needs a meirl run's world model")
+    fields = {f.name for f in dataclasses.fields(ma.Args)}
+    a = ma.resolve(ma.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    demo_dir = Path(a.demo_dir) if a.demo_dir else ROOT / "experts" / "atari" / f"{a.game}-v5"
+    env = ma.make_env(a.game, 0)
+    n_actions = int(env.action_space.n)
+    env.close()
+    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_demos)
+    buf = ma.SequenceBuffer(a.buffer_size)
+    buf.load(ck["buffer"])
+    wm = ma.WorldModel(n_actions, a)
+    wm.load_state_dict(ck["wm"])
+    opt = torch.optim.Adam(wm.parameters(), lr=a.wm_lr, eps=1e-5)
+    train_rng = np.random.default_rng(args.seed)
+    if args.split == "trajectories":
+        a_tr, a_te, e_tr, e_te = split_buffers(buf, demos)
+    rows, done, t0 = [], 0, time.time()
+    for target in args.extra_wm_updates:
+        m = []
+        while done < target:
+            pb = buf.sample_sequences(a.batch_size, a.sequence_length, train_rng)
+            eb = demos.sample_sequences(a.batch_size, a.sequence_length, train_rng)
+            both = {k: torch.as_tensor(np.concatenate([pb[k], eb[k]], 1)) for k in pb}
+            loss, mm, _, _ = ma.world_model_loss(wm, both, n_actions, a)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(wm.parameters(), a.wm_grad_clip)
+            opt.step()
+            m.append((mm["image_nll"], mm["kl"]))
+            done += 1
+        # the same probe sequences at every point: a fixed rng per side; with the trajectory split the
+        # classifier is tested on demonstrations (and replay blocks) it never saw
+        if args.split == "transitions":
+            p = features(wm, buf, a, n_actions, args.probe_batches, np.random.default_rng(args.seed + 1))
+            e = features(wm, demos, a, n_actions, args.probe_batches, np.random.default_rng(args.seed + 2))
+            n_p = n_e = None
+        else:
+            parts = [features(wm, b, a, n_actions, n, np.random.default_rng(args.seed + 1 + i))
+                     for i, (b, n) in enumerate([(a_tr, args.probe_batches), (a_te, max(1, args.probe_batches // 4)),
+                                                 (e_tr, args.probe_batches), (e_te, max(1, args.probe_batches // 4))])]
+            p = {k: torch.cat([parts[0][k], parts[1][k]]) for k in parts[0]}
+            e = {k: torch.cat([parts[2][k], parts[3][k]]) for k in parts[2]}
+            n_p, n_e = len(parts[0]["a"]), len(parts[2]["a"])
+        onehot = lambda d: F.one_hot(d["a"], n_actions).float()  # noqa: E731
+        inputs = {"feat": lambda d: d["feat"], "feat+action": lambda d: torch.cat([d["feat"], onehot(d)], -1),
+                  "z": lambda d: d["z"], "action": onehot}
+        row = dict(extra_wm_updates=target, transitions_agent=len(p["a"]), transitions_expert=len(e["a"]),
+                   image_nll=float(np.mean(m[-250:], 0)[0]) if m else float("nan"),
+                   kl=float(np.mean(m[-250:], 0)[1]) if m else float("nan"))
+        for name, fn in inputs.items():
+            test, train = held_out_bce(fn(p), fn(e), a.dense_units, a.mlp_layers, args.classifier_steps, args.lr,
+                                       args.seed, n_p, n_e)
+            row[f"bce_{name}"], row[f"train_bce_{name}"] = round(test, 4), round(train, 4)
+        row["bce_frames"] = row["train_bce_frames"] = ""
+        if args.frames_classifier and not rows:
+            if args.split == "trajectories":
+                test, train = held_out_bce_frames(a_tr, a_te, e_tr, e_te, a, args.classifier_steps, args.lr, args.seed)
+            else:  # random transitions: the same buffers for training and testing
+                test, train = held_out_bce_frames(buf, buf, demos, demos, a, args.classifier_steps, args.lr, args.seed)
+            row["bce_frames"], row["train_bce_frames"] = round(test, 4), round(train, 4)
+        rows.append(row)
+        print(f"[{time.time() - t0:.0f}s] " + " ".join(f"{k} {v}" for k, v in row.items()), flush=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(out)
+    print(f"wrote {out} (chance BCE {CHANCE:.3f})")
+    return rows
+
+
+def cli(argv: list[str] | None = None) -> int:
+    try:
+        main(tyro.cli(Args, args=argv))
+    except ma.UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -469,3 +469,15 @@ def test_results_collector_summarises_discriminator_loss(tmp_path):
     rows = (tmp_path / "res" / "disc_bce.csv").read_text().splitlines()
     assert rows[1].split(",")[1:] == ["0-10000", "2", "1.5", "2.0", "1.5"]  # the row without a loss is skipped
     assert rows[2].split(",")[1:] == ["10000-20000", "1", "0.5", "0.5", "1.0"]
+
+
+def test_random_baseline_script_is_seeded_and_refuses_bad_input(tmp_path, capsys):
+    rb = load_script("atari_random")
+    args = dict(games=("SpaceInvaders",), episodes=2, max_steps=300)
+    one = rb.main(rb.Args(out=str(tmp_path / "a.csv"), **args))
+    two = rb.main(rb.Args(out=str(tmp_path / "b.csv"), **args))
+    assert one == two and one[0]["episodes"] == 2  # the same seed gives the same episodes
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    with pytest.raises(SystemExit) as e:
+        rb.main(rb.Args(games=("Pong",), out=str(tmp_path / "c.csv")))
+    assert e.value.code == 2 and "Pong" in capsys.readouterr().err and not (tmp_path / "c.csv").exists()

@@ -173,7 +173,7 @@ class Args:
     stored actions (replay, the literal reading); cnn-airl's f needs the observed s' of the stored action: always replay"""
     wm_updates: int = 1
     """world-model gradient steps per update (meirl); the extra ones use fresh sequences, the last one's
-    features feed the discriminator (a CPU-budget knob: the small preset's RSSM is under-trained, docs/meirl_atari.md)"""
+    features feed the discriminator (more RSSM training per agent step; its effect: docs/meirl_atari.md, session 5)"""
     disc_updates: int = 1
     """discriminator gradient steps per update on the same batch (both methods)"""
     frame_stack: int = 4

@@ -481,3 +481,14 @@ def test_random_baseline_script_is_seeded_and_refuses_bad_input(tmp_path, capsys
     with pytest.raises(SystemExit) as e:
         rb.main(rb.Args(games=("Pong",), out=str(tmp_path / "c.csv")))
     assert e.value.code == 2 and "Pong" in capsys.readouterr().err and not (tmp_path / "c.csv").exists()
+
+
+@pytest.mark.parametrize("game,n_actions", [("SpaceInvaders", 6), ("BattleZone", 18)])
+def test_shipped_atari_expert_matches_its_manifest(game, n_actions):
+    entry = json.loads((ROOT / "experts" / "atari" / "manifest.json").read_text())[game]
+    gdir = ROOT / "experts" / "atari" / f"{game}-v5"
+    buf = ma.load_demos(gdir, game, n_actions, entry["num_trajectories"])
+    assert buf.size == sum(entry["trajectory_lengths"]) + entry["num_trajectories"]
+    returns = [float(np.load(gdir / f"traj_{i:02d}.npz")["rewards"].sum()) for i in range(entry["num_trajectories"])]
+    assert returns == entry["returns"] and np.isclose(np.mean(returns), entry["return_mean"])
+    assert (gdir / "ppo_agent.pt").exists()

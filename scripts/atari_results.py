@@ -5,6 +5,8 @@
 --throughput: run dirs with a summary.json (meirl_atari.py); their learning-phase SPS are tabulated.
 --returns: run dirs with an eval.csv; the last evaluation is put next to the paper's atari rows
 (/work/shared/paper/results.csv or --paper-csv) and the shipped expert (experts/atari/manifest.json).
+--seed-table: METHOD=EVAL_CSV entries (eval.csv files or their committed copies); per method, the mean and
+std over runs of the last evaluation's mean return and of the mean of the last three evaluations.
 --disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean and
 median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of agent steps.
 """
@@ -28,6 +30,10 @@ class Args:
     """run directories holding summary.json"""
     returns: list[str] = dataclasses.field(default_factory=list)
     """run directories holding eval.csv and args.json"""
+    seed_table: list[str] = dataclasses.field(default_factory=list)
+    """METHOD=EVAL_CSV entries, one per run (seed), aggregated per METHOD into seed_table.csv"""
+    seed_table_name: str = "seed_table.csv"
+    """file name of the --seed-table output inside --out-dir"""
     disc_bce: list[str] = dataclasses.field(default_factory=list)
     """progress.csv files whose discriminator loss is summarised per --bce-windows"""
     bce_windows: tuple[int, ...] = (0, 10_000, 20_000, 40_000, 60_000, 80_000, 100_000)
@@ -68,6 +74,37 @@ def main(a: Args) -> None:
         for r in rows:
             print(f"| {r['preset']} | {r['method']} | {r['learning_steps']} ({r['learning_updates']}) "
                   f"| {r['sps_wall']} | {r['sps_per_cpu_second']} |")
+    if a.seed_table:
+        runs: dict[str, list[tuple[float, float, int]]] = {}
+        for entry in a.seed_table:
+            method, sep, path = entry.partition("=")
+            if not sep or not Path(path).exists():
+                fail(f"--seed-table entry {entry!r} is not METHOD=EXISTING_EVAL_CSV")
+            with open(path) as f:
+                means = [(int(r["global_step"]), float(r["return_mean"])) for r in csv.DictReader(f)]
+            if len(means) < 3:
+                fail(f"{path} holds fewer than 3 evaluations")
+            runs.setdefault(method, []).append((means[-1][1], sum(m for _, m in means[-3:]) / 3, means[-1][0]))
+        rows = []
+        for method, rs in runs.items():
+            last = [r[0] for r in rs]
+            three = [r[1] for r in rs]
+
+            def ms(v):
+                mu = sum(v) / len(v)
+                return round(mu, 1), round((sum((x - mu) ** 2 for x in v) / len(v)) ** 0.5, 1)
+
+            rows.append(dict(method=method, runs=len(rs), agent_steps=" ".join(sorted({str(r[2]) for r in rs})),
+                             last_mean=ms(last)[0], last_std_over_runs=ms(last)[1],
+                             last_three_mean=ms(three)[0], last_three_std_over_runs=ms(three)[1],
+                             last_per_run=" ".join(f"{x:g}" for x in last),
+                             last_three_per_run=" ".join(f"{x:.1f}" for x in three)))
+        write_csv(out / a.seed_table_name, rows)
+        print("| method | runs | last evaluation (mean +- std over runs) | mean of the last three | per run (last) |")
+        print("|---|---:|---:|---:|---|")
+        for r in rows:
+            print(f"| {r['method']} | {r['runs']} | {r['last_mean']} +- {r['last_std_over_runs']} "
+                  f"| {r['last_three_mean']} +- {r['last_three_std_over_runs']} | {r['last_per_run']} |")
     if a.disc_bce:
         rows = []
         for path in map(Path, a.disc_bce):

@@ -492,3 +492,18 @@ def test_shipped_atari_expert_matches_its_manifest(game, n_actions):
     returns = [float(np.load(gdir / f"traj_{i:02d}.npz")["rewards"].sum()) for i in range(entry["num_trajectories"])]
     assert returns == entry["returns"] and np.isclose(np.mean(returns), entry["return_mean"])
     assert (gdir / "ppo_agent.pt").exists()
+
+
+def test_results_collector_seed_table(tmp_path):
+    paths = []
+    for i, vals in enumerate([(100, 200, 300, 400), (0, 100, 200, 200)]):
+        p = tmp_path / f"e{i}.csv"
+        p.write_text("global_step,frames,wall_s,return_mean,return_std,returns\n"
+                     + "".join(f"{(k + 1) * 10},{(k + 1) * 40},1,{v},0,{v}\n" for k, v in enumerate(vals)))
+        paths.append(f"A={p}")
+    atari_results.main(atari_results.Args(seed_table=paths, out_dir=str(tmp_path / "res")))
+    row = (tmp_path / "res" / "seed_table.csv").read_text().splitlines()[1].split(",")
+    # last evaluations 400 and 200; last-three means 300 and 166.7
+    assert row[:7] == ["A", "2", "40", "300.0", "100.0", "233.3", "66.7"]
+    with pytest.raises(SystemExit):
+        atari_results.main(atari_results.Args(seed_table=[paths[0].partition("=")[2]], out_dir=str(tmp_path / "res")))

@@ -16,7 +16,10 @@ then continues training the run's world model on the same replay + demos for --e
 gradient steps (the run's batch and learning rate) and probes again. Lower held-out BCE with more
 world-model training means the features, not the discriminator, limit separation.
 
-The checkpoint is only read. Numbers are seeded (--seed) and reproducible on one machine.
+The checkpoint is only read (checkpoints are not committed: a small-preset 100k run's is about 420 MB,
+so rerun the run's training command first). Numbers are seeded (--seed) and reproducible on one machine.
+A run that used the shipped demonstrations is probed against whatever is shipped now: for runs made
+against an earlier expert, pass that expert's demonstrations with --demo-dir.
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ CHANCE = 2 * float(np.log(2))
 class Args:
     run_dir: str
     """a meirl_atari.py run directory of method meirl (reads checkpoint.pt only)"""
+    demo_dir: str | None = None
+    """demonstrations to probe against (default: the run's --demo-dir, else the shipped experts/atari/<game>-v5)"""
     out: str = "runs/probe_latent_disc.csv"
     """CSV to write (refused if it exists, unless --force)"""
     extra_wm_updates: tuple[int, ...] = (0, 1000, 3000)
@@ -163,7 +168,7 @@ def main(args: Args) -> list[dict]:
     a = ma.resolve(ma.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
-    demo_dir = Path(a.demo_dir) if a.demo_dir else ROOT / "experts" / "atari" / f"{a.game}-v5"
+    demo_dir = Path(args.demo_dir or a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
     env = ma.make_env(a.game, 0)
     n_actions = int(env.action_space.n)
     env.close()

@@ -441,6 +441,8 @@ def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     assert (run / "checkpoint.pt").read_bytes() == before  # the run is only read
     assert probe.cli(["--run-dir", str(run), "--out", str(out)]) == 2  # never overwrites without --force
     assert "exists" in capsys.readouterr().err
+    assert probe.cli(["--run-dir", str(run), "--out", str(tmp_path / "p3.csv"), "--demo-dir", str(tmp_path / "none")]) == 2
+    assert "no traj_" in capsys.readouterr().err  # --demo-dir overrides the run's demonstrations
     cnn = tmp_path / "cnn"
     assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-demos", "2",
                    "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-steps", "24", "--eval-every", "24"]) == 0

@@ -476,13 +476,19 @@ class WorldModel(nn.Module):
         self.continue_head = mlp(self.rssm.feature_dim, 1, a.dense_units, a.mlp_layers)  # discount model
 
 
+def filter_sequences(wm: WorldModel, batch: dict, n_actions: int):
+    """Encode and filter a (T, B) batch of real sequences: h, z, posterior and prior logits over T."""
+    T, B = batch["obs"].shape[:2]
+    embed = wm.encoder(batch["obs"].flatten(0, 1)).view(T, B, -1)
+    actions = F.one_hot(batch["prev_action"], n_actions).float()
+    return wm.rssm.observe(embed, actions, batch["is_first"])
+
+
 def world_model_loss(wm: WorldModel, batch: dict, n_actions: int, a: Args):
     """Dreamer-v2 loss on real sequences: image NLL (unit Gaussian) + continue NLL + KL term.
     Returns (loss, metrics, h, z) with h, z the filtered posterior states (T, B, .)."""
     T, B = batch["obs"].shape[:2]
-    embed = wm.encoder(batch["obs"].flatten(0, 1)).view(T, B, -1)
-    actions = F.one_hot(batch["prev_action"], n_actions).float()
-    h, z, post, prior = wm.rssm.observe(embed, actions, batch["is_first"])
+    h, z, post, prior = filter_sequences(wm, batch, n_actions)
     feat = torch.cat([h, z], -1)
     recon = wm.decoder(feat.flatten(0, 1)).view(T, B, 64, 64)
     target = batch["obs"].float() / 255.0 - 0.5
@@ -492,6 +498,18 @@ def world_model_loss(wm: WorldModel, batch: dict, n_actions: int, a: Args):
     kl_loss, kl = kl_balanced_loss(post, prior, a.kl_balance, a.free_nats)
     loss = image_nll + cont_nll + a.kl_scale * kl_loss
     return loss, dict(image_nll=image_nll.item(), cont_nll=cont_nll.item(), kl=kl.item()), h, z
+
+
+def world_model_step(wm: WorldModel, opt, agent_b: dict, exp_b: dict, n_actions: int, a: Args):
+    """One clipped Adam step of the world model on agent and expert sequences side by side (batch
+    dim 1). Returns (loss, metrics, h, z) of the pre-step model, as world_model_loss."""
+    both = {k: torch.cat([agent_b[k], exp_b[k]], 1) for k in agent_b}
+    loss, metrics, h, z = world_model_loss(wm, both, n_actions, a)
+    opt.zero_grad()
+    loss.backward()
+    nn.utils.clip_grad_norm_(wm.parameters(), a.wm_grad_clip)
+    opt.step()
+    return loss, metrics, h, z
 
 
 def latent_transitions(h, z, batch: dict) -> dict:
@@ -771,12 +789,7 @@ def main(args: Args) -> None:
             for _ in range(args.wm_updates):
                 agent_b = to_dev(buffer.sample_sequences(args.batch_size, args.sequence_length, rng))
                 exp_b = to_dev(demos.sample_sequences(args.batch_size, args.sequence_length, rng))
-                both = {k: torch.cat([agent_b[k], exp_b[k]], 1) for k in agent_b}
-                wm_loss, wm_m, h, z = world_model_loss(wm, both, n_actions, args)
-                wm_opt.zero_grad()
-                wm_loss.backward()
-                nn.utils.clip_grad_norm_(wm.parameters(), args.wm_grad_clip)
-                wm_opt.step()
+                wm_loss, wm_m, h, z = world_model_step(wm, wm_opt, agent_b, exp_b, n_actions, args)
             m.update(wm_m, wm_loss=wm_loss.item())
             # latent transitions (t, t+1) inside the sequences; features are detached so the
             # adversarial losses never shape the world model

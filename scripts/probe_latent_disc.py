@@ -121,12 +121,16 @@ def held_out_bce_frames(train_a, test_a, train_e, test_e, a, steps, lr, seed):
         return tuple(bce)
 
 
+def tensors(batch: dict) -> dict:
+    return {k: torch.as_tensor(v) for k, v in batch.items()}
+
+
 def features(wm, buf, a, n_actions, batches, rng):
     out = []
     for _ in range(batches):
-        batch = {k: torch.as_tensor(v) for k, v in buf.sample_sequences(16, a.sequence_length, rng).items()}
+        batch = tensors(buf.sample_sequences(16, a.sequence_length, rng))
         with torch.no_grad():
-            _, _, h, z = ma.world_model_loss(wm, batch, n_actions, a)
+            h, z, _, _ = ma.filter_sequences(wm, batch, n_actions)
         out.append(ma.latent_transitions(h, z, batch))
     return {k: torch.cat([o[k] for o in out]) for k in out[0]}
 
@@ -185,14 +189,9 @@ def main(args: Args) -> list[dict]:
     for target in args.extra_wm_updates:
         m = []
         while done < target:
-            pb = buf.sample_sequences(a.batch_size, a.sequence_length, train_rng)
-            eb = demos.sample_sequences(a.batch_size, a.sequence_length, train_rng)
-            both = {k: torch.as_tensor(np.concatenate([pb[k], eb[k]], 1)) for k in pb}
-            loss, mm, _, _ = ma.world_model_loss(wm, both, n_actions, a)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(wm.parameters(), a.wm_grad_clip)
-            opt.step()
+            pb = tensors(buf.sample_sequences(a.batch_size, a.sequence_length, train_rng))
+            eb = tensors(demos.sample_sequences(a.batch_size, a.sequence_length, train_rng))
+            _, mm, _, _ = ma.world_model_step(wm, opt, pb, eb, n_actions, a)
             m.append((mm["image_nll"], mm["kl"]))
             done += 1
         # the same probe sequences at every point: a fixed rng per side; with the trajectory split the

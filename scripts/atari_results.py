@@ -56,6 +56,14 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w.writerows(rows)
 
 
+def print_table(header: list[str], align: str, rows: list[list]) -> None:
+    """A markdown table: align holds one letter per column, l (left) or r (right)."""
+    print("| " + " | ".join(header) + " |")
+    print("|" + "|".join("---:" if c == "r" else "---" for c in align) + "|")
+    for cells in rows:
+        print("| " + " | ".join(str(c) for c in cells) + " |")
+
+
 def main(a: Args) -> None:
     out = ROOT / a.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -69,11 +77,9 @@ def main(a: Args) -> None:
                              learning_steps=s["learning_steps"], learning_updates=s["learning_updates"],
                              sps_wall=round(s["learning_sps_wall"], 3), sps_per_cpu_second=round(s["learning_sps_cpu"], 3)))
         write_csv(out / "throughput.csv", rows)
-        print("| preset | method | learning steps (updates) | SPS (wall) | SPS per CPU second |")
-        print("|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['preset']} | {r['method']} | {r['learning_steps']} ({r['learning_updates']}) "
-                  f"| {r['sps_wall']} | {r['sps_per_cpu_second']} |")
+        print_table(["preset", "method", "learning steps (updates)", "SPS (wall)", "SPS per CPU second"], "lllll",
+                    [[r["preset"], r["method"], f"{r['learning_steps']} ({r['learning_updates']})", r["sps_wall"],
+                      r["sps_per_cpu_second"]] for r in rows])
     if a.seed_table:
         runs: dict[str, list[tuple[float, float, int]]] = {}
         for entry in a.seed_table:
@@ -100,11 +106,10 @@ def main(a: Args) -> None:
                              last_per_run=" ".join(f"{x:g}" for x in last),
                              last_three_per_run=" ".join(f"{x:.1f}" for x in three)))
         write_csv(out / a.seed_table_name, rows)
-        print("| method | runs | last evaluation (mean +- std over runs) | mean of the last three | per run (last) |")
-        print("|---|---:|---:|---:|---|")
-        for r in rows:
-            print(f"| {r['method']} | {r['runs']} | {r['last_mean']} +- {r['last_std_over_runs']} "
-                  f"| {r['last_three_mean']} +- {r['last_three_std_over_runs']} | {r['last_per_run']} |")
+        print_table(["method", "runs", "last evaluation (mean +- std over runs)", "mean of the last three",
+                     "per run (last)"], "lrrrl",
+                    [[r["method"], r["runs"], f"{r['last_mean']} +- {r['last_std_over_runs']}",
+                      f"{r['last_three_mean']} +- {r['last_three_std_over_runs']}", r["last_per_run"]] for r in rows])
     if a.disc_bce:
         rows = []
         for path in map(Path, a.disc_bce):
@@ -122,10 +127,8 @@ def main(a: Args) -> None:
         if not rows:
             fail("no discriminator loss in the --disc-bce files")
         write_csv(out / "disc_bce.csv", rows)
-        print("| log | agent steps | BCE mean | BCE median | policy entropy |")
-        print("|---|---|---:|---:|---:|")
-        for r in rows:
-            print(f"| {Path(r['log']).name} | {r['steps']} | {r['bce_mean']} | {r['bce_median']} | {r['entropy_mean']} |")
+        print_table(["log", "agent steps", "BCE mean", "BCE median", "policy entropy"], "llrrr",
+                    [[Path(r["log"]).name, r["steps"], r["bce_mean"], r["bce_median"], r["entropy_mean"]] for r in rows])
     if a.returns:
         paper = {}
         with open(a.paper_csv) as f:
@@ -158,11 +161,10 @@ def main(a: Args) -> None:
                              std=round(float(last["return_std"]), 1), episodes=len(last["returns"].split()),
                              paper_mean=p[0], paper_std=p[1], paper_frames=p[2]))
         write_csv(out / "returns.csv", rows)
-        print("\n| env | method | this repo: return (episodes) | frames | paper | paper frames |")
-        print("|---|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['env_id']} | {r['method']} ({r['algorithm']}) | {r['mean']} +- {r['std']} ({r['episodes']}) "
-                  f"| {r['frames']} | {r['paper_mean']} +- {r['paper_std']} | {r['paper_frames']} |")
+        print()
+        print_table(["env", "method", "this repo: return (episodes)", "frames", "paper", "paper frames"], "llllll",
+                    [[r["env_id"], f"{r['method']} ({r['algorithm']})", f"{r['mean']} +- {r['std']} ({r['episodes']})",
+                      r["frames"], f"{r['paper_mean']} +- {r['paper_std']}", r["paper_frames"]] for r in rows])
 
 
 if __name__ == "__main__":

@@ -7,6 +7,8 @@
 (/work/shared/paper/results.csv or --paper-csv) and the shipped expert (experts/atari/manifest.json).
 --seed-table: METHOD=EVAL_CSV entries (eval.csv files or their committed copies); per method, the mean and
 std over runs of the last evaluation's mean return and of the mean of the last three evaluations.
+--train-returns: scripts/atari_expert.py progress.csv files; mean and median training-episode return per
+--train-window agent steps.
 --disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean and
 median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of agent steps.
 """
@@ -34,6 +36,10 @@ class Args:
     """METHOD=EVAL_CSV entries, one per run (seed), aggregated per METHOD into seed_table.csv"""
     seed_table_name: str = "seed_table.csv"
     """file name of the --seed-table output inside --out-dir"""
+    train_returns: list[str] = dataclasses.field(default_factory=list)
+    """atari_expert.py progress.csv files whose episode returns are summarised per --train-window"""
+    train_window: int = 200_000
+    """window in agent steps for --train-returns (a window is [lo, lo + window))"""
     disc_bce: list[str] = dataclasses.field(default_factory=list)
     """progress.csv files whose discriminator loss is summarised per --bce-windows"""
     bce_windows: tuple[int, ...] = (0, 10_000, 20_000, 40_000, 60_000, 80_000, 100_000)
@@ -110,6 +116,21 @@ def main(a: Args) -> None:
                      "per run (last)"], "lrrrl",
                     [[r["method"], r["runs"], f"{r['last_mean']} +- {r['last_std_over_runs']}",
                       f"{r['last_three_mean']} +- {r['last_three_std_over_runs']}", r["last_per_run"]] for r in rows])
+    if a.train_returns:
+        rows = []
+        for path in map(Path, a.train_returns):
+            if not path.exists():
+                fail(f"{path} does not exist")
+            with open(path) as f:
+                eps = [(int(r["global_step"]), float(r["episode_return"])) for r in csv.DictReader(f)]
+            for lo in range(0, max(s for s, _ in eps) + 1, a.train_window):
+                ret = sorted(r for s, r in eps if lo <= s < lo + a.train_window)
+                if ret:
+                    rows.append(dict(log=str(path), steps=f"{lo}-{lo + a.train_window}", episodes=len(ret),
+                                     return_mean=round(sum(ret) / len(ret), 1), return_median=ret[len(ret) // 2]))
+        write_csv(out / "train_returns.csv", rows)
+        print_table(["log", "agent steps", "episodes", "return mean", "return median"], "llrrr",
+                    [[Path(r["log"]).name, r["steps"], r["episodes"], r["return_mean"], r["return_median"]] for r in rows])
     if a.disc_bce:
         rows = []
         for path in map(Path, a.disc_bce):

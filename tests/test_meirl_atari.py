@@ -509,3 +509,11 @@ def test_results_collector_seed_table(tmp_path):
     assert row[:7] == ["A", "2", "40", "300.0", "100.0", "233.3", "66.7"]
     with pytest.raises(SystemExit):
         atari_results.main(atari_results.Args(seed_table=[paths[0].partition("=")[2]], out_dir=str(tmp_path / "res")))
+
+
+def test_results_collector_training_returns(tmp_path):
+    log = tmp_path / "progress.csv"
+    log.write_text("global_step,cpu_s,episode_return,episode_length\n10,1,100,5\n150,2,300,5\n250,3,50,5\n")
+    atari_results.main(atari_results.Args(train_returns=[str(log)], train_window=200, out_dir=str(tmp_path / "res")))
+    rows = (tmp_path / "res" / "train_returns.csv").read_text().splitlines()
+    assert [r.split(",")[1:] for r in rows[1:]] == [["0-200", "2", "200.0", "300.0"], ["200-400", "1", "50.0", "50.0"]]

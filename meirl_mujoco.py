@@ -80,10 +80,15 @@ class Args:
     """the discriminator's policy samples: D_env states with actions drawn from the current pi (policy-actions),
     or the stored D_env actions of older policies (replay; the literal reading of Algorithm 1, which makes the
     optimal f depend on pi / pi_old and blow up, see docs/meirl_mujoco.md). sampled-next-state always uses replay"""
-    policy_reward: Literal["logit", "soft-logit", "f"] = "soft-logit"
+    method: Literal["meirl", "dac"] = "meirl"
+    """meirl = the flags below; dac = faithful DAC (Kostrikov et al. 2019): sets disc-form gail, reward-shaping none,
+    no model, replay negatives, gradient penalty 10, absorbing states, reward log D - log(1 - D), SAC learner"""
+    disc_form: Literal["airl", "gail"] = "airl"
+    """discriminator: airl = exp f / (exp f + pi(a|s)) (paper, eq. (equation::discriminator)); gail = sigmoid(f)"""
+    policy_reward: Literal["logit", "soft-logit", "f", "gail"] = "soft-logit"
     """SAC reward: logit = log D - log(1-D) = f - log pi(a|s) per stored (s, a) (paper, Section 4.1); soft-logit =
     the same objective with its -log pi taken as one more unit of SAC temperature (reward f, temperature alpha + 1);
-    f = f alone, temperature alpha (the entropy counted once, NOTES.md)"""
+    f = f alone, temperature alpha (the entropy counted once, NOTES.md); gail = -log(1 - D), positive (GAIL)"""
     plain_sac: bool = False
     """train SAC on the true env reward: no discriminator, no model (speed baseline, oracle)"""
     # ---- SAC (hyper-parameter table) ----
@@ -163,13 +168,19 @@ class Args:
     """continue from run_dir/checkpoint.pt"""
     threads: int = 1
     """torch CPU threads"""
+    compile: bool = False
+    """compile the hot update steps with torch.compile (falls back to eager with a warning)"""
+
+
+DAC_PRESET = dict(disc_form="gail", reward_shaping="none", model_rollouts=False, model_action_ratio=0.0,
+                  disc_negatives="replay", grad_penalty=10.0, terminal_handling="absorbing", policy_reward="logit")
 
 
 def resolve_defaults(args: Args) -> Args:
     """Fill the paper's per-task defaults (Implementation Details, hyper-parameter table)."""
     check_env_id(args.env_id)
     small = args.env_id in PENDULUMS
-    fill = {}
+    fill = dict(DAC_PRESET) if args.method == "dac" else {}
     if args.total_timesteps is None:
         fill["total_timesteps"] = 100_000 if small else 1_000_000
     if args.starting_step is None:
@@ -177,7 +188,8 @@ def resolve_defaults(args: Args) -> Args:
     if args.eval_every is None:
         fill["eval_every"] = 1_000 if small else 10_000
     if args.run_dir is None:
-        method = "sac" if args.plain_sac else args.reward_shaping + ("" if args.model_rollouts else "__norollouts")
+        method = ("sac" if args.plain_sac else "dac" if args.method == "dac"
+                  else args.reward_shaping + ("" if args.model_rollouts else "__norollouts"))
         fill["run_dir"] = (f"runs/meirl/{args.env_id}__{method}__std{args.noise_std:g}__n{args.num_expert_trajs}"
                            f"__seed{args.seed}")
     return dataclasses.replace(args, **fill)
@@ -211,6 +223,8 @@ def validate(args: Args) -> None:
     for name in ("policy_lr", "q_lr", "alpha_lr", "disc_lr", "absorbing_lr", "model_lr", "max_grad_norm"):
         if not getattr(args, name) > 0:
             raise DemoError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.policy_reward == "soft-logit" and args.disc_form != "airl":
+        raise DemoError("--policy-reward soft-logit folds -log pi into the temperature: it needs --disc-form airl")
     if args.grad_penalty < 0:
         raise DemoError(f"--grad-penalty must be >= 0, got {args.grad_penalty}")
 
@@ -263,9 +277,10 @@ def shaped_reward(R_sa, phi_s, next_phi, gamma):
     return R_sa + shaping_term(phi_s, next_phi, gamma)
 
 
-def discriminator_logit(f, log_pi):
-    """D = exp(f) / (exp(f) + pi(a|s)) = sigmoid(f - log pi): the logit, kept in log space for stability."""
-    return f - log_pi
+def discriminator_logit(f, log_pi, form: str = "airl"):
+    """airl: D = exp(f) / (exp(f) + pi(a|s)) = sigmoid(f - log pi); gail: D = sigmoid(f). The logit, kept in log
+    space for stability."""
+    return f - log_pi if form == "airl" else f
 
 
 def disc_loss(logit_expert, logit_policy):
@@ -286,7 +301,14 @@ def negative_samples(actor, mean, log_std, stored_actions, kind: str):
 def policy_reward_from_logit(logit, f, kind: str):
     """Section 4.1: log D - log(1 - D) = logit = f - log pi; 'soft-logit' moves the -log pi into SAC's temperature
     (see extra_temperature) and 'f' drops it (NOTES.md: entropy counted twice), so both pay f per step."""
+    if kind == "gail":
+        return F.softplus(logit)  # -log(1 - D) = log(1 + e^logit)
     return logit if kind == "logit" else f
+
+
+def absorbing_reward(logit_abs, kind: str):
+    """Reward of the absorbing state from its logit: no action is taken there, so no log pi term."""
+    return F.softplus(logit_abs) if kind == "gail" else logit_abs
 
 
 def extra_temperature(kind: str) -> float:
@@ -428,7 +450,7 @@ class Normaliser(nn.Module):
 class GaussianEnsemble(nn.Module):
     """E Gaussian MLPs [in, 256, 256, 2 * obs] predicting the state change s' - s with a soft-bounded,
     learned log-variance (mbrl-lib GaussianMLP). Weights are [E, in, out] so every member runs in one
-    batched matmul; `params` runs a chosen subset of members instead (the elites)."""
+    batched matmul; `members` runs a chosen subset of members instead (the elites)."""
 
     def __init__(self, ensemble_size, obs_dim, act_dim, hidden, num_elites):
         super().__init__()
@@ -445,29 +467,21 @@ class GaussianEnsemble(nn.Module):
         self.input_norm = Normaliser(obs_dim + act_dim)
         self.register_buffer("elites", torch.arange(num_elites))
 
-    def forward(self, obs, act, params=None):
-        """obs, act: [G, B, *]; G == E, or G == len(params[0][0]) for a chosen subset of members
-        (params: [(weight, bias)] per layer). Returns mean and log-variance of s' - s."""
+    def forward(self, obs, act, members=None):
+        """obs, act: [G, B, *] with G == E (every member), or G == len(members) for the chosen members (an index
+        tensor, e.g. the elites). Members are picked here, at forward time, so no cached copy of their weights
+        can go stale after an optimiser step (mbrl-lib indexes weight[elite_models] the same way).
+        Returns mean and log-variance of s' - s."""
         x = self.input_norm(torch.cat([obs, act], -1))
-        params = params if params is not None else list(zip(self.weights, self.biases))
-        for i, (w, b) in enumerate(params):
+        n = len(self.weights)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if members is not None:
+                w, b = w.index_select(0, members), b.index_select(0, members)
             x = torch.baddbmm(b, x, w)
-            if i < len(params) - 1:
+            if i < n - 1:
                 x = F.relu(x)
         mean, raw = x.split(self.obs_dim, -1)
         return mean, soft_bound_log_var(raw, self.max_log_var, self.min_log_var)
-
-    def elite_params(self):
-        """The elites' weights, gathered once per model update (fused Adam does not bump tensor version
-        counters, so the owner calls weights_changed() after every step, elite change or load)."""
-        if getattr(self, "_elite_cache", None) is None:
-            with torch.no_grad():
-                self._elite_cache = [(w.index_select(0, self.elites), b.index_select(0, self.elites))
-                                     for w, b in zip(self.weights, self.biases)]
-        return self._elite_cache
-
-    def weights_changed(self):
-        self._elite_cache = None
 
     def loss(self, obs, act, next_obs):
         """Maximum likelihood (Algorithm 1, Step 1): NLL summed over members + 0.01 (sum max - sum min)."""
@@ -490,17 +504,15 @@ class GaussianEnsemble(nn.Module):
         k, b = num_samples, obs.shape[0]
         n = k * b
         obs_k, act_k = (obs.repeat(k, 1), act.repeat(k, 1)) if k > 1 else (obs, act)
-        params = self.elite_params()
-        g = len(self.elites)
+        members, g = self.elites, len(self.elites)
         if n < g:  # fewer rows than elites: n distinct random elites
-            pick = torch.randperm(g)[:n]
-            params, g = [(w.index_select(0, pick), bb.index_select(0, pick)) for w, bb in params], n
+            members, g = self.elites.index_select(0, torch.randperm(g)[:n]), n
         perm = torch.randperm(n)
         per = -(-n // g)
         pad = g * per - n
         idx = torch.cat([perm, perm[:pad]]) if pad else perm
         o, a = obs_k[idx].view(g, per, -1), act_k[idx].view(g, per, -1)
-        mean, log_var = self(o, a, params)
+        mean, log_var = self(o, a, members)
         s2 = o + mean + (0.5 * log_var).exp() * torch.randn_like(mean) if noise else o + mean
         s2 = s2.reshape(g * per, -1)[:n]
         out = torch.empty_like(obs_k)
@@ -593,7 +605,7 @@ def truncate_csv(path: Path, max_step: int) -> None:
     os.replace(tmp, path)
 
 
-RESUME_MUST_MATCH = ("env_id", "noise_std", "noise_mode", "seed", "reward_shaping", "model_rollouts",
+RESUME_MUST_MATCH = ("method", "disc_form", "env_id", "noise_std", "noise_mode", "seed", "reward_shaping", "model_rollouts",
                      "policy_reward", "plain_sac", "num_expert_trajs", "ensemble_size", "model_hidden",
                      "terminal_handling")
 EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr", "R_corr", "model_error",
@@ -601,11 +613,411 @@ EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr"
 
 
 # ----------------------------------------------------------------------------------------------
-# Main loop
+# The learned reward f of eq. (equation::discriminator), one module (imitation's ShapedRewardNet shape)
 # ----------------------------------------------------------------------------------------------
-def main(args: Args) -> dict:
-    args = resolve_defaults(args)
-    validate(args)
+class ShapedReward(nn.Module):
+    """f_theta(s, a, T) = R_theta(s, a) + gamma E_T[phi_theta(s')] - phi_theta(s): R, phi, their fixed input
+    normaliser (the same for s and s', or the shaping stops telescoping) and the logit of DAC's absorbing
+    state. phi is zero at a terminal s'. --reward-shaping none and state-only use R alone."""
+
+    def __init__(self, obs_dim, act_dim, hidden, shaping: str, gamma: float, action_scale, action_bias):
+        super().__init__()
+        self.shaping, self.gamma = shaping, gamma
+        self.use_phi = shaping in ("transition-aware", "sampled-next-state")
+        self.reward_net = mlp(obs_dim if shaping == "state-only" else obs_dim + act_dim, hidden, 1)
+        self.potential_net = mlp(obs_dim, hidden, 1)
+        # DAC's absorbing state: one learned logit, actions do not matter there
+        self.absorbing = nn.Module()
+        self.absorbing.logit = nn.Parameter(torch.zeros(1))
+        self.norm = Normaliser(obs_dim)
+        self.register_buffer("action_scale", action_scale.clone())
+        self.register_buffer("action_bias", action_bias.clone())
+
+    def reward_input(self, obs, act):
+        """R's input: normalised state, and the action scaled to [-1, 1] unless state-only."""
+        if self.shaping == "state-only":
+            return self.norm(obs)
+        return torch.cat([self.norm(obs), (act - self.action_bias) / self.action_scale], -1)
+
+    def R(self, obs, act):
+        return self.reward_net(self.reward_input(obs, act))
+
+    def phi(self, obs):
+        return self.potential_net(self.norm(obs))
+
+    def forward(self, obs, act, next_obs, next_terminal):
+        """f for [B] rows; next_obs [K, B, obs] are the K samples E_T averages over (the observed s' for
+        sampled-next-state), next_terminal [K, B] marks the absorbing ones."""
+        R = self.R(obs, act)
+        if not self.use_phi:
+            return R
+        return shaped_reward(R, self.phi(obs), expected_next_potential(self.phi(next_obs), next_terminal), self.gamma)
+
+    def parts(self) -> dict:
+        """The submodules under the names the checkpoint stores them by."""
+        return {"reward_net": self.reward_net, "potential_net": self.potential_net, "absorbing": self.absorbing,
+                "disc_norm": self.norm}
+
+
+def next_states_for_f(shaping, model, is_terminal, obs, act, real_next, real_term, num_samples):
+    """What E_T averages over: K samples of the elite mixture (transition-aware), else the observed s'."""
+    if shaping == "transition-aware":
+        s2 = model.sample_next(obs, act, num_samples)
+        term = is_terminal(s2)  # a non-finite prediction counts as terminal, then is zeroed for phi
+        return torch.nan_to_num(s2, nan=0.0, posinf=0.0, neginf=0.0), term
+    return real_next[None], real_term.view(1, -1)
+
+
+def gradient_penalty(shaped: ShapedReward, obs, act, n_expert):
+    """DAC-style (|grad_x g(x)| - 1)^2 on expert/policy interpolates, g = R - phi (the part of f that depends
+    on (s, a) directly; the model term is left out to keep it cheap)."""
+    eps = torch.rand(n_expert, 1)
+    x_r = shaped.reward_input(obs, act)
+    x_r = (eps * x_r[:n_expert] + (1 - eps) * x_r[n_expert:]).requires_grad_(True)
+    g = shaped.reward_net(x_r).sum()
+    inputs = [x_r]
+    if shaped.use_phi:
+        x_p = shaped.norm(obs)
+        x_p = (eps * x_p[:n_expert] + (1 - eps) * x_p[n_expert:]).requires_grad_(True)
+        g = g - shaped.potential_net(x_p).sum()
+        inputs.append(x_p)
+    grads = torch.autograd.grad(g, inputs, create_graph=True)
+    norm = torch.cat(grads, -1).norm(dim=-1)
+    return ((norm - 1.0) ** 2).mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# The learners' state
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class SAC:
+    """Actor, twin critics with targets, their optimisers and the auto-tuned entropy coefficient."""
+    actor: Actor
+    qf1: SoftQNetwork
+    qf2: SoftQNetwork
+    qf1_t: SoftQNetwork
+    qf2_t: SoftQNetwork
+    q_opt: torch.optim.Optimizer
+    actor_opt: torch.optim.Optimizer
+    log_alpha: torch.Tensor
+    alpha_opt: torch.optim.Optimizer
+    target_entropy: float
+
+
+def make_sac(args: Args, obs_dim, act_dim, low, high) -> SAC:
+    """SAC at the hyper-parameter table's sizes; fused Adam (one kernel per step, not a dozen per tensor)."""
+    actor = Actor(obs_dim, act_dim, low, high, args.policy_hidden)
+    qf1, qf2 = SoftQNetwork(obs_dim, act_dim, args.critic_hidden), SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
+    qf1_t, qf2_t = SoftQNetwork(obs_dim, act_dim, args.critic_hidden), SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
+    qf1_t.load_state_dict(qf1.state_dict())
+    qf2_t.load_state_dict(qf2.state_dict())
+    q_opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=args.q_lr, fused=True)
+    log_alpha = torch.zeros(1, requires_grad=True)
+    return SAC(actor, qf1, qf2, qf1_t, qf2_t, q_opt, torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True),
+               log_alpha, torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True), -float(act_dim))
+
+
+def make_disc_opt(args: Args, shaped: ShapedReward, use_absorbing: bool):
+    """Adam over R, phi (where used) and the absorbing logit; the logit is one scalar, so Adam moves it by
+    about its learning rate per step: its own param group lets that rate be raised without touching R, phi."""
+    shaped_params = list(shaped.reward_net.parameters()) + (list(shaped.potential_net.parameters())
+                                                            if shaped.use_phi else [])
+    groups = [{"params": shaped_params}]
+    if use_absorbing:
+        groups.append({"params": [shaped.absorbing.logit], "lr": args.absorbing_lr})
+    return torch.optim.Adam(groups, lr=args.disc_lr, fused=True), shaped_params + (
+        [shaped.absorbing.logit] if use_absorbing else [])
+
+
+@dataclasses.dataclass
+class Episode:
+    """The training episode in progress."""
+    obs: np.ndarray
+    ret: float = 0.0
+    count: int = 0
+    last_return: float = float("nan")
+    predicted_obs: torch.Tensor | None = None
+
+
+@dataclasses.dataclass
+class Batch:
+    """One step's rows, [expert B | D_env B | D_gen n_gen] (no expert rows without a discriminator); SAC
+    trains on the first n_real D_env rows and the D_gen rows (sac_rows)."""
+    obs: torch.Tensor
+    actions: torch.Tensor
+    next_obs: torch.Tensor
+    terminated: torch.Tensor
+    env_reward: torch.Tensor
+    n_expert: int
+    sac_rows: torch.Tensor
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm 1, one function per step
+# ----------------------------------------------------------------------------------------------
+def interact(env, actor: Actor, model, ep: Episode, rb: ReplayBuffer, rng, seed: int, mix_ratio: float) -> None:
+    """Lines 5-6: act with pi, store (s_t, a_t, s_{t+1}) in D_env. Section 4.2: with probability mix_ratio
+    the next action is taken on the model-predicted state s_hat_{t+1} instead of the observed one."""
+    with torch.no_grad():
+        actor_in = ep.predicted_obs if ep.predicted_obs is not None else torch.as_tensor(ep.obs, dtype=torch.float32)[None]
+        action = actor.sample(*actor(actor_in))[0][0].numpy()
+    next_obs, reward, terminated, truncated, _ = env.step(action)
+    # a truncated episode keeps its real final s' and bootstraps
+    rb.add_batch(ep.obs[None], action[None], next_obs[None], [reward], [terminated])
+    ep.ret += reward
+    ep.predicted_obs = None
+    if terminated or truncated:
+        ep.count += 1
+        ep.last_return, ep.ret = ep.ret, 0.0
+        ep.obs, _ = env.reset(seed=seed + ep.count)
+        return
+    if mix_ratio > 0 and rng.random() < mix_ratio:
+        ep.predicted_obs = model.sample_next(torch.as_tensor(ep.obs, dtype=torch.float32)[None],
+                                             torch.as_tensor(action)[None])[0]
+    ep.obs = next_obs
+
+
+def real_split(n, holdout_every):
+    """Indices 0..n-1 of D_env split into model-training and held-out transitions (fixed by position)."""
+    ids = np.arange(n)
+    held = ids % holdout_every == holdout_every - 1
+    return ids[~held], ids[held]
+
+
+def refresh_model(model: GaussianEnsemble, rb: ReplayBuffer, args: Args) -> float:
+    """Refresh T_hat's input normaliser from D_env and pick the elites by held-out error."""
+    train_ids, held_ids = real_split(rb.size, args.holdout_every)
+    o, a, _, _, _ = rb.get(train_ids)
+    model.input_norm.set(torch.cat([o, a], -1))
+    if len(held_ids) == 0:
+        return float("nan")
+    o, a, o2, _, _ = rb.get(held_ids[-5000:])
+    err = model.heldout_mse(o[None], a[None], o2[None])
+    model.elites.copy_(select_elites(err, args.num_elites))
+    return float(err[model.elites].mean())
+
+
+def update_model(model: GaussianEnsemble, model_opt, model_loss, rb: ReplayBuffer, rng, args: Args):
+    """Step 1 (and the STARTING_STEP pre-training): one maximum-likelihood step of T_hat on D_env, every
+    member on its own bootstrapped batch."""
+    train_ids, _ = real_split(rb.size, args.holdout_every)
+    ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
+    o, a, o2, _, _ = rb.get(ids)
+    loss = model_loss(o, a, o2)
+    model_opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm, foreach=True)
+    model_opt.step()
+    return loss.detach()
+
+
+@torch.no_grad()
+def synthetic_rollouts(actor: Actor, model: GaussianEnsemble, is_terminal, rb: ReplayBuffer, gen: ReplayBuffer,
+                       rng, num_rollouts: int, args: Args) -> None:
+    """Step 1 (cont.): H-step rollouts of pi in T_hat from D_env states into D_gen; a rollout stops at a
+    predicted termination, and a diverged prediction is dropped, never stored."""
+    s = rb.get(rng.integers(0, rb.size, num_rollouts))[0]
+    synthetic = []
+    for _ in range(args.horizon):
+        a = actor.sample(*actor(s))[0]
+        s2 = model.sample_next(s, a, noise=args.rollout_sampling == "sample")[0]
+        term = is_terminal(s2)
+        ok = torch.isfinite(s2).all(-1)
+        synthetic.append((s[ok], a[ok], s2[ok], term[ok]))
+        s = s2[~term]
+        if len(s) == 0:
+            break
+    o, a, o2, d = (torch.cat(x).numpy() for x in zip(*synthetic))
+    gen.add_batch(o, a, o2, np.zeros(len(o)), d)
+
+
+def sample_batches(rb: ReplayBuffer, gen: ReplayBuffer, expert, rng, frac: float, args: Args) -> Batch:
+    """Line 7's minibatches: B expert rows, B D_env rows (the discriminator's policy side and the real part of
+    SAC's batch) and n_gen D_gen rows, whose share grows linearly to --max-synthetic-ratio."""
+    B = args.batch_size
+    n_gen = int(round(args.max_synthetic_ratio * frac * B)) if gen.size else 0
+    n_real = B - n_gen
+    env_o, env_a, env_o2, env_r, env_d = rb.get(rng.integers(0, rb.size, B))
+    gen_o, gen_a, gen_o2, _, gen_d = gen.get(gen.recent_indices(int(args.gen_buffer_size * frac), n_gen, rng))
+    if expert is None:
+        return Batch(torch.cat([env_o[:n_real], gen_o]), torch.cat([env_a[:n_real], gen_a]),
+                     torch.cat([env_o2[:n_real], gen_o2]), torch.cat([env_d[:n_real], gen_d]), env_r, 0,
+                     torch.arange(B))
+    e = torch.from_numpy(rng.integers(0, len(expert["obs"]), B))
+    return Batch(torch.cat([expert["obs"][e], env_o, gen_o]), torch.cat([expert["actions"][e], env_a, gen_a]),
+                 torch.cat([expert["next_obs"][e], env_o2, gen_o2]), torch.cat([expert["terminated"][e], env_d, gen_d]),
+                 env_r, B, torch.cat([torch.arange(B, B + n_real), torch.arange(2 * B, 2 * B + n_gen)]))
+
+
+@torch.no_grad()
+def discriminator_inputs(shaped: ShapedReward, actor: Actor, model, is_terminal, batch: Batch, mean, log_std,
+                         args: Args, resample_negatives: bool):
+    """Rows f is needed for this step, with log pi(a|s) and the E_T samples: the batch's rows, plus (policy-
+    actions) the D_env states with actions drawn from the current pi appended as the policy side, since
+    D = exp f / (exp f + pi) is optimal at f* = log rho_E / rho only if its negatives come from this pi.
+    Returns (obs, actions, next samples, their terminal flags, terminated, log_pi, disc_rows)."""
+    B = batch.n_expert
+    obs, act, term = batch.obs, batch.actions, batch.terminated
+    log_pi = actor.log_prob(mean, log_std, act)
+    next_obs, disc_rows = batch.next_obs, torch.arange(2 * B)
+    if resample_negatives:
+        a_neg, log_pi_neg = negative_samples(actor, mean[B:2 * B], log_std[B:2 * B], act[B:2 * B],
+                                             args.disc_negatives)
+        n = len(obs)
+        obs, act = torch.cat([obs, obs[B:2 * B]]), torch.cat([act, a_neg])
+        next_obs, term = torch.cat([next_obs, next_obs[B:2 * B]]), torch.cat([term, term[B:2 * B]])
+        log_pi = torch.cat([log_pi, log_pi_neg])
+        disc_rows = torch.cat([torch.arange(B), torch.arange(n, n + B)])
+    next_s, next_term = next_states_for_f(args.reward_shaping, model, is_terminal, obs, act, next_obs, term,
+                                          args.num_next_state_samples)
+    return obs, act, next_s, next_term, term, log_pi, disc_rows
+
+
+def update_discriminator(shaped: ShapedReward, disc_opt, disc_params, inputs, use_absorbing: bool, args: Args):
+    """Step 2: one step on eq. (disc_loss), expert rows against the policy side; each terminated transition
+    also visits the absorbing state, with the same label."""
+    obs, act, next_s, next_term, term, log_pi, rows = inputs
+    B = len(rows) // 2
+    f = shaped(obs[rows], act[rows], next_s[:, rows], next_term[:, rows])
+    logit = discriminator_logit(f, log_pi[rows], args.disc_form)
+    if use_absorbing:
+        done = term[rows].squeeze(-1)
+        l_abs = shaped.absorbing.logit.expand(2 * B)[done]
+        is_exp = torch.arange(2 * B)[done] < B
+        loss = disc_loss(torch.cat([logit[:B].squeeze(-1), l_abs[is_exp]]),
+                         torch.cat([logit[B:].squeeze(-1), l_abs[~is_exp]]))
+    else:
+        loss = disc_loss(logit[:B], logit[B:])
+    if args.grad_penalty > 0:
+        loss = loss + args.grad_penalty * gradient_penalty(shaped, obs[rows], act[rows], B)
+    disc_opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(disc_params, args.max_grad_norm, foreach=True)
+    disc_opt.step()
+    logit = logit.detach()
+    return {"disc_loss": loss.detach(), "expert_D": torch.sigmoid(logit[:B]).mean(),
+            "policy_D": torch.sigmoid(logit[B:]).mean()}
+
+
+@torch.no_grad()
+def learned_reward(shaped: ShapedReward, inputs, sac_rows, args: Args):
+    """Step 3's reward of SAC's rows from the updated discriminator (Section 4.1 and --policy-reward)."""
+    obs, act, next_s, next_term, _, log_pi, _ = inputs
+    f = shaped(obs[sac_rows], act[sac_rows], next_s[:, sac_rows], next_term[:, sac_rows])
+    return policy_reward_from_logit(discriminator_logit(f, log_pi[sac_rows], args.disc_form), f, args.policy_reward)
+
+
+def update_sac(sac: SAC, batch: Batch, reward, mean, log_std, extra_alpha: float, v_abs, args: Args) -> dict:
+    """Step 3: one SAC step on the mixed D_env + D_gen rows; a terminated s' bootstraps from the absorbing value
+    (0 with --terminal-handling mask). mean, log_std: the actor's outputs on these rows, already computed."""
+    rows = batch.sac_rows
+    obs, act, next_obs, term = batch.obs[rows], batch.actions[rows], batch.next_obs[rows], batch.terminated[rows]
+    alpha = sac.log_alpha.detach().exp() + extra_alpha
+    with torch.no_grad():
+        a2, log_pi2 = sac.actor.sample(*sac.actor(next_obs))
+        q_next = torch.min(sac.qf1_t(next_obs, a2), sac.qf2_t(next_obs, a2)) - alpha * log_pi2
+        target = critic_target(reward, q_next, term, args.gamma, v_abs)
+    q_params = sac.q_opt.param_groups[0]["params"]
+    q_loss = F.mse_loss(sac.qf1(obs, act), target) + F.mse_loss(sac.qf2(obs, act), target)
+    sac.q_opt.zero_grad(set_to_none=True)
+    q_loss.backward()
+    nn.utils.clip_grad_norm_(q_params, args.max_grad_norm, foreach=True)
+    sac.q_opt.step()
+    pi, log_pi = sac.actor.sample(mean, log_std)
+    actor_loss = (alpha * log_pi - torch.min(sac.qf1(obs, pi), sac.qf2(obs, pi))).mean()
+    sac.actor_opt.zero_grad(set_to_none=True)
+    actor_loss.backward()
+    nn.utils.clip_grad_norm_(sac.actor.parameters(), args.max_grad_norm, foreach=True)
+    sac.actor_opt.step()
+    alpha_loss = -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean()
+    sac.alpha_opt.zero_grad(set_to_none=True)
+    alpha_loss.backward()
+    sac.alpha_opt.step()
+    n_real = int((rows < 2 * batch.n_expert).sum()) if batch.n_expert else len(rows)
+    with torch.no_grad():
+        torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()], q_params, args.tau)
+        # entropy on real and on synthetic states (diagnostic: is the temperature driven by D_gen?)
+        return {"q_loss": q_loss.detach(), "entropy_real": -log_pi[:n_real].detach().mean(),
+                "entropy_gen": -log_pi[n_real:].detach().mean() if n_real < len(rows) else torch.tensor(float("nan"))}
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation, logging, checkpoints
+# ----------------------------------------------------------------------------------------------
+def evaluate(eval_env, actor: Actor, shaped: ShapedReward | None, model, is_terminal, args: Args):
+    """Deterministic policy on the true (noisy) env, the same episodes every time; with a discriminator, the
+    learned-vs-true reward correlation on these rollouts (of the SAC reward, and of R alone)."""
+    rets, traj = [], {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}
+    for i in range(args.eval_episodes):
+        o, _ = eval_env.reset(seed=10_000_000 + i)
+        done, ret = False, 0.0
+        while not done:
+            with torch.no_grad():
+                a = actor.deterministic(actor(torch.as_tensor(o, dtype=torch.float32)[None])[0])[0].numpy()
+            o2, r, term, trunc, _ = eval_env.step(a)
+            for k, v in zip(traj, (o, a, o2, term, r)):
+                traj[k].append(v)
+            ret += r
+            o, done = o2, term or trunc
+        rets.append(ret)
+    corr, r_corr = float("nan"), float("nan")
+    if shaped is not None:
+        o, a, o2 = (torch.as_tensor(np.asarray(traj[k]), dtype=torch.float32) for k in ("obs", "act", "next_obs"))
+        d = torch.as_tensor(np.asarray(traj["term"]), dtype=torch.bool).view(-1, 1)
+        with torch.no_grad():
+            f = shaped(o, a, *next_states_for_f(args.reward_shaping, model, is_terminal, o, a, o2, d,
+                                                args.num_next_state_samples))
+            learned = policy_reward_from_logit(discriminator_logit(f, actor.log_prob(*actor(o), a), args.disc_form),
+                                               f, args.policy_reward)
+            corr = pearson(learned.squeeze(-1).numpy(), traj["rew"])
+            r_corr = pearson(shaped.R(o, a).squeeze(-1).numpy(), traj["rew"])
+    return np.asarray(rets), corr, r_corr
+
+
+def eval_row(step, rets, corr, r_corr, best_return, model_error, last, absorbing_logit, alpha, ratio, sps,
+             wall_s) -> dict:
+    return {"step": step, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
+            "best_return": best_return, "reward_corr": corr, "R_corr": r_corr, "model_error": model_error,
+            "disc_loss": float(last["disc_loss"]), "expert_D": float(last["expert_D"]),
+            "policy_D": float(last["policy_D"]), "absorbing_logit": absorbing_logit, "alpha": alpha,
+            "synthetic_ratio": ratio, "entropy_real": float(last["entropy_real"]),
+            "entropy_gen": float(last["entropy_gen"]), "sps": sps, "wall_s": wall_s}
+
+
+def progress_line(args: Args, step: int, last: dict, best_return: float, model_error: float, sps: float) -> str:
+    """One line per --log-every steps: the phase, the latest evaluation, speed and the time left."""
+    eta = (args.total_timesteps - step) / max(sps, 1e-9)
+    head = f"{args.env_id} {Path(args.run_dir).name} step {step}/{args.total_timesteps}:"
+    if step <= args.starting_step:
+        body = f"pre-training the model (STARTING_STEP {args.starting_step}) model_err {model_error:.4f}"
+    else:
+        body = (f"return {last['return']:.1f} (best {best_return:.1f}) disc_loss {float(last['disc_loss']):.3f} "
+                f"model_err {model_error:.4f}")
+    return f"{head} {body} SPS {sps:.0f} ETA {eta / 60:.0f} min"
+
+
+def checkpoint_state(modules: dict, sac: SAC, rb, gen, ep: Episode, step: int, best_return: float, rng,
+                     args: Args) -> dict:
+    return {**{k: m.state_dict() for k, m in modules.items()}, "log_alpha": sac.log_alpha.detach().clone(),
+            "rb": rb.state(), "gen": gen.state(), "step": step, "episodes": ep.count, "best_return": best_return,
+            "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "args": dataclasses.asdict(args)}
+
+
+def restore_checkpoint(ck: dict, modules: dict, sac: SAC, rb, gen, rng) -> tuple[int, int, float]:
+    """Load every module, buffer and RNG; returns (step, episodes, best_return)."""
+    for k, m in modules.items():
+        m.load_state_dict(ck[k])
+    with torch.no_grad():
+        sac.log_alpha.copy_(ck["log_alpha"])
+    rb.load(ck["rb"])
+    gen.load(ck["gen"])
+    rng.bit_generator.state = ck["np_rng"]
+    torch.set_rng_state(ck["torch_rng"])
+    return ck["step"], ck["episodes"], ck["best_return"]
+
+
+def open_run(args: Args):
+    """The run folder: refuse to overwrite a run, or load its checkpoint for --resume (arguments checked)."""
     run_dir = Path(args.run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     if args.resume and not ckpt_path.is_file():
@@ -615,15 +1027,45 @@ def main(args: Args) -> dict:
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if args.resume else None
     if ck is not None:
         old = ck["args"]
-        diff = [k for k in RESUME_MUST_MATCH if old[k] != getattr(args, k)]
+        diff = [k for k in RESUME_MUST_MATCH if old.get(k, getattr(Args, k, None)) != getattr(args, k)]
         if diff:
             raise DemoError(f"--resume with different {', '.join(diff)} than {ckpt_path} was written with")
+    return run_dir, ckpt_path, ck
+
+
+def compiled(fn, enabled: bool, name: str):
+    """torch.compile(fn) when asked; a machine where compilation fails runs eagerly after one warning line."""
+    if not enabled:
+        return fn
+    compiled_fn = torch.compile(fn, dynamic=True)
+    state = {"fn": compiled_fn}
+
+    def call(*a, **kw):
+        try:
+            return state["fn"](*a, **kw)
+        except Exception as e:  # a compiler or toolchain failure, not a user mistake
+            if state["fn"] is fn:
+                raise
+            print(f"warning: torch.compile of {name} failed ({type(e).__name__}); running it eagerly", file=sys.stderr)
+            state["fn"] = fn
+            return fn(*a, **kw)
+
+    return call
+
+
+# ----------------------------------------------------------------------------------------------
+# Main: setup, then Algorithm 1
+# ----------------------------------------------------------------------------------------------
+def main(args: Args) -> dict:
+    args = resolve_defaults(args)
+    validate(args)
+    run_dir, ckpt_path, ck = open_run(args)
     torch.set_num_threads(args.threads)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
 
-    env = make_env(args)
+    env, eval_env = make_env(args), make_env(args)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     expert = None if args.plain_sac else load_expert(args, obs_dim, act_dim)  # validated before run_dir exists
@@ -635,48 +1077,22 @@ def main(args: Args) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
 
     # ---- networks (hyper-parameter table) ----
-    actor = Actor(obs_dim, act_dim, low, high, args.policy_hidden)
-    qf1, qf2 = SoftQNetwork(obs_dim, act_dim, args.critic_hidden), SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
-    qf1_t = SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
-    qf2_t = SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
-    qf1_t.load_state_dict(qf1.state_dict())
-    qf2_t.load_state_dict(qf2.state_dict())
-    q_params = list(qf1.parameters()) + list(qf2.parameters())
-    q_target_params = list(qf1_t.parameters()) + list(qf2_t.parameters())
-    # fused Adam: one kernel per step instead of a dozen per tensor (it was a third of the model step's time)
-    q_opt = torch.optim.Adam(q_params, lr=args.q_lr, fused=True)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True)
-    target_entropy = -float(act_dim)
-    log_alpha = torch.zeros(1, requires_grad=True)
-    alpha_opt = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True)
-
     use_disc = not args.plain_sac
-    use_phi = use_disc and args.reward_shaping in ("transition-aware", "sampled-next-state")
     use_model = use_disc and (args.reward_shaping == "transition-aware" or args.model_rollouts
                               or args.model_action_ratio > 0)
-    r_in = obs_dim if args.reward_shaping == "state-only" else obs_dim + act_dim
-    reward_net = mlp(r_in, args.disc_hidden, 1)
-    potential_net = mlp(obs_dim, args.disc_hidden, 1)
-    # the discriminator's logit at the absorbing state (DAC): one learned scalar, actions do not matter there
-    absorbing = nn.Module()
-    absorbing.logit = nn.Parameter(torch.zeros(1))
     use_absorbing = use_disc and args.terminal_handling == "absorbing"
     resample_negatives = (use_disc and args.disc_negatives == "policy-actions"
                           and args.reward_shaping != "sampled-next-state")
-    disc_params = (list(reward_net.parameters()) + (list(potential_net.parameters()) if use_phi else [])
-                   + ([absorbing.logit] if use_absorbing else []))
-    # the absorbing logit is one scalar, so Adam moves it by about its learning rate per step: its own
-    # param group lets that rate be raised without touching R and phi
-    disc_groups = [{"params": [p for p in disc_params if p is not absorbing.logit]}]
-    if use_absorbing:
-        disc_groups.append({"params": [absorbing.logit], "lr": args.absorbing_lr})
-    disc_opt = torch.optim.Adam(disc_groups, lr=args.disc_lr, fused=True)
-    # R and phi see states normalised by the expert data's statistics: fixed for the whole run
-    disc_norm = Normaliser(obs_dim)
+    sac = make_sac(args, obs_dim, act_dim, low, high)
+    actor = sac.actor
+    shaped = ShapedReward(obs_dim, act_dim, args.disc_hidden, args.reward_shaping, args.gamma,
+                          actor.action_scale, actor.action_bias)
+    disc_opt, disc_params = make_disc_opt(args, shaped, use_absorbing)
     if expert is not None:
-        disc_norm.set(expert["obs"])
+        shaped.norm.set(expert["obs"])  # R and phi see states normalised by the expert data: fixed for the run
     model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites)
     model_opt = torch.optim.Adam(model.parameters(), lr=args.model_lr, fused=True)
+    model_loss = compiled(model.loss, args.compile, "the model loss")
 
     # ---- buffers: D_env (with a held-out split for the model), D_gen ----
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
@@ -685,319 +1101,81 @@ def main(args: Args) -> dict:
                        obs_dim, act_dim)
     ramp = max(1, args.total_timesteps - args.starting_step)
 
-    modules = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_t": qf1_t, "qf2_t": qf2_t, "reward_net": reward_net,
-               "potential_net": potential_net, "absorbing": absorbing, "disc_norm": disc_norm, "model": model,
-               "q_opt": q_opt,
-               "actor_opt": actor_opt, "alpha_opt": alpha_opt, "disc_opt": disc_opt, "model_opt": model_opt}
+    modules = {"actor": actor, "qf1": sac.qf1, "qf2": sac.qf2, "qf1_t": sac.qf1_t, "qf2_t": sac.qf2_t,
+               **shaped.parts(), "model": model, "q_opt": sac.q_opt, "actor_opt": sac.actor_opt,
+               "alpha_opt": sac.alpha_opt, "disc_opt": disc_opt, "model_opt": model_opt}
     start_step, episodes, best_return = 0, 0, -math.inf
     if ck is not None:
-        for k, m in modules.items():
-            m.load_state_dict(ck[k])
-        model.weights_changed()
-        with torch.no_grad():
-            log_alpha.copy_(ck["log_alpha"])
-        rb.load(ck["rb"])
-        gen.load(ck["gen"])
-        start_step, episodes, best_return = ck["step"], ck["episodes"], ck["best_return"]
-        rng.bit_generator.state = ck["np_rng"]
-        torch.set_rng_state(ck["torch_rng"])
+        start_step, episodes, best_return = restore_checkpoint(ck, modules, sac, rb, gen, rng)
         truncate_csv(run_dir / "eval.csv", start_step)
         print(f"resumed {ckpt_path} at step {start_step}", flush=True)
     else:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
 
-    def checkpoint(step):
-        atomic_save({**{k: m.state_dict() for k, m in modules.items()}, "log_alpha": log_alpha.detach().clone(),
-                     "rb": rb.state(), "gen": gen.state(), "step": step, "episodes": episodes,
-                     "best_return": best_return, "np_rng": rng.bit_generator.state,
-                     "torch_rng": torch.get_rng_state(), "args": dataclasses.asdict(args)}, ckpt_path)
-
-    def real_split(n):
-        """Indices 0..n-1 of D_env split into model-training and held-out transitions (fixed by position)."""
-        ids = np.arange(n)
-        held = ids % args.holdout_every == args.holdout_every - 1
-        return ids[~held], ids[held]
-
-    def refresh_model(step):
-        """Refresh T_hat's input normaliser from D_env and pick the elites by held-out error."""
-        train_ids, held_ids = real_split(rb.size)
-        o, a, o2, _, _ = rb.get(train_ids)
-        model.input_norm.set(torch.cat([o, a], -1))
-        if len(held_ids) == 0:
-            return float("nan")
-        o, a, o2, _, _ = rb.get(held_ids[-5000:])
-        err = model.heldout_mse(o[None], a[None], o2[None])
-        model.elites.copy_(select_elites(err, args.num_elites))
-        model.weights_changed()
-        return float(err[model.elites].mean())
-
-    def reward_input(obs, act):
-        """R's input: normalised state (and action scaled to [-1, 1] unless state-only)."""
-        if args.reward_shaping == "state-only":
-            return disc_norm(obs)
-        return torch.cat([disc_norm(obs), (act - actor.action_bias) / actor.action_scale], -1)
-
-    def next_potential(next_obs, terminal):
-        """E_T[phi(s')] for transition-aware (next_obs [K, B, obs] model samples), phi(s') of the observed
-        s' for sampled-next-state ([1, B, obs]); zero at terminal s' either way."""
-        return expected_next_potential(potential_net(disc_norm(next_obs)), terminal)
-
-    def shaped_f(obs, act, next_obs, terminal):
-        """f_theta(s, a, T) of the chosen --reward-shaping."""
-        R = reward_net(reward_input(obs, act))
-        if not use_phi:
-            return R
-        return shaped_reward(R, potential_net(disc_norm(obs)), next_potential(next_obs, terminal), args.gamma)
-
-    def next_states_for_f(obs, act, real_next, real_term):
-        """What E_T averages over: K samples of the elite mixture (transition-aware), else the observed s'."""
-        if args.reward_shaping == "transition-aware":
-            s2 = model.sample_next(obs, act, args.num_next_state_samples)
-            term = is_terminal(s2)  # a non-finite prediction counts as terminal, then is zeroed for phi
-            return torch.nan_to_num(s2, nan=0.0, posinf=0.0, neginf=0.0), term
-        return real_next[None], real_term.view(1, -1)
-
-    def gradient_penalty(obs, act, n_expert):
-        """DAC-style (|grad_x g(x)| - 1)^2 on expert/policy interpolates, g = R - phi (the part of f that
-        depends on (s, a) directly; the model term is left out to keep it cheap)."""
-        eps = torch.rand(n_expert, 1)
-        x_r = reward_input(obs, act)
-        x_r = (eps * x_r[:n_expert] + (1 - eps) * x_r[n_expert:]).requires_grad_(True)
-        g = reward_net(x_r).sum()
-        inputs = [x_r]
-        if use_phi:
-            x_p = disc_norm(obs)
-            x_p = (eps * x_p[:n_expert] + (1 - eps) * x_p[n_expert:]).requires_grad_(True)
-            g = g - potential_net(x_p).sum()
-            inputs.append(x_p)
-        grads = torch.autograd.grad(g, inputs, create_graph=True)
-        norm = torch.cat(grads, -1).norm(dim=-1)
-        return ((norm - 1.0) ** 2).mean()
-
     # ---- logging ----
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(run_dir / "tb"))
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1 if ck is not None else None)
     eval_file = open(run_dir / "eval.csv", "a", newline="")
     eval_log = csv.writer(eval_file)
     if eval_file.tell() == 0:
         eval_log.writerow(EVAL_FIELDS)
-    eval_env = make_env(args)
-    last = {"disc_loss": torch.tensor(float("nan")), "expert_D": torch.tensor(float("nan")),
-            "policy_D": torch.tensor(float("nan")), "model_loss": torch.tensor(float("nan")),
-            "q_loss": torch.tensor(float("nan")), "return": float("nan"), "model_error": float("nan"),
-            "entropy_real": torch.tensor(float("nan")), "entropy_gen": torch.tensor(float("nan"))}
-
-    def evaluate(step):
-        """Deterministic policy on the true (noisy) env; learned-vs-true reward correlation on these rollouts."""
-        rets, traj = [], {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}
-        for i in range(args.eval_episodes):
-            o, _ = eval_env.reset(seed=10_000_000 + i)  # the same episodes at every evaluation
-            done, ret = False, 0.0
-            while not done:
-                with torch.no_grad():
-                    a = actor.deterministic(actor(torch.as_tensor(o, dtype=torch.float32)[None])[0])[0].numpy()
-                o2, r, term, trunc, _ = eval_env.step(a)
-                for k, v in zip(traj, (o, a, o2, term, r)):
-                    traj[k].append(v)
-                ret += r
-                o, done = o2, term or trunc
-            rets.append(ret)
-        corr, r_corr = float("nan"), float("nan")
-        if use_disc:
-            o, a, o2 = (torch.as_tensor(np.asarray(traj[k]), dtype=torch.float32) for k in ("obs", "act", "next_obs"))
-            d = torch.as_tensor(np.asarray(traj["term"]), dtype=torch.bool).view(-1, 1)
-            with torch.no_grad():
-                f = shaped_f(o, a, *next_states_for_f(o, a, o2, d))
-                learned = policy_reward_from_logit(discriminator_logit(f, actor.log_prob(*actor(o), a)), f,
-                                                   args.policy_reward)
-                corr = pearson(learned.squeeze(-1).numpy(), traj["rew"])
-                r_corr = pearson(reward_net(reward_input(o, a)).squeeze(-1).numpy(), traj["rew"])
-        return np.asarray(rets), corr, r_corr
+    nan = torch.tensor(float("nan"))
+    last = {"disc_loss": nan, "expert_D": nan, "policy_D": nan, "model_loss": nan, "q_loss": nan,
+            "return": float("nan"), "entropy_real": nan, "entropy_gen": nan}
+    extra_alpha = extra_temperature(args.policy_reward) if use_disc else 0.0
 
     # ---- Algorithm 1 ----
     env_step_time, t0_step, t_start = 0.0, start_step, time.time()
     train_time, train_steps = 0.0, 0  # the STARTING_STEP phase excluded, for the speed benchmark
-    obs, _ = env.reset(seed=args.seed + episodes)
-    ep_ret, predicted_obs = 0.0, None
+    ep = Episode(env.reset(seed=args.seed + episodes)[0], count=episodes)
     model_error = float("nan")
     for global_step in range(start_step, args.total_timesteps):
         t_iter = time.perf_counter()
         training = global_step >= args.starting_step
-        # ---- interact (line 5); Section 4.2: sometimes act on the model-predicted state s_hat_t ----
-        with torch.no_grad():
-            actor_in = predicted_obs if predicted_obs is not None else torch.as_tensor(obs, dtype=torch.float32)[None]
-            action = actor.sample(*actor(actor_in))[0][0].numpy()
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        # line 6: D_env gets (s_t, a_t, s_{t+1}); a truncated episode keeps its real final s' and bootstraps
-        rb.add_batch(obs[None], action[None], next_obs[None], [reward], [terminated])
-        ep_ret += reward
-        predicted_obs = None
-        if terminated or truncated:
-            episodes += 1
-            last["train_return"] = ep_ret
-            obs, _ = env.reset(seed=args.seed + episodes)
-            ep_ret = 0.0
-        else:
-            if use_model and training and args.model_action_ratio > 0 and rng.random() < args.model_action_ratio:
-                predicted_obs = model.sample_next(torch.as_tensor(obs, dtype=torch.float32)[None],
-                                                  torch.as_tensor(action)[None])[0]
-            obs = next_obs
-
-        # ---- transition model: pre-training (t < STARTING_STEP) and Step 1, one MLE step on real data ----
+        interact(env, actor, model, ep, rb, rng, args.seed,
+                 args.model_action_ratio if use_model and training else 0.0)
         step = global_step + 1
         if use_model and (step in (args.starting_step, min(args.model_batch_size, args.starting_step))
                           or step % args.elite_every == 0):
-            model_error = refresh_model(step)
+            model_error = refresh_model(model, rb, args)
         if use_model and step % args.model_train_every == 0:
-            train_ids, _ = real_split(rb.size)
-            # bootstrap: every member draws its own batch
-            ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
-            o, a, o2, _, _ = rb.get(ids)
-            model_loss = model.loss(o, a, o2)
-            model_opt.zero_grad(set_to_none=True)
-            model_loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm, foreach=True)
-            model_opt.step()
-            model.weights_changed()
-            last["model_loss"] = model_loss.detach()
-
+            last["model_loss"] = update_model(model, model_opt, model_loss, rb, rng, args)
         if training:
             frac = linear_schedule(global_step, args.starting_step, ramp)
-            # ---- Step 1 (cont.): H-step synthetic rollouts from D_env states into D_gen ----
             if args.model_rollouts and use_model and global_step % args.rollout_every == 0:
-                with torch.no_grad():
-                    s = rb.get(rng.integers(0, rb.size, args.rollout_batch_size * args.rollout_every))[0]
-                    synthetic = []
-                    for _ in range(args.horizon):
-                        a = actor.sample(*actor(s))[0]
-                        s2 = model.sample_next(s, a, noise=args.rollout_sampling == "sample")[0]
-                        term = is_terminal(s2)
-                        ok = torch.isfinite(s2).all(-1)  # a diverged prediction is dropped, never stored
-                        synthetic.append((s[ok], a[ok], s2[ok], term[ok]))
-                        s = s2[~term]
-                        if len(s) == 0:
-                            break
-                    o, a, o2, d = (torch.cat(x).numpy() for x in zip(*synthetic))
-                    gen.add_batch(o, a, o2, np.zeros(len(o)), d)
-            n_gen = int(round(args.max_synthetic_ratio * frac * args.batch_size)) if gen.size else 0
-            n_real = args.batch_size - n_gen
-
-            # one D_env batch serves the discriminator and the real part of the SAC batch (tensors reused)
-            B = args.batch_size
-            env_o, env_a, env_o2, env_r, env_d = rb.get(rng.integers(0, rb.size, B))
-            gen_o, gen_a, gen_o2, _, gen_d = gen.get(gen.recent_indices(int(args.gen_buffer_size * frac), n_gen, rng))
-            sac_o, sac_a = torch.cat([env_o[:n_real], gen_o]), torch.cat([env_a[:n_real], gen_a])
-            sac_o2, sac_d = torch.cat([env_o2[:n_real], gen_o2]), torch.cat([env_d[:n_real], gen_d])
+                synthetic_rollouts(actor, model, is_terminal, rb, gen, rng,
+                                   args.rollout_batch_size * args.rollout_every, args)
+            batch = sample_batches(rb, gen, expert, rng, frac, args)
+            # one actor forward for every state of the step: log pi of the stored actions (the discriminator's
+            # pi term) and the reparameterised actions of SAC's actor loss
+            mean, log_std = actor(batch.obs)
             if use_disc:
-                e_idx = torch.from_numpy(rng.integers(0, len(expert["obs"]), B))
-                # rows of this step: [expert B | env B | gen n_gen]; disc = first 2B, SAC = env[:n_real] + gen
-                all_o = torch.cat([expert["obs"][e_idx], env_o, gen_o])
-                all_a = torch.cat([expert["actions"][e_idx], env_a, gen_a])
-                all_o2 = torch.cat([expert["next_obs"][e_idx], env_o2, gen_o2])
-                all_d = torch.cat([expert["terminated"][e_idx], env_d, gen_d])
-                sac_rows = torch.cat([torch.arange(B, B + n_real), torch.arange(2 * B, 2 * B + n_gen)])
+                inputs = discriminator_inputs(shaped, actor, model, is_terminal, batch, mean, log_std, args,
+                                              resample_negatives)
+                last.update(update_discriminator(shaped, disc_opt, disc_params, inputs, use_absorbing, args))
+                reward = learned_reward(shaped, inputs, batch.sac_rows, args)
             else:
-                all_o, sac_rows = sac_o, torch.arange(B)
-            # one actor forward for every state of the step: log pi(a|s) of the stored actions (the
-            # discriminator's pi term) and the reparameterised actions of the SAC actor loss
-            mean, log_std = actor(all_o)
-            sac_mean, sac_log_std = mean[sac_rows], log_std[sac_rows]
-            if use_disc:
-                with torch.no_grad():
-                    log_pi = actor.log_prob(mean, log_std, all_a)
-                    f_o, f_a, f_o2, f_d = all_o, all_a, all_o2, all_d
-                    disc_rows = torch.arange(2 * B)
-                    if resample_negatives:
-                        # D = exp(f) / (exp(f) + pi): its negatives must be drawn from this pi, or the optimal f
-                        # absorbs log pi / pi_old of stale replay actions; appended as rows [.. | env B fresh]
-                        a_neg, log_pi_neg = negative_samples(actor, mean[B:2 * B], log_std[B:2 * B], env_a,
-                                                             args.disc_negatives)
-                        f_o, f_a = torch.cat([all_o, env_o]), torch.cat([all_a, a_neg])
-                        f_o2, f_d = torch.cat([all_o2, env_o2]), torch.cat([all_d, env_d])
-                        log_pi = torch.cat([log_pi, log_pi_neg])
-                        disc_rows = torch.cat([torch.arange(B), torch.arange(len(all_o), len(all_o) + B)])
-                    # E_T samples for every (s, a) that needs f this step, in one model forward
-                    next_s, next_term = next_states_for_f(f_o, f_a, f_o2, f_d)
-
-                # ---- Step 2: discriminator, eq. (disc_loss), expert vs D_env ----
-                f = shaped_f(f_o[disc_rows], f_a[disc_rows], next_s[:, disc_rows], next_term[:, disc_rows])
-                logit = discriminator_logit(f, log_pi[disc_rows])
-                if use_absorbing:
-                    # each terminated transition also visits the absorbing state, with the same label
-                    l_abs = absorbing.logit.expand(2 * B)[f_d[disc_rows].squeeze(-1)]
-                    is_exp = torch.arange(2 * B)[f_d[disc_rows].squeeze(-1)] < B
-                    d_loss = disc_loss(torch.cat([logit[:B].squeeze(-1), l_abs[is_exp]]),
-                                       torch.cat([logit[B:].squeeze(-1), l_abs[~is_exp]]))
-                else:
-                    d_loss = disc_loss(logit[:B], logit[B:])
-                if args.grad_penalty > 0:
-                    d_loss = d_loss + args.grad_penalty * gradient_penalty(f_o[disc_rows], f_a[disc_rows], B)
-                disc_opt.zero_grad(set_to_none=True)
-                d_loss.backward()
-                nn.utils.clip_grad_norm_(disc_params, args.max_grad_norm, foreach=True)
-                disc_opt.step()
-                last["disc_loss"] = d_loss.detach()
-                last["expert_D"] = torch.sigmoid(logit[:B].detach()).mean()
-                last["policy_D"] = torch.sigmoid(logit[B:].detach()).mean()
-
-                # ---- Step 3: reward of the mixed batch from the updated discriminator ----
-                with torch.no_grad():
-                    f_sac = shaped_f(sac_o, sac_a, next_s[:, sac_rows], next_term[:, sac_rows])
-                    sac_r = policy_reward_from_logit(discriminator_logit(f_sac, log_pi[sac_rows]), f_sac,
-                                                     args.policy_reward)
-            else:
-                sac_r = env_r
-
-            # ---- Step 3 (cont.): SAC on the mixed batch; terminated s' do not bootstrap ----
-            alpha = log_alpha.detach().exp() + (extra_temperature(args.policy_reward) if use_disc else 0.0)
-            with torch.no_grad():
-                a2, log_pi2 = actor.sample(*actor(sac_o2))
-                q_next = torch.min(qf1_t(sac_o2, a2), qf2_t(sac_o2, a2)) - alpha * log_pi2
-                v_abs = absorbing_value(absorbing.logit.detach(), args.gamma) if use_absorbing else torch.zeros(1)
-                target = critic_target(sac_r, q_next, sac_d, args.gamma, v_abs)
-            q_loss = F.mse_loss(qf1(sac_o, sac_a), target) + F.mse_loss(qf2(sac_o, sac_a), target)
-            q_opt.zero_grad(set_to_none=True)
-            q_loss.backward()
-            nn.utils.clip_grad_norm_(q_params, args.max_grad_norm, foreach=True)
-            q_opt.step()
-            pi, log_pi = actor.sample(sac_mean, sac_log_std)
-            actor_loss = (alpha * log_pi - torch.min(qf1(sac_o, pi), qf2(sac_o, pi))).mean()
-            actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm, foreach=True)
-            actor_opt.step()
-            alpha_loss = -(log_alpha * (log_pi.detach() + target_entropy)).mean()
-            alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            alpha_opt.step()
-            with torch.no_grad():
-                torch._foreach_lerp_(q_target_params, q_params, args.tau)
-                # entropy estimates on real and on synthetic states (diagnostic: is the temperature driven by D_gen?)
-                last["entropy_real"] = -log_pi[:n_real].detach().mean()
-                last["entropy_gen"] = -log_pi[n_real:].detach().mean() if n_gen else torch.tensor(float("nan"))
-            last["q_loss"] = q_loss.detach()
+                reward = batch.env_reward
+            v_abs = (absorbing_value(absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward), args.gamma)
+                     if use_absorbing else torch.zeros(1))
+            last.update(update_sac(sac, batch, reward, mean[batch.sac_rows], log_std[batch.sac_rows], extra_alpha,
+                                   v_abs, args))
         dt = time.perf_counter() - t_iter
         env_step_time += dt
         if training:
             train_time, train_steps = train_time + dt, train_steps + 1
 
         # ---- evaluation, progress, checkpoints ----
+        sps = (step - t0_step) / max(env_step_time, 1e-9)
         if step % args.eval_every == 0 or step == args.total_timesteps:
-            rets, corr, r_corr = evaluate(step)
-            if rets.mean() > best_return:
-                best_return = float(rets.mean())
-            sps = (step - t0_step) / max(env_step_time, 1e-9)
+            rets, corr, r_corr = evaluate(eval_env, actor, shaped if use_disc else None, model, is_terminal, args)
+            best_return = max(best_return, float(rets.mean()))
             ratio = args.max_synthetic_ratio * linear_schedule(global_step, args.starting_step, ramp) \
                 if (args.model_rollouts and use_model and training) else 0.0
-            row = {"step": step, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
-                   "best_return": best_return, "reward_corr": corr, "R_corr": r_corr, "model_error": model_error,
-                   "disc_loss": float(last["disc_loss"]), "expert_D": float(last["expert_D"]),
-                   "policy_D": float(last["policy_D"]),
-                   "absorbing_logit": float(absorbing.logit.detach()) if use_absorbing else float("nan"),
-                   "alpha": float(log_alpha.detach().exp()), "synthetic_ratio": ratio,
-                   "entropy_real": float(last["entropy_real"]), "entropy_gen": float(last["entropy_gen"]),
-                   "sps": sps, "wall_s": time.time() - t_start}
+            row = eval_row(step, rets, corr, r_corr, best_return, model_error, last,
+                           float(shaped.absorbing.logit.detach()) if use_absorbing else float("nan"),
+                           float(sac.log_alpha.detach().exp()), ratio, sps, time.time() - t_start)
             eval_log.writerow([f"{row[k]:.6g}" if isinstance(row[k], float) else row[k] for k in EVAL_FIELDS])
             eval_file.flush()
             for k, v in row.items():
@@ -1007,13 +1185,10 @@ def main(args: Args) -> dict:
             writer.add_scalar("losses/q_loss", float(last["q_loss"]), step)
             last["return"] = row["return_mean"]
         if step % args.log_every == 0:
-            sps = (step - t0_step) / max(env_step_time, 1e-9)
-            print(f"{args.env_id} {Path(args.run_dir).name} step {step}: return {last['return']:.1f} "
-                  f"(best {best_return:.1f}) disc_loss {float(last['disc_loss']):.3f} model_err {model_error:.4f} "
-                  f"SPS {sps:.0f}", flush=True)
+            print(progress_line(args, step, last, best_return, model_error, sps), flush=True)
             writer.add_scalar("charts/SPS", sps, step)
         if step % args.checkpoint_every == 0 or step == args.total_timesteps:
-            checkpoint(step)
+            atomic_save(checkpoint_state(modules, sac, rb, gen, ep, step, best_return, rng, args), ckpt_path)
     eval_file.close()
     writer.close()
     env.close()

@@ -223,12 +223,10 @@ def test_elites_are_lowest_heldout_error_and_sampling_uses_only_elites():
     assert sorted(elites.tolist()) == [0, 2]
     assert mm.select_elites(torch.tensor([3.0, 1.0, 2.0, 0.5]), 2).tolist() == [3, 1]
     model.elites.copy_(elites)
-    model.weights_changed()
     samples = model.sample_next(s, a, num_samples=3)
     assert samples.shape == (3, 300, 2)
     assert ((samples - s2).abs().mean() < 2.0).item()  # member 1 would be off by about 5 in every row
     model.elites.copy_(torch.tensor([1, 1]))  # planted failure: the ruined member is visibly off
-    model.weights_changed()
     assert ((model.sample_next(s, a, 1) - s2).abs().mean() > 2.0).item()
 
 
@@ -236,9 +234,8 @@ def test_mean_rollouts_are_the_elite_mean_without_noise():
     model, _, _ = fit_ensemble(0.3, steps=200)
     s, a, _ = linear_gaussian_data(300, 0.3, seed=3)
     model.elites.copy_(torch.tensor([0, 0]))  # one member: its mean is the only possible answer
-    model.weights_changed()
     with torch.no_grad():
-        mean, _ = model(s.expand(1, -1, -1), a.expand(1, -1, -1), [(w[:1], b[:1]) for w, b in model.elite_params()])
+        mean, _ = model(s.expand(1, -1, -1), a.expand(1, -1, -1), torch.tensor([0]))
         det = model.sample_next(s, a, noise=False)[0]
         noisy = model.sample_next(s, a)[0]
     assert torch.allclose(det, s + mean[0], atol=1e-5)
@@ -246,22 +243,23 @@ def test_mean_rollouts_are_the_elite_mean_without_noise():
     assert (noisy - det).std().item() == pytest.approx(0.3, rel=0.3)
 
 
-def test_elite_weight_cache_follows_optimiser_steps():
+def test_elites_are_picked_at_forward_time_after_optimiser_steps():
+    """No cached copy of the elites' weights: a prediction after an optimiser step or an elite change uses
+    the current weights of the current elites."""
     torch.manual_seed(0)
     model = mm.GaussianEnsemble(3, 2, 1, 8, 2)
     opt = torch.optim.Adam(model.parameters(), lr=0.5, fused=True)
     s, a, s2 = linear_gaussian_data(64, 0.3)
-    first = [w.clone() for w, _ in model.elite_params()]
+    x = (s[None].expand(2, -1, -1), a[None].expand(2, -1, -1))
+    before = model(*x, model.elites)[0]
     model.loss(s.expand(3, -1, -1), a.expand(3, -1, -1), s2.expand(3, -1, -1)).backward()
     opt.step()
-    assert torch.equal(model.elite_params()[0][0], first[0])  # cached until told
-    model.weights_changed()
-    after = [w for w, _ in model.elite_params()]
-    assert not torch.equal(first[0], after[0])  # a stale cache would return the old weights
-    assert torch.equal(after[0], model.weights[0][model.elites])
+    after = model(*x, model.elites)[0]
+    assert not torch.equal(before, after)  # a stale copy of the weights would give the old prediction
+    every = model(s[None].expand(3, -1, -1), a[None].expand(3, -1, -1))[0]
+    assert torch.equal(after, every[:2])
     model.elites.copy_(torch.tensor([2, 0]))
-    model.weights_changed()
-    assert torch.equal(model.elite_params()[0][0], model.weights[0][torch.tensor([2, 0])])
+    assert torch.equal(model(*x, model.elites)[0], every[torch.tensor([2, 0])])
 
 
 def test_terminal_fn_matches_env():

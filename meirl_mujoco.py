@@ -66,36 +66,28 @@ class Args:
     """STARTING_STEP: model-only pre-training steps (default: 1,000 pendulums, 10,000 others)"""
     # ---- method and ablations ----
     reward_shaping: Shaping = "transition-aware"
-    """f(s,a): transition-aware R + g E_T[phi(s')] - phi (paper), none = R(s,a) (DAC),
-    state-only = R(s) (AIRL state-only row of the paper's Table 1), sampled-next-state = R + g phi(s') - phi"""
+    """f(s,a): transition-aware R + g E_T[phi(s')] - phi (paper); none R(s,a); state-only R(s); sampled-next-state"""
     model_rollouts: bool = True
-    """H-step synthetic rollouts into D_gen for SAC (--no-model-rollouts: the paper's mbirl_sac)"""
+    """H-step model rollouts into D_gen for SAC (off: the paper's mbirl_sac)"""
     terminal_handling: Literal["absorbing", "mask"] = "absorbing"
-    """after a termination: absorbing = DAC's absorbing state, whose reward (a learned discriminator logit)
-    the critic bootstraps as r_abs / (1 - gamma); mask = no bootstrap, zero reward (survival bias, NOTES.md)"""
+    """after a termination: DAC's absorbing state with a learned logit, or mask (no bootstrap, zero reward)"""
     absorbing_lr: float = 3e-2
-    """learning rate of the absorbing state's logit (one scalar, so Adam moves it about this much per step; at 3e-4
-    it stayed above the policy's per-step logits and dying paid, see docs/meirl_mujoco.md)"""
+    """learning rate of the absorbing state's logit"""
     disc_negatives: Literal["policy-actions", "replay"] = "policy-actions"
-    """the discriminator's policy samples: D_env states with actions drawn from the current pi (policy-actions),
-    or the stored D_env actions of older policies (replay; the literal reading of Algorithm 1, which makes the
-    optimal f depend on pi / pi_old and blow up, see docs/meirl_mujoco.md). sampled-next-state always uses replay"""
+    """discriminator negatives: D_env states with actions of the current pi, or the stored replay actions"""
     method: Literal["meirl", "dac"] = "meirl"
-    """meirl = the flags below; dac = faithful DAC (Kostrikov et al. 2019): sets disc-form gail, reward-shaping none,
-    no model, replay negatives, gradient penalty 10, absorbing states, reward log D - log(1 - D), SAC learner"""
+    """meirl: the flags below; dac: faithful DAC (Kostrikov et al. 2019) on SAC, overriding the method flags"""
     disc_form: Literal["airl", "gail"] = "airl"
-    """discriminator: airl = exp f / (exp f + pi(a|s)) (paper, eq. (equation::discriminator)); gail = sigmoid(f)"""
+    """discriminator: airl exp f / (exp f + pi(a|s)) (paper); gail sigmoid(f)"""
     policy_reward: Literal["logit", "soft-logit", "f", "gail"] = "soft-logit"
-    """SAC reward: logit = log D - log(1-D) = f - log pi(a|s) per stored (s, a) (paper, Section 4.1); soft-logit =
-    the same objective with its -log pi taken as one more unit of SAC temperature (reward f, temperature alpha + 1);
-    f = f alone, temperature alpha (the entropy counted once, NOTES.md); gail = -log(1 - D), positive (GAIL)"""
+    """SAC reward: logit log D - log(1-D) (paper); soft-logit f at temperature alpha + 1; f; gail -log(1 - D)"""
     plain_sac: bool = False
-    """train SAC on the true env reward: no discriminator, no model (speed baseline, oracle)"""
+    """SAC on the true env reward, no discriminator or model (oracle and speed baseline)"""
     # ---- SAC (hyper-parameter table) ----
     gamma: float = 0.99
     """discount factor"""
     tau: float = 0.005
-    """target-critic smoothing coefficient (CleanRL default; not in the table)"""
+    """target-critic smoothing coefficient"""
     batch_size: int = 128
     """minibatch size of SAC, the discriminator (per side) and the model (per member)"""
     buffer_size: int = 1_000_000
@@ -169,7 +161,9 @@ class Args:
     threads: int = 1
     """torch CPU threads"""
     compile: bool = False
-    """compile the hot update steps with torch.compile (falls back to eager with a warning)"""
+    """compile the losses of the model, critic and actor steps with torch.compile (eager after a warning if it fails)"""
+    model_bf16: bool = False
+    """bfloat16 autocast for the model's maximum-likelihood step (fast on CPUs with AMX; changes the numbers)"""
 
 
 DAC_PRESET = dict(disc_form="gail", reward_shaping="none", model_rollouts=False, model_action_ratio=0.0,
@@ -300,7 +294,8 @@ def negative_samples(actor, mean, log_std, stored_actions, kind: str):
 
 def policy_reward_from_logit(logit, f, kind: str):
     """Section 4.1: log D - log(1 - D) = logit = f - log pi; 'soft-logit' moves the -log pi into SAC's temperature
-    (see extra_temperature) and 'f' drops it (NOTES.md: entropy counted twice), so both pay f per step."""
+    (see extra_temperature) and 'f' drops it (SAC adds its own entropy bonus, so the logit's -log pi would count
+    the entropy twice); 'gail' pays GAIL's -log(1 - D) = softplus(logit), positive, so it favours survival."""
     if kind == "gail":
         return F.softplus(logit)  # -log(1 - D) = log(1 + e^logit)
     return logit if kind == "logit" else f
@@ -345,7 +340,7 @@ def squashed_gaussian_log_prob(x, mean, log_std, action_scale):
 
 def action_to_pre_tanh(action, action_scale, action_bias, eps=1e-6):
     """atanh of the action in [-1, 1], clipped inside the bounds first so that expert actions at
-    +-1 get a finite log-probability (NOTES.md; imitation PR #444)."""
+    +-1 get a finite log-probability (at |a| = 1 the atanh is infinite)."""
     y = ((action - action_bias) / action_scale).clamp(-1.0 + eps, 1.0 - eps)
     return torch.atanh(y)
 
@@ -431,7 +426,7 @@ class SoftQNetwork(nn.Module):
 
 
 class Normaliser(nn.Module):
-    """Fixed per-dimension affine map; the same one is applied to s and s' (NOTES.md: otherwise
+    """Fixed per-dimension affine map; the same one is applied to s and s' (otherwise
     gamma phi(s') - phi(s) stops telescoping)."""
 
     def __init__(self, dim):
@@ -755,6 +750,15 @@ class Batch:
 # ----------------------------------------------------------------------------------------------
 # Algorithm 1, one function per step
 # ----------------------------------------------------------------------------------------------
+EVAL_SEED_BASE = 10_000_000  # evaluation episodes: the same ones every time, never a demonstration's (seeds 0..N-1)
+
+
+def training_episode_seed(seed: int, episode: int) -> int:
+    """Env seed of training episode `episode` of run `seed`: hashed, so the streams of different run seeds,
+    of the demonstrations (demo seeds 0, 1, ...) and of evaluation (EVAL_SEED_BASE + i) do not overlap."""
+    return int(np.random.SeedSequence([seed, episode, 0x7EA1]).generate_state(1)[0])
+
+
 def interact(env, actor: Actor, model, ep: Episode, rb: ReplayBuffer, rng, seed: int, mix_ratio: float) -> None:
     """Lines 5-6: act with pi, store (s_t, a_t, s_{t+1}) in D_env. Section 4.2: with probability mix_ratio
     the next action is taken on the model-predicted state s_hat_{t+1} instead of the observed one."""
@@ -769,7 +773,7 @@ def interact(env, actor: Actor, model, ep: Episode, rb: ReplayBuffer, rng, seed:
     if terminated or truncated:
         ep.count += 1
         ep.last_return, ep.ret = ep.ret, 0.0
-        ep.obs, _ = env.reset(seed=seed + ep.count)
+        ep.obs, _ = env.reset(seed=training_episode_seed(seed, ep.count))
         return
     if mix_ratio > 0 and rng.random() < mix_ratio:
         ep.predicted_obs = model.sample_next(torch.as_tensor(ep.obs, dtype=torch.float32)[None],
@@ -799,11 +803,12 @@ def refresh_model(model: GaussianEnsemble, rb: ReplayBuffer, args: Args) -> floa
 
 def update_model(model: GaussianEnsemble, model_opt, model_loss, rb: ReplayBuffer, rng, args: Args):
     """Step 1 (and the STARTING_STEP pre-training): one maximum-likelihood step of T_hat on D_env, every
-    member on its own bootstrapped batch."""
+    member on its own bootstrapped batch (in bfloat16 matmuls with --model-bf16)."""
     train_ids, _ = real_split(rb.size, args.holdout_every)
     ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
     o, a, o2, _, _ = rb.get(ids)
-    loss = model_loss(o, a, o2)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.model_bf16):
+        loss = model_loss(o, a, o2)
     model_opt.zero_grad(set_to_none=True)
     loss.backward()
     nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm, foreach=True)
@@ -907,7 +912,31 @@ def learned_reward(shaped: ShapedReward, inputs, sac_rows, args: Args):
     return policy_reward_from_logit(discriminator_logit(f, log_pi[sac_rows], args.disc_form), f, args.policy_reward)
 
 
-def update_sac(sac: SAC, batch: Batch, reward, mean, log_std, extra_alpha: float, v_abs, args: Args) -> dict:
+def critic_loss(qf1, qf2, obs, act, target):
+    """SAC's twin-critic regression to the soft Bellman target."""
+    return F.mse_loss(qf1(obs, act), target) + F.mse_loss(qf2(obs, act), target)
+
+
+def actor_loss(qf1, qf2, obs, pi, log_pi, alpha):
+    """SAC's policy loss E[alpha log pi(a|s) - min_i Q_i(s, a)], a reparameterised."""
+    return (alpha * log_pi - torch.min(qf1(obs, pi), qf2(obs, pi))).mean()
+
+
+@dataclasses.dataclass
+class Kernels:
+    """The loss functions of the hot steps: eager, or compiled with --compile."""
+    model_loss: object
+    critic_loss: object
+    actor_loss: object
+
+
+def make_kernels(model: GaussianEnsemble, enabled: bool) -> Kernels:
+    return Kernels(compiled(model.loss, enabled, "the model loss"), compiled(critic_loss, enabled, "the critic loss"),
+                   compiled(actor_loss, enabled, "the actor loss"))
+
+
+def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, extra_alpha: float, v_abs,
+               args: Args) -> dict:
     """Step 3: one SAC step on the mixed D_env + D_gen rows; a terminated s' bootstraps from the absorbing value
     (0 with --terminal-handling mask). mean, log_std: the actor's outputs on these rows, already computed."""
     rows = batch.sac_rows
@@ -918,15 +947,15 @@ def update_sac(sac: SAC, batch: Batch, reward, mean, log_std, extra_alpha: float
         q_next = torch.min(sac.qf1_t(next_obs, a2), sac.qf2_t(next_obs, a2)) - alpha * log_pi2
         target = critic_target(reward, q_next, term, args.gamma, v_abs)
     q_params = sac.q_opt.param_groups[0]["params"]
-    q_loss = F.mse_loss(sac.qf1(obs, act), target) + F.mse_loss(sac.qf2(obs, act), target)
+    q_loss = kernels.critic_loss(sac.qf1, sac.qf2, obs, act, target)
     sac.q_opt.zero_grad(set_to_none=True)
     q_loss.backward()
     nn.utils.clip_grad_norm_(q_params, args.max_grad_norm, foreach=True)
     sac.q_opt.step()
     pi, log_pi = sac.actor.sample(mean, log_std)
-    actor_loss = (alpha * log_pi - torch.min(sac.qf1(obs, pi), sac.qf2(obs, pi))).mean()
+    loss = kernels.actor_loss(sac.qf1, sac.qf2, obs, pi, log_pi, alpha)
     sac.actor_opt.zero_grad(set_to_none=True)
-    actor_loss.backward()
+    loss.backward()
     nn.utils.clip_grad_norm_(sac.actor.parameters(), args.max_grad_norm, foreach=True)
     sac.actor_opt.step()
     alpha_loss = -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean()
@@ -949,7 +978,7 @@ def evaluate(eval_env, actor: Actor, shaped: ShapedReward | None, model, is_term
     learned-vs-true reward correlation on these rollouts (of the SAC reward, and of R alone)."""
     rets, traj = [], {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}
     for i in range(args.eval_episodes):
-        o, _ = eval_env.reset(seed=10_000_000 + i)
+        o, _ = eval_env.reset(seed=EVAL_SEED_BASE + i)
         done, ret = False, 0.0
         while not done:
             with torch.no_grad():
@@ -1092,7 +1121,7 @@ def main(args: Args) -> dict:
         shaped.norm.set(expert["obs"])  # R and phi see states normalised by the expert data: fixed for the run
     model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites)
     model_opt = torch.optim.Adam(model.parameters(), lr=args.model_lr, fused=True)
-    model_loss = compiled(model.loss, args.compile, "the model loss")
+    kernels = make_kernels(model, args.compile)
 
     # ---- buffers: D_env (with a held-out split for the model), D_gen ----
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
@@ -1128,7 +1157,7 @@ def main(args: Args) -> dict:
     # ---- Algorithm 1 ----
     env_step_time, t0_step, t_start = 0.0, start_step, time.time()
     train_time, train_steps = 0.0, 0  # the STARTING_STEP phase excluded, for the speed benchmark
-    ep = Episode(env.reset(seed=args.seed + episodes)[0], count=episodes)
+    ep = Episode(env.reset(seed=training_episode_seed(args.seed, episodes))[0], count=episodes)
     model_error = float("nan")
     for global_step in range(start_step, args.total_timesteps):
         t_iter = time.perf_counter()
@@ -1140,7 +1169,7 @@ def main(args: Args) -> dict:
                           or step % args.elite_every == 0):
             model_error = refresh_model(model, rb, args)
         if use_model and step % args.model_train_every == 0:
-            last["model_loss"] = update_model(model, model_opt, model_loss, rb, rng, args)
+            last["model_loss"] = update_model(model, model_opt, kernels.model_loss, rb, rng, args)
         if training:
             frac = linear_schedule(global_step, args.starting_step, ramp)
             if args.model_rollouts and use_model and global_step % args.rollout_every == 0:
@@ -1159,7 +1188,7 @@ def main(args: Args) -> dict:
                 reward = batch.env_reward
             v_abs = (absorbing_value(absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward), args.gamma)
                      if use_absorbing else torch.zeros(1))
-            last.update(update_sac(sac, batch, reward, mean[batch.sac_rows], log_std[batch.sac_rows], extra_alpha,
+            last.update(update_sac(sac, kernels, batch, reward, mean[batch.sac_rows], log_std[batch.sac_rows], extra_alpha,
                                    v_abs, args))
         dt = time.perf_counter() - t_iter
         env_step_time += dt

@@ -36,10 +36,15 @@ import sac_expert  # noqa: E402
 
 EXPERT_SAC = "plain SAC (sac_expert.py)"
 SMALL_SAC = "plain SAC (meirl_mujoco --plain-sac)"
+BASELINE = "ME-IRL (paper settings) at --baseline-commit"
 VARIANTS = {
     EXPERT_SAC: None,
     SMALL_SAC: {"plain_sac": True},
+    BASELINE: {},
     "ME-IRL (paper settings)": {},
+    "ME-IRL --compile": {"compile": True},
+    "ME-IRL --model-bf16": {"model_bf16": True},
+    "ME-IRL --model-bf16 --rollout-every 10": {"model_bf16": True, "rollout_every": 10},
     "ME-IRL --rollout-every 10": {"rollout_every": 10},
     "ME-IRL --rollout-every 10 --model-train-every 4": {"rollout_every": 10, "model_train_every": 4},
     "DAC (--reward-shaping none --no-model-rollouts --model-action-ratio 0)": {
@@ -59,6 +64,8 @@ class Bench:
     """seed of every variant"""
     variants: tuple[str, ...] = tuple(VARIANTS)
     """which variants to run (names as in VARIANTS)"""
+    baseline_commit: str | None = None
+    """git commit whose meirl_mujoco.py is timed as the baseline variant (checked out in a temporary worktree)"""
     machine_note: str = "2-core machine"
     """free text about the machine's load, written under the table"""
     out: str = "results/mujoco/bench_speed"
@@ -74,6 +81,20 @@ def random_actor_demos(env_id: str, folder: Path) -> Path:
     return md.collect_demos(env_id, 0.5, 10, 0, expert=folder / "actor.pt", out=folder / "demo.npz", progress=False)
 
 
+def baseline_module(commit: str, folder: Path):
+    """meirl_mujoco.py as it was at `commit`, imported under another name from a temporary git worktree."""
+    import importlib.util
+    import subprocess
+
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(folder), commit], check=True,
+                   capture_output=True)
+    spec = importlib.util.spec_from_file_location("meirl_mujoco_baseline", folder / "meirl_mujoco.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
 def main(b: Bench) -> int:
     unknown = [v for v in b.variants if v not in VARIANTS]
     if unknown or b.steps <= 0 or b.starting_step <= 0:
@@ -86,6 +107,11 @@ def main(b: Bench) -> int:
         tmp = Path(tmp)
         demo = random_actor_demos(b.env_id, tmp)
         for i, name in enumerate(b.variants):
+            module = mm
+            if name == BASELINE:
+                if b.baseline_commit is None:
+                    continue
+                module = baseline_module(b.baseline_commit, tmp / "baseline")
             if VARIANTS[name] is None:
                 se_args = sac_expert.Args(env_id=b.env_id, seed=b.seed, total_timesteps=b.starting_step + b.steps,
                                           learning_starts=b.starting_step, eval_every=10**9, checkpoint_every=10**9,
@@ -97,17 +123,23 @@ def main(b: Bench) -> int:
                 print(f"{name}: {t['learning_sps']:.1f} env steps/s over {t['learning_steps']} training steps",
                       flush=True)
                 continue
-            args = mm.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=b.starting_step + b.steps,
+            args = module.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=b.starting_step + b.steps,
                            starting_step=b.starting_step, eval_every=10**9, eval_episodes=1, log_every=10**9,
                            checkpoint_every=10**9, run_dir=str(tmp / f"run{i}"), **VARIANTS[name])
-            out = mm.main(args)
+            out = module.main(args)
             rows.append({"variant": name, "env_id": b.env_id, "timed_steps": out["train_steps"],
                          "sps": round(out["train_sps"], 1)})
             print(f"{name}: {out['train_sps']:.1f} env steps/s over {out['train_steps']} training steps", flush=True)
-    for key, ref in (("cost_vs_expert_sac", EXPERT_SAC), ("cost_vs_small_sac", SMALL_SAC)):
+        if b.baseline_commit is not None:
+            import subprocess
+
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp / "baseline")],
+                           capture_output=True)
+    for key, ref in (("cost_vs_expert_sac", EXPERT_SAC), ("cost_vs_small_sac", SMALL_SAC), ("speedup_vs_baseline", BASELINE)):
         base = next((r["sps"] for r in rows if r["variant"] == ref), float("nan"))
         for r in rows:
-            r[key] = round(base / r["sps"], 2) if r["sps"] else float("nan")
+            r[key] = round((r["sps"] / base) if key == "speedup_vs_baseline" else (base / r["sps"]), 2) \
+                if r["sps"] else float("nan")
     out = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
@@ -116,9 +148,12 @@ def main(b: Bench) -> int:
         w.writerows(rows)
     machine = (f"{platform.machine()} CPU, torch {torch.__version__}, 1 torch thread, {b.machine_note}")
     lines = [f"Speed on {b.env_id}: {b.steps} timed steps after {b.starting_step} pre-training steps, seed {b.seed}; "
-             f"{machine}.", "", "| variant | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC |",
-             "|---|---:|---:|---:|"]
-    lines += [f"| {r['variant']} | {r['sps']} | {r['cost_vs_expert_sac']}x | {r['cost_vs_small_sac']}x |"
+             f"{machine}.", "", "| variant | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC | speed vs baseline |",
+             "|---|---:|---:|---:|---:|"]
+    if b.baseline_commit is not None:
+        lines[0] += f" Baseline: meirl_mujoco.py at commit {b.baseline_commit[:12]}."
+    lines += [f"| {r['variant']} | {r['sps']} | {r['cost_vs_expert_sac']}x | {r['cost_vs_small_sac']}x | "
+              f"{r['speedup_vs_baseline']}x |"
               for r in rows]
     text = "\n".join(lines) + "\n"
     out.with_suffix(".md").write_text(text)

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from runfiles import UsageError
+
 ROOT = Path(__file__).resolve().parent
 EXPERT_DIR = ROOT / "experts"
 MANIFEST = EXPERT_DIR / "manifest.json"
@@ -42,8 +44,8 @@ DEMO_FORMAT_VERSION = 1
 NoiseMode = Literal["action", "state"]
 
 
-class DemoError(ValueError):
-    """Raised for bad demonstration files or arguments; its message is one line for the user."""
+# bad demonstration files or arguments: one line for the user (the name other modules import)
+DemoError = UsageError
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,233 @@
+"""Run files shared by every command line: checkpoints with digests, resumable logs, output checks.
+
+- `UsageError`: a user's mistake; each script's __main__ prints `error: <message>` and exits 2.
+- `atomic_save` / `load_checkpoint`: a checkpoint is written to a temporary file, synced, and
+  renamed into place beside a sha256 digest; the previous checkpoint is kept as `<name>.prev.pt`.
+  Loading verifies the digest and falls back to the previous checkpoint with one warning line.
+- `truncate_csv`: on resume, log rows written after the checkpoint's step are cut away.
+- `check_writable_dir`, `check_resume_args`: refuse bad output dirs and run-altering resume changes
+  before any long computation starts.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+
+class UsageError(ValueError):
+    """A user's mistake; its message is one line naming the problem and the fix."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Digests and checkpoints
+# ----------------------------------------------------------------------------------------------
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def digest_path(path) -> Path:
+    return Path(str(path) + ".sha256")
+
+
+def previous_path(path) -> Path:
+    return Path(path).with_suffix(".prev.pt")
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _read_digest(path: Path) -> str | None:
+    try:
+        return path.read_text().split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+def atomic_save(obj, path) -> None:
+    """torch.save `obj` so that a kill at any instant leaves a checkpoint that loads.
+
+    Order: the new file and its digest are written as temporaries; the current checkpoint moves to
+    `.prev.pt`, then its digest; then the new digest and file move into place. A file verifies
+    against either digest on disk, so every intermediate state holds at least one good checkpoint.
+    """
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        digest = sha256_file(tmp)
+        prev = previous_path(path)
+        if path.exists():
+            os.replace(path, prev)
+            if digest_path(path).exists():
+                os.replace(digest_path(path), digest_path(prev))
+        _write_text_atomic(digest_path(path), f"{digest}  {path.name}\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def load_checkpoint(path, **torch_load_kwargs):
+    """Load a checkpoint written by atomic_save, verified by its digest.
+
+    A missing, unverifiable or unreadable checkpoint falls back to `.prev.pt` with one warning line
+    on stderr; UsageError if neither loads. A checkpoint with no digest on disk at all (written
+    before digests existed) loads unverified, with a warning.
+    """
+    import torch
+
+    path = Path(path)
+    prev = previous_path(path)
+    torch_load_kwargs.setdefault("map_location", "cpu")
+    torch_load_kwargs.setdefault("weights_only", False)
+    digests = {d for d in (_read_digest(digest_path(path)), _read_digest(digest_path(prev))) if d}
+    problems = []
+    for candidate in (path, prev):
+        if not candidate.is_file():
+            problems.append(f"{candidate.name} is missing")
+            continue
+        if digests and sha256_file(candidate) not in digests:
+            problems.append(f"{candidate.name} does not match its sha256 digest")
+            continue
+        try:
+            obj = torch.load(candidate, **torch_load_kwargs)
+        except Exception as e:  # a truncated or garbled file: pickle, zip and torch errors alike
+            problems.append(f"{candidate.name} is unreadable ({type(e).__name__})")
+            continue
+        if candidate == prev:
+            print(f"warning: {problems[0]}; resuming from the previous checkpoint {prev}", file=sys.stderr)
+        elif not digests:
+            print(f"warning: {path} has no sha256 digest beside it; loaded unverified", file=sys.stderr)
+        return obj
+    raise UsageError(f"no usable checkpoint in {path.parent}: {'; '.join(problems)}; start a new --run-dir")
+
+
+def remove_stale_tmp(folder) -> list[Path]:
+    """Delete the *.tmp files a kill left behind in `folder`; returns what was removed."""
+    folder = Path(folder)
+    stale = sorted(folder.glob("*.tmp")) if folder.is_dir() else []
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
+# ----------------------------------------------------------------------------------------------
+# Logs
+# ----------------------------------------------------------------------------------------------
+def _step_of(row: list[str]) -> float:
+    try:
+        return float(row[0])
+    except (IndexError, ValueError):
+        return math.nan
+
+
+def truncate_csv(path, max_step: int) -> None:
+    """On resume, keep the header and the rows with step <= max_step, each once.
+
+    A row cut short by a kill (fewer fields than the header) is dropped as well.
+    """
+    path = Path(path)
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    width = len(rows[0])
+    keep = rows[:1] + [r for r in rows[1:] if len(r) == width and _step_of(r) <= max_step]
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "w", newline="") as f:
+        csv.writer(f).writerows(keep)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checks made before a run starts
+# ----------------------------------------------------------------------------------------------
+def check_writable_dir(path, flag: str = "--run-dir") -> Path:
+    """Refuse an output dir that is a file, lies under a file, or cannot be written; creates nothing."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {path} is a file, not a directory; choose another {flag}")
+    existing = path
+    while not existing.exists():
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UsageError(f"{flag} {path} lies under {existing}, which is a file; choose another {flag}")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {path}: {existing} is not writable; choose another {flag}")
+    return path
+
+
+def _normalise(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
+def check_resume_args(stored: dict, new: dict, may_grow=("total_timesteps",), ignore=(),
+                      defaults: dict | None = None) -> tuple[list[str], str | None]:
+    """Compare a resumed run's arguments with the ones its checkpoint was written with.
+
+    Returns (changed, note): `changed` lists the fields whose new value alters the run (a field in
+    `may_grow` alters it only when it shrinks); `note` says which fields grew, or is None. Fields in
+    `ignore` never alter the run; a field the stored record lacks is compared with `defaults`.
+    """
+    changed, grown = [], []
+    for key in sorted(new):
+        if key in ignore:
+            continue
+        if key in stored:
+            old = stored[key]
+        elif defaults is not None and key in defaults:
+            old = defaults[key]
+        else:
+            changed.append(key)
+            continue
+        old, value = _normalise(old), _normalise(new[key])
+        if old == value:
+            continue
+        if key in may_grow and isinstance(old, (int, float)) and isinstance(value, (int, float)) and value > old:
+            grown.append(f"--{key.replace('_', '-')} {old} -> {value}")
+        else:
+            changed.append(key)
+    note = f"extending the run: {', '.join(grown)}" if grown else None
+    return changed, note
+
+
+def flag_names(fields) -> str:
+    return ", ".join(f"--{f.replace('_', '-')}" for f in fields)

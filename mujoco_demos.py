@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import sys
 import tempfile
@@ -118,6 +119,7 @@ def make_env(env_id: str, noise_std: float = 0.5, noise_mode: NoiseMode = "actio
 # Expert actor (the architecture sac_expert.py trains and ships)
 # ----------------------------------------------------------------------------------------------
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 class Actor(nn.Module):
@@ -141,14 +143,22 @@ class Actor(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
         return self.mean(h), log_std
 
-    def get_action(self, obs):
+    def sample(self, obs, eps):
+        """Squashed-Gaussian action from standard-normal draws `eps` [batch, act_dim], its log-prob,
+        and the deterministic action. The arithmetic is torch.distributions.Normal's rsample and
+        log_prob, term by term, without its argument validation."""
         mean, log_std = self(obs)
-        normal = torch.distributions.Normal(mean, log_std.exp())
-        x = normal.rsample()
+        std = log_std.exp()
+        x = mean + eps * std
         y = torch.tanh(x)
         action = y * self.action_scale + self.action_bias
-        log_prob = normal.log_prob(x) - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)
+        normal_log_prob = -((x - mean) ** 2) / (2 * std**2) - std.log() - LOG_SQRT_2PI
+        log_prob = normal_log_prob - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)
         return action, log_prob.sum(1, keepdim=True), torch.tanh(mean) * self.action_scale + self.action_bias
+
+    def get_action(self, obs):
+        """sample() with fresh draws from torch's global generator."""
+        return self.sample(obs, torch.empty(obs.shape[0], self.act_dim).normal_())
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:

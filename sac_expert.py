@@ -1,31 +1,36 @@
 """SAC expert for the (stochastic) MuJoCo tasks, CleanRL-style, correct on gymnasium 1.x.
 
     python sac_expert.py --env-id Hopper-v4 --noise-std 0.5 --total-timesteps 300000
-    python sac_expert.py --env-id Hopper-v4 --noise-std 0.5 --total-timesteps 500000 --resume
+    python sac_expert.py --env-id Hopper-v4 --noise-std 0.5 --total-timesteps 500000 --resume --ship
 
 Differences from cleanrl/sac_continuous_action.py that matter on gymnasium 1.x:
 - one env, stepped by hand: a time-limit truncation stores the true final observation as s' and
   keeps bootstrapping (only `terminated` stops it); the env is reset after either.
 - the dynamics noise (mujoco_demos.GaussianDynamicsNoise) is hidden from the agent: the buffer
   holds the action the actor chose.
-- a full checkpoint (networks, optimisers, alpha, replay buffer, RNG states, counters) every
-  --checkpoint-every steps, written atomically; --resume continues from it (a resumed run starts
-  a fresh episode, so it is reproducible but not bit-identical to an uninterrupted one).
-- the best actor by periodic evaluation is kept and, at the end, evaluated on 50 fresh episodes
-  and shipped to experts/ with a manifest entry.
+- a full checkpoint (networks, optimisers, alpha, replay buffer, every RNG, the episode in progress
+  with its MuJoCo state) every --checkpoint-every steps, through runfiles (digest, previous kept);
+  --resume continues from it and reproduces the uninterrupted run exactly on the CPU.
+- the best actor by periodic evaluation is kept; with --ship it is evaluated at the end on
+  --final-eval-episodes fresh episodes and replaces the expert in experts/ only if it beats that
+  expert on the same episodes.
+- --compile runs the SAC losses through torch.compile (eager if compilation fails).
 """
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
 import os
 import random
+import shlex
 import sys
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -33,6 +38,8 @@ import torch.nn.functional as F
 import tyro
 
 import mujoco_demos as md
+import runfiles as rf
+from runfiles import UsageError
 
 
 @dataclasses.dataclass
@@ -74,17 +81,26 @@ class Args:
     eval_episodes: int = 10
     """episodes per periodic evaluation"""
     final_eval_episodes: int = 50
-    """episodes for the final evaluation written to the manifest"""
+    """episodes (seeds 100000, 100001, ...) on which --ship compares the new and the shipped expert"""
     checkpoint_every: int = 10_000
     """full checkpoint every this many steps"""
     run_dir: str | None = None
     """where checkpoints and logs go (default runs/experts/<env>__std<s>__seed<seed>)"""
     resume: bool = False
     """continue from run_dir/checkpoint.pt"""
-    ship: bool = True
-    """copy the best actor to experts/ and update experts/manifest.json at the end"""
+    ship: bool = False
+    """at the end, replace experts/<env>__std<s>.pt if the best actor beats it"""
     threads: int = 1
     """torch CPU threads (1 lets two trainings share two cores)"""
+    compile: bool = False
+    """compile the SAC losses with torch.compile"""
+
+
+# flags that never change what a run computes: a resume may change them freely
+RESUME_FREE = ("resume", "run_dir", "ship", "threads", "compile", "checkpoint_every", "final_eval_episodes")
+FINAL_EVAL_SEED = 100_000
+PERIODIC_EVAL_SEED = 10_000_000
+BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "dones")
 
 
 class SoftQNetwork(nn.Module):
@@ -123,194 +139,414 @@ class ReplayBuffer:
 
     def state(self):
         n = len(self)
-        return {"pos": self.pos, "full": self.full, **{k: getattr(self, k)[:n].copy() for k in
-                ("obs", "next_obs", "actions", "rewards", "dones")}}
+        return {"pos": self.pos, "full": self.full, **{k: getattr(self, k)[:n].copy() for k in BUFFER_FIELDS}}
 
     def load(self, s):
         n = len(s["obs"])
         if n > self.capacity:
-            raise ValueError(f"checkpoint buffer holds {n} transitions, more than --buffer-size {self.capacity}")
-        for k in ("obs", "next_obs", "actions", "rewards", "dones"):
+            raise UsageError(f"the checkpoint's buffer holds {n} transitions, more than --buffer-size {self.capacity}")
+        for k in BUFFER_FIELDS:
             getattr(self, k)[:n] = s[k]
         # a buffer saved exactly full continues in a larger one by appending, not by overwriting
         self.pos, self.full = (s["pos"], True) if n == self.capacity else (n, False)
 
 
+# ----------------------------------------------------------------------------------------------
+# Argument checks
+# ----------------------------------------------------------------------------------------------
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def memory_estimate(args: Args, obs_dim: int, act_dim: int) -> int:
+    """Bytes the run holds: the replay buffer twice (it is copied into each checkpoint) plus five
+    networks and Adam's two moments for three of them."""
+    buffer = args.buffer_size * (2 * obs_dim + act_dim + 2) * 4
+    per_net = (obs_dim + act_dim) * args.hidden + args.hidden * args.hidden + 2 * args.hidden
+    return 2 * buffer + 11 * per_net * 4 + 8 * args.batch_size * args.hidden * 4
+
+
+def available_memory() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
 def validate(args: Args) -> None:
     md.check_env_id(args.env_id)
-    if args.noise_std < 0 or not np.isfinite(args.noise_std):
-        raise md.DemoError(f"--noise-std must be >= 0, got {args.noise_std}")
+    if not np.isfinite(args.noise_std) or args.noise_std < 0:
+        raise UsageError(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
     for name in ("total_timesteps", "batch_size", "eval_every", "checkpoint_every", "eval_episodes",
                  "final_eval_episodes", "hidden", "policy_frequency", "buffer_size", "threads"):
         if getattr(args, name) <= 0:
-            raise md.DemoError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+            raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
+    if not 0 <= args.seed < 2**31:
+        raise UsageError(f"--seed must be in [0, 2^31), got {args.seed}")
+    if args.learning_starts < 0:
+        raise UsageError(f"--learning-starts must be >= 0, got {args.learning_starts}")
+    for name, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and lo <= v <= hi) or (name == "tau" and v == 0):
+            raise UsageError(f"{flag(name)} must be in {'(0, 1]' if name == 'tau' else '[0, 1]'}, got {v}")
+    for name in ("policy_lr", "q_lr"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v > 0):
+            raise UsageError(f"{flag(name)} must be a finite number > 0, got {v}")
+    if not (np.isfinite(args.alpha) and args.alpha >= 0):
+        raise UsageError(f"--alpha must be a finite number >= 0, got {args.alpha}")
+    cores = os.cpu_count() or 1
+    if args.threads > cores:
+        raise UsageError(f"--threads {args.threads} exceeds the {cores} CPU cores of this machine")
+
+
+def check_memory(args: Args, obs_dim: int, act_dim: int) -> None:
+    need, have = memory_estimate(args, obs_dim, act_dim), available_memory()
+    if have is not None and need > have:
+        raise UsageError(f"--buffer-size {args.buffer_size} and --hidden {args.hidden} need about "
+                         f"{need / 2**30:.1f} GiB, {have / 2**30:.1f} GiB is available; lower them")
+
+
+def command_line(args: Args) -> str:
+    """The command that reproduces this run: every flag that differs from its default."""
+    parts = ["python", "sac_expert.py", "--env-id", args.env_id, "--noise-std", f"{args.noise_std:g}",
+             "--seed", str(args.seed), "--total-timesteps", str(args.total_timesteps)]
+    shown = {"env_id", "noise_std", "seed", "total_timesteps", "resume", "run_dir", "ship"}
+    for f in dataclasses.fields(Args):
+        value = getattr(args, f.name)
+        if f.name in shown or value == f.default:
+            continue
+        if isinstance(value, bool):
+            parts.append(flag(f.name) if value else "--no-" + f.name.replace("_", "-"))
+        else:
+            parts += [flag(f.name), f"{value:g}" if isinstance(value, float) else str(value)]
+    return shlex.join(parts)
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC update (pure functions of their inputs, so the same code runs eagerly or compiled)
+# ----------------------------------------------------------------------------------------------
+def critic_loss(actor, qf1, qf2, qf1_t, qf2_t, o, a, r, o2, d, eps2, alpha, gamma: float):
+    """Soft Bellman error of both critics against the clipped double-Q target."""
+    with torch.no_grad():
+        a2, logp2, _ = actor.sample(o2, eps2)
+        q_next = torch.min(qf1_t(o2, a2), qf2_t(o2, a2)) - alpha * logp2
+        target = r + (1 - d) * gamma * q_next
+    return F.mse_loss(qf1(o, a), target) + F.mse_loss(qf2(o, a), target)
+
+
+def actor_loss(actor, qf1, qf2, o, eps, alpha):
+    """alpha log pi(a|s) - min Q(s, a), a ~ pi(.|s) reparameterised."""
+    pi, logp, _ = actor.sample(o, eps)
+    return (alpha * logp - torch.min(qf1(o, pi), qf2(o, pi))).mean()
+
+
+def alpha_loss(actor, log_alpha, o, eps, target_entropy: float):
+    """Temperature loss -alpha (log pi + target entropy), log pi from a fresh sample."""
+    with torch.no_grad():
+        _, logp, _ = actor.sample(o, eps)
+    return (-log_alpha.exp() * (logp + target_entropy)).mean()
+
+
+class MaybeCompiled:
+    """fn through torch.compile, or eagerly; a compilation failure prints one warning and goes eager."""
+
+    def __init__(self, fn, enabled: bool):
+        self.fn = fn
+        self.compiled = torch.compile(fn, dynamic=False) if enabled else None
+
+    def __call__(self, *args):
+        if self.compiled is not None:
+            try:
+                return self.compiled(*args)
+            except Exception as e:  # inductor needs a C++ compiler; any failure falls back
+                print(f"warning: torch.compile failed for {self.fn.__name__} ({type(e).__name__}); running eagerly",
+                      file=sys.stderr)
+                self.compiled = None
+        return self.fn(*args)
+
+
+class SAC:
+    """Actor, twin critics with targets, optimisers and the entropy temperature."""
+
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, low, high):
+        self.args = args
+        self.act_dim = act_dim
+        self.actor = md.Actor(obs_dim, act_dim, low, high, args.hidden)
+        self.qf1, self.qf2 = SoftQNetwork(obs_dim, act_dim, args.hidden), SoftQNetwork(obs_dim, act_dim, args.hidden)
+        self.qf1_t, self.qf2_t = SoftQNetwork(obs_dim, act_dim, args.hidden), SoftQNetwork(obs_dim, act_dim, args.hidden)
+        self.qf1_t.load_state_dict(self.qf1.state_dict())
+        self.qf2_t.load_state_dict(self.qf2.state_dict())
+        self.q_params = list(self.qf1.parameters()) + list(self.qf2.parameters())
+        self.q_target_params = list(self.qf1_t.parameters()) + list(self.qf2_t.parameters())
+        self.actor_params = list(self.actor.parameters())
+        self.q_opt = torch.optim.Adam(self.q_params, lr=args.q_lr)
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=args.policy_lr)
+        self.target_entropy = -float(act_dim)
+        self.log_alpha = torch.zeros(1, requires_grad=True)
+        self.a_opt = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+        self.fixed_alpha = torch.tensor(args.alpha, dtype=torch.float32)
+        self.critic_loss = MaybeCompiled(critic_loss, args.compile)
+        self.actor_loss = MaybeCompiled(actor_loss, args.compile)
+        self.alpha_loss = MaybeCompiled(alpha_loss, args.compile)
+
+    def modules(self) -> dict:
+        return {"actor": self.actor, "qf1": self.qf1, "qf2": self.qf2, "qf1_t": self.qf1_t, "qf2_t": self.qf2_t,
+                "q_opt": self.q_opt, "actor_opt": self.actor_opt, "a_opt": self.a_opt}
+
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.detach().exp() if self.args.autotune else self.fixed_alpha
+
+    def alpha_value(self) -> float:
+        return self.log_alpha.exp().item() if self.args.autotune else self.args.alpha
+
+    def noise(self, batch: int) -> torch.Tensor:
+        """The standard-normal draws of one policy sample, from torch's global generator."""
+        return torch.empty(batch, self.act_dim).normal_()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None], self.noise(1))[0][0].numpy()
+
+    def update(self, batch, step: int) -> None:
+        """One critic step; every policy_frequency steps, policy_frequency actor (and alpha) steps."""
+        a = self.args
+        o, act, r, o2, d = batch
+        q_loss = self.critic_loss(self.actor, self.qf1, self.qf2, self.qf1_t, self.qf2_t, o, act, r, o2, d,
+                                  self.noise(len(o)), self.alpha(), a.gamma)
+        self.q_opt.zero_grad()
+        q_loss.backward()
+        self.q_opt.step()
+        if step % a.policy_frequency == 0:
+            for _ in range(a.policy_frequency):
+                loss = self.actor_loss(self.actor, self.qf1, self.qf2, o, self.noise(len(o)), self.alpha())
+                self.actor_opt.zero_grad()
+                # the critics' gradients of this loss are never used (q_opt zeroes them first)
+                loss.backward(inputs=self.actor_params)
+                self.actor_opt.step()
+                if a.autotune:
+                    loss = self.alpha_loss(self.actor, self.log_alpha, o, self.noise(len(o)), self.target_entropy)
+                    self.a_opt.zero_grad()
+                    loss.backward()
+                    self.a_opt.step()
+        with torch.no_grad():
+            torch._foreach_mul_(self.q_target_params, 1 - a.tau)
+            torch._foreach_add_(self.q_target_params, torch._foreach_mul(self.q_params, a.tau))
+
+
+# ----------------------------------------------------------------------------------------------
+# The episode in progress, saved so that a resumed run continues it exactly
+# ----------------------------------------------------------------------------------------------
+MJ_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def env_state(env) -> dict:
+    """MuJoCo integration state, time-limit counter and every RNG of the noisy env."""
+    sim = env.unwrapped
+    mj = np.empty(mujoco.mj_stateSize(sim.model, MJ_STATE))
+    mujoco.mj_getState(sim.model, sim.data, mj, MJ_STATE)
+    return {"mujoco": mj, "elapsed_steps": env.env._elapsed_steps,
+            "noise_rng": copy.deepcopy(env.noise_rng.bit_generator.state),
+            "env_rng": copy.deepcopy(sim.np_random.bit_generator.state),
+            "action_space_rng": copy.deepcopy(env.action_space.np_random.bit_generator.state)}
+
+
+def set_env_state(env, s: dict) -> None:
+    sim = env.unwrapped
+    mujoco.mj_setState(sim.model, sim.data, s["mujoco"], MJ_STATE)
+    env.env._elapsed_steps = s["elapsed_steps"]
+    env.noise_rng.bit_generator.state = s["noise_rng"]
+    sim.np_random.bit_generator.state = s["env_rng"]
+    env.action_space.np_random.bit_generator.state = s["action_space_rng"]
+
+
+def rng_states(rng: np.random.Generator) -> dict:
+    return {"np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "numpy_global": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_states(rng: np.random.Generator, ck: dict) -> None:
+    rng.bit_generator.state = ck["np_rng"]
+    torch.set_rng_state(ck["torch_rng"])
+    if "numpy_global" in ck:
+        np.random.set_state(ck["numpy_global"])
+        random.setstate(ck["python"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Main loop
+# ----------------------------------------------------------------------------------------------
+def default_run_dir(args: Args) -> Path:
+    return Path(f"runs/experts/{args.env_id}__std{args.noise_std:g}__seed{args.seed}")
+
+
+def load_resume(args: Args, ckpt_path: Path) -> dict:
+    """The checkpoint to continue, after checking that the new arguments do not alter the run."""
+    ck = rf.load_checkpoint(ckpt_path)
+    stored = ck.get("args", {})
+    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+    changed, note = rf.check_resume_args(stored, dataclasses.asdict(args), ignore=RESUME_FREE, defaults=defaults)
+    if changed:
+        raise UsageError(f"--resume with different {rf.flag_names(changed)} than {ckpt_path} was written with "
+                         f"({', '.join(f'{k}={stored.get(k, defaults.get(k))!r}' for k in changed)}); "
+                         "drop them or start a new --run-dir")
+    if note:
+        print(note)
+    return ck
 
 
 def main(args: Args) -> int:
     validate(args)
-    run_dir = Path(args.run_dir or f"runs/experts/{args.env_id}__std{args.noise_std:g}__seed{args.seed}")
+    run_dir = rf.check_writable_dir(Path(args.run_dir) if args.run_dir else default_run_dir(args))
+    if args.ship:
+        rf.check_writable_dir(md.EXPERT_DIR, "experts dir")
     ckpt_path = run_dir / "checkpoint.pt"
-    if ckpt_path.exists() and not args.resume:
-        raise md.DemoError(f"{ckpt_path} exists: pass --resume to continue it or choose another --run-dir")
-    if args.resume and not ckpt_path.exists():
-        raise md.DemoError(f"--resume given but {ckpt_path} does not exist")
+    has_ckpt = ckpt_path.exists() or rf.previous_path(ckpt_path).exists()
+    if has_ckpt and not args.resume:
+        raise UsageError(f"{ckpt_path} exists: pass --resume to continue it or choose another --run-dir")
+    if args.resume and not has_ckpt:
+        raise UsageError(f"--resume given but {ckpt_path} does not exist")
+    env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    check_memory(args, obs_dim, act_dim)
+    ck = load_resume(args, ckpt_path) if args.resume else None
+
     run_dir.mkdir(parents=True, exist_ok=True)
+    args_file = run_dir / "args.json"
+    if not args_file.exists():  # the record of what the run was started with is never rewritten
+        args_file.write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
     torch.set_num_threads(args.threads)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-
-    env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    low, high = env.action_space.low, env.action_space.high
-    actor = md.Actor(obs_dim, act_dim, low, high, args.hidden)
-    qf1, qf2 = SoftQNetwork(obs_dim, act_dim, args.hidden), SoftQNetwork(obs_dim, act_dim, args.hidden)
-    qf1_t, qf2_t = SoftQNetwork(obs_dim, act_dim, args.hidden), SoftQNetwork(obs_dim, act_dim, args.hidden)
-    qf1_t.load_state_dict(qf1.state_dict())
-    qf2_t.load_state_dict(qf2.state_dict())
-    q_opt = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
-    target_entropy = -float(act_dim)
-    log_alpha = torch.zeros(1, requires_grad=True)
-    a_opt = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    alpha = log_alpha.exp().item() if args.autotune else args.alpha
+    sac = SAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim)
-
+    nets = sac.modules()
     start_step, episodes, best_return = 0, 0, -np.inf
-    nets = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_t": qf1_t, "qf2_t": qf2_t,
-            "q_opt": q_opt, "actor_opt": actor_opt, "a_opt": a_opt}
-    if args.resume:
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    env.action_space.seed(args.seed)
+    obs, _ = env.reset(seed=args.seed)
+    ep_ret = 0.0
+    if ck is not None:
+        for stale in rf.remove_stale_tmp(run_dir):
+            print(f"removed {stale.name}, left by an interrupted write")
         for k, m in nets.items():
             m.load_state_dict(ck[k])
         with torch.no_grad():
-            log_alpha.copy_(ck["log_alpha"])
-        alpha = log_alpha.exp().item() if args.autotune else args.alpha
+            sac.log_alpha.copy_(ck["log_alpha"])
         rb.load(ck["buffer"])
         start_step, episodes, best_return = ck["step"], ck["episodes"], ck["best_return"]
-        rng.bit_generator.state = ck["np_rng"]
-        torch.set_rng_state(ck["torch_rng"])
+        set_rng_states(rng, ck)
+        if "episode" in ck:
+            obs, ep_ret = ck["episode"]["obs"], ck["episode"]["return"]
+            set_env_state(env, ck["episode"]["env"])
+        else:  # a checkpoint without the episode in progress starts a fresh one
+            env.action_space.seed(args.seed + episodes)
+            obs, _ = env.reset(seed=args.seed + episodes)
+        rf.truncate_csv(run_dir / "progress.csv", start_step)
         print(f"resumed {ckpt_path} at step {start_step}")
 
     def checkpoint(step):
-        md.atomic_torch_save({**{k: m.state_dict() for k, m in nets.items()}, "log_alpha": log_alpha.detach(),
-                              "buffer": rb.state(), "step": step, "episodes": episodes,
-                              "best_return": best_return, "np_rng": rng.bit_generator.state,
-                              "torch_rng": torch.get_rng_state(), "args": dataclasses.asdict(args)}, ckpt_path)
+        rf.atomic_save({**{k: m.state_dict() for k, m in nets.items()}, "log_alpha": sac.log_alpha.detach().clone(),
+                        "buffer": rb.state(), "step": step, "episodes": episodes, "best_return": best_return,
+                        "episode": {"obs": obs.copy(), "return": ep_ret, "env": env_state(env)},
+                        **rng_states(rng), "args": dataclasses.asdict(args)}, ckpt_path)
 
     log_file = open(run_dir / "progress.csv", "a", newline="")
     log = csv.writer(log_file)
     if log_file.tell() == 0:
         log.writerow(["step", "kind", "return_mean", "return_std", "alpha", "sps"])
-    env.action_space.seed(args.seed + episodes)
-    obs, _ = env.reset(seed=args.seed + episodes)
-    ep_ret, t0, t0_step = 0.0, time.time(), start_step
+    t0, t0_step = time.time(), start_step
     learn_time, learn_steps = 0.0, 0  # env steps of the learning phase and their time, for scripts/bench_speed.py
     for global_step in range(start_step, args.total_timesteps):
         t_iter = time.perf_counter()
         # ---- act: uniform random warm-up, then a sample from the squashed Gaussian ----
-        if global_step < args.learning_starts:
-            action = env.action_space.sample()
-        else:
-            with torch.no_grad():
-                action = actor.get_action(torch.as_tensor(obs, dtype=torch.float32)[None])[0][0].numpy()
+        action = env.action_space.sample() if global_step < args.learning_starts else sac.act(obs)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # a truncated episode's next_obs is its real final observation: bootstrap from it
         rb.add(obs, action, reward, next_obs, float(terminated))
         ep_ret += reward
         if terminated or truncated:
             episodes += 1
-            log.writerow([global_step + 1, "train", ep_ret, 0.0, alpha, ""])
+            log.writerow([global_step + 1, "train", ep_ret, 0.0, sac.alpha_value(), ""])
             obs, _ = env.reset(seed=args.seed + episodes)
             ep_ret = 0.0
         else:
             obs = next_obs
-
         # ---- learn ----
         if global_step >= args.learning_starts:
-            o, a, r, o2, d = rb.sample(args.batch_size, rng)
-            with torch.no_grad():
-                a2, logp2, _ = actor.get_action(o2)
-                q_next = torch.min(qf1_t(o2, a2), qf2_t(o2, a2)) - alpha * logp2
-                target = r + (1 - d) * args.gamma * q_next
-            q_loss = F.mse_loss(qf1(o, a), target) + F.mse_loss(qf2(o, a), target)
-            q_opt.zero_grad()
-            q_loss.backward()
-            q_opt.step()
-            if global_step % args.policy_frequency == 0:
-                for _ in range(args.policy_frequency):
-                    pi, logp, _ = actor.get_action(o)
-                    actor_loss = (alpha * logp - torch.min(qf1(o, pi), qf2(o, pi))).mean()
-                    actor_opt.zero_grad()
-                    actor_loss.backward()
-                    actor_opt.step()
-                    if args.autotune:
-                        with torch.no_grad():
-                            _, logp, _ = actor.get_action(o)
-                        a_loss = (-log_alpha.exp() * (logp + target_entropy)).mean()
-                        a_opt.zero_grad()
-                        a_loss.backward()
-                        a_opt.step()
-                        alpha = log_alpha.exp().item()
-            with torch.no_grad():
-                for p, pt in zip(list(qf1.parameters()) + list(qf2.parameters()),
-                                 list(qf1_t.parameters()) + list(qf2_t.parameters())):
-                    pt.mul_(1 - args.tau).add_(args.tau * p)
-
-        if global_step >= args.learning_starts:
+            sac.update(rb.sample(args.batch_size, rng), global_step)
             learn_time, learn_steps = learn_time + time.perf_counter() - t_iter, learn_steps + 1
+
         step = global_step + 1
         if step % args.eval_every == 0:
-            rets = md.evaluate_actor(actor, args.env_id, args.noise_std, args.eval_episodes,
-                                     seed=10_000_000 + step, noise_mode=args.noise_mode)
+            rets = md.evaluate_actor(sac.actor, args.env_id, args.noise_std, args.eval_episodes,
+                                     seed=PERIODIC_EVAL_SEED + step, noise_mode=args.noise_mode)
             sps = (step - t0_step) / (time.time() - t0)
             if rets.mean() > best_return:
                 best_return = float(rets.mean())
-                md.save_actor(actor, run_dir / "best_actor.pt", {"step": step, "eval10": best_return})
+                md.save_actor(sac.actor, run_dir / "best_actor.pt", {"step": step, "eval10": best_return})
+            alpha = sac.alpha_value()
             log.writerow([step, "eval", rets.mean(), rets.std(), alpha, f"{sps:.1f}"])
             log_file.flush()
-            print(f"{args.env_id} std {args.noise_std:g} step {step}: eval {rets.mean():.1f} +- {rets.std():.1f}"
-                  f" (best {best_return:.1f}) alpha {alpha:.3f} SPS {sps:.0f}", flush=True)
+            eta = (args.total_timesteps - step) / max(sps, 1e-9)
+            print(f"{args.env_id} std {args.noise_std:g} step {step}/{args.total_timesteps}: eval {rets.mean():.1f}"
+                  f" +- {rets.std():.1f} (best {best_return:.1f}) alpha {alpha:.3f} SPS {sps:.0f}"
+                  f" ETA {eta / 60:.0f} min", flush=True)
         if step % args.checkpoint_every == 0:
+            log_file.flush()
             checkpoint(step)
+    log_file.close()
     final_step = max(start_step, args.total_timesteps)
     checkpoint(final_step)
     (run_dir / "timing.json").write_text(json.dumps({"learning_steps": learn_steps, "learning_seconds": learn_time,
                                                      "learning_sps": learn_steps / max(learn_time, 1e-9)}) + "\n")
-    log_file.close()
     if args.ship:
         ship(args, run_dir, final_step)
     return 0
 
 
-def ship(args: Args, run_dir: Path, step: int) -> None:
-    """Evaluate the best actor on fresh episodes and publish it in experts/ with a manifest entry."""
+def ship(args: Args, run_dir: Path, step: int) -> bool:
+    """Publish the best actor in experts/ if it beats the shipped one on the same fresh episodes."""
     best = run_dir / "best_actor.pt"
     if not best.exists():
-        raise md.DemoError(f"no evaluated actor in {run_dir}: train past --eval-every first")
+        raise UsageError(f"no evaluated actor in {run_dir}: train past --eval-every first")
     actor, meta = md.load_actor(best)
-    rets = md.evaluate_actor(actor, args.env_id, args.noise_std, args.final_eval_episodes,
-                             seed=100_000, noise_mode=args.noise_mode)
+    episodes = args.final_eval_episodes
+    protocol = f"{episodes} episodes, seeds {FINAL_EVAL_SEED}..{FINAL_EVAL_SEED + episodes - 1}"
+    rets = md.evaluate_actor(actor, args.env_id, args.noise_std, episodes, seed=FINAL_EVAL_SEED,
+                             noise_mode=args.noise_mode)
     name = md.expert_filename(args.env_id, args.noise_std)
+    shipped = md.EXPERT_DIR / name
+    if shipped.exists():
+        old, _ = md.load_actor(shipped)
+        old_rets = md.evaluate_actor(old, args.env_id, args.noise_std, episodes, seed=FINAL_EVAL_SEED,
+                                     noise_mode=args.noise_mode)
+        if rets.mean() <= old_rets.mean():
+            print(f"not shipped: the new actor's return {rets.mean():.1f} does not beat the shipped experts/{name}'s "
+                  f"{old_rets.mean():.1f} ({protocol}); experts/ is unchanged")
+            return False
     entry = {
         "env_id": args.env_id, "noise_std": args.noise_std, "noise_mode": args.noise_mode,
         "seed": args.seed, "trained_steps": step, "selected_at_step": meta["step"],
-        "eval_episodes": len(rets), "eval_seeds": f"100000..{100000 + len(rets) - 1}",
+        "eval_episodes": len(rets), "eval_seeds": f"{FINAL_EVAL_SEED}..{FINAL_EVAL_SEED + len(rets) - 1}",
         "eval_return_mean": round(float(rets.mean()), 2), "eval_return_std": round(float(rets.std()), 2),
-        "train_command": f"python sac_expert.py --env-id {args.env_id} --noise-std {args.noise_std:g} "
-                         f"--seed {args.seed} --total-timesteps {step}",
+        "train_command": command_line(dataclasses.replace(args, total_timesteps=step)),
         "eval_command": f"python mujoco_demos.py evaluate --env-id {args.env_id} --noise-std {args.noise_std:g} "
                         f"--episodes {len(rets)}",
     }
-    md.save_actor(actor, md.EXPERT_DIR / name, entry)
+    md.save_actor(actor, shipped, entry)
     md.update_manifest(name, entry)
-    print(f"shipped experts/{name}: return {rets.mean():.1f} +- {rets.std():.1f} over {len(rets)} episodes")
+    print(f"shipped experts/{name}: return {rets.mean():.1f} +- {rets.std():.1f} ({protocol})")
+    return True
 
 
 if __name__ == "__main__":
     try:
         sys.exit(main(tyro.cli(Args)))
-    except md.DemoError as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -1,0 +1,246 @@
+"""sac_expert.py: golden numbers, exact resume (also after SIGKILL), resume checks, shipping rule, arguments."""
+
+import csv
+import dataclasses
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import mujoco_demos as md
+import runfiles as rf
+import sac_expert
+from conftest import ROOT
+
+GOLDEN = ROOT / "tests" / "golden" / "sac_expert_tiny.json"
+NETS = ("actor", "qf1", "qf2", "qf1_t", "qf2_t")
+
+
+def golden_args(run_dir, **kw):
+    """Hopper-v4, 400 steps, learning from step 150: warm-up, critic, actor and alpha paths all run."""
+    base = dict(env_id="Hopper-v4", total_timesteps=400, learning_starts=150, batch_size=32, hidden=32,
+                eval_every=200, eval_episodes=1, checkpoint_every=200, run_dir=str(run_dir))
+    return sac_expert.Args(**{**base, **kw})
+
+
+def summary(run_dir):
+    ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
+    sums = {f"{k}.{n}": float(v.double().sum()) for k in NETS for n, v in ck[k].items()}
+    sums["log_alpha"] = float(ck["log_alpha"].double().sum())
+    rows = list(csv.reader(open(Path(run_dir) / "progress.csv")))
+    return {"sums": sums, "progress": [r[:5] for r in rows]}  # column 5 is wall-clock SPS
+
+
+def final_state(run_dir):
+    ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
+    return ck, summary(run_dir)["progress"]
+
+
+def assert_same_run(a, b):
+    (ck_a, log_a), (ck_b, log_b) = a, b
+    assert log_a == log_b
+    for k in NETS + ("q_opt", "actor_opt", "a_opt"):
+        sa, sb = ck_a[k], ck_b[k]
+        flat_a = sa["state"] if "state" in sa else sa
+        flat_b = sb["state"] if "state" in sb else sb
+        assert str(flat_a.keys()) == str(flat_b.keys())
+        for key in flat_a:
+            va, vb = flat_a[key], flat_b[key]
+            for x, y in (zip(va.values(), vb.values()) if isinstance(va, dict) else [(va, vb)]):
+                torch.testing.assert_close(x, y, rtol=0, atol=0)
+    torch.testing.assert_close(ck_a["log_alpha"], ck_b["log_alpha"], rtol=0, atol=0)
+    np.testing.assert_array_equal(ck_a["buffer"]["obs"], ck_b["buffer"]["obs"])
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    run = tmp_path_factory.mktemp("full") / "run"
+    sac_expert.main(golden_args(run))
+    return run
+
+
+def test_eager_update_reproduces_the_golden_run(uninterrupted):
+    assert summary(uninterrupted) == json.loads(GOLDEN.read_text())
+
+
+def test_stop_and_resume_equals_uninterrupted(uninterrupted, tmp_path):
+    run = tmp_path / "run"
+    sac_expert.main(golden_args(run, total_timesteps=263))  # stops inside an episode
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["episode"]["env"]["elapsed_steps"] > 0
+    sac_expert.main(golden_args(run, resume=True))
+    assert_same_run(final_state(run), final_state(uninterrupted))
+
+
+def test_resume_cuts_log_rows_after_the_checkpoint(uninterrupted, tmp_path):
+    run = tmp_path / "run"
+    sac_expert.main(golden_args(run, total_timesteps=200))
+    with open(run / "progress.csv", "a") as f:  # rows a killed run wrote after its last checkpoint
+        f.write("230,train,5.0,0.0,0.9,\n260,eval,7.0,0.0,0.9,300.0\n270,tra")
+    sac_expert.main(golden_args(run, resume=True))
+    assert_same_run(final_state(run), final_state(uninterrupted))
+
+
+KILL_IN_SAVE = """
+import os, signal, sys
+sys.path.insert(0, {root!r})
+import runfiles, sac_expert, tyro
+real, calls = os.replace, []
+def replace(src, dst):
+    calls.append(dst)
+    if len(calls) == {n}:  # die between the renames of a checkpoint write
+        os.kill(os.getpid(), signal.SIGKILL)
+    real(src, dst)
+runfiles.os.replace = replace
+sac_expert.main(tyro.cli(sac_expert.Args))
+"""
+
+
+def cli(run, *extra):
+    a = golden_args(run)
+    return ["--env-id", a.env_id, "--total-timesteps", str(a.total_timesteps), "--learning-starts",
+            str(a.learning_starts), "--batch-size", str(a.batch_size), "--hidden", str(a.hidden), "--eval-every",
+            str(a.eval_every), "--eval-episodes", "1", "--checkpoint-every", "50", "--run-dir", str(run), *extra]
+
+
+def test_sigkill_then_resume_equals_uninterrupted(uninterrupted, tmp_path):
+    """One run killed inside a checkpoint write, one at a random instant; both resumed to the end."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    inside = tmp_path / "inside"
+    code = KILL_IN_SAVE.format(root=str(ROOT), n=9)  # 9th rename: inside the 4th checkpoint write (step 200)
+    p = subprocess.run([sys.executable, "-c", code, *cli(inside)], env=env, capture_output=True, text=True)
+    assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
+    randomly = tmp_path / "random"
+    proc = subprocess.Popen([sys.executable, "sac_expert.py", *cli(randomly)], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while not (randomly / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(random.Random(os.getpid()).uniform(0.0, 0.5))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    for run in (inside, randomly):
+        sac_expert.main(dataclasses.replace(golden_args(run), checkpoint_every=50, resume=True))
+        assert_same_run(final_state(run), final_state(uninterrupted))
+        assert not list(run.glob("*.tmp"))
+
+
+def test_resume_refuses_changes_that_alter_the_run(tmp_path, capsys):
+    run = tmp_path / "run"
+    sac_expert.main(golden_args(run, total_timesteps=160))
+    record = (run / "args.json").read_text()
+    with pytest.raises(rf.UsageError, match=r"--batch-size, --hidden, --noise-std"):
+        sac_expert.main(golden_args(run, total_timesteps=170, resume=True, hidden=64, noise_std=0.3, batch_size=8))
+    with pytest.raises(rf.UsageError, match="--total-timesteps"):
+        sac_expert.main(golden_args(run, total_timesteps=150, resume=True))
+    capsys.readouterr()
+    sac_expert.main(golden_args(run, total_timesteps=170, resume=True, threads=1, checkpoint_every=5))
+    assert "--total-timesteps 160 -> 170" in capsys.readouterr().out
+    assert (run / "args.json").read_text() == record  # the original record is kept
+
+
+def test_corrupt_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
+    run = tmp_path / "run"
+    sac_expert.main(golden_args(run, total_timesteps=200, checkpoint_every=100, eval_every=100))
+    raw = bytearray((run / "checkpoint.pt").read_bytes())
+    raw[len(raw) // 2: len(raw) // 2 + 4096] = bytes(4096)  # a 4 KB bit-flip
+    (run / "checkpoint.pt").write_bytes(bytes(raw))
+    capsys.readouterr()
+    sac_expert.main(golden_args(run, total_timesteps=200, checkpoint_every=100, eval_every=100, resume=True))
+    out = capsys.readouterr()
+    assert "previous checkpoint" in out.err and out.err.count("\n") == 1
+    assert "resumed" in out.out and "at step 200" in out.out
+
+
+# ---- shipping ----------------------------------------------------------------------------------
+@pytest.fixture
+def expert_copy(tmp_path, monkeypatch):
+    """A private copy of the shipped InvertedPendulum experts; the real experts/ is never touched."""
+    d = tmp_path / "experts"
+    d.mkdir()
+    for name in ("InvertedPendulum-v4__std0.5.pt", "manifest.json"):
+        shutil.copy(md.EXPERT_DIR / name, d / name)
+    monkeypatch.setattr(md, "EXPERT_DIR", d)
+    monkeypatch.setattr(md, "MANIFEST", d / "manifest.json")
+    return d
+
+
+def pendulum_args(run_dir, **kw):
+    base = dict(env_id="InvertedPendulum-v4", total_timesteps=120, learning_starts=100, batch_size=16, hidden=16,
+                eval_every=60, eval_episodes=1, final_eval_episodes=2, checkpoint_every=60, run_dir=str(run_dir))
+    return sac_expert.Args(**{**base, **kw})
+
+
+def digests(folder):
+    return {p.name: rf.sha256_file(p) for p in sorted(folder.iterdir())}
+
+
+def test_no_ship_by_default_and_a_worse_expert_is_not_shipped(expert_copy, tmp_path, capsys):
+    before = digests(expert_copy)
+    sac_expert.main(pendulum_args(tmp_path / "a"))
+    assert digests(expert_copy) == before
+    sac_expert.main(pendulum_args(tmp_path / "b", ship=True))
+    assert "not shipped" in capsys.readouterr().out
+    assert digests(expert_copy) == before
+
+
+def test_ship_replaces_a_beaten_expert_and_records_the_command(expert_copy, tmp_path):
+    name = "InvertedPendulum-v4__std0.5.pt"
+    torch.manual_seed(3)
+    weak = md.Actor(4, 1, [-3.0], [3.0], hidden=8)
+    with torch.no_grad():
+        weak.mean.bias.fill_(10.0)  # always pushes hard right: falls at once
+    md.save_actor(weak, expert_copy / name, {})
+    sac_expert.main(pendulum_args(tmp_path / "a", ship=True, q_lr=2e-3))
+    entry = md.read_manifest()[name]
+    assert entry["eval_episodes"] == 2 and entry["eval_seeds"] == "100000..100001"
+    assert "--q-lr 0.002" in entry["train_command"] and "--hidden 16" in entry["train_command"]
+    assert "--final-eval-episodes 2" in entry["train_command"]
+    _, meta = md.load_actor(expert_copy / name)
+    assert meta == entry
+
+
+# ---- arguments ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("change, message", [
+    ({"gamma": float("nan")}, "--gamma"), ({"gamma": 1.5}, "--gamma"), ({"tau": 0.0}, "--tau"),
+    ({"q_lr": -1.0}, "--q-lr"), ({"policy_lr": float("inf")}, "--policy-lr"), ({"alpha": -0.1}, "--alpha"),
+    ({"seed": -1}, "--seed"), ({"threads": 0}, "--threads"), ({"threads": 10_000}, "CPU cores"),
+    ({"learning_starts": -5}, "--learning-starts"), ({"noise_std": float("nan")}, "--noise-std"),
+    ({"buffer_size": 10**12}, "GiB"), ({"hidden": 10**6}, "GiB"),
+])
+def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, message):
+    with pytest.raises(rf.UsageError, match=message):
+        sac_expert.main(golden_args(tmp_path / "run", **change))
+    assert not (tmp_path / "run").exists()
+
+
+def test_output_dir_that_is_a_file_is_refused(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    for run in (f, f / "run"):
+        with pytest.raises(rf.UsageError, match="file"):
+            sac_expert.main(golden_args(run))
+    assert f.read_text() == "x"
+
+
+def test_cli_error_is_one_line_exit_2(tmp_path):
+    p = subprocess.run([sys.executable, "sac_expert.py", "--gamma", "nan", "--run-dir", str(tmp_path / "r")],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.startswith("error: --gamma") and p.stderr.count("\n") == 1
+
+
+if __name__ == "__main__":  # rewrite the golden file (only when the numbers are meant to change)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        sac_expert.main(golden_args(Path(d) / "run"))
+        GOLDEN.write_text(json.dumps(summary(Path(d) / "run"), indent=1))

@@ -24,9 +24,7 @@ import csv
 import dataclasses
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Literal
@@ -36,8 +34,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from mujoco_demos import DemoError, check_env_id, get_demonstrations
+from mujoco_demos import check_env_id, get_demonstrations
 from mujoco_demos import make_env as make_noisy_env
+from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
+                      remove_stale_tmp, truncate_csv)
+from sac_expert import env_state, rng_states, set_env_state, set_rng_states
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
@@ -193,7 +194,7 @@ def validate(args: Args) -> None:
     """One clear line for every impossible argument, before anything is written."""
     check_env_id(args.env_id)
     if not math.isfinite(args.noise_std) or args.noise_std < 0:
-        raise DemoError(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
+        raise UsageError(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
     positive = ("num_expert_trajs", "total_timesteps", "batch_size", "buffer_size", "policy_hidden", "critic_hidden",
                 "disc_hidden", "num_next_state_samples", "ensemble_size", "num_elites", "model_hidden",
                 "holdout_every", "elite_every", "model_batch_size", "model_train_every", "horizon",
@@ -201,26 +202,26 @@ def validate(args: Args) -> None:
                 "eval_episodes", "log_every", "checkpoint_every", "threads")
     for name in positive:
         if getattr(args, name) <= 0:
-            raise DemoError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if not 0 <= args.starting_step < args.total_timesteps:
-        raise DemoError(f"--starting-step must be in [0, total-timesteps), got {args.starting_step}")
+        raise UsageError(f"--starting-step must be in [0, total-timesteps), got {args.starting_step}")
     if args.holdout_every < 2:
-        raise DemoError(f"--holdout-every must be >= 2 (1 would hold out every transition), got {args.holdout_every}")
+        raise UsageError(f"--holdout-every must be >= 2 (1 would hold out every transition), got {args.holdout_every}")
     if args.num_elites > args.ensemble_size:
-        raise DemoError(f"--num-elites ({args.num_elites}) cannot exceed --ensemble-size ({args.ensemble_size})")
+        raise UsageError(f"--num-elites ({args.num_elites}) cannot exceed --ensemble-size ({args.ensemble_size})")
     for name in ("max_synthetic_ratio", "model_action_ratio"):
         if not 0.0 <= getattr(args, name) <= 1.0:
-            raise DemoError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     for name in ("gamma", "tau"):
         if not 0.0 < getattr(args, name) <= 1.0:
-            raise DemoError(f"--{name} must be in (0, 1], got {getattr(args, name)}")
+            raise UsageError(f"--{name} must be in (0, 1], got {getattr(args, name)}")
     for name in ("policy_lr", "q_lr", "alpha_lr", "disc_lr", "absorbing_lr", "model_lr", "max_grad_norm"):
         if not getattr(args, name) > 0:
-            raise DemoError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.policy_reward == "soft-logit" and args.disc_form != "airl":
-        raise DemoError("--policy-reward soft-logit folds -log pi into the temperature: it needs --disc-form airl")
+        raise UsageError("--policy-reward soft-logit folds -log pi into the temperature: it needs --disc-form airl")
     if args.grad_penalty < 0:
-        raise DemoError(f"--grad-penalty must be >= 0, got {args.grad_penalty}")
+        raise UsageError(f"--grad-penalty must be >= 0, got {args.grad_penalty}")
 
 
 def make_env(args: Args):
@@ -555,7 +556,7 @@ class ReplayBuffer:
 
     def load(self, s):
         if s["size"] > self.capacity:
-            raise DemoError(f"checkpoint buffer holds {s['size']} items, more than the capacity {self.capacity}")
+            raise UsageError(f"checkpoint buffer holds {s['size']} items, more than the capacity {self.capacity}")
         for k in self.KEYS:
             getattr(self, k)[: s["size"]] = s[k]
         self.size, self.pos = s["size"], s["size"] % self.capacity
@@ -567,7 +568,7 @@ def load_expert(args: Args, obs_dim: int, act_dim: int) -> dict:
                                args.demo_path)
     starts = demos["episode_starts"]
     if len(starts) < args.num_expert_trajs:
-        raise DemoError(f"demonstrations hold {len(starts)} trajectories, --num-expert-trajs asks for "
+        raise UsageError(f"demonstrations hold {len(starts)} trajectories, --num-expert-trajs asks for "
                         f"{args.num_expert_trajs}")
     end = starts[args.num_expert_trajs] if len(starts) > args.num_expert_trajs else len(demos["observations"])
     return {"obs": torch.as_tensor(demos["observations"][:end], dtype=torch.float32),
@@ -577,32 +578,9 @@ def load_expert(args: Args, obs_dim: int, act_dim: int) -> dict:
             "return_mean": float(np.mean(demos["episode_returns"][: args.num_expert_trajs]))}
 
 
-# ----------------------------------------------------------------------------------------------
-# Files: atomic writes, run directory
-# ----------------------------------------------------------------------------------------------
-def atomic_save(obj, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def truncate_csv(path: Path, max_step: int) -> None:
-    """On resume, drop log rows written after the checkpoint, so the CSV has each step once."""
-    if not path.exists():
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    keep = rows[:1] + [r for r in rows[1:] if int(r[0]) <= max_step]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as f:
-        csv.writer(f).writerows(keep)
-    os.replace(tmp, path)
-
-
-RESUME_MUST_MATCH = ("method", "disc_form", "env_id", "noise_std", "noise_mode", "seed", "reward_shaping", "model_rollouts",
-                     "policy_reward", "plain_sac", "num_expert_trajs", "ensemble_size", "model_hidden",
-                     "terminal_handling")
+# fields that never change what a run computes; a longer --total-timesteps is allowed (the D_gen schedule
+# then stretches to the new budget); any other change is refused on --resume
+RESUME_IGNORES = ("resume", "log_every", "checkpoint_every", "run_dir")
 EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr", "R_corr", "model_error",
                "disc_loss", "expert_D", "policy_D", "absorbing_logit", "alpha", "synthetic_ratio", "entropy_real", "entropy_gen", "sps", "wall_s"]
 
@@ -1025,40 +1003,50 @@ def progress_line(args: Args, step: int, last: dict, best_return: float, model_e
     return f"{head} {body} SPS {sps:.0f} ETA {eta / 60:.0f} min"
 
 
-def checkpoint_state(modules: dict, sac: SAC, rb, gen, ep: Episode, step: int, best_return: float, rng,
-                     args: Args) -> dict:
+def checkpoint_state(modules: dict, sac: SAC, rb, gen, env, ep: Episode, step: int, best_return: float,
+                     model_error: float, last: dict, rng, args: Args) -> dict:
+    """Everything a resumed run needs to continue exactly as if it had not stopped: networks, optimisers,
+    buffers, the episode in progress (its MuJoCo state included), every RNG and the logged state."""
     return {**{k: m.state_dict() for k, m in modules.items()}, "log_alpha": sac.log_alpha.detach().clone(),
             "rb": rb.state(), "gen": gen.state(), "step": step, "episodes": ep.count, "best_return": best_return,
-            "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "args": dataclasses.asdict(args)}
+            "episode": {**dataclasses.asdict(ep), "env": env_state(env)}, "model_error": model_error,
+            "last": dict(last), **rng_states(rng), "args": dataclasses.asdict(args)}
 
 
-def restore_checkpoint(ck: dict, modules: dict, sac: SAC, rb, gen, rng) -> tuple[int, int, float]:
-    """Load every module, buffer and RNG; returns (step, episodes, best_return)."""
+def restore_checkpoint(ck: dict, modules: dict, sac: SAC, rb, gen, env, rng) -> tuple[int, Episode, float, float]:
+    """Load every module, buffer, RNG and the episode in progress; returns (step, episode, best_return,
+    model_error)."""
     for k, m in modules.items():
         m.load_state_dict(ck[k])
     with torch.no_grad():
         sac.log_alpha.copy_(ck["log_alpha"])
     rb.load(ck["rb"])
     gen.load(ck["gen"])
-    rng.bit_generator.state = ck["np_rng"]
-    torch.set_rng_state(ck["torch_rng"])
-    return ck["step"], ck["episodes"], ck["best_return"]
+    set_rng_states(rng, ck)
+    saved = dict(ck["episode"])
+    set_env_state(env, saved.pop("env"))
+    return ck["step"], Episode(**saved), ck["best_return"], ck["model_error"]
 
 
 def open_run(args: Args):
     """The run folder: refuse to overwrite a run, or load its checkpoint for --resume (arguments checked)."""
-    run_dir = Path(args.run_dir)
+    run_dir = check_writable_dir(args.run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
-    if args.resume and not ckpt_path.is_file():
-        raise DemoError(f"--resume given but {ckpt_path} does not exist")
-    if not args.resume and run_dir.exists() and any(run_dir.iterdir()):
-        raise DemoError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
-    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if args.resume else None
-    if ck is not None:
-        old = ck["args"]
-        diff = [k for k in RESUME_MUST_MATCH if old.get(k, getattr(Args, k, None)) != getattr(args, k)]
-        if diff:
-            raise DemoError(f"--resume with different {', '.join(diff)} than {ckpt_path} was written with")
+    if not args.resume:
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
+        return run_dir, ckpt_path, None
+    if not run_dir.is_dir() or not any(run_dir.glob("checkpoint*.pt")):
+        raise UsageError(f"--resume given but {ckpt_path} does not exist")
+    remove_stale_tmp(run_dir)
+    ck = load_checkpoint(ckpt_path)
+    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+    changed, note = check_resume_args(ck["args"], dataclasses.asdict(args), ignore=RESUME_IGNORES, defaults=defaults)
+    if changed:
+        raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was written with; "
+                         f"resume with the stored values or start a new --run-dir")
+    if note:
+        print(note + " (the D_gen schedule stretches to the new budget)", file=sys.stderr)
     return run_dir, ckpt_path, ck
 
 
@@ -1133,9 +1121,10 @@ def main(args: Args) -> dict:
     modules = {"actor": actor, "qf1": sac.qf1, "qf2": sac.qf2, "qf1_t": sac.qf1_t, "qf2_t": sac.qf2_t,
                **shaped.parts(), "model": model, "q_opt": sac.q_opt, "actor_opt": sac.actor_opt,
                "alpha_opt": sac.alpha_opt, "disc_opt": disc_opt, "model_opt": model_opt}
-    start_step, episodes, best_return = 0, 0, -math.inf
+    start_step, best_return, model_error = 0, -math.inf, float("nan")
+    ep = Episode(env.reset(seed=training_episode_seed(args.seed, 0))[0])
     if ck is not None:
-        start_step, episodes, best_return = restore_checkpoint(ck, modules, sac, rb, gen, rng)
+        start_step, ep, best_return, model_error = restore_checkpoint(ck, modules, sac, rb, gen, env, rng)
         truncate_csv(run_dir / "eval.csv", start_step)
         print(f"resumed {ckpt_path} at step {start_step}", flush=True)
     else:
@@ -1152,13 +1141,13 @@ def main(args: Args) -> dict:
     nan = torch.tensor(float("nan"))
     last = {"disc_loss": nan, "expert_D": nan, "policy_D": nan, "model_loss": nan, "q_loss": nan,
             "return": float("nan"), "entropy_real": nan, "entropy_gen": nan}
+    if ck is not None:
+        last.update(ck["last"])
     extra_alpha = extra_temperature(args.policy_reward) if use_disc else 0.0
 
     # ---- Algorithm 1 ----
     env_step_time, t0_step, t_start = 0.0, start_step, time.time()
     train_time, train_steps = 0.0, 0  # the STARTING_STEP phase excluded, for the speed benchmark
-    ep = Episode(env.reset(seed=training_episode_seed(args.seed, episodes))[0], count=episodes)
-    model_error = float("nan")
     for global_step in range(start_step, args.total_timesteps):
         t_iter = time.perf_counter()
         training = global_step >= args.starting_step
@@ -1217,7 +1206,8 @@ def main(args: Args) -> dict:
             print(progress_line(args, step, last, best_return, model_error, sps), flush=True)
             writer.add_scalar("charts/SPS", sps, step)
         if step % args.checkpoint_every == 0 or step == args.total_timesteps:
-            atomic_save(checkpoint_state(modules, sac, rb, gen, ep, step, best_return, rng, args), ckpt_path)
+            atomic_save(checkpoint_state(modules, sac, rb, gen, env, ep, step, best_return, model_error, last, rng,
+                                         args), ckpt_path)
     eval_file.close()
     writer.close()
     env.close()
@@ -1233,6 +1223,6 @@ if __name__ == "__main__":
 
     try:
         main(tyro.cli(Args))
-    except DemoError as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -340,7 +340,7 @@ def test_resume_continues_where_it_stopped(demo, tmp_path):
     ck2 = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck2["step"] == 80 and ck2["rb"]["size"] == 80
     assert (run / "args.json").read_text() == before
-    with pytest.raises(ValueError, match="different reward_shaping"):
+    with pytest.raises(ValueError, match="different --reward-shaping"):
         mm.main(tiny_args(demo, run, total_timesteps=100, resume=True, reward_shaping="none"))
 
 

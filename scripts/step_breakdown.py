@@ -1,0 +1,67 @@
+"""Where one ME-IRL environment step spends its time: wall-clock per call of each of Algorithm 1's step
+functions in meirl_mujoco.py, over a short Hopper-v4 run at the paper's settings (1 torch thread).
+
+    python scripts/step_breakdown.py                      # 300 pre-training + 500 training steps
+    python scripts/step_breakdown.py --model-bf16 --rollout-every 10
+
+Flags after the script's own are meirl_mujoco.py flags. Demonstrations come from a randomly initialised
+actor (speed does not depend on their quality).
+"""
+
+from __future__ import annotations
+
+import collections
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+import bench_speed  # noqa: E402
+import meirl_mujoco as mm  # noqa: E402
+
+STEPS = ("interact", "update_model", "refresh_model", "synthetic_rollouts", "sample_batches", "discriminator_inputs",
+         "update_discriminator", "learned_reward", "update_sac")
+
+
+def main(argv: list[str]) -> int:
+    timed, calls = collections.Counter(), collections.Counter()
+    for name in STEPS:
+        fn = getattr(mm, name)
+
+        def wrapper(*a, _fn=fn, _name=name, **kw):
+            t = time.perf_counter()
+            out = _fn(*a, **kw)
+            timed[_name] += time.perf_counter() - t
+            calls[_name] += 1
+            return out
+
+        setattr(mm, name, wrapper)  # main() looks its step functions up in the module at call time
+    with tempfile.TemporaryDirectory() as tmp:
+        demo = bench_speed.random_actor_demos("Hopper-v4", Path(tmp))
+        defaults = mm.Args(env_id="Hopper-v4", demo_path=str(demo), total_timesteps=800, starting_step=300,
+                           eval_every=10**9, eval_episodes=1, log_every=10**9, checkpoint_every=10**9,
+                           run_dir=str(Path(tmp) / "run"))
+        try:
+            args = tyro.cli(mm.Args, args=argv, default=defaults)
+            torch.set_num_threads(1)
+            out = mm.main(args)
+        except mm.UsageError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    per_step = 1e3 / out["train_sps"]
+    print(f"{out['train_sps']:.1f} env steps/s in the training phase ({per_step:.1f} ms per step)")
+    print("| step function | ms per call | calls |")
+    print("|---|---:|---:|")
+    for name, total in timed.most_common():
+        print(f"| {name} | {1e3 * total / calls[name]:.2f} | {calls[name]} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

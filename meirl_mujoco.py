@@ -76,11 +76,11 @@ class Args:
     """learning rate of the absorbing state's logit"""
     disc_negatives: Literal["policy-actions", "replay"] = "policy-actions"
     """discriminator negatives: D_env states with actions of the current pi, or the stored replay actions"""
-    method: Literal["meirl", "dac"] = "meirl"
-    """meirl: the flags below; dac: faithful DAC (Kostrikov et al. 2019) on SAC, overriding the method flags"""
-    disc_form: Literal["airl", "gail"] = "airl"
+    method: Literal["meirl", "meirl-paper", "dac"] = "meirl"
+    """meirl: the flags below; meirl-paper: the paper's literal estimator; dac: faithful DAC on SAC"""
+    disc_form: Literal["airl", "gail"] = "gail"
     """discriminator: airl exp f / (exp f + pi(a|s)) (paper); gail sigmoid(f)"""
-    policy_reward: Literal["logit", "soft-logit", "f", "gail"] = "soft-logit"
+    policy_reward: Literal["logit", "soft-logit", "f", "gail"] = "gail"
     """SAC reward: logit log D - log(1-D) (paper); soft-logit f at temperature alpha + 1; f; gail -log(1 - D)"""
     plain_sac: bool = False
     """SAC on the true env reward, no discriminator or model (oracle and speed baseline)"""
@@ -112,8 +112,8 @@ class Args:
     """width of R and phi ([100, 100], ReLU)"""
     num_next_state_samples: int = 1
     """K: E_T[phi(s')] is the mean of phi over K samples s' per (s,a), each drawn from a random elite"""
-    grad_penalty: float = 0.0
-    """coefficient of a DAC-style penalty (|grad (R - phi)| - 1)^2 on expert/policy interpolates (0 = off, paper)"""
+    grad_penalty: float = 10.0
+    """coefficient of the gradient penalty (|grad (R - phi)| - 1)^2 on expert/policy interpolates (paper: 0)"""
     # ---- transition model ----
     ensemble_size: int = 7
     """members of the Gaussian ensemble"""
@@ -167,15 +167,33 @@ class Args:
     """bfloat16 autocast for the model's maximum-likelihood step (fast on CPUs with AMX; changes the numbers)"""
 
 
-DAC_PRESET = dict(disc_form="gail", reward_shaping="none", model_rollouts=False, model_action_ratio=0.0,
-                  disc_negatives="replay", grad_penalty=10.0, terminal_handling="absorbing", policy_reward="logit")
+# --method presets: the fields each one sets (a flag given with another value is refused)
+PRESETS = {
+    # Kostrikov et al. 2019: D = sigmoid(g(s, a)), no policy term, gradient penalty 10, absorbing states,
+    # negatives from the replay buffer, reward log D - log(1 - D); SAC as the policy learner
+    "dac": dict(disc_form="gail", reward_shaping="none", model_rollouts=False, model_action_ratio=0.0,
+                disc_negatives="replay", grad_penalty=10.0, terminal_handling="absorbing", policy_reward="logit"),
+    # the paper read literally: D = exp f / (exp f + pi), reward log D - log(1 - D), no regularisation
+    "meirl-paper": dict(disc_form="airl", policy_reward="logit", grad_penalty=0.0),
+}
+
+
+def apply_preset(args: Args) -> dict:
+    """The fields --method sets; refuses a flag that was given another value than the preset's."""
+    preset = PRESETS.get(args.method, {})
+    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+    clash = [k for k, v in preset.items() if getattr(args, k) != v and getattr(args, k) != defaults[k]]
+    if clash:
+        given = ", ".join(f"--{k.replace('_', '-')} {preset[k]}" for k in clash)
+        raise UsageError(f"--method {args.method} sets {given}; drop those flags or use --method meirl")
+    return dict(preset)
 
 
 def resolve_defaults(args: Args) -> Args:
     """Fill the paper's per-task defaults (Implementation Details, hyper-parameter table)."""
     check_env_id(args.env_id)
     small = args.env_id in PENDULUMS
-    fill = dict(DAC_PRESET) if args.method == "dac" else {}
+    fill = apply_preset(args)
     if args.total_timesteps is None:
         fill["total_timesteps"] = 100_000 if small else 1_000_000
     if args.starting_step is None:
@@ -183,7 +201,7 @@ def resolve_defaults(args: Args) -> Args:
     if args.eval_every is None:
         fill["eval_every"] = 1_000 if small else 10_000
     if args.run_dir is None:
-        method = ("sac" if args.plain_sac else "dac" if args.method == "dac"
+        method = ("sac" if args.plain_sac else args.method if args.method != "meirl"
                   else args.reward_shaping + ("" if args.model_rollouts else "__norollouts"))
         fill["run_dir"] = (f"runs/meirl/{args.env_id}__{method}__std{args.noise_std:g}__n{args.num_expert_trajs}"
                            f"__seed{args.seed}")
@@ -732,9 +750,10 @@ EVAL_SEED_BASE = 10_000_000  # evaluation episodes: the same ones every time, ne
 
 
 def training_episode_seed(seed: int, episode: int) -> int:
-    """Env seed of training episode `episode` of run `seed`: hashed, so the streams of different run seeds,
-    of the demonstrations (demo seeds 0, 1, ...) and of evaluation (EVAL_SEED_BASE + i) do not overlap."""
-    return int(np.random.SeedSequence([seed, episode, 0x7EA1]).generate_state(1)[0])
+    """Env seed of training episode `episode` of run `seed`: a 64-bit hash above 2**64, so the streams of
+    different run seeds, of the demonstrations (seeds 0, 1, ...) and of evaluation (EVAL_SEED_BASE + i)
+    do not overlap."""
+    return (1 << 64) + int(np.random.SeedSequence([seed, episode, 0x7EA1]).generate_state(1, np.uint64)[0])
 
 
 def interact(env, actor: Actor, model, ep: Episode, rb: ReplayBuffer, rng, seed: int, mix_ratio: float) -> None:

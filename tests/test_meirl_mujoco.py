@@ -285,7 +285,9 @@ COMBOS = [dict(reward_shaping=sh, model_rollouts=ro, policy_reward=pr)
 COMBOS += [dict(plain_sac=True), dict(terminal_handling="mask"), dict(grad_penalty=10.0, num_next_state_samples=3, noise_std=0.0),
            dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0, model_train_every=3),
            dict(disc_negatives="replay"), dict(disc_negatives="replay", reward_shaping="none", grad_penalty=1.0),
-           dict(policy_reward="soft-logit"), dict(rollout_sampling="mean"), dict(policy_reward="soft-logit", reward_shaping="none", model_rollouts=False)]
+           dict(policy_reward="soft-logit", disc_form="airl"), dict(rollout_sampling="mean"),
+           dict(policy_reward="soft-logit", disc_form="airl", reward_shaping="none", model_rollouts=False),
+           dict(method="dac", model_action_ratio=0.0), dict(method="meirl-paper"), dict(disc_form="airl", terminal_handling="mask")]
 
 
 @pytest.mark.parametrize("flags", COMBOS, ids=lambda d: "-".join(f"{k}={v}" for k, v in d.items()))
@@ -410,3 +412,35 @@ def test_buffer_state_survives_wrap_and_larger_capacity():
     assert set(newest[:, 0].tolist()) == {5.0, 6.0}
     with pytest.raises(ValueError, match="more than the capacity"):
         mm.ReplayBuffer(3, 1, 1).load(rb.state())
+
+
+# ---- discriminator forms, the GAIL reward and the --method presets ----
+def test_gail_form_and_reward_hand_values():
+    f, log_pi = torch.tensor([0.3, -2.0]), torch.tensor([-1.0, -5.0])
+    assert torch.equal(mm.discriminator_logit(f, log_pi, "gail"), f)  # D = sigmoid(f): no policy term
+    assert torch.allclose(mm.discriminator_logit(f, log_pi, "airl"), f - log_pi)
+    D = torch.sigmoid(f)
+    r = mm.policy_reward_from_logit(f, f, "gail")
+    assert torch.allclose(r, -torch.log(1 - D), atol=1e-6)  # GAIL's -log(1 - D)
+    assert (r > 0).all()  # positive everywhere: surviving one more step always pays
+    assert torch.allclose(mm.absorbing_reward(torch.tensor([-21.0]), "gail"), torch.tensor([0.0]), atol=1e-8)
+    assert mm.absorbing_reward(torch.tensor([-21.0]), "logit").item() == -21.0  # planted: unbounded below
+
+
+def test_method_presets_set_their_fields_and_refuse_clashes(tmp_path):
+    dac = mm.resolve_defaults(mm.Args(env_id=ENV, method="dac", run_dir=str(tmp_path / "r")))
+    assert (dac.disc_form, dac.reward_shaping, dac.model_rollouts, dac.grad_penalty, dac.disc_negatives,
+            dac.policy_reward, dac.model_action_ratio) == ("gail", "none", False, 10.0, "replay", "logit", 0.0)
+    paper = mm.resolve_defaults(mm.Args(env_id=ENV, method="meirl-paper", run_dir=str(tmp_path / "r")))
+    assert (paper.disc_form, paper.policy_reward, paper.grad_penalty) == ("airl", "logit", 0.0)
+    with pytest.raises(mm.UsageError, match="--method dac sets --grad-penalty 10.0"):
+        mm.resolve_defaults(mm.Args(env_id=ENV, method="dac", grad_penalty=1.0))
+    with pytest.raises(mm.UsageError, match="soft-logit"):
+        mm.validate(mm.resolve_defaults(mm.Args(env_id=ENV, policy_reward="soft-logit")))
+
+
+def test_training_episode_seeds_are_disjoint_from_demos_and_evaluation():
+    seeds = {mm.training_episode_seed(s, e) for s in (0, 5, 10) for e in range(2000)}
+    assert len(seeds) == 6000  # no two runs of the paper's seeds share an episode
+    assert not seeds & set(range(100_000))  # demonstrations use seeds 0, 1, ...
+    assert not seeds & set(range(mm.EVAL_SEED_BASE, mm.EVAL_SEED_BASE + 1000))

@@ -24,11 +24,14 @@ import meirl_mujoco as mm  # noqa: E402
 GOLDEN = ROOT / "tests" / "golden" / "meirl_mujoco.json"
 DEMO = ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz"
 CONFIGS = {
-    "paper": {},
+    "defaults": {},
+    "meirl-paper": dict(method="meirl-paper"),
+    "dac": dict(method="dac", model_action_ratio=0.0),
     "sampled-next-state_mask_logit": dict(reward_shaping="sampled-next-state", terminal_handling="mask",
                                           policy_reward="logit"),
     "state-only_f_gp_replay": dict(reward_shaping="state-only", policy_reward="f", grad_penalty=1.0,
-                                   disc_negatives="replay"),
+                                   disc_negatives="replay", disc_form="airl"),
+    "soft-logit": dict(policy_reward="soft-logit", disc_form="airl", grad_penalty=0.0),
     "none_norollouts_nomixing": dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0),
     "plain_sac": dict(plain_sac=True),
     "k3_mean_every2": dict(num_next_state_samples=3, rollout_sampling="mean", rollout_every=2, model_train_every=2,

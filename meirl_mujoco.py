@@ -1069,6 +1069,19 @@ def open_run(args: Args):
     return run_dir, ckpt_path, ck
 
 
+def run_info() -> dict:
+    """What made this run: the command line, the code's git commit (if in a git checkout) and the start time."""
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git_commit": commit,
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
 def compiled(fn, enabled: bool, name: str):
     """torch.compile(fn) when asked; a machine where compilation fails runs eagerly after one warning line."""
     if not enabled:
@@ -1148,6 +1161,7 @@ def main(args: Args) -> dict:
         print(f"resumed {ckpt_path} at step {start_step}", flush=True)
     else:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+        (run_dir / "run_info.json").write_text(json.dumps(run_info(), indent=2) + "\n")
 
     # ---- logging ----
     from torch.utils.tensorboard import SummaryWriter

@@ -1,6 +1,6 @@
-"""Table of the InvertedPendulum-v4 ablations behind docs/meirl_mujoco.md "Follow-up 3" (DAC path, seed 0).
+"""Table of the InvertedPendulum-v4 estimator ablation of docs/meirl_mujoco.md (DAC path, seed 0).
 
-    python scripts/ablation_table.py            # reads results/mujoco/diagnostics/*.csv, prints markdown
+    python scripts/ablation_table.py            # reads results/mujoco/estimator_ablation/*.csv, prints markdown
 
 Each CSV is the eval.csv of one `python meirl_mujoco.py --env-id InvertedPendulum-v4 --seed 0 --reward-shaping
 none --no-model-rollouts --model-action-ratio 0 ...` run with the flags listed in RUNS (copied from runs/ablate/).
@@ -14,7 +14,7 @@ from pathlib import Path
 from bench_learning import read_eval  # the eval.csv reader of the learning benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
-DIAG = ROOT / "results" / "mujoco" / "diagnostics"
+DIAG = ROOT / "results" / "mujoco" / "estimator_ablation"
 # file stem -> (--disc-negatives, --absorbing-lr, --grad-penalty, --policy-reward)
 RUNS = {
     "InvertedPendulum-v4_dac_replay_abs3e-2": ("replay", "3e-2", "0", "logit"),

@@ -1,12 +1,13 @@
-"""Collect the Atari figures (issue 7) from run directories into results/atari/ and print markdown tables.
+"""Collect the Atari results from run directories into results/atari/<study>/ and print markdown tables.
 
     python scripts/atari_results.py --throughput RUN_DIR [RUN_DIR ...] --returns RUN_DIR [RUN_DIR ...]
 
 --throughput: run dirs with a summary.json (meirl_atari.py); their learning-phase SPS are tabulated.
 --returns: run dirs with an eval.csv; the last evaluation is put next to the paper's atari rows
-(/work/shared/paper/results.csv or --paper-csv) and the shipped expert (experts/atari/manifest.json).
+(results/paper/results.csv or --paper-csv) and the shipped expert (experts/atari/manifest.json).
 --seed-table: METHOD=EVAL_CSV entries (eval.csv files or their committed copies); per method, the mean and
-std over runs of the last evaluation's mean return and of the mean of the last three evaluations.
+std over runs of the last evaluation's mean return and of the mean of the last three evaluations; and the
+curves (mean +- std over runs) next to the paper's rows, the expert and random play, as <seed-table-name>.png.
 --train-returns: scripts/atari_expert.py progress.csv files; mean and median training-episode return per
 --train-window agent steps.
 --disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean and
@@ -44,8 +45,14 @@ class Args:
     """progress.csv files whose discriminator loss is summarised per --bce-windows"""
     bce_windows: tuple[int, ...] = (0, 10_000, 20_000, 40_000, 60_000, 80_000, 100_000)
     """window edges in agent steps for --disc-bce (a window is (lo, hi])"""
-    paper_csv: str = "/work/shared/paper/results.csv"
+    game: str = "SpaceInvaders"
+    """game of the --seed-table runs, whose paper rows and expert the figure marks"""
+    expert_return: float | None = None
+    """expert return marked on the --seed-table figure (default: the shipped expert's, experts/atari/manifest.json)"""
+    paper_csv: str = "results/paper/results.csv"
     """the paper's numbers"""
+    random_csv: str = "results/atari/random_play/random_baseline.csv"
+    """uniform-random play (scripts/atari_random.py), marked on the --seed-table figure"""
     out_dir: str = "results/atari"
     """where throughput.csv and returns.csv are written"""
 
@@ -70,6 +77,55 @@ def print_table(header: list[str], align: str, rows: list[list]) -> None:
         print("| " + " | ".join(str(c) for c in cells) + " |")
 
 
+def paper_rows(paper_csv: Path) -> dict:
+    """(env_id, method) -> (mean, std, env_steps) of the paper's Atari table."""
+    with open(paper_csv) as f:
+        return {(r["env_id"], r["method"]): (float(r["mean"]), float(r["std"]), r["env_steps"])
+                for r in csv.DictReader(f) if r["table"] == "atari"}
+
+
+def reference_returns(a: Args) -> list[tuple[float, str, str, str]]:
+    """(return, label, colour, kind) for the figure: the paper's rows, the expert, uniform-random play."""
+    env_id = f"ALE/{a.game}-v5"
+    paper = paper_rows(ROOT / a.paper_csv) if (ROOT / a.paper_csv).is_file() else {}
+    refs = [(paper[(env_id, name)][0], f"paper {label}", colour, "paper")
+            for name, label, colour in (("Ours", "ME-IRL", "tab:red"), ("CNN-AIRL", "CNN-AIRL", "tab:blue"))
+            if (env_id, name) in paper]
+    expert = a.expert_return
+    manifest_path = ROOT / "experts" / "atari" / "manifest.json"
+    if expert is None and manifest_path.is_file():
+        expert = json.loads(manifest_path.read_text()).get(a.game, {}).get("return_mean")
+    if expert is not None:
+        refs.append((expert, "expert (demonstrations)", "black", "expert"))
+    if (ROOT / a.random_csv).is_file():
+        with open(ROOT / a.random_csv) as f:
+            refs += [(float(r["mean"]), "uniform-random play", "grey", "expert") for r in csv.DictReader(f)
+                     if r["env_id"] == env_id]
+    return refs
+
+
+def plot_seed_curves(a: Args, curves: dict, path: Path) -> None:
+    """Evaluation return against agent steps, mean +- std over the runs of each method."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import numpy as np
+    from plot_style import COLOURS, band, figure, reference_line, save
+
+    fig, (ax,) = figure(1, height_in=3.4)
+    for method, runs in curves.items():
+        n = min(len(r) for r in runs)  # runs compared at the evaluations they all reached
+        x = np.array([s for s, _ in runs[0][:n]]) / 1000
+        y = np.array([[m for _, m in r[:n]] for r in runs])
+        band(ax, x, y.mean(0), y.std(0), f"{method} ({len(runs)} runs)", COLOURS.get(method))
+    for value, label, colour, kind in reference_returns(a):
+        reference_line(ax, value, label, colour, kind)
+    ax.set_xlabel("agent steps (thousands; 1 step = 4 frames)")
+    ax.set_ylabel("game score (mean of the eval episodes)")
+    ax.set_title(f"{a.game}, sticky actions; band: +-1 std over runs; paper: 400k frames")
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+    fig.tight_layout()
+    save(fig, path)
+
+
 def main(a: Args) -> None:
     out = ROOT / a.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -88,6 +144,7 @@ def main(a: Args) -> None:
                       r["sps_per_cpu_second"]] for r in rows])
     if a.seed_table:
         runs: dict[str, list[tuple[float, float, int]]] = {}
+        curves: dict[str, list[list[tuple[int, float]]]] = {}
         for entry in a.seed_table:
             method, sep, path = entry.partition("=")
             if not sep or not Path(path).exists():
@@ -97,6 +154,7 @@ def main(a: Args) -> None:
             if len(means) < 3:
                 fail(f"{path} holds fewer than 3 evaluations")
             runs.setdefault(method, []).append((means[-1][1], sum(m for _, m in means[-3:]) / 3, means[-1][0]))
+            curves.setdefault(method, []).append(means)
         rows = []
         for method, rs in runs.items():
             last = [r[0] for r in rs]
@@ -116,6 +174,7 @@ def main(a: Args) -> None:
                      "per run (last)"], "lrrrl",
                     [[r["method"], r["runs"], f"{r['last_mean']} +- {r['last_std_over_runs']}",
                       f"{r['last_three_mean']} +- {r['last_three_std_over_runs']}", r["last_per_run"]] for r in rows])
+        plot_seed_curves(a, curves, out / (Path(a.seed_table_name).stem + ".png"))
     if a.train_returns:
         rows = []
         for path in map(Path, a.train_returns):
@@ -151,11 +210,7 @@ def main(a: Args) -> None:
         print_table(["log", "agent steps", "BCE mean", "BCE median", "policy entropy"], "llrrr",
                     [[Path(r["log"]).name, r["steps"], r["bce_mean"], r["bce_median"], r["entropy_mean"]] for r in rows])
     if a.returns:
-        paper = {}
-        with open(a.paper_csv) as f:
-            for r in csv.DictReader(f):
-                if r["table"] == "atari":
-                    paper[(r["env_id"], r["method"])] = (float(r["mean"]), float(r["std"]), r["env_steps"])
+        paper = paper_rows(ROOT / a.paper_csv)
         manifest_path = ROOT / "experts" / "atari" / "manifest.json"
         manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
         rows = []

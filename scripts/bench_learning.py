@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -30,9 +31,10 @@ import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
 import mujoco_demos as md  # noqa: E402
 
-PAPER_CSV = ROOT.parent / "shared" / "paper" / "results.csv"
+PAPER_CSV = ROOT / "results" / "paper" / "results.csv"
 DAC_FLAGS = ["--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0"]
 METHODS = {
     "ME-IRL": [],
@@ -41,7 +43,7 @@ METHODS = {
     "no-rollouts": ["--no-model-rollouts"],  # the paper's mbirl_sac: no synthetic data in the SAC batch
     "no-shaping": ["--reward-shaping", "none"],  # DAC's reward R(s,a), with rollouts and action mixing
     "no-mixing": ["--model-action-ratio", "0"],  # no Section 4.2 action mixing
-    # session-3 settings that deviate from the paper's table (README, "ME-IRL on MuJoCo")
+    # settings that deviate from the paper's table (docs/meirl_mujoco.md, "Learning")
     "ME-IRL-H1": ["--horizon", "1"],  # 1-step synthetic rollouts instead of H = 4
     "ME-IRL-GP10": ["--grad-penalty", "10"],  # DAC's gradient penalty (lambda 10) on the discriminator
     "ME-IRL-H1-GP10": ["--horizon", "1", "--grad-penalty", "10"],
@@ -73,9 +75,9 @@ class Bench:
     runs_root: str = "runs/bench_learning"
     """where the runs go"""
     extra_runs_roots: tuple[str, ...] = ()
-    """read-only roots searched after runs_root when aggregating (e.g. an earlier session's committed logs)"""
+    """read-only roots searched after runs_root when aggregating (e.g. committed logs under results/)"""
     out_dir: str = "results/mujoco"
-    """where learning.csv, learning.md and learning_<env>.png go"""
+    """where learning.csv, learning.md and learning.png go"""
     aggregate_only: bool = False
     """skip training, only rebuild table and plots from existing runs"""
 
@@ -160,15 +162,17 @@ def aggregate(b: Bench) -> None:
             corr = [next(x["reward_corr"] for x in r if x["step"] == common) for r in runs.values()]
             p = paper.get((env_id, PAPER_NAME.get(method, "")), (float("nan"), float("nan"), ""))
             e = paper.get((env_id, "Expert"), (float("nan"), float("nan"), ""))
+            shipped = shipped_expert(env_id, b.noise_std)
             table.append({"env_id": env_id, "method": method, "seeds": " ".join(map(str, runs)), "env_steps": common,
                           "best_return_mean": np.mean(best), "best_return_std": np.std(best),
                           "last_return_mean": np.mean(final), "last_return_std": np.std(final),
                           "reward_corr_last": np.nanmean(corr) if np.isfinite(corr).any() else float("nan"),
                           "paper_mean": p[0], "paper_std": p[1], "paper_env_steps": p[2],
+                          "expert_mean": shipped[0], "expert_std": shipped[1],
                           "paper_expert_mean": e[0], "paper_expert_std": e[1]})
             steps = [x["step"] for x in next(iter(runs.values())) if x["step"] <= common]
             ys = np.array([[x["return_mean"] for x in r if x["step"] <= common][: len(steps)] for r in runs.values()])
-            curves.setdefault(env_id, {})[method] = (np.array(steps), ys.mean(0), ys.std(0), p[0])
+            curves.setdefault(env_id, {})[method] = (np.array(steps), ys.mean(0), ys.std(0), p[0], len(runs))
     if not table:
         print("no runs to aggregate yet")
         return
@@ -177,41 +181,60 @@ def aggregate(b: Bench) -> None:
         w.writeheader()
         w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()} for r in table)
     lines = [f"Stochastic MuJoCo (noise std {b.noise_std:g}), {b.num_expert_trajs} expert trajectories; "
-             "mean +- std over seeds; measured on a shared 2-core CPU.", "",
-             "| env | method | seeds | env steps | best return | last return | reward corr | paper (steps) | paper expert |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+             "mean +- std over seeds; measured on 2 CPU cores, no GPU.", "",
+             "| env | method | seeds | env steps | best return | last return | reward corr | paper (steps) "
+             "| expert (shipped) | paper expert |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in table:
         lines.append(f"| {r['env_id']} | {r['method']} | {r['seeds']} | {r['env_steps']} | "
                      f"{r['best_return_mean']:.1f} +- {r['best_return_std']:.1f} | "
                      f"{r['last_return_mean']:.1f} +- {r['last_return_std']:.1f} | {r['reward_corr_last']:.2f} | "
                      f"{r['paper_mean']:.1f} +- {r['paper_std']:.1f} ({r['paper_env_steps']}) | "
+                     f"{r['expert_mean']:.1f} +- {r['expert_std']:.1f} | "
                      f"{r['paper_expert_mean']:.1f} +- {r['paper_expert_std']:.1f} |")
     (out / "learning.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
-    import matplotlib
+    plot_curves(curves, b, out / "learning.png")
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    colours = {"ME-IRL": "tab:red", "DAC": "tab:green"}
-    for env_id, by_method in curves.items():
-        fig, ax = plt.subplots(figsize=(5, 3.5))
+def shipped_expert(env_id: str, noise_std: float) -> tuple[float, float]:
+    """Mean and std of the 50-episode return of the expert whose demonstrations the runs imitate
+    (experts/manifest.json)."""
+    manifest = ROOT / "experts" / "manifest.json"
+    entry = json.loads(manifest.read_text()).get(f"{env_id}__std{noise_std:g}.pt") if manifest.is_file() else None
+    return (entry["eval_return_mean"], entry["eval_return_std"]) if entry else (float("nan"), float("nan"))
+
+
+def plot_curves(curves: dict, b: Bench, path: Path) -> None:
+    """One panel per task: mean +- std over seeds of each method, the paper's best as dashed lines,
+    the shipped expert's return dotted; one legend under the panels."""
+    from plot_style import COLOURS, band, figure, reference_line, save
+
+    fig, axes = figure(len(curves), height_in=3.6)
+    legend = {}
+    for ax, (env_id, by_method) in zip(axes, curves.items()):
         drawn = set()
-        for method, (x, m, s, paper_final) in by_method.items():
-            line = ax.plot(x, m, color=colours.get(method), label=f"{method} (ours, measured)")[0]
-            ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2)
+        for method, (x, m, s, paper_best, _) in by_method.items():
+            colour = band(ax, x / 1000, m, s, method, COLOURS.get(method))
             name = PAPER_NAME.get(method)
-            if np.isfinite(paper_final) and name not in drawn:  # one line per paper row
+            if np.isfinite(paper_best) and name not in drawn:  # one line per paper row
                 drawn.add(name)
-                ax.axhline(paper_final, color=line.get_color(), ls="--", lw=1, label=f"paper {name}: best")
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("eval return (deterministic policy)")
-        ax.set_title(f"{env_id}, std {b.noise_std:g}, {b.num_expert_trajs} trajs")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / f"learning_{env_id}.png", dpi=80)
-        plt.close(fig)
+                reference_line(ax, paper_best, f"paper {'ME-IRL' if name == 'Ours' else name} (best)", colour)
+        expert = shipped_expert(env_id, b.noise_std)[0]
+        if np.isfinite(expert):
+            reference_line(ax, expert, "shipped expert", "grey", kind="expert")
+        counts = {n for (*_, n) in by_method.values()}
+        seeds = " / ".join(f"{n}" for n in sorted(counts, reverse=True))
+        ax.set_title(f"{env_id} ({seeds} seed{'s' if max(counts) > 1 else ''})")
+        ax.set_xlabel("env steps (thousands)")
+        legend.update(zip(*reversed(ax.get_legend_handles_labels())))
+    axes[0].set_ylabel("return (mean of 10 eval episodes)")
+    fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=min(len(legend), 5), frameon=False)
+    fig.suptitle(f"noise std {b.noise_std:g}, {b.num_expert_trajs} expert trajectories; band: +-1 std over seeds",
+                 fontsize=9)
+    fig.tight_layout(rect=(0, 0.06 * (1 + (len(legend) - 1) // 5), 1, 1))
+    save(fig, path)
 
 
 def main(b: Bench) -> int:

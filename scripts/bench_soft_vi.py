@@ -1,8 +1,8 @@
 """Benchmark: default soft VI (soft policy iteration, exact linear solves) vs the plain soft
-value-iteration loop on the same random MDP (issue 2 speed goal: >= 10x at 2,000 x 8, gamma 0.99,
+value-iteration loop on the same random MDP (2,000 states x 8 actions, gamma 0.99,
 residual 1e-10). Prints both times and their ratio in one run.
 
-    python scripts/bench_soft_vi.py                      # the issue's instance
+    python scripts/bench_soft_vi.py                      # the dense 2,000 x 8 instance of docs/tabular.md
     python scripts/bench_soft_vi.py --branching 10       # sparse successors (slower mixing)
 """
 

@@ -1,4 +1,4 @@
-"""Table of the session-3 component ablation behind docs/meirl_mujoco.md "Follow-up 5" (seed 0).
+"""Table of the model-component ablation of docs/meirl_mujoco.md (seed 0).
 
     python scripts/component_table.py           # reads results/mujoco/components/*.csv, prints markdown
 
@@ -14,7 +14,7 @@ import math
 import sys
 from pathlib import Path
 
-from ablation_table import summaries  # the same loop over RUNS as the session-2 ablation table
+from ablation_table import summaries  # the same loop over RUNS as the estimator ablation table
 from bench_learning import read_eval  # the eval.csv reader of the learning benchmark
 
 ROOT = Path(__file__).resolve().parents[1]

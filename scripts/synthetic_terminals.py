@@ -1,5 +1,5 @@
 """Real vs synthetic transitions of an InvertedPendulum-v4 run, read from its checkpoint (docs/meirl_mujoco.md,
-Follow-up 5): how often does the model's s' end the episode, compared with the environment from similar states?
+"Which model component"): how often does the model's s' end the episode, compared with the environment from similar states?
 
     python scripts/synthetic_terminals.py runs/bench_s3/InvertedPendulum-v4/ME-IRL-H1/seed0 [--last 100000]
 

@@ -51,7 +51,7 @@ def test_bench_learning_aggregates_across_roots_first_root_wins(tmp_path):
     rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "o" / "learning.csv"))}
     assert float(rows["ME-IRL-H1"]["best_return_mean"]) == 30 and float(rows["ME-IRL-H1"]["last_return_mean"]) == 20
     assert float(rows["DAC"]["best_return_mean"]) == 1000
-    assert (tmp_path / "o" / "learning_InvertedPendulum-v4.png").is_file()
+    assert (tmp_path / "o" / "learning.png").is_file()
 
 
 def test_component_table_reads_the_committed_logs(capsys):
@@ -61,3 +61,38 @@ def test_component_table_reads_the_committed_logs(capsys):
     out = capsys.readouterr()
     assert "missing" not in out.err
     assert out.out.count("\n| Inverted") == len(component_table.RUNS)
+
+
+def test_learning_tables_rebuild_from_the_committed_logs(tmp_path):
+    """Each committed MuJoCo learning table is what bench_learning.py makes of the logs beside it."""
+    import bench_learning
+
+    for study, kw in {"paper_budget": dict(envs=("InvertedPendulum-v4", "InvertedDoublePendulum-v4"),
+                                           methods=("ME-IRL", "ME-IRL-H1", "DAC"), total_timesteps=100_000),
+                      "reduced_budget": dict(methods=("ME-IRL", "ME-IRL-H1", "ME-IRL-GP10", "DAC", "DAC-GP10"),
+                                             total_timesteps=20_000)}.items():
+        out = tmp_path / study
+        assert bench_learning.main(bench_learning.Bench(**kw, aggregate_only=True, out_dir=str(out),
+                                                        runs_root=f"results/mujoco/{study}/runs")) == 0
+        assert (out / "learning.md").read_text() == (ROOT / "results" / "mujoco" / study / "learning.md").read_text()
+
+
+def test_atari_seed_table_rebuilds_from_the_committed_logs(tmp_path, capsys):
+    import atari_results
+
+    study = ROOT / "results" / "atari" / "spaceinvaders_100k"
+    entries = [f"{m}={study}/SpaceInvaders_{f}_small_100k_seed{s}_eval.csv"
+               for m, f in (("ME-IRL", "meirl"), ("CNN-AIRL", "cnn-airl")) for s in (1, 2, 3)]
+    atari_results.main(atari_results.Args(seed_table=entries, out_dir=str(tmp_path)))
+    assert (tmp_path / "seed_table.csv").read_text() == (study / "seed_table.csv").read_text()
+    assert (tmp_path / "seed_table.png").is_file()
+    assert "| ME-IRL | 3 | 245.8 +- 25.6 |" in capsys.readouterr().out
+
+
+def test_expert_table_has_the_paper_column_from_the_repository(capsys):
+    import expert_table
+
+    expert_table.main()
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| ") and "-v4" in r]
+    assert len(rows) == 10 and not [r for r in rows if "n/a" in r]
+    assert expert_table.PAPER.is_relative_to(ROOT)

@@ -1,10 +1,14 @@
-"""The notebooks of issue 6 run top to bottom, stay small on disk, and show what they claim.
+"""The notebooks run top to bottom, are committed executed with their plots, and their committed
+outputs are those of a fresh run.
 
-Each notebook is executed once (cached per module, failures included) with nbclient, kernel
-`python3` (the venv's ipykernel), cwd = notebooks/, one BLAS thread. The time budget is checked on
-the kernels' CPU time, which is what two idle cores would take, so a busy shared machine does not
-make the test flaky; the per-cell timeout only guards against hangs. The planted-failure tests prove
-the runner reports a failing cell and the checks flag saved outputs and missing conclusions.
+Each notebook is executed once per pytest run (cached per module, failures included) with nbclient,
+kernel `python3` (the venv's ipykernel), cwd = notebooks/, one BLAS thread. The time budget is checked
+on the kernels' CPU time, which is what two idle cores would take, so a busy shared machine does not
+make the test flaky; the per-cell timeout only guards against hangs. Stale outputs: the text each code
+cell printed in the committed notebook must match the fresh execution, word for word, with every
+number within 1% (numbers below 1e-6 on both sides are round-off and only need to stay below it).
+The planted-failure tests prove the runner reports a failing cell and the checks flag stale outputs
+and missing conclusions.
 """
 
 import re
@@ -19,13 +23,16 @@ from nbclient.exceptions import CellExecutionError
 ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 CELL_TIMEOUT_S = 900  # hang guard only: wall time on a loaded machine can be many times CPU time
-TOTAL_CPU_BUDGET_S = 180  # both notebooks together (issue 6: under 3 minutes on two cores)
+TOTAL_CPU_BUDGET_S = 180  # both notebooks together: under 3 minutes on two cores
 # appended to the executed copy only: the kernel reports its own CPU time (all threads)
 CPU_PROBE = "import resource\n_ru = resource.getrusage(resource.RUSAGE_SELF)\nprint(f'KERNEL_CPU_S {_ru.ru_utime + _ru.ru_stime:.3f}')"
 # minimum number of inline figures each notebook must draw
 MIN_FIGURES = {"walkthrough.ipynb": 3, "theorems.ipynb": 4}
 # every result of the paper the theorems notebook checks must end in a printed, computed conclusion
 THEOREMS = ("Theorem 1", "Proposition 1", "Theorem 2", "Theorem 3")
+MAX_BYTES = 3_000_000  # executed, with figures: small enough to render when browsed
+NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+REL_TOL, ROUND_OFF = 1e-2, 1e-6
 
 _executed: dict = {}
 
@@ -36,9 +43,34 @@ def execute(nb, cwd: Path = NB_DIR):
     return nb
 
 
-def cells_with_outputs(nb) -> list:
-    """Indices of code cells saved with outputs or an execution count (notebooks ship stripped)."""
-    return [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and (c.outputs or c.execution_count is not None)]
+def unexecuted_cells(nb) -> list:
+    """Indices of code cells saved without an execution count (notebooks ship executed)."""
+    return [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and c.execution_count is None]
+
+
+def cell_text(cell) -> str:
+    return "".join(o.get("text", "") for o in cell.outputs if o.output_type == "stream")
+
+
+def same_numbers(a: str, b: str) -> bool:
+    x, y = float(a), float(b)
+    if abs(x) < ROUND_OFF and abs(y) < ROUND_OFF:
+        return True
+    return abs(x - y) <= REL_TOL * max(abs(x), abs(y))
+
+
+def stale_cells(committed, fresh) -> list:
+    """'cell i: why' for each code cell whose committed printed text differs from the fresh run's."""
+    stale = []
+    pairs = [(i, c, f) for i, (c, f) in enumerate(zip(committed.cells, fresh.cells)) if c.cell_type == "code"]
+    for i, c, f in pairs:
+        old, new = cell_text(c), cell_text(f)
+        if NUMBER.sub("#", old) != NUMBER.sub("#", new):
+            stale.append(f"cell {i}: printed text differs: {old[:80]!r} vs {new[:80]!r}")
+        elif not all(same_numbers(a, b) for a, b in zip(NUMBER.findall(old), NUMBER.findall(new))):
+            bad = [(a, b) for a, b in zip(NUMBER.findall(old), NUMBER.findall(new)) if not same_numbers(a, b)]
+            stale.append(f"cell {i}: numbers differ (committed, fresh): {bad[:5]}")
+    return stale
 
 
 def printed_text(nb) -> str:
@@ -64,7 +96,7 @@ def kernel_cpu_seconds(nb) -> float:
 
 
 def executed(name: str):
-    """(executed notebook, wall seconds, kernel CPU seconds), run once per test session; a failed
+    """(executed notebook, wall seconds, kernel CPU seconds), run once per pytest run; a failed
     run is cached too, so one broken notebook does not run again for every test."""
     if name not in _executed:
         nb = nbformat.read(NB_DIR / name, as_version=4)
@@ -84,11 +116,20 @@ def executed(name: str):
 
 
 @pytest.mark.parametrize("name", sorted(MIN_FIGURES))
-def test_notebook_is_committed_stripped_and_valid(name):
+def test_notebook_is_committed_executed_with_its_figures(name):
     nb = nbformat.read(NB_DIR / name, as_version=4)
     nbformat.validate(nb)
-    assert cells_with_outputs(nb) == [], f"{name} is saved with outputs: strip them before committing"
-    assert (NB_DIR / name).stat().st_size < 100_000
+    assert unexecuted_cells(nb) == [], f"{name} has unexecuted cells: commit it executed"
+    assert figure_count(nb) >= MIN_FIGURES[name]
+    assert not [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
+    assert (NB_DIR / name).stat().st_size < MAX_BYTES
+
+
+@pytest.mark.parametrize("name", sorted(MIN_FIGURES))
+def test_committed_outputs_match_a_fresh_run(name):
+    fresh, _, _ = executed(name)
+    committed = nbformat.read(NB_DIR / name, as_version=4)
+    assert stale_cells(committed, fresh) == [], f"{name}: re-execute it and commit the outputs"
 
 
 @pytest.mark.parametrize("name", sorted(MIN_FIGURES))
@@ -130,12 +171,25 @@ def test_planted_failing_cell_is_reported(tmp_path):
         execute(nb, cwd=tmp_path)
 
 
-def test_planted_saved_outputs_are_flagged():
+def test_planted_stale_outputs_are_flagged():
+    def notebook(*texts):
+        nb = nbformat.v4.new_notebook()
+        nb.cells = [nbformat.v4.new_code_cell("print(...)") for _ in texts]
+        for cell, text in zip(nb.cells, texts):
+            cell.outputs = [nbformat.v4.new_output("stream", name="stdout", text=text)]
+        return nb
+
+    fresh = notebook("return fraction 0.986, error 2.1e-11\n", "best form transition_aware\n")
+    assert stale_cells(notebook("return fraction 0.9861, error 3.5e-12\n", "best form transition_aware\n"), fresh) == []
+    assert [s[:6] for s in stale_cells(notebook("return fraction 0.950, error 2.1e-11\n", "best form state_action\n"),
+                                       fresh)] == ["cell 0", "cell 1"]
+
+
+def test_planted_unexecuted_cell_is_flagged():
     nb = nbformat.read(NB_DIR / "walkthrough.ipynb", as_version=4)
     code = [i for i, c in enumerate(nb.cells) if c.cell_type == "code"]
-    nb.cells[code[0]].outputs = [nbformat.v4.new_output("stream", name="stdout", text="left over\n")]
-    nb.cells[code[1]].execution_count = 3
-    assert cells_with_outputs(nb) == code[:2]
+    nb.cells[code[1]].execution_count = None
+    assert unexecuted_cells(nb) == [code[1]]
 
 
 def test_planted_missing_cpu_probe_is_an_error():

@@ -100,3 +100,46 @@ def test_planted_outside_reads_are_flagged(line):
 ])
 def test_legitimate_lines_are_not_flagged(line):
     assert outside_reads(line) == []
+
+
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def github_anchor(heading: str) -> str:
+    """The anchor GitHub gives a markdown heading."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower())
+    return text.replace(" ", "-")
+
+
+def broken_links(md: Path) -> list[str]:
+    """Relative links of a markdown file whose target file (or heading anchor) does not exist."""
+    bad = []
+    for target in LINK.findall(md.read_text()):
+        if re.match(r"[a-z]+:", target):
+            continue  # a URL
+        path, _, anchor = target.partition("#")
+        dest = (md.parent / path).resolve() if path else md
+        if not dest.exists():
+            bad.append(target)
+        elif anchor and dest.suffix == ".md":
+            headings = re.findall(r"^#+ (.+)$", dest.read_text(), flags=re.M)
+            if anchor not in {github_anchor(h) for h in headings}:
+                bad.append(target)
+    return bad
+
+
+def markdown_files() -> list[Path]:
+    return [p for p in tracked_files() if p.suffix == ".md" and p.is_file()]
+
+
+@pytest.mark.parametrize("md", markdown_files(), ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_markdown_links_resolve_inside_the_repository(md):
+    assert broken_links(md) == []
+
+
+def test_planted_broken_links_are_flagged(tmp_path):
+    (tmp_path / "a.md").write_text("# Design choices, where the paper is silent\n")
+    md = tmp_path / "b.md"
+    md.write_text("[ok](a.md#design-choices-where-the-paper-is-silent) [url](https://x.org/y) "
+                  "[gone](missing.md) [bad anchor](a.md#nowhere)\n")
+    assert broken_links(md) == ["missing.md", "a.md#nowhere"]

@@ -24,6 +24,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -240,6 +241,21 @@ def validate(args: Args) -> None:
         raise UsageError("--policy-reward soft-logit folds -log pi into the temperature: it needs --disc-form airl")
     if args.grad_penalty < 0:
         raise UsageError(f"--grad-penalty must be >= 0, got {args.grad_penalty}")
+
+
+def check_memory(args: Args, obs_dim: int, act_dim: int) -> None:
+    """Refuse buffer sizes that cannot fit in this machine's memory, with the estimate, before allocating."""
+    row = 4 * (2 * obs_dim + act_dim + 1) + 1  # float32 s, a, s', r and a bool
+    real = min(args.buffer_size, args.total_timesteps)
+    synthetic = min(args.gen_buffer_size, args.horizon * args.rollout_batch_size * args.total_timesteps)
+    need = row * (real + synthetic)
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > 0.8 * have:
+        raise UsageError(f"the replay buffers need about {need / 2**30:.1f} GiB, more than this machine's "
+                         f"{have / 2**30:.1f} GiB allows; lower --buffer-size or --gen-buffer-size")
 
 
 def make_env(args: Args):
@@ -1117,6 +1133,7 @@ def main(args: Args) -> dict:
     env, eval_env = make_env(args), make_env(args)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    check_memory(args, obs_dim, act_dim)
     expert = None if args.plain_sac else load_expert(args, obs_dim, act_dim)  # validated before run_dir exists
     # seeded again: collecting uncached demonstrations draws from the global RNGs, and the same seed must give
     # the same networks whether or not demos/ already held them

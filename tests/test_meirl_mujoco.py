@@ -361,7 +361,20 @@ def bad_args_cases(demo, tmp_path):
         (dict(num_expert_trajs=5), "hold 2 trajectories"),
         (dict(demo_path=str(tmp_path / "missing.npz")), "not found"),
         (dict(starting_step=40), "starting-step"),
+        (dict(buffer_size=10**10, total_timesteps=10**11), "GiB"),
+        (dict(method="dac", grad_penalty=1.0), "--method dac sets"),
+        (dict(policy_reward="soft-logit"), "needs --disc-form airl"),
+        (dict(threads=0), "threads"),
     ]
+
+
+def test_unusable_run_dir_is_refused_before_anything_runs(demo, tmp_path):
+    a_file = tmp_path / "file"
+    a_file.write_text("not a folder")
+    for run_dir, msg in ((a_file, "is a file"), (a_file / "run", "lies under")):
+        with pytest.raises(ValueError, match=msg):
+            mm.main(tiny_args(demo, run_dir))
+    assert a_file.read_text() == "not a folder"
 
 
 def test_bad_input_one_clear_error_and_nothing_written(demo, tmp_path):

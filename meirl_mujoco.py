@@ -1102,7 +1102,7 @@ def compiled(fn, enabled: bool, name: str):
     """torch.compile(fn) when asked; a machine where compilation fails runs eagerly after one warning line."""
     if not enabled:
         return fn
-    compiled_fn = torch.compile(fn, dynamic=True)
+    compiled_fn = torch.compile(fn)
     state = {"fn": compiled_fn}
 
     def call(*a, **kw):

@@ -1058,6 +1058,10 @@ def restore_checkpoint(ck: dict, modules: dict, sac: SAC, rb, gen, env, rng) -> 
     rb.load(ck["rb"])
     gen.load(ck["gen"])
     set_rng_states(rng, ck)
+    if "episode" not in ck:  # a checkpoint without the episode in progress: continue with a fresh episode
+        seed = ck["args"]["seed"]
+        return ck["step"], Episode(env.reset(seed=training_episode_seed(seed, ck["episodes"]))[0],
+                                   count=ck["episodes"]), ck["best_return"], float("nan")
     saved = dict(ck["episode"])
     set_env_state(env, saved.pop("env"))
     return ck["step"], Episode(**saved), ck["best_return"], ck["model_error"]
@@ -1192,7 +1196,7 @@ def main(args: Args) -> dict:
     last = {"disc_loss": nan, "expert_D": nan, "policy_D": nan, "model_loss": nan, "q_loss": nan,
             "return": float("nan"), "entropy_real": nan, "entropy_gen": nan}
     if ck is not None:
-        last.update(ck["last"])
+        last.update(ck.get("last", {}))
     extra_alpha = extra_temperature(args.policy_reward) if use_disc else 0.0
 
     # ---- Algorithm 1 ----

@@ -97,3 +97,17 @@ def test_resume_refuses_a_changed_network_in_one_line(tmp_path):
     rc, err = run_cli(tiny_args(tmp_path / "run", **{**RUN, "total_timesteps": 40, "critic_hidden": 32}), resume=True)
     assert rc == 2
     assert err.strip().count("\n") == 0 and "--critic-hidden" in err
+
+
+def test_checkpoint_without_the_episode_in_progress_resumes_with_a_fresh_episode(tmp_path):
+    """Checkpoints written before the episode in progress was saved still resume (not bit-identically)."""
+    from runfiles import atomic_save
+
+    run = tmp_path / "run"
+    mm.main(tiny_args(run, **{**RUN, "total_timesteps": 40}))
+    ck = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
+    for k in ("episode", "last", "model_error", "numpy_global", "python"):
+        ck.pop(k)
+    atomic_save(ck, run / "checkpoint.pt")
+    out = mm.main(tiny_args(run, **{**RUN, "total_timesteps": 60}, resume=True))
+    assert out["steps"] == 20 and fingerprint(run)[0] == 60

@@ -1,4 +1,5 @@
-"""Smoke runs of the MuJoCo benchmark scripts with tiny budgets (their figures come from real runs, not tests)."""
+"""The benchmark and table scripts: smoke runs at tiny budgets, and the committed tables rebuilt from
+their committed logs (the figures themselves come from real runs, not tests)."""
 
 import csv
 import sys

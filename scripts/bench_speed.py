@@ -11,7 +11,7 @@ Two plain-SAC baselines, both on the true reward:
   * "plain SAC (meirl_mujoco --plain-sac)": meirl_mujoco's own SAC at the paper's sizes (actor [64, 64],
     critics [128, 128], batch 128): exactly the SAC inside ME-IRL, so the ratio to it is ME-IRL's overhead.
 Demonstrations come from a randomly initialised actor (speed does not depend on their quality), so
-the benchmark needs no shipped expert. Writes results/mujoco/bench_speed.{csv,md} (or --out).
+the benchmark needs no shipped expert. Writes results/mujoco/speed/bench_speed.{csv,md} (or --out).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ class Bench:
     """git commit whose meirl_mujoco.py is timed as the baseline variant (checked out in a temporary worktree)"""
     machine_note: str = "2-core machine"
     """free text about the machine's load, written under the table"""
-    out: str = "results/mujoco/bench_speed"
+    out: str = "results/mujoco/speed/bench_speed"
     """output path without extension (.csv and .md are written)"""
 
 

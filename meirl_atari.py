@@ -7,8 +7,8 @@ Task", Supplementary "Atari Experiment Details", RSSM hyper-parameter table). Cl
     python meirl_atari.py --game SpaceInvaders --preset small --resume
 
 Method (--method meirl). A Dreamer-v2 RSSM (LayerNorm GRU with update-gate bias -1, 32x32
-straight-through categorical latents, KL balancing 0.8, free nats 1.0 on the averaged KL, KL
-scale 1) is trained on real sequences (agent replay and expert demos). Its filtered posterior
+straight-through categorical latents, KL balancing 0.8, Dreamer-v2's Atari free nats 0 and KL
+scale 0.1, so the prior is trained on every update) is trained on real sequences (agent replay and expert demos). Its filtered posterior
 state s_t = (h_t, z_t) is the state of the IRL problem. The transition-aware shaped reward
 (paper Eq. "reward shaping", Def. of f_theta) is computed in latent space,
 
@@ -42,11 +42,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import os
 import random
 import sys
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
 import ale_py
@@ -142,10 +145,10 @@ class Args:
     # ---- fixed hyper-parameters
     kl_balance: float = 0.8
     """KL balancing alpha: weight of KL(sg(post) || prior) (Dreamer-v2; paper table 0.8)"""
-    free_nats: float = 1.0
-    """free nats, applied to the batch-averaged KL (paper table: 1.0 averaged)"""
-    kl_scale: float = 1.0
-    """KL regulariser scale (paper table 1.0)"""
+    free_nats: float = 0.0
+    """free nats on the batch-averaged KL (Dreamer-v2 Atari 0; paper table 1.0)"""
+    kl_scale: float = 0.1
+    """KL regulariser scale (Dreamer-v2 Atari 0.1; paper table 1.0)"""
     wm_lr: float = 2e-4
     """world-model Adam learning rate (Dreamer-v2 Atari)"""
     wm_grad_clip: float = 100.0
@@ -208,14 +211,117 @@ def resolve(args: Args) -> Args:
         raise UsageError("--total-steps, --train-every, --eval-every, --checkpoint-every must be >= 1")
     if args.wm_updates < 1 or args.disc_updates < 1:
         raise UsageError("--wm-updates and --disc-updates must be >= 1")
+    for name in ("eval_episodes", "eval_max_steps", "num_prior_samples", "frame_stack", "threads"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("wm_lr", "disc_lr", "policy_lr", "q_lr", "wm_grad_clip"):
+        if not np.isfinite(getattr(args, name)) or getattr(args, name) <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be a positive number, got {getattr(args, name)}")
+    for name, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0), ("kl_balance", 0.0, 1.0),
+                         ("target_entropy_scale", 0.0, 1.0)):
+        if not lo <= getattr(args, name) <= hi:
+            raise UsageError(f"--{name.replace('_', '-')} must lie in [{lo:g}, {hi:g}], got {getattr(args, name)}")
+    if not (args.free_nats >= 0 and args.kl_scale >= 0 and np.isfinite(args.free_nats + args.kl_scale)):
+        raise UsageError("--free-nats and --kl-scale must be finite and >= 0")
     return args
 
 
+def file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def save_atomic(obj, path: Path) -> None:
-    """Write then rename, so a crash never leaves a half-written checkpoint."""
+    """Write then rename, so a crash never leaves a half-written checkpoint; its SHA-256 goes beside
+    it (path.sha256) so that a damaged file is told apart from a good one when it is read."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
+    digest = path.with_suffix(path.suffix + ".sha256")
+    digest_tmp = digest.with_suffix(".sha256.tmp")
+    digest_tmp.write_text(file_digest(tmp) + "\n")
     os.replace(tmp, path)
+    os.replace(digest_tmp, digest)
+
+
+def digest_matches(path: Path) -> bool:
+    """Whether `path` matches the digest save_atomic wrote beside it (true where none was written;
+    the pending digest counts too, for a kill between the two renames)."""
+    digest = path.with_suffix(path.suffix + ".sha256")
+    written = [d.read_text().strip() for d in (digest, digest.with_suffix(".sha256.tmp")) if d.exists()]
+    return not written or file_digest(path) in written
+
+
+EVAL_COLUMNS = ["global_step", "frames", "wall_s", "return_mean", "return_std", "returns", "length_mean", "lengths",
+                "greedy_return_mean", "greedy_return_std", "greedy_returns", "greedy_lengths"]
+PROGRESS_COLUMNS = ["global_step", "wall_s", "sps", "episode_return", "disc_loss", "q_loss", "actor_loss", "entropy",
+                    "alpha", "reward_mean", "wm_loss", "kl", "episode_length", "prior_grad_norm"]
+# fields a resumed run may change: they do not alter what the run computes up to its budget
+RESUME_MAY_CHANGE = ("resume", "run_dir", "threads", "total_steps", "checkpoint_every")
+
+
+def read_checkpoint(path: Path, device) -> dict:
+    """torch.load with a damaged or foreign file reported as a UsageError."""
+    if not digest_matches(path):
+        raise UsageError(f"{path} does not match its digest (.sha256 beside it); it is damaged: restore it or start a new "
+                         "--run-dir")
+    try:
+        ck = torch.load(path, weights_only=False, map_location=device)
+    except Exception as e:  # torch raises many types for a truncated or bit-flipped zip
+        raise UsageError(f"{path} cannot be read ({type(e).__name__}); it is damaged: restore it or start a new "
+                         "--run-dir") from None
+    needed = ("args", "global_step", "buffer", "sac", "disc")
+    if not isinstance(ck, dict) or any(k not in ck for k in needed):
+        raise UsageError(f"{path} is not a meirl_atari.py checkpoint")
+    return ck
+
+
+def resume_changes(stored: dict, args: Args) -> list[str]:
+    """Fields of `args` that differ from the checkpoint's, as 'name (stored -> given)'; a longer
+    --total-steps is allowed, a shorter one is a change."""
+    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+    changed = []
+    for k, v in dataclasses.asdict(args).items():
+        before = stored.get(k, defaults[k])
+        if k == "total_steps" and v >= before or k != "total_steps" and (k in RESUME_MAY_CHANGE or v == before):
+            continue
+        changed.append(f"{k} ({before} -> {v})")
+    return changed
+
+
+def check_resume(ck: dict, args: Args, path: Path) -> None:
+    pipeline = ck.get("obs_pipeline", LEGACY_OBS_PIPELINE)
+    if pipeline != OBS_PIPELINE:
+        raise UsageError(f"{path} was trained through another observation pipeline ({pipeline!r}); start a new --run-dir")
+    changed = resume_changes(ck["args"], args)
+    if changed:
+        raise UsageError(f"--resume would change {', '.join(changed)} of {path}; only a longer --total-steps may "
+                         "differ")
+
+
+def truncate_log(path: Path, step: int) -> None:
+    """Keep the header and the rows up to `step` (the checkpoint's) of a CSV log, atomically."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = lines[:1] + [ln for ln in lines[1:] if ln.strip() and ln.split(",", 1)[0].isdigit()
+                        and int(ln.split(",", 1)[0]) <= step]
+    if kept != lines:
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
+
+
+def open_log(path: Path, columns: list[str]):
+    """Append-mode CSV writer; the header is written when the file is new."""
+    new = not path.exists()
+    fh = open(path, "a", newline="")
+    w = csv.writer(fh)
+    if new:
+        w.writerow(columns)
+    return fh, w
 
 
 def mlp(inp: int, out: int, width: int, layers: int) -> nn.Sequential:
@@ -227,9 +333,39 @@ def mlp(inp: int, out: int, width: int, layers: int) -> nn.Sequential:
 
 
 # ---------------------------------------------------------------- env
+# Recorded in every demonstration file and checked when it is loaded: demonstrations seen through
+# another pipeline (the earlier one kept only the last of 4 frames, so SpaceInvaders' bolts, drawn
+# on odd frames, never appeared) are refused.
+OBS_PIPELINE = "ALE v5 frameskip 1, sticky 0.25; repeat 4, max of the last 2 frames; grayscale; area 64x64"
+LEGACY_OBS_PIPELINE = "ALE v5 frameskip 4, sticky 0.25; last frame only; grayscale; area 64x64"
+
+
+class MaxPoolFrameSkip(gym.Wrapper):
+    """Repeat each action `skip` frames and return the pixel-wise max of the last two, as gymnasium's
+    AtariPreprocessing(frame_skip=skip, noop_max=0) does at the native 210x160 size (without its
+    OpenCV dependency). Sticky actions stay the inner env's, drawn per frame."""
+
+    def __init__(self, env: gym.Env, skip: int = 4):
+        super().__init__(env)
+        if env.unwrapped._frameskip != 1:
+            raise ValueError("MaxPoolFrameSkip needs an env with frameskip=1")
+        self.skip = skip
+
+    def step(self, action):
+        total, last_two = 0.0, []
+        for _ in range(self.skip):
+            frame, r, term, trunc, info = self.env.step(action)
+            total += float(r)
+            last_two = last_two[-1:] + [frame]
+            if term or trunc:
+                break
+        return np.maximum(last_two[0], last_two[-1]), total, term, trunc, info
+
+
 def make_env(game: str, seed: int) -> gym.Env:
-    """ALE v5 defaults: frameskip 4, sticky actions 0.25 (the stochasticity of the task)."""
-    env = gym.make(f"ALE/{game}-v5", obs_type="grayscale")
+    """ALE/<game>-v5 stepped 4 frames per agent step, the last two max-pooled; sticky actions 0.25
+    (the stochasticity of the task); grayscale 210x160 frames."""
+    env = MaxPoolFrameSkip(gym.make(f"ALE/{game}-v5", obs_type="grayscale", frameskip=1), 4)
     env.action_space.seed(seed)
     return env
 
@@ -306,8 +442,9 @@ class SequenceBuffer:
         self.pos, self.size = s["pos"], n
 
 
-def load_demos(demo_dir: Path, game: str, n_actions: int, num: int) -> SequenceBuffer:
-    """Expert npz files (scripts/atari_expert.py) -> a SequenceBuffer; any mismatch is a UsageError."""
+def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: str = OBS_PIPELINE) -> SequenceBuffer:
+    """Expert npz files (scripts/atari_expert.py) -> a SequenceBuffer; any mismatch, a damaged file, or
+    demonstrations recorded through another observation pipeline than `pipeline` is a UsageError."""
     files = sorted(demo_dir.glob("traj_*.npz"))
     if not files:
         raise UsageError(f"no traj_*.npz demonstrations in {demo_dir}")
@@ -316,12 +453,16 @@ def load_demos(demo_dir: Path, game: str, n_actions: int, num: int) -> SequenceB
     trajs = []
     for f in files[:num]:
         try:
-            d = np.load(f)
-            frames, actions, demo_game = d["frames"], d["actions"], str(d["game"])
-            terminated = bool(d["terminated"])
-            demo_actions = int(d["n_actions"])
-        except (KeyError, ValueError, OSError) as e:
-            raise UsageError(f"{f} is not a demonstration file ({e})") from None
+            with np.load(f) as d:
+                frames, actions, demo_game = d["frames"], d["actions"], str(d["game"])
+                terminated = bool(d["terminated"])
+                demo_actions = int(d["n_actions"])
+                demo_pipeline = str(d["obs_pipeline"]) if "obs_pipeline" in d.files else LEGACY_OBS_PIPELINE
+        except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+            raise UsageError(f"{f} is not a readable demonstration file ({type(e).__name__}: {e})") from None
+        if demo_pipeline != pipeline:
+            raise UsageError(f"{f} was recorded through another observation pipeline ({demo_pipeline!r}, this run "
+                             f"uses {pipeline!r}); re-record it with scripts/atari_expert.py --record-only")
         if demo_game != game:
             raise UsageError(f"{f} holds {demo_game} demonstrations, not {game}")
         if demo_actions != n_actions:
@@ -359,7 +500,8 @@ def categorical_kl(p_logits: torch.Tensor, q_logits: torch.Tensor) -> torch.Tens
 
 def kl_balanced_loss(post_logits, prior_logits, alpha: float, free_nats: float):
     """Dreamer-v2 KL balancing: alpha KL(sg(post)||prior) + (1-alpha) KL(post||sg(prior)), free nats
-    applied to each batch-averaged term (paper table: "1.0 (averaged)"). Returns (loss, mean KL)."""
+    applied to each batch-averaged term; a term under the free nats passes no gradient, so free nats
+    0 (Dreamer-v2's Atari setting) always trains the prior. Returns (loss, mean KL)."""
     lhs = categorical_kl(post_logits.detach(), prior_logits).mean()
     rhs = categorical_kl(post_logits, prior_logits.detach()).mean()
     free = torch.tensor(free_nats, dtype=lhs.dtype, device=lhs.device)
@@ -507,9 +649,16 @@ def world_model_step(wm: WorldModel, opt, agent_b: dict, exp_b: dict, n_actions:
     loss, metrics, h, z = world_model_loss(wm, both, n_actions, a)
     opt.zero_grad()
     loss.backward()
+    metrics["prior_grad_norm"] = grad_norm(wm.rssm.prior_net.parameters())
     nn.utils.clip_grad_norm_(wm.parameters(), a.wm_grad_clip)
     opt.step()
     return loss, metrics, h, z
+
+
+def grad_norm(params) -> float:
+    """L2 norm of the gradients of `params` (0 where none reached them)."""
+    sq = [p.grad.pow(2).sum() for p in params if p.grad is not None]
+    return float(torch.stack(sq).sum().sqrt()) if sq else 0.0
 
 
 def latent_transitions(h, z, batch: dict) -> dict:
@@ -653,7 +802,7 @@ class Actor:
             self.stack = [frame] * self.k
 
     @torch.no_grad()
-    def act(self, frame, rng: np.random.Generator | None = None) -> int:
+    def act(self, frame, rng: np.random.Generator | None = None, greedy: bool = False) -> int:
         if self.method == "meirl":
             embed = self.wm.encoder(torch.as_tensor(frame, device=self.device)[None])
             a = F.one_hot(torch.tensor([self.prev_action], device=self.device), self.n_actions).float()
@@ -668,25 +817,27 @@ class Actor:
             action = int(rng.integers(self.n_actions))
         else:
             probs, _ = self.sac.policy(x)
-            action = int(torch.multinomial(probs[0], 1))
+            action = int(probs[0].argmax()) if greedy else int(torch.multinomial(probs[0], 1))
         self.prev_action = action
         return action
 
 
-def evaluate(actor: Actor, game: str, seed: int, episodes: int, max_steps: int) -> list[float]:
-    """Game score of the stochastic policy on fresh sticky-action episodes."""
-    env, returns = make_env(game, seed), []
+def evaluate(actor: Actor, env: gym.Env, seed: int, episodes: int, max_steps: int,
+             greedy: bool = False) -> tuple[list[float], list[int]]:
+    """Game scores and lengths (agent steps) of the sampled or greedy policy on episodes reset with
+    seeds seed, seed + 1, ... (a seeded reset fixes the sticky-action draws too)."""
+    returns, lengths = [], []
     for ep in range(episodes):
         frame, _ = env.reset(seed=seed + ep)
         f = preprocess(frame)
         actor.reset(f)
         ret, done, t = 0.0, False, 0
         while not done and t < max_steps:
-            frame, r, term, trunc, _ = env.step(actor.act(f))
+            frame, r, term, trunc, _ = env.step(actor.act(f, greedy=greedy))
             f, ret, done, t = preprocess(frame), ret + r, term or trunc, t + 1
         returns.append(ret)
-    env.close()
-    return returns
+        lengths.append(t)
+    return returns, lengths
 
 
 # ---------------------------------------------------------------- main
@@ -703,12 +854,15 @@ def main(args: Args) -> None:
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
     if not args.resume and run_dir.exists() and any(run_dir.iterdir()):
         raise UsageError(f"{run_dir} is not empty; pass --resume or choose another --run-dir")
+    ck = read_checkpoint(ckpt_path, dev) if args.resume else None
+    if ck is not None:
+        check_resume(ck, args, ckpt_path)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    env = make_env(args.game, args.seed)
+    env, eval_env = make_env(args.game, args.seed), make_env(args.game, args.seed)
     n_actions = int(env.action_space.n)
     demos = load_demos(demo_dir, args.game, n_actions, args.num_demos)
     if demos.size < args.sequence_length:
@@ -740,15 +894,12 @@ def main(args: Args) -> None:
     actor = Actor(args.method, wm, sac, n_actions, args.frame_stack, dev)
 
     global_step, episodes, elapsed_before = 0, 0, 0.0
-    if args.resume:
-        ck = torch.load(ckpt_path, weights_only=False, map_location=dev)
-        fixed = ("game", "method", "seed", *PRESETS["paper"].keys() - {"total_steps", "eval_every", "checkpoint_every",
-                                                                        "eval_episodes", "learning_starts"})
-        changed = sorted(k for k in fixed if ck["args"][k] != getattr(args, k))
-        if changed:
-            raise UsageError(f"--resume with different {', '.join(changed)} than {ckpt_path}")
-        for k, m in modules.items():
-            m.load_state_dict(ck[k])
+    if ck is not None:
+        try:
+            for k, m in modules.items():
+                m.load_state_dict(ck[k])
+        except (KeyError, RuntimeError, ValueError) as e:
+            raise UsageError(f"{ckpt_path} does not fit this run ({type(e).__name__}); start a new --run-dir") from None
         buffer.load(ck["buffer"])
         global_step, episodes, elapsed_before = ck["global_step"], ck["episodes"], ck["elapsed"]
         random.setstate(ck["py_rng"])
@@ -761,23 +912,24 @@ def main(args: Args) -> None:
         save_atomic(dict({k: m.state_dict() for k, m in modules.items()}, buffer=buffer.state(),
                          global_step=global_step, episodes=episodes, elapsed=elapsed_before + time.time() - t0,
                          py_rng=random.getstate(), np_rng=np.random.get_state(),
-                         torch_rng=torch.get_rng_state(), rng=rng, args=dataclasses.asdict(args)), ckpt_path)
+                         torch_rng=torch.get_rng_state(), rng=rng, args=dataclasses.asdict(args),
+                         obs_pipeline=OBS_PIPELINE), ckpt_path)
 
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(run_dir / "tb"))
-    (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    eval_new = not (run_dir / "eval.csv").exists()
-    eval_file = open(run_dir / "eval.csv", "a", newline="")
-    eval_csv = csv.writer(eval_file)
-    if eval_new:
-        eval_csv.writerow(["global_step", "frames", "wall_s", "return_mean", "return_std", "returns"])
-    prog_new = not (run_dir / "progress.csv").exists()
-    prog_file = open(run_dir / "progress.csv", "a", newline="")
-    prog_csv = csv.writer(prog_file)
-    if prog_new:
-        prog_csv.writerow(["global_step", "wall_s", "sps", "episode_return", "disc_loss", "q_loss",
-                           "actor_loss", "entropy", "alpha", "reward_mean", "wm_loss", "kl"])
+    if ck is None:
+        (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+    else:
+        if args.total_steps != ck["args"]["total_steps"]:
+            print(f"resume: budget extended from {ck['args']['total_steps']} to {args.total_steps} agent steps "
+                  "(args.json keeps the original; resumes.jsonl records this)")
+        with open(run_dir / "resumes.jsonl", "a") as fh:
+            fh.write(json.dumps(dict(global_step=global_step, total_steps=args.total_steps, argv=sys.argv[1:])) + "\n")
+        for name in ("eval.csv", "progress.csv"):  # rows written after the checkpoint are written again
+            truncate_log(run_dir / name, global_step)
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=global_step if ck is not None else None)
+    eval_file, eval_csv = open_log(run_dir / "eval.csv", EVAL_COLUMNS)
+    prog_file, prog_csv = open_log(run_dir / "progress.csv", PROGRESS_COLUMNS)
 
     def to_dev(batch: dict) -> dict:
         return {k: torch.as_tensor(v, device=dev) for k, v in batch.items()}
@@ -861,7 +1013,7 @@ def main(args: Args) -> None:
     f = preprocess(frame)
     actor.reset(f)
     buffer.add(f, 0, True, False)
-    ep_ret, last_ret, metrics = 0.0, float("nan"), {}
+    ep_ret, ep_len, last_ret, last_len, metrics = 0.0, 0, float("nan"), "", {}
     learn_t0, learn_cpu0, learn_step0 = None, None, None  # learning-phase SPS for summary.json
     eval_s, eval_cpu = 0.0, 0.0
     while global_step < args.total_steps:
@@ -869,18 +1021,19 @@ def main(args: Args) -> None:
         action = actor.act(f, explore)
         frame, r, term, trunc, _ = env.step(action)
         f = preprocess(frame)
-        ep_ret += r
+        ep_ret, ep_len = ep_ret + r, ep_len + 1
         global_step += 1
         buffer.add(f, action, False, term)
         if term or trunc:
             episodes += 1
-            last_ret = ep_ret
+            last_ret, last_len = ep_ret, ep_len
             writer.add_scalar("charts/episodic_return", ep_ret, global_step)
+            writer.add_scalar("charts/episodic_length", ep_len, global_step)
             frame, _ = env.reset(seed=args.seed + 7919 * episodes)
             f = preprocess(frame)
             actor.reset(f)
             buffer.add(f, 0, True, False)
-            ep_ret = 0.0
+            ep_ret, ep_len = 0.0, 0
         if global_step >= args.learning_starts and global_step % args.train_every == 0:
             metrics = update()
             if learn_t0 is None:  # window opens after the first update: k steps then hold k/train_every updates
@@ -891,8 +1044,8 @@ def main(args: Args) -> None:
             for k, v in metrics.items():
                 writer.add_scalar(f"losses/{k}", v, global_step)
             prog_csv.writerow([global_step, round(elapsed_before + time.time() - t0, 1), round(sps, 2), last_ret]
-                              + [metrics.get(k, "") for k in ("disc_loss", "q_loss", "actor_loss", "entropy",
-                                                              "alpha", "reward_mean", "wm_loss", "kl")])
+                              + [metrics.get(k, "") for k in PROGRESS_COLUMNS[4:12]]
+                              + [last_len, metrics.get("prior_grad_norm", "")])
             prog_file.flush()
             if global_step % 1000 == 0 or global_step == args.total_steps:
                 print(f"step {global_step} SPS {sps:.1f} last_return {last_ret:.1f} "
@@ -900,13 +1053,20 @@ def main(args: Args) -> None:
         if global_step % args.eval_every == 0 or global_step == args.total_steps:
             eval_t0, eval_c0 = time.time(), time.process_time()
             eval_actor = Actor(args.method, wm, sac, n_actions, args.frame_stack, dev)
-            rets = evaluate(eval_actor, args.game, args.seed + 100_000 + global_step, args.eval_episodes,
-                            args.eval_max_steps)
-            eval_csv.writerow([global_step, 4 * global_step, round(elapsed_before + time.time() - t0, 1),
-                               float(np.mean(rets)), float(np.std(rets)), " ".join(f"{x:g}" for x in rets)])
+            row = []
+            for greedy in (False, True):  # the same episode seeds for both
+                rets, lens = evaluate(eval_actor, eval_env, args.seed + 100_000 + global_step, args.eval_episodes,
+                                      args.eval_max_steps, greedy)
+                row += [float(np.mean(rets)), float(np.std(rets)), " ".join(f"{x:g}" for x in rets)]
+                row += [] if greedy else [float(np.mean(lens))]
+                row += [" ".join(str(n) for n in lens)]
+                name = "greedy" if greedy else "sampled"
+                writer.add_scalar(f"eval/return_{name}", float(np.mean(rets)), global_step)
+                writer.add_scalar(f"eval/length_{name}", float(np.mean(lens)), global_step)
+                print(f"eval step {global_step} {name}: return {np.mean(rets):.1f} +- {np.std(rets):.1f}, "
+                      f"length {np.mean(lens):.0f}", flush=True)
+            eval_csv.writerow([global_step, 4 * global_step, round(elapsed_before + time.time() - t0, 1), *row])
             eval_file.flush()
-            writer.add_scalar("eval/return", float(np.mean(rets)), global_step)
-            print(f"eval step {global_step}: return {np.mean(rets):.1f} +- {np.std(rets):.1f}", flush=True)
             if learn_t0 is not None:
                 eval_s, eval_cpu = eval_s + time.time() - eval_t0, eval_cpu + time.process_time() - eval_c0
         if global_step % args.checkpoint_every == 0 or global_step == args.total_steps:
@@ -926,6 +1086,7 @@ def main(args: Args) -> None:
     eval_file.close()
     prog_file.close()
     env.close()
+    eval_env.close()
 
 
 def cli(argv: list[str] | None = None) -> int:

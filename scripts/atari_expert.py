@@ -1,7 +1,8 @@
 """PPO expert for the sticky-action Atari tasks, and its 10 demonstration trajectories.
 
     python scripts/atari_expert.py --game SpaceInvaders --cpu-budget-s 1200
-    python scripts/atari_expert.py --game SpaceInvaders --cpu-budget-s 1800 --resume
+    python scripts/atari_expert.py --game SpaceInvaders --cpu-budget-s 1800 --resume --ship
+    python scripts/atari_expert.py --game SpaceInvaders --record-only experts/atari/SpaceInvaders-v5/ppo_agent.pt --ship
 
 The paper's expert is Dreamer-v2 trained for 400k frames (Supplementary "Atari Experiment
 Details"). Dreamer-v2 at the paper's sizes does not train on two shared CPU cores in the time this
@@ -10,21 +11,29 @@ Nature-style CNN on 4 stacked 64x64 grayscale frames). It differs from the paper
 return is recorded honestly in experts/atari/manifest.json next to the paper's.
 
 Design notes:
-- the envs are plain `ALE/<Game>-v5` (frameskip 4, sticky actions 0.25) stepped by hand: one list
-  of single envs, reset by hand after `terminated or truncated`, so gymnasium 1.x autoreset
-  semantics never matter.
-- observations are preprocessed exactly as meirl_atari.py does (ALE grayscale, area-resized to
-  64x64 uint8); the demonstrations store those single frames, so the IRL agent sees what the
-  expert saw (the expert additionally stacks the last 4).
+- the envs are meirl_atari.make_env's (`ALE/<Game>-v5` at frameskip 1, each action repeated 4
+  frames with the last two max-pooled, sticky actions 0.25), stepped by hand: one list of single
+  envs, reset by hand after `terminated or truncated`, so gymnasium 1.x autoreset semantics never
+  matter.
+- observations are preprocessed exactly as meirl_atari.py does (grayscale, area-resized to 64x64
+  uint8); the demonstrations store those single frames and the pipeline's name
+  (meirl_atari.OBS_PIPELINE), so the IRL agent sees what the expert saw (the expert additionally
+  stacks the last 4) and demonstrations from another pipeline are refused.
 - training rewards are sign-clipped (as in CleanRL); reported returns are the raw game scores.
 - training stops at --total-timesteps agent steps or when this process has used --cpu-budget-s
   seconds of CPU time, whichever first; the steps reached go into the manifest.
-- checkpoints (network, optimiser, counters, RNG states, CPU time used) are written atomically;
-  --resume continues from one, starting fresh episodes.
-- at the end the stochastic policy plays --num-trajectories episodes; these are both the
-  evaluation (mean/std in the manifest) and the shipped demonstrations (experts/atari/<Game>-v5/
-  traj_XX.npz, one compressed file per trajectory, each well under 5 MB) with the policy's weights
-  (ppo_agent.pt).
+- the learning rate decays linearly to 0 over --total-timesteps of the run as resumed, so a run
+  resumed to a longer budget anneals over the whole of it.
+- checkpoints (network, optimiser, counters, RNG states, CPU time used, arguments) are written
+  atomically; --resume continues from one, starting fresh episodes, after checking that only the
+  budget grew; progress.csv is cut back to the checkpoint's step.
+- at the end the stochastic policy plays --num-trajectories episodes (seeds seed + 1e6 + i); these
+  are both the evaluation and the demonstrations, kept in <run-dir>/trajectories. With --ship they
+  replace experts/atari/<Game>-v5 (traj_XX.npz, ppo_agent.pt, the manifest entry) only if they beat
+  the shipped policy replayed on the same episodes; an entry recorded through another observation
+  pipeline is replaced without that comparison, its figures kept under "replaces".
+- --record-only PATH skips training and plays the episodes with the policy weights at PATH (to
+  re-record demonstrations through the current observation pipeline).
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ import dataclasses
 import json
 import os
 import random
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -54,7 +64,7 @@ PAPER_EXPERT_RETURN = {"SpaceInvaders": (445.5, 129.0), "BattleZone": (22300.0, 
 @dataclasses.dataclass
 class Args:
     game: str = "SpaceInvaders"
-    """Atari game, SpaceInvaders or BattleZone; the env is ALE/<game>-v5 (frameskip 4, sticky 0.25)"""
+    """Atari game, SpaceInvaders or BattleZone"""
     seed: int = 1
     """seed of torch, numpy, python and the envs"""
     total_timesteps: int = 2_000_000
@@ -66,7 +76,7 @@ class Args:
     num_steps: int = 128
     """rollout length per env per update"""
     learning_rate: float = 2.5e-4
-    """Adam learning rate (annealed linearly to 0 over total_timesteps)"""
+    """Adam learning rate, annealed linearly to 0 over --total-timesteps"""
     gamma: float = 0.99
     """discount factor"""
     gae_lambda: float = 0.95
@@ -94,11 +104,13 @@ class Args:
     run_dir: str | None = None
     """checkpoints and logs (default runs/atari_expert/<game>__seed<seed>)"""
     out_dir: str = "experts/atari"
-    """where trajectories and manifest.json go"""
+    """where shipped trajectories and manifest.json go"""
     resume: bool = False
     """continue from run_dir/checkpoint.pt"""
-    force: bool = False
-    """overwrite existing shipped trajectories of this game"""
+    ship: bool = False
+    """replace the shipped expert of this game if this one beats it on the same episodes"""
+    record_only: str | None = None
+    """policy weights (ppo_agent.pt) to play the episodes with, skipping training"""
     threads: int = 1
     """torch CPU threads"""
 
@@ -107,7 +119,7 @@ class Args:
 # the env and the frame preprocessing are meirl_atari.py's own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from meirl_atari import make_env, preprocess  # noqa: E402
+from meirl_atari import OBS_PIPELINE, digest_matches, make_env, preprocess, save_atomic, truncate_log  # noqa: E402
 
 
 # ---------------------------------------------------------------- network
@@ -156,21 +168,59 @@ class StackedEnv:
         return np.stack(self.stack), float(r), bool(term), bool(trunc)
 
 
-def save_atomic(obj, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def fail(msg: str) -> None:
     print(f"error: {msg}", file=sys.stderr)
     sys.exit(2)
 
 
+def learning_rate_at(update: int, num_updates: int, lr0: float) -> float:
+    """Linear decay from lr0 at update 1 to lr0 / num_updates at the last update of the run."""
+    return lr0 * (1.0 - (update - 1.0) / num_updates)
+
+
+# fields a resumed run may change: the budget (a longer one) and what does not touch the training
+RESUME_MAY_CHANGE = ("resume", "threads", "total_timesteps", "cpu_budget_s", "ship", "out_dir", "record_only",
+                     "run_dir")
+
+
+def resume_changes(stored: dict, args: Args) -> list[str]:
+    """Fields that differ from the checkpoint's arguments, as 'name (stored -> given)'."""
+    changed = []
+    for k, v in dataclasses.asdict(args).items():
+        before = stored.get(k, v)
+        if k == "total_timesteps" and v >= before or k != "total_timesteps" and (k in RESUME_MAY_CHANGE or v == before):
+            continue
+        changed.append(f"{k} ({before} -> {v})")
+    return changed
+
+
+def read_checkpoint(path: Path) -> dict:
+    if not digest_matches(path):
+        fail(f"{path} does not match its digest; it is damaged: restore it or start a new --run-dir")
+    try:
+        ck = torch.load(path, weights_only=False)
+    except Exception as e:  # a truncated or bit-flipped zip raises several types
+        fail(f"{path} cannot be read ({type(e).__name__}); it is damaged: restore it or start a new --run-dir")
+    if not isinstance(ck, dict) or "agent" not in ck or "update" not in ck:
+        fail(f"{path} is not an atari_expert.py checkpoint")
+    return ck
+
+
+def load_agent(path: Path, n_actions: int, frame_stack: int) -> Agent:
+    agent = Agent(n_actions, frame_stack)
+    try:
+        agent.load_state_dict(torch.load(path, weights_only=True))
+    except Exception as e:
+        fail(f"{path} holds no {n_actions}-action policy for {frame_stack} stacked frames ({type(e).__name__})")
+    return agent
+
+
 # ---------------------------------------------------------------- demonstrations
-def play_trajectories(agent: Agent, args: Args, n_actions: int) -> list[dict]:
-    """Stochastic policy, fresh seeds disjoint from training; one dict per episode."""
+def play_trajectories(agent: Agent, args: Args) -> list[dict]:
+    """Stochastic policy on the evaluation episodes (seeds seed + 1e6 + i, disjoint from training),
+    one dict per episode; torch's RNG is seeded from --seed so two policies see the same draws."""
     trajs = []
+    torch.manual_seed(args.seed + 1_000_000)
     for i in range(args.num_trajectories):
         env = StackedEnv(args.game, args.seed + 1_000_000 + i, args.frame_stack)
         obs, done, truncated = env.reset(), False, False
@@ -192,63 +242,136 @@ def play_trajectories(agent: Agent, args: Args, n_actions: int) -> list[dict]:
     return trajs
 
 
-def ship(trajs: list[dict], args: Args, n_actions: int, steps: int, cpu_s: float, cmd: str, agent: Agent) -> None:
-    out = ROOT / args.out_dir  # an absolute out_dir replaces ROOT
-    gdir = out / f"{args.game}-v5"
+def write_trajectories(trajs: list[dict], gdir: Path, game: str, n_actions: int) -> None:
     gdir.mkdir(parents=True, exist_ok=True)
     for i, t in enumerate(trajs):
-        path = gdir / f"traj_{i:02d}.npz"
         tmp = gdir / f"traj_{i:02d}.tmp.npz"
-        np.savez_compressed(
-            tmp, frames=t["frames"], actions=t["actions"], rewards=t["rewards"],
-            terminated=t["terminated"], game=np.str_(args.game), n_actions=np.int64(n_actions),
-        )
-        os.replace(tmp, path)
-    torch.save(agent.state_dict(), gdir / "ppo_agent.pt")  # the policy that played them (about 1.4 MB)
+        np.savez_compressed(tmp, frames=t["frames"], actions=t["actions"], rewards=t["rewards"],
+                            terminated=t["terminated"], game=np.str_(game), n_actions=np.int64(n_actions),
+                            obs_pipeline=np.str_(OBS_PIPELINE))
+        os.replace(tmp, gdir / f"traj_{i:02d}.npz")
+    for stale in sorted(gdir.glob("traj_*.npz"))[len(trajs):]:  # a longer earlier set must not mix in
+        stale.unlink()
+
+
+def manifest_entry(trajs, args: Args, steps: int, cpu_s: float, cmd: str, num_updates: int) -> dict:
     rets = np.array([t["ret"] for t in trajs])
-    manifest_path = out / "manifest.json"
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
-    manifest[args.game] = {
+    return {
         "env_id": f"ALE/{args.game}-v5",
         "algorithm": "PPO (CleanRL ppo_atari hyper-parameters, Nature-CNN on 4x64x64 grayscale)",
         "agent_steps": steps,
         "frames": steps * 4,
         "train_cpu_seconds": round(cpu_s, 1),
+        "learning_rate_schedule": f"linear from {args.learning_rate:g} to 0 over {num_updates} updates",
         "seed": args.seed,
         "num_trajectories": len(trajs),
+        "evaluation_seeds": [args.seed + 1_000_000 + i for i in range(len(trajs))],
         "trajectory_lengths": [int(len(t["actions"])) for t in trajs],
         "return_mean": float(rets.mean()),
         "return_std": float(rets.std()),
         "returns": rets.tolist(),
         "paper_expert_return": list(PAPER_EXPERT_RETURN[args.game]),
         "paper_expert_algorithm": "Dreamer-v2, 400k frames",
-        "observation": "64x64 grayscale uint8 (ALE grayscale, area resize), one frame per step; "
+        "observation_pipeline": OBS_PIPELINE,
+        "observation": "64x64 grayscale uint8, one (max-pooled) frame per agent step; "
         "frames[t] is the observation before actions[t], frames has len(actions)+1 rows",
         "command": cmd,
+        "args": dataclasses.asdict(args),
+        "files": "traj_00..NN.npz (demonstrations), ppo_agent.pt (policy weights)",
     }
+
+
+def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agent, run_progress: Path | None) -> bool:
+    """Replace the shipped expert if this one beats it on the same episodes; returns whether it did."""
+    out = ROOT / args.out_dir  # an absolute out_dir replaces ROOT
+    gdir = out / f"{args.game}-v5"
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    old = manifest.get(args.game)
+    if old is not None and (gdir / "ppo_agent.pt").exists():
+        if old.get("observation_pipeline") == OBS_PIPELINE:
+            shipped = play_trajectories(load_agent(gdir / "ppo_agent.pt", n_actions, args.frame_stack), args)
+            old_mean = float(np.mean([t["ret"] for t in shipped]))
+            if entry["return_mean"] <= old_mean:
+                print(f"not shipped: {entry['return_mean']:.1f} does not beat the shipped expert's {old_mean:.1f} "
+                      f"on the same {len(trajs)} episodes")
+                return False
+            entry["replaced_return_same_episodes"] = old_mean
+        entry["replaces"] = {k: old[k] for k in ("agent_steps", "return_mean", "return_std", "command",
+                                                 "observation_pipeline") if k in old}
+        entry["replaces"].setdefault("observation_pipeline", "ALE v5 frameskip 4, last frame only")
+    write_trajectories(trajs, gdir, args.game, n_actions)
+    torch.save(agent.state_dict(), gdir / "ppo_agent.pt")  # the policy that played them (about 1.4 MB)
+    if run_progress is not None:
+        shutil.copyfile(run_progress, gdir / "train_progress.csv")
+    if (gdir / "train_progress.csv").exists():
+        entry["files"] += ", train_progress.csv (training episodes)"
+    manifest[args.game] = entry
     tmp = manifest_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, manifest_path)
-    print(f"shipped {len(trajs)} trajectories to {gdir}: return {rets.mean():.1f} +- {rets.std():.1f}")
+    print(f"shipped {len(trajs)} trajectories to {gdir}: return {entry['return_mean']:.1f} +- {entry['return_std']:.1f}")
+    return True
+
+
+def training_of_shipped_weights(weights: Path, args: Args) -> dict:
+    """The training record of the shipped expert when `weights` are its ppo_agent.pt (same bytes),
+    else unknown training fields."""
+    out = ROOT / args.out_dir
+    shipped = out / f"{args.game}-v5" / "ppo_agent.pt"
+    manifest_path = out / "manifest.json"
+    unknown = dict(agent_steps=None, frames=None, train_cpu_seconds=None, learning_rate_schedule=None)
+    if not (shipped.exists() and manifest_path.exists()) or shipped.read_bytes() != weights.read_bytes():
+        return unknown
+    old = json.loads(manifest_path.read_text()).get(args.game, {})
+    keep = ("agent_steps", "frames", "train_cpu_seconds", "learning_rate_schedule", "seed")
+    return dict(unknown, **{k: old[k] for k in keep if k in old}, training_command=old.get("training_command",
+                                                                                          old.get("command")))
 
 
 # ---------------------------------------------------------------- main
 def main(args: Args) -> None:
     if args.game not in PAPER_EXPERT_RETURN:
         fail(f"unknown game {args.game!r}; choose one of {', '.join(PAPER_EXPERT_RETURN)}")
-    if args.num_envs < 1 or args.num_steps < 1 or args.num_trajectories < 1:
-        fail("--num-envs, --num-steps and --num-trajectories must be >= 1")
+    if min(args.num_envs, args.num_steps, args.num_trajectories, args.max_trajectory_steps, args.total_timesteps,
+           args.update_epochs, args.num_minibatches, args.checkpoint_every, args.frame_stack, args.threads) < 1:
+        fail("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, --total-timesteps, --update-epochs, "
+             "--num-minibatches, --checkpoint-every, --frame-stack and --threads must be >= 1")
+    if not (np.isfinite(args.learning_rate) and args.learning_rate > 0 and args.cpu_budget_s > 0):
+        fail("--learning-rate and --cpu-budget-s must be positive")
+    if args.record_only is not None and args.resume:
+        fail("--record-only plays a saved policy; it takes no --resume")
     torch.set_num_threads(args.threads)
     run_dir = Path(args.run_dir or ROOT / "runs" / "atari_expert" / f"{args.game}__seed{args.seed}")
     ckpt_path = run_dir / "checkpoint.pt"
-    gdir = ROOT / args.out_dir / f"{args.game}-v5"
-    if (gdir / "traj_00.npz").exists() and not args.force:
-        fail(f"{gdir} already holds trajectories; pass --force to replace them")
+    cmd = "python scripts/atari_expert.py " + " ".join(sys.argv[1:])
+    if args.record_only is not None:
+        if not Path(args.record_only).is_file():
+            fail(f"--record-only {args.record_only} is not a file")
+        if (run_dir / "trajectories").exists():
+            fail(f"{run_dir / 'trajectories'} exists; choose another --run-dir")
+        n_actions = int(make_env(args.game, args.seed).action_space.n)
+        agent = load_agent(Path(args.record_only), n_actions, args.frame_stack)
+        trajs = play_trajectories(agent, args)
+        write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
+        entry = manifest_entry(trajs, args, 0, 0.0, cmd, 0)
+        entry.update(training_of_shipped_weights(Path(args.record_only), args), recorded_with=str(args.record_only))
+        finish(trajs, entry, args, n_actions, agent, run_dir)
+        return
     if args.resume and not ckpt_path.exists():
         fail(f"--resume given but {ckpt_path} does not exist")
     if not args.resume and ckpt_path.exists():
         fail(f"{ckpt_path} exists; pass --resume to continue it or choose another --run-dir")
+    ck = read_checkpoint(ckpt_path) if args.resume else None
+    if ck is not None:
+        if ck.get("obs_pipeline") != OBS_PIPELINE:
+            fail(f"{ckpt_path} was trained through another observation pipeline; start a new --run-dir")
+        changed = resume_changes(ck.get("args", {}), args)
+        if changed:
+            fail(f"--resume would change {', '.join(changed)} of {ckpt_path}; only a longer budget may differ")
     run_dir.mkdir(parents=True, exist_ok=True)
+    if ck is None:
+        (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -259,10 +382,9 @@ def main(args: Args) -> None:
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     batch_size = args.num_envs * args.num_steps
     minibatch = max(1, batch_size // args.num_minibatches)
-    num_updates = args.total_timesteps // batch_size
+    num_updates = max(1, args.total_timesteps // batch_size)
     global_step, update, cpu_used = 0, 0, 0.0
-    if args.resume:
-        ck = torch.load(ckpt_path, weights_only=False)
+    if ck is not None:
         agent.load_state_dict(ck["agent"])
         optimizer.load_state_dict(ck["optimizer"])
         global_step, update, cpu_used = ck["global_step"], ck["update"], ck["cpu_used"]
@@ -271,6 +393,10 @@ def main(args: Args) -> None:
         torch.set_rng_state(ck["torch_rng"])
         for e in envs:
             e.n_resets = ck["n_resets"]
+        if args.total_timesteps != ck["args"]["total_timesteps"]:
+            print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps; "
+                  f"the learning rate now decays to 0 at update {num_updates}")
+        truncate_log(run_dir / "progress.csv", global_step)
         print(f"resumed at step {global_step} (update {update}, {cpu_used:.0f} CPU s used)")
     cpu_start = time.process_time() - cpu_used
     csv_path = run_dir / "progress.csv"
@@ -279,6 +405,12 @@ def main(args: Args) -> None:
     writer = csv.writer(csv_file)
     if new_csv:
         writer.writerow(["global_step", "cpu_s", "episode_return", "episode_length"])
+
+    def checkpoint(cpu_now: float) -> None:
+        save_atomic(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), global_step=global_step,
+                         update=update, cpu_used=cpu_now, py_rng=random.getstate(), np_rng=np.random.get_state(),
+                         torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in envs),
+                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE), ckpt_path)
 
     # rollout storage
     obs_buf = torch.zeros((args.num_steps, args.num_envs, args.frame_stack, 64, 64), dtype=torch.uint8)
@@ -294,8 +426,7 @@ def main(args: Args) -> None:
 
     while update < num_updates and time.process_time() - cpu_start < args.cpu_budget_s:
         update += 1
-        lr_now = args.learning_rate * (1.0 - (update - 1.0) / num_updates)
-        optimizer.param_groups[0]["lr"] = lr_now
+        optimizer.param_groups[0]["lr"] = learning_rate_at(update, num_updates, args.learning_rate)
         # ---- rollout
         for step in range(args.num_steps):
             global_step += args.num_envs
@@ -355,23 +486,27 @@ def main(args: Args) -> None:
         print(f"step {global_step} upd {update} cpu {cpu_now:.0f}s SPS {sps:.0f} "
               f"return(last20) {mean_ret:.1f}", flush=True)
         if update % args.checkpoint_every == 0:
-            save_atomic(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(),
-                             global_step=global_step, update=update, cpu_used=cpu_now,
-                             py_rng=random.getstate(), np_rng=np.random.get_state(),
-                             torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in envs)),
-                        ckpt_path)
+            checkpoint(cpu_now)
     cpu_total = time.process_time() - cpu_start
-    save_atomic(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), global_step=global_step,
-                     update=update, cpu_used=cpu_total, py_rng=random.getstate(),
-                     np_rng=np.random.get_state(), torch_rng=torch.get_rng_state(),
-                     n_resets=max(e.n_resets for e in envs)), ckpt_path)
+    checkpoint(cpu_total)
     torch.save(agent.state_dict(), run_dir / "agent.pt")
     csv_file.close()
     print(f"training stopped at {global_step} agent steps, {cpu_total:.0f} CPU s")
+    trajs = play_trajectories(agent, args)
+    write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
+    finish(trajs, manifest_entry(trajs, args, global_step, cpu_total, cmd, num_updates), args, n_actions, agent, run_dir)
 
-    trajs = play_trajectories(agent, args, n_actions)
-    cmd = "python scripts/atari_expert.py " + " ".join(sys.argv[1:])
-    ship(trajs, args, n_actions, global_step, cpu_total, cmd, agent)
+
+def finish(trajs, entry: dict, args: Args, n_actions: int, agent: Agent, run_dir: Path) -> None:
+    """Record the evaluation beside the run's trajectories; ship when asked."""
+    (run_dir / "trajectories" / "entry.json").write_text(json.dumps(entry, indent=2) + "\n")
+    print(f"evaluation: {entry['return_mean']:.1f} +- {entry['return_std']:.1f} over {len(trajs)} episodes "
+          f"(trajectories in {run_dir / 'trajectories'})")
+    if args.ship:
+        progress = run_dir / "progress.csv"
+        ship(trajs, entry, args, n_actions, agent, progress if args.record_only is None and progress.exists() else None)
+    else:
+        print("not shipped (pass --ship to replace the shipped expert if this one beats it)")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Issue 7: meirl_atari.py (RSSM maths, shaping, data layout, smoke runs, bad input) and the PPO expert."""
+"""meirl_atari.py (RSSM maths, shaping, data layout, smoke runs, bad input) and the PPO expert."""
 
 import importlib.util
 import json
@@ -31,14 +31,15 @@ def tiny_args(**kw):
     return ma.resolve(ma.Args(preset="tiny", **kw))
 
 
-def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0):
+def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0, pipeline=ma.OBS_PIPELINE):
     path.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
+    extra = {} if pipeline is None else dict(obs_pipeline=np.str_(pipeline))
     for i in range(n):
         np.savez_compressed(
             path / f"traj_{i:02d}.npz", frames=rng.integers(0, 255, (T + 1, *shape), dtype=np.uint8),
             actions=rng.integers(0, n_actions, T), rewards=np.zeros(T, np.float32),
-            terminated=np.bool_(i == 0), game=np.str_(game), n_actions=np.int64(n_actions))
+            terminated=np.bool_(i == 0), game=np.str_(game), n_actions=np.int64(n_actions), **extra)
     return path
 
 
@@ -171,6 +172,29 @@ def test_free_nats_apply_to_the_averaged_kl():
     assert np.isclose(big.item(), 10.0)
     big.backward()
     assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0  # under free nats: no gradient
+
+
+def test_prior_gets_gradient_on_every_update():
+    # a tiny world model trained on random sequences: with the defaults (Dreamer-v2 Atari: free nats 0,
+    # KL scale 0.1) the prior's gradient is non-zero on every update
+    def prior_norms(**kw):
+        torch.manual_seed(0)
+        args = tiny_args(**kw)
+        wm = ma.WorldModel(6, args)
+        opt = torch.optim.Adam(wm.parameters(), lr=args.wm_lr, eps=1e-5)
+        rng = np.random.default_rng(0)
+        buf = ma.SequenceBuffer(200)
+        for t in range(200):
+            buf.add(rng.integers(0, 255, (64, 64), dtype=np.uint8), int(rng.integers(6)), t % 50 == 0, t % 50 == 49)
+        norms = []
+        for _ in range(8):
+            b = {k: torch.as_tensor(v) for k, v in buf.sample_sequences(2, 6, rng).items()}
+            norms.append(ma.world_model_step(wm, opt, b, b, 6, args)[1]["prior_grad_norm"])
+        return norms
+
+    assert min(prior_norms()) > 0
+    # planted failure: free nats 1.0 on the averaged KL (the paper table's setting) starves the prior here
+    assert min(prior_norms(free_nats=1.0, kl_scale=1.0)) == 0
 
 
 # ---------------------------------------------------------------- shaping and discriminator
@@ -336,7 +360,7 @@ def test_resume_continues(tmp_path):
             "--eval-max-steps", "10"]
     assert ma.cli(base + ["--total-steps", "24", "--eval-every", "24"]) == 0
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 24
-    assert ma.cli(base + ["--total-steps", "40", "--eval-every", "40", "--resume"]) == 0
+    assert ma.cli(base + ["--total-steps", "40", "--eval-every", "24", "--resume"]) == 0
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 40
     steps = [r.split(",")[0] for r in (run / "eval.csv").read_text().splitlines()[1:]]
     assert steps == ["24", "40"]
@@ -400,10 +424,11 @@ def test_expert_script_trains_ships_and_demos_load(tmp_path):
     out = tmp_path / "experts"
     args = atari_expert.Args(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8, update_epochs=1,
                              num_trajectories=2, max_trajectory_steps=20, run_dir=str(tmp_path / "run"),
-                             out_dir=str(out))
+                             out_dir=str(out), ship=True)
     atari_expert.main(args)
     man = json.loads((out / "manifest.json").read_text())["SpaceInvaders"]
     assert man["agent_steps"] == 32 and man["num_trajectories"] == 2 and len(man["returns"]) == 2
+    assert man["observation_pipeline"] == ma.OBS_PIPELINE and man["args"]["total_timesteps"] == 32
     assert man["paper_expert_return"] == [445.5, 129.0]
     weights = torch.load(out / "SpaceInvaders-v5" / "ppo_agent.pt")
     assert weights["actor.weight"].shape == (6, 256)
@@ -493,7 +518,7 @@ def test_shipped_atari_expert_matches_its_manifest(game, n_actions):
     assert buf.size == sum(entry["trajectory_lengths"]) + entry["num_trajectories"]
     returns = [float(np.load(gdir / f"traj_{i:02d}.npz")["rewards"].sum()) for i in range(entry["num_trajectories"])]
     assert returns == entry["returns"] and np.isclose(np.mean(returns), entry["return_mean"])
-    assert (gdir / "ppo_agent.pt").exists()
+    assert (gdir / "ppo_agent.pt").exists() and entry["observation_pipeline"] == ma.OBS_PIPELINE
 
 
 def test_results_collector_seed_table(tmp_path):

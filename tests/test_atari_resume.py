@@ -1,0 +1,113 @@
+"""meirl_atari.py: resume after a kill, stored arguments, damaged inputs, evaluation logs."""
+
+import csv
+import json
+
+import numpy as np
+import torch
+
+import meirl_atari as ma
+from test_meirl_atari import one_line_error, write_demos
+
+
+def base_argv(tmp_path, **extra):
+    demos = tmp_path / "demos"
+    if not demos.exists():
+        write_demos(demos)
+    argv = ["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(tmp_path / "run"),
+            "--eval-max-steps", "5", "--eval-every", "16", "--checkpoint-every", "24"]
+    for k, v in extra.items():
+        argv += [f"--{k.replace('_', '-')}", str(v)]
+    return argv
+
+
+def steps_of(path):
+    return [int(r["global_step"]) for r in csv.DictReader(open(path))]
+
+
+def test_kill_then_resume_cuts_the_logs_back_to_the_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_steps=24)) == 0
+    # a kill -9 after step 32 leaves rows the checkpoint (step 24) does not cover
+    for name in ("eval.csv", "progress.csv"):
+        rows = (run / name).read_text().splitlines()
+        (run / name).write_text("\n".join(rows + ["32" + rows[-1][2:]]) + "\n")
+    assert ma.cli(base_argv(tmp_path, total_steps=48) + ["--resume"]) == 0
+    assert steps_of(run / "eval.csv") == [16, 24, 32, 48]
+    assert steps_of(run / "progress.csv") == [24, 48]
+    # and resuming a finished run writes nothing twice
+    assert ma.cli(base_argv(tmp_path, total_steps=48) + ["--resume"]) == 0
+    assert steps_of(run / "eval.csv") == [16, 24, 32, 48]
+
+
+def test_resume_refuses_changed_arguments_and_keeps_the_original_record(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_steps=24)) == 0
+    record = (run / "args.json").read_text()
+    before = (run / "checkpoint.pt").read_bytes()
+    for change, field in ((dict(batch_size=3), "batch_size"), (dict(eval_episodes=2), "eval_episodes"),
+                          (dict(learning_starts=8), "learning_starts"), (dict(dense_units=32), "dense_units"),
+                          (dict(total_steps=16), "total_steps")):
+        err = one_line_error(capsys, base_argv(tmp_path, **{"total_steps": 24, **change}) + ["--resume"])
+        assert field in err, err
+    assert (run / "checkpoint.pt").read_bytes() == before and (run / "args.json").read_text() == record
+    # a longer budget is allowed, said, recorded beside args.json, which keeps the original
+    assert ma.cli(base_argv(tmp_path, total_steps=32) + ["--resume"]) == 0
+    assert "budget extended from 24 to 32" in capsys.readouterr().out
+    assert (run / "args.json").read_text() == record
+    assert json.loads((run / "resumes.jsonl").read_text().splitlines()[-1])["total_steps"] == 32
+
+
+def test_damaged_checkpoint_and_demonstrations_give_one_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_steps=24)) == 0
+    ck = run / "checkpoint.pt"
+    good = ck.read_bytes()
+    ck.write_bytes(good[: len(good) // 2])  # truncated
+    assert "damaged" in one_line_error(capsys, base_argv(tmp_path, total_steps=32) + ["--resume"])
+    flipped = bytearray(good)
+    flipped[len(good) // 2: len(good) // 2 + 4096] = bytes(b ^ 0xFF for b in flipped[len(good) // 2: len(good) // 2 + 4096])
+    ck.write_bytes(bytes(flipped))  # a bit-flip torch.load would read silently
+    assert "digest" in one_line_error(capsys, base_argv(tmp_path, total_steps=32) + ["--resume"])
+    ck.write_bytes(good)
+    assert ma.cli(base_argv(tmp_path, total_steps=32) + ["--resume"]) == 0
+    # a truncated demonstration file
+    demo = tmp_path / "demos" / "traj_01.npz"
+    demo.write_bytes(demo.read_bytes()[:500])
+    err = one_line_error(capsys, base_argv(tmp_path) + ["--run-dir", str(tmp_path / "fresh")])
+    assert "traj_01.npz" in err and not (tmp_path / "fresh").exists()
+
+
+def test_meaningless_numbers_are_refused(tmp_path, capsys):
+    for flag, value in (("eval_episodes", 0), ("eval_max_steps", 0), ("num_prior_samples", 0), ("gamma", 1.5),
+                        ("target_entropy_scale", -0.1), ("wm_lr", "nan"), ("free_nats", -1)):
+        err = one_line_error(capsys, base_argv(tmp_path, **{flag: value}))
+        assert flag.replace("_", "-") in err, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_evaluation_logs_sampled_and_greedy_returns_and_lengths(tmp_path):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_steps=24, eval_episodes=2)) == 0
+    rows = list(csv.DictReader(open(run / "eval.csv")))
+    assert list(rows[0]) == ma.EVAL_COLUMNS
+    for r in rows:
+        assert len(r["returns"].split()) == len(r["greedy_returns"].split()) == 2
+        lengths = [int(x) for x in r["lengths"].split()]
+        assert float(r["length_mean"]) == np.mean(lengths) and max(lengths) <= 5
+        assert len(r["greedy_lengths"].split()) == 2
+    prog = list(csv.DictReader(open(run / "progress.csv")))
+    assert list(prog[0]) == ma.PROGRESS_COLUMNS and float(prog[-1]["prior_grad_norm"]) > 0
+
+
+def test_greedy_action_is_the_most_probable_one():
+    class Policy:
+        def policy(self, x):
+            p = torch.tensor([[0.1, 0.7, 0.2]])
+            return p, p.log()
+
+    actor = ma.Actor("cnn-airl", None, Policy(), 3, 2, "cpu")
+    actor.reset(np.zeros((64, 64), np.uint8))
+    torch.manual_seed(0)
+    assert {actor.act(np.zeros((64, 64), np.uint8), greedy=True) for _ in range(20)} == {1}
+    assert len({actor.act(np.zeros((64, 64), np.uint8)) for _ in range(50)}) > 1  # sampling is not greedy

@@ -1,0 +1,107 @@
+"""scripts/atari_expert.py: shipping only when asked and only a better expert, resume, damaged checkpoints,
+the learning-rate schedule."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import meirl_atari as ma
+from test_meirl_atari import atari_expert
+
+
+def tiny(tmp_path, **kw):
+    base = dict(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8, update_epochs=1, num_trajectories=2,
+                max_trajectory_steps=20, run_dir=str(tmp_path / "run"), out_dir=str(tmp_path / "experts"),
+                checkpoint_every=1)
+    return atari_expert.Args(**{**base, **kw})
+
+
+def exits_2(capsys, args):
+    with pytest.raises(SystemExit) as e:
+        atari_expert.main(args)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and err.startswith("error:") and "\n" not in err, err
+    return err
+
+
+def test_nothing_is_shipped_without_ship(tmp_path):
+    atari_expert.main(tiny(tmp_path))
+    assert not (tmp_path / "experts").exists()
+    kept = tmp_path / "run" / "trajectories"
+    assert len(list(kept.glob("traj_*.npz"))) == 2 and ma.load_demos(kept, "SpaceInvaders", 6, 2).size > 2
+    assert json.loads((kept / "entry.json").read_text())["num_trajectories"] == 2
+
+
+def fake_trajs(returns):
+    return [dict(frames=np.zeros((2, 64, 64), np.uint8), actions=np.zeros(1, np.int64), rewards=np.float32([r]),
+                 terminated=np.bool_(True), ret=float(r)) for r in returns]
+
+
+def test_ship_replaces_only_an_expert_it_beats_on_the_same_episodes(tmp_path, monkeypatch):
+    args = tiny(tmp_path, ship=True)
+    agent = atari_expert.Agent(6)
+    entry = lambda rets: dict(return_mean=float(np.mean(rets)), return_std=0.0, files="traj", agent_steps=1,
+                              observation_pipeline=ma.OBS_PIPELINE)
+    assert atari_expert.ship(fake_trajs([100, 200]), entry([100, 200]), args, 6, agent, None)  # nothing shipped yet
+    manifest = tmp_path / "experts" / "manifest.json"
+    before = manifest.read_text()
+    replayed = []
+    # the shipped policy replayed on the same episodes scores 150: a 140 expert is refused, a 160 one ships
+    monkeypatch.setattr(atari_expert, "play_trajectories", lambda a, ar: replayed.append(ar) or fake_trajs([150, 150]))
+    assert not atari_expert.ship(fake_trajs([140]), entry([140]), args, 6, agent, None)
+    assert manifest.read_text() == before and replayed[-1].seed == args.seed
+    assert atari_expert.ship(fake_trajs([160]), entry([160]), args, 6, agent, None)
+    new = json.loads(manifest.read_text())["SpaceInvaders"]
+    assert new["return_mean"] == 160 and new["replaced_return_same_episodes"] == 150
+    assert len(list((tmp_path / "experts" / "SpaceInvaders-v5").glob("traj_*.npz"))) == 1  # no stale file mixes in
+
+
+def test_an_expert_of_another_pipeline_is_replaced_and_recorded(tmp_path):
+    args = tiny(tmp_path, ship=True)
+    out = tmp_path / "experts"
+    (out / "SpaceInvaders-v5").mkdir(parents=True)
+    torch.save(atari_expert.Agent(6).state_dict(), out / "SpaceInvaders-v5" / "ppo_agent.pt")
+    (out / "manifest.json").write_text(json.dumps({"SpaceInvaders": dict(agent_steps=5, return_mean=999.0)}))
+    entry = dict(return_mean=1.0, return_std=0.0, files="traj")
+    assert atari_expert.ship(fake_trajs([1]), entry, args, 6, atari_expert.Agent(6), None)
+    rep = json.loads((out / "manifest.json").read_text())["SpaceInvaders"]["replaces"]
+    assert rep["return_mean"] == 999.0 and "last frame only" in rep["observation_pipeline"]
+
+
+def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_budget(tmp_path, capsys):
+    run = tmp_path / "run"
+    atari_expert.main(tiny(tmp_path))  # 2 updates of 16 steps
+    record = (run / "args.json").read_text()
+    with open(run / "progress.csv", "a") as fh:
+        fh.write("999,1,0,1\n")  # written after the checkpoint by a process then killed
+    assert "clip_coef" in exits_2(capsys, tiny(tmp_path, total_timesteps=64, clip_coef=0.2, resume=True))
+    assert "total_timesteps" in exits_2(capsys, tiny(tmp_path, total_timesteps=16, resume=True))
+    atari_expert.main(tiny(tmp_path, total_timesteps=64, resume=True))
+    steps = [int(r["global_step"]) for r in csv.DictReader(open(run / "progress.csv"))]
+    assert 999 not in steps and steps == sorted(steps)
+    assert (run / "args.json").read_text() == record
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["update"] == 4
+    # the schedule of the resumed run spans its 4 updates: the last one used 2.5e-4 * (1 - 3/4)
+    assert ck["optimizer"]["param_groups"][0]["lr"] == pytest.approx(2.5e-4 / 4)
+    assert [atari_expert.learning_rate_at(u, 4, 1.0) for u in (1, 2, 3, 4)] == [1.0, 0.75, 0.5, 0.25]
+
+
+def test_damaged_checkpoint_one_line(tmp_path, capsys):
+    atari_expert.main(tiny(tmp_path, total_timesteps=16))
+    ck = tmp_path / "run" / "checkpoint.pt"
+    good = ck.read_bytes()
+    ck.write_bytes(good[:1000])
+    assert "damaged" in exits_2(capsys, tiny(tmp_path, total_timesteps=32, resume=True))
+    ck.write_bytes(good)
+    (tmp_path / "run" / "checkpoint.pt.sha256").unlink()  # without a digest: torch's own check still applies
+    ck.write_bytes(good[:1000])
+    assert "damaged" in exits_2(capsys, tiny(tmp_path, total_timesteps=32, resume=True))
+    assert "not a file" in exits_2(capsys, tiny(tmp_path, record_only=str(tmp_path / "none.pt"),
+                                                run_dir=str(tmp_path / "r2")))
+    npz = tmp_path / "x.pt"
+    npz.write_bytes(b"not a policy")
+    assert "policy" in exits_2(capsys, tiny(tmp_path, record_only=str(npz), run_dir=str(tmp_path / "r3")))

@@ -8,8 +8,8 @@ Task", Supplementary "Atari Experiment Details", RSSM hyper-parameter table). Cl
 
 Method (--method meirl). A Dreamer-v2 RSSM (LayerNorm GRU with update-gate bias -1, 32x32
 straight-through categorical latents, KL balancing 0.8, Dreamer-v2's Atari free nats 0 and KL
-scale 0.1, so the prior is trained on every update) is trained on real sequences (agent replay and expert demos). Its filtered posterior
-state s_t = (h_t, z_t) is the state of the IRL problem. The transition-aware shaped reward
+scale 0.1, so the prior is trained on every update) is trained on real sequences (agent replay
+and expert demos). Its filtered posterior state s_t = (h_t, z_t) is the state of the IRL problem. The transition-aware shaped reward
 (paper Eq. "reward shaping", Def. of f_theta) is computed in latent space,
 
     f(s_t, a_t) = R_theta(s_t, a_t) + gamma (1 - d) E_{z' ~ prior(h')}[phi_theta(h', z')] - phi_theta(s_t),
@@ -30,8 +30,10 @@ Baseline (--method cnn-airl, Tucker et al. 2018 / Fu et al. 2018): no world mode
 discriminator on 4 stacked frames with f = g(s, a) + gamma (1 - d) h(s') - h(s) using the observed
 next frame stack s', and discrete SAC with CNN encoders on the same stacks.
 
-Design choices where the paper is silent (see docs/meirl_atari.md): grayscale 64x64 frames (the
-shipped demonstrations are grayscale); at a termination d = 1 drops the potential of the
+Design choices where the paper is silent (see docs/meirl_atari.md): each agent step repeats the
+action 4 frames and observes the max of the last two (objects drawn on alternate frames stay
+visible), grayscale, area-resized to 64x64; the policy is evaluated both sampled and greedy on the
+same episodes; at a termination d = 1 drops the potential of the
 absorbing next state (as AIRL implementations do); E_prior is a Monte-Carlo mean over
 --num-prior-samples latent samples; no synthetic model rollouts feed the policy (the model enters
 only through E_prior[phi]); one world-model, one discriminator and one SAC update every
@@ -90,7 +92,7 @@ PRESETS = {
 @dataclasses.dataclass
 class Args:
     game: str = "SpaceInvaders"
-    """Atari game, one of SpaceInvaders, BattleZone (env ALE/<game>-v5: frameskip 4, sticky 0.25)"""
+    """Atari game, SpaceInvaders or BattleZone"""
     method: str = "meirl"
     """meirl (RSSM, transition-aware shaping) or cnn-airl (the paper's baseline)"""
     preset: str = "small"
@@ -164,19 +166,15 @@ class Args:
     tau: float = 0.005
     """critic target smoothing"""
     target_entropy_scale: float = 0.89
-    """target entropy = scale * log|A| (CleanRL sac_atari)"""
+    """SAC target entropy as a fraction of log|A| (CleanRL sac_atari 0.89)"""
     num_prior_samples: int = 8
     """Monte-Carlo samples of z' ~ prior for E_RSSM[phi(z')]"""
     reward_form: str = "soft-log-d"
-    """soft-log-d: the paper's log D - log(1-D) = f - log pi as reward f at SAC temperature alpha + 1 (the same
-    objective, no log pi of stale replay actions; see meirl_mujoco.extra_temperature); log-d: f - log pi(a|s) per
-    stored pair (literal); f: reward f at temperature alpha"""
+    """policy reward: soft-log-d (f at SAC temperature alpha + 1), log-d (f - log pi per pair) or f"""
     disc_negatives: str = "policy-actions"
-    """discriminator's policy side: replay states with actions drawn from the current pi (policy-actions), or the
-    stored actions (replay, the literal reading); cnn-airl's f needs the observed s' of the stored action: always replay"""
+    """discriminator negatives: replay states with actions of the current pi, or the stored replay actions"""
     wm_updates: int = 1
-    """world-model gradient steps per update (meirl); the extra ones use fresh sequences, the last one's
-    features feed the discriminator (more RSSM training per agent step; its effect: docs/meirl_atari.md, session 5)"""
+    """world-model gradient steps per update, each on fresh sequences"""
     disc_updates: int = 1
     """discriminator gradient steps per update on the same batch (both methods)"""
     frame_stack: int = 4

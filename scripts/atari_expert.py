@@ -119,7 +119,8 @@ class Args:
 # the env and the frame preprocessing are meirl_atari.py's own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from meirl_atari import OBS_PIPELINE, digest_matches, make_env, preprocess, save_atomic, truncate_log  # noqa: E402
+from meirl_atari import (  # noqa: E402
+    LEGACY_OBS_PIPELINE, OBS_PIPELINE, digest_matches, make_env, preprocess, save_atomic, truncate_log)
 
 
 # ---------------------------------------------------------------- network
@@ -299,7 +300,7 @@ def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agen
             entry["replaced_return_same_episodes"] = old_mean
         entry["replaces"] = {k: old[k] for k in ("agent_steps", "return_mean", "return_std", "command",
                                                  "observation_pipeline") if k in old}
-        entry["replaces"].setdefault("observation_pipeline", "ALE v5 frameskip 4, last frame only")
+        entry["replaces"].setdefault("observation_pipeline", LEGACY_OBS_PIPELINE)
     write_trajectories(trajs, gdir, args.game, n_actions)
     torch.save(agent.state_dict(), gdir / "ppo_agent.pt")  # the policy that played them (about 1.4 MB)
     if run_progress is not None:

@@ -1,7 +1,7 @@
 """Can the RSSM features of a meirl_atari.py run separate expert from agent transitions at all?
 
     python scripts/probe_latent_disc.py --run-dir runs/meirl_atari/SI_meirl_small_100k_seed2 \
-        --extra-wm-updates 0 1000 3000 6000 --out results/atari/session5/probe_seed2_100k.csv
+        --extra-wm-updates 0 1000 3000 6000 --out results/atari/probe/probe_seed2_100k.csv
 
 ME-IRL's online discriminator (R_theta, phi_theta on RSSM features (h, z)) stays close to chance on
 SpaceInvaders at the small preset while CNN-AIRL's (on frames) separates the two. This probe loads
@@ -19,7 +19,9 @@ world-model training means the features, not the discriminator, limit separation
 The checkpoint is only read (checkpoints are not committed: a small-preset 100k run's is about 420 MB,
 so rerun the run's training command first). Numbers are seeded (--seed) and reproducible on one machine.
 A run that used the shipped demonstrations is probed against whatever is shipped now: for runs made
-against an earlier expert, pass that expert's demonstrations with --demo-dir.
+against an earlier expert, pass that expert's demonstrations with --demo-dir. The demonstrations must
+come through the run's observation pipeline (recorded in its checkpoint; runs without one used the
+last-frame pipeline, meirl_atari.LEGACY_OBS_PIPELINE).
 """
 
 from __future__ import annotations
@@ -165,7 +167,7 @@ def main(args: Args) -> list[dict]:
         raise ma.UsageError(f"unknown --split {args.split!r}; choose trajectories or transitions")
     if list(args.extra_wm_updates) != sorted(args.extra_wm_updates) or min(args.extra_wm_updates) < 0:
         raise ma.UsageError("--extra-wm-updates must be ascending and >= 0")
-    ck = torch.load(ck_path, weights_only=False, map_location="cpu")
+    ck = ma.read_checkpoint(ck_path, "cpu")
     if ck["args"]["method"] != "meirl":
         raise ma.UsageError(f"{ck_path} is a {ck['args']['method']} run; the probe needs a meirl run's world model")
     fields = {f.name for f in dataclasses.fields(ma.Args)}
@@ -176,7 +178,8 @@ def main(args: Args) -> list[dict]:
     env = ma.make_env(a.game, 0)
     n_actions = int(env.action_space.n)
     env.close()
-    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_demos)
+    # the run's own observation pipeline: a run trained on last-frame observations is probed against such demos
+    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_demos, ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
     buf = ma.SequenceBuffer(a.buffer_size)
     buf.load(ck["buffer"])
     wm = ma.WorldModel(n_actions, a)

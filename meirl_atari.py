@@ -130,6 +130,8 @@ class Args:
     """sequences per batch, for the agent replay and for the demos each (Dreamer-v2: 16)"""
     sequence_length: int | None = None
     """steps per training sequence (Dreamer-v2: 50)"""
+    burn_in: int = 0
+    """steps filtered before each training sequence to warm up the RSSM state; their features go unused"""
     total_steps: int | None = None
     """agent steps to run (x4 frames; Atari100k = 100k)"""
     learning_starts: int | None = None
@@ -203,8 +205,10 @@ def resolve(args: Args) -> Args:
     args = dataclasses.replace(args, **filled)
     if args.sequence_length < 2 or args.batch_size < 1 or args.num_demos < 1:
         raise UsageError("need --sequence-length >= 2, --batch-size >= 1, --num-demos >= 1")
-    if not args.sequence_length <= args.learning_starts <= args.buffer_size:
-        raise UsageError("need --sequence-length <= --learning-starts <= --buffer-size")
+    if args.burn_in < 0:
+        raise UsageError(f"--burn-in must be >= 0, got {args.burn_in}")
+    if not args.sequence_length + args.burn_in <= args.learning_starts <= args.buffer_size:
+        raise UsageError("need --sequence-length + --burn-in <= --learning-starts <= --buffer-size")
     if args.total_steps < 1 or args.train_every < 1 or args.eval_every < 1 or args.checkpoint_every < 1:
         raise UsageError("--total-steps, --train-every, --eval-every, --checkpoint-every must be >= 1")
     if args.wm_updates < 1 or args.disc_updates < 1:
@@ -659,6 +663,11 @@ def grad_norm(params) -> float:
     return float(torch.stack(sq).sum().sqrt()) if sq else 0.0
 
 
+def after_burn_in(batch: dict, n: int) -> dict:
+    """The (T, B) batch without its first n steps, whose filtered states only warm up the RSSM."""
+    return {k: v[n:] for k, v in batch.items()}
+
+
 def latent_transitions(h, z, batch: dict) -> dict:
     """(T, B) filtered states of one batch -> flat transitions (t, t+1) inside an episode; the
     action of transition t is the one stored with row t+1 (Dreamer layout)."""
@@ -863,8 +872,8 @@ def main(args: Args) -> None:
     env, eval_env = make_env(args.game, args.seed), make_env(args.game, args.seed)
     n_actions = int(env.action_space.n)
     demos = load_demos(demo_dir, args.game, n_actions, args.num_demos)
-    if demos.size < args.sequence_length:
-        raise UsageError(f"demonstrations hold {demos.size} steps, fewer than --sequence-length")
+    if demos.size < args.sequence_length + args.burn_in:
+        raise UsageError(f"demonstrations hold {demos.size} steps, fewer than --sequence-length + --burn-in")
     run_dir.mkdir(parents=True, exist_ok=True)
 
     # ---- networks and optimisers
@@ -937,15 +946,16 @@ def main(args: Args) -> None:
         m = {}
         if args.method == "meirl":
             for _ in range(args.wm_updates):
-                agent_b = to_dev(buffer.sample_sequences(args.batch_size, args.sequence_length, rng))
-                exp_b = to_dev(demos.sample_sequences(args.batch_size, args.sequence_length, rng))
+                window = args.burn_in + args.sequence_length
+                agent_b = to_dev(buffer.sample_sequences(args.batch_size, window, rng))
+                exp_b = to_dev(demos.sample_sequences(args.batch_size, window, rng))
                 wm_loss, wm_m, h, z = world_model_step(wm, wm_opt, agent_b, exp_b, n_actions, args)
             m.update(wm_m, wm_loss=wm_loss.item())
-            # latent transitions (t, t+1) inside the sequences; features are detached so the
-            # adversarial losses never shape the world model
+            # latent transitions (t, t+1) inside the sequences after the burn-in; features are
+            # detached so the adversarial losses never shape the world model
             h, z, B = h.detach(), z.detach(), args.batch_size
-            pol = latent_transitions(h[:, :B], z[:, :B], agent_b)
-            exp = latent_transitions(h[:, B:], z[:, B:], exp_b)
+            pol = latent_transitions(h[args.burn_in:, :B], z[args.burn_in:, :B], after_burn_in(agent_b, args.burn_in))
+            exp = latent_transitions(h[args.burn_in:, B:], z[args.burn_in:, B:], after_burn_in(exp_b, args.burn_in))
 
             def f_of(p):
                 return latent_f(disc, wm.rssm, p["feat"], p["h"], p["z"], p["a"], p["done"], args, n_actions)

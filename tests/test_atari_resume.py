@@ -111,3 +111,14 @@ def test_greedy_action_is_the_most_probable_one():
     torch.manual_seed(0)
     assert {actor.act(np.zeros((64, 64), np.uint8), greedy=True) for _ in range(20)} == {1}
     assert len({actor.act(np.zeros((64, 64), np.uint8)) for _ in range(50)}) > 1  # sampling is not greedy
+
+
+def test_burn_in_drops_the_warm_up_steps_and_runs(tmp_path, capsys):
+    batch = {"obs": torch.arange(10).view(5, 2), "is_first": torch.zeros(5, 2, dtype=torch.bool)}
+    cut = ma.after_burn_in(batch, 2)
+    assert cut["obs"].tolist() == [[4, 5], [6, 7], [8, 9]] and cut["is_first"].shape == (3, 2)
+    assert ma.after_burn_in(batch, 0)["obs"] is not None and ma.after_burn_in(batch, 0)["obs"].shape == (5, 2)
+    # burn-in 4 + window 6 fits the tiny preset's 16 learning-start steps; 11 does not
+    assert ma.cli(base_argv(tmp_path, total_steps=24, eval_every=24, burn_in=4)) == 0
+    assert json.loads((tmp_path / "run" / "args.json").read_text())["burn_in"] == 4
+    assert "--burn-in" in one_line_error(capsys, base_argv(tmp_path, burn_in=11) + ["--run-dir", str(tmp_path / "r2")])

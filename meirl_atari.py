@@ -76,15 +76,15 @@ DISC_NEGATIVES = ("policy-actions", "replay")
 PRESETS = {
     "paper": dict(cnn_multiplier=48, dense_units=400, recurrent_size=600, hidden_size=600,
                   stochastic_size=32, discrete_size=32, mlp_layers=4, batch_size=16,
-                  sequence_length=50, total_steps=100_000, learning_starts=5_000, train_every=5,
+                  sequence_length=50, total_timesteps=100_000, learning_starts=5_000, train_every=5,
                   buffer_size=100_000, eval_every=10_000, eval_episodes=10, checkpoint_every=10_000),
     "small": dict(cnn_multiplier=4, dense_units=128, recurrent_size=128, hidden_size=128,
                   stochastic_size=16, discrete_size=16, mlp_layers=2, batch_size=4,
-                  sequence_length=16, total_steps=100_000, learning_starts=2_000, train_every=16,
+                  sequence_length=16, total_timesteps=100_000, learning_starts=2_000, train_every=16,
                   buffer_size=100_000, eval_every=10_000, eval_episodes=5, checkpoint_every=10_000),
     "tiny": dict(cnn_multiplier=2, dense_units=16, recurrent_size=16, hidden_size=16,
                  stochastic_size=4, discrete_size=4, mlp_layers=1, batch_size=2,
-                 sequence_length=6, total_steps=48, learning_starts=16, train_every=8,
+                 sequence_length=6, total_timesteps=48, learning_starts=16, train_every=8,
                  buffer_size=64, eval_every=48, eval_episodes=1, checkpoint_every=24),
 }
 
@@ -101,7 +101,7 @@ class Args:
     """seed of torch, numpy, python and the envs"""
     demo_dir: str | None = None
     """directory of expert traj_*.npz (default experts/atari/<game>-v5)"""
-    num_demos: int = 10
+    num_expert_trajs: int = 10
     """expert trajectories to use (the paper uses 10)"""
     run_dir: str | None = None
     """logs and checkpoints (default runs/meirl_atari/<game>__<method>__<preset>__seed<seed>)"""
@@ -132,7 +132,7 @@ class Args:
     """steps per training sequence (Dreamer-v2: 50)"""
     burn_in: int = 0
     """steps filtered before each training sequence to warm up the RSSM state; their features go unused"""
-    total_steps: int | None = None
+    total_timesteps: int | None = None
     """agent steps to run (x4 frames; Atari100k = 100k)"""
     learning_starts: int | None = None
     """uniform random actions before any update"""
@@ -203,14 +203,14 @@ def resolve(args: Args) -> Args:
         raise UsageError(f"unknown --disc-negatives {args.disc_negatives!r}; choose one of {', '.join(DISC_NEGATIVES)}")
     filled = {k: (v if getattr(args, k) is None else getattr(args, k)) for k, v in PRESETS[args.preset].items()}
     args = dataclasses.replace(args, **filled)
-    if args.sequence_length < 2 or args.batch_size < 1 or args.num_demos < 1:
-        raise UsageError("need --sequence-length >= 2, --batch-size >= 1, --num-demos >= 1")
+    if args.sequence_length < 2 or args.batch_size < 1 or args.num_expert_trajs < 1:
+        raise UsageError("need --sequence-length >= 2, --batch-size >= 1, --num-expert-trajs >= 1")
     if args.burn_in < 0:
         raise UsageError(f"--burn-in must be >= 0, got {args.burn_in}")
     if not args.sequence_length + args.burn_in <= args.learning_starts <= args.buffer_size:
         raise UsageError("need --sequence-length + --burn-in <= --learning-starts <= --buffer-size")
-    if args.total_steps < 1 or args.train_every < 1 or args.eval_every < 1 or args.checkpoint_every < 1:
-        raise UsageError("--total-steps, --train-every, --eval-every, --checkpoint-every must be >= 1")
+    if args.total_timesteps < 1 or args.train_every < 1 or args.eval_every < 1 or args.checkpoint_every < 1:
+        raise UsageError("--total-timesteps, --train-every, --eval-every, --checkpoint-every must be >= 1")
     if args.wm_updates < 1 or args.disc_updates < 1:
         raise UsageError("--wm-updates and --disc-updates must be >= 1")
     for name in ("eval_episodes", "eval_max_steps", "num_prior_samples", "frame_stack", "threads"):
@@ -260,8 +260,10 @@ EVAL_COLUMNS = ["global_step", "frames", "wall_s", "return_mean", "return_std", 
                 "greedy_return_mean", "greedy_return_std", "greedy_returns", "greedy_lengths"]
 PROGRESS_COLUMNS = ["global_step", "wall_s", "sps", "episode_return", "disc_loss", "q_loss", "actor_loss", "entropy",
                     "alpha", "reward_mean", "wm_loss", "kl", "episode_length", "prior_grad_norm"]
+# earlier names of Args fields, for reading checkpoints saved under them
+RENAMED_FIELDS = {"total_steps": "total_timesteps", "num_demos": "num_expert_trajs"}
 # fields a resumed run may change: they do not alter what the run computes up to its budget
-RESUME_MAY_CHANGE = ("resume", "run_dir", "threads", "total_steps", "checkpoint_every")
+RESUME_MAY_CHANGE = ("resume", "run_dir", "threads", "total_timesteps", "checkpoint_every")
 
 
 def read_checkpoint(path: Path, device) -> dict:
@@ -282,12 +284,12 @@ def read_checkpoint(path: Path, device) -> dict:
 
 def resume_changes(stored: dict, args: Args) -> list[str]:
     """Fields of `args` that differ from the checkpoint's, as 'name (stored -> given)'; a longer
-    --total-steps is allowed, a shorter one is a change."""
+    --total-timesteps is allowed, a shorter one is a change."""
     defaults = {f.name: f.default for f in dataclasses.fields(Args)}
     changed = []
     for k, v in dataclasses.asdict(args).items():
         before = stored.get(k, defaults[k])
-        if k == "total_steps" and v >= before or k != "total_steps" and (k in RESUME_MAY_CHANGE or v == before):
+        if k == "total_timesteps" and v >= before or k != "total_timesteps" and (k in RESUME_MAY_CHANGE or v == before):
             continue
         changed.append(f"{k} ({before} -> {v})")
     return changed
@@ -299,7 +301,7 @@ def check_resume(ck: dict, args: Args, path: Path) -> None:
         raise UsageError(f"{path} was trained through another observation pipeline ({pipeline!r}); start a new --run-dir")
     changed = resume_changes(ck["args"], args)
     if changed:
-        raise UsageError(f"--resume would change {', '.join(changed)} of {path}; only a longer --total-steps may "
+        raise UsageError(f"--resume would change {', '.join(changed)} of {path}; only a longer --total-timesteps may "
                          "differ")
 
 
@@ -451,7 +453,7 @@ def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: st
     if not files:
         raise UsageError(f"no traj_*.npz demonstrations in {demo_dir}")
     if len(files) < num:
-        raise UsageError(f"{demo_dir} holds {len(files)} demonstrations, --num-demos asks for {num}")
+        raise UsageError(f"{demo_dir} holds {len(files)} demonstrations, --num-expert-trajs asks for {num}")
     trajs = []
     for f in files[:num]:
         try:
@@ -871,7 +873,7 @@ def main(args: Args) -> None:
     rng = np.random.default_rng(args.seed)
     env, eval_env = make_env(args.game, args.seed), make_env(args.game, args.seed)
     n_actions = int(env.action_space.n)
-    demos = load_demos(demo_dir, args.game, n_actions, args.num_demos)
+    demos = load_demos(demo_dir, args.game, n_actions, args.num_expert_trajs)
     if demos.size < args.sequence_length + args.burn_in:
         raise UsageError(f"demonstrations hold {demos.size} steps, fewer than --sequence-length + --burn-in")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -927,11 +929,11 @@ def main(args: Args) -> None:
     if ck is None:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
     else:
-        if args.total_steps != ck["args"]["total_steps"]:
-            print(f"resume: budget extended from {ck['args']['total_steps']} to {args.total_steps} agent steps "
+        if args.total_timesteps != ck["args"]["total_timesteps"]:
+            print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps "
                   "(args.json keeps the original; resumes.jsonl records this)")
         with open(run_dir / "resumes.jsonl", "a") as fh:
-            fh.write(json.dumps(dict(global_step=global_step, total_steps=args.total_steps, argv=sys.argv[1:])) + "\n")
+            fh.write(json.dumps(dict(global_step=global_step, total_timesteps=args.total_timesteps, argv=sys.argv[1:])) + "\n")
         for name in ("eval.csv", "progress.csv"):  # rows written after the checkpoint are written again
             truncate_log(run_dir / name, global_step)
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=global_step if ck is not None else None)
@@ -1024,7 +1026,7 @@ def main(args: Args) -> None:
     ep_ret, ep_len, last_ret, last_len, metrics = 0.0, 0, float("nan"), "", {}
     learn_t0, learn_cpu0, learn_step0 = None, None, None  # learning-phase SPS for summary.json
     eval_s, eval_cpu = 0.0, 0.0
-    while global_step < args.total_steps:
+    while global_step < args.total_timesteps:
         explore = rng if global_step < args.learning_starts else None
         action = actor.act(f, explore)
         frame, r, term, trunc, _ = env.step(action)
@@ -1046,7 +1048,7 @@ def main(args: Args) -> None:
             metrics = update()
             if learn_t0 is None:  # window opens after the first update: k steps then hold k/train_every updates
                 learn_t0, learn_cpu0, learn_step0 = time.time(), time.process_time(), global_step
-        if global_step % 100 == 0 or global_step == args.total_steps:
+        if global_step % 100 == 0 or global_step == args.total_timesteps:
             sps = (global_step - step0) / max(time.time() - t0, 1e-9)
             writer.add_scalar("charts/SPS", sps, global_step)
             for k, v in metrics.items():
@@ -1055,10 +1057,10 @@ def main(args: Args) -> None:
                               + [metrics.get(k, "") for k in PROGRESS_COLUMNS[4:12]]
                               + [last_len, metrics.get("prior_grad_norm", "")])
             prog_file.flush()
-            if global_step % 1000 == 0 or global_step == args.total_steps:
+            if global_step % 1000 == 0 or global_step == args.total_timesteps:
                 print(f"step {global_step} SPS {sps:.1f} last_return {last_ret:.1f} "
                       + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()), flush=True)
-        if global_step % args.eval_every == 0 or global_step == args.total_steps:
+        if global_step % args.eval_every == 0 or global_step == args.total_timesteps:
             eval_t0, eval_c0 = time.time(), time.process_time()
             eval_actor = Actor(args.method, wm, sac, n_actions, args.frame_stack, dev)
             row = []
@@ -1077,7 +1079,7 @@ def main(args: Args) -> None:
             eval_file.flush()
             if learn_t0 is not None:
                 eval_s, eval_cpu = eval_s + time.time() - eval_t0, eval_cpu + time.process_time() - eval_c0
-        if global_step % args.checkpoint_every == 0 or global_step == args.total_steps:
+        if global_step % args.checkpoint_every == 0 or global_step == args.total_timesteps:
             checkpoint()
     # agent steps per second while learning (acting + updates, evaluation excluded): per wall-clock
     # second (depends on the machine's load) and per CPU second of this process (what one core gives)

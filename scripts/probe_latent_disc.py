@@ -171,7 +171,8 @@ def main(args: Args) -> list[dict]:
     if ck["args"]["method"] != "meirl":
         raise ma.UsageError(f"{ck_path} is a {ck['args']['method']} run; the probe needs a meirl run's world model")
     fields = {f.name for f in dataclasses.fields(ma.Args)}
-    a = ma.resolve(ma.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
+    stored = {ma.RENAMED_FIELDS.get(k, k): v for k, v in ck["args"].items()}  # runs saved under the older names
+    a = ma.resolve(ma.Args(**{k: v for k, v in stored.items() if k in fields}))
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     demo_dir = Path(args.demo_dir or a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
@@ -179,7 +180,7 @@ def main(args: Args) -> list[dict]:
     n_actions = int(env.action_space.n)
     env.close()
     # the run's own observation pipeline: a run trained on last-frame observations is probed against such demos
-    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_demos, ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
+    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs, ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
     buf = ma.SequenceBuffer(a.buffer_size)
     buf.load(ck["buffer"])
     wm = ma.WorldModel(n_actions, a)

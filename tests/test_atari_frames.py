@@ -80,6 +80,6 @@ def test_demonstrations_of_another_pipeline_are_refused(tmp_path, capsys):
     with pytest.raises(ma.UsageError, match="observation pipeline"):
         ma.load_demos(old, "SpaceInvaders", 6, 2)
     assert ma.load_demos(old, "SpaceInvaders", 6, 2, pipeline=ma.LEGACY_OBS_PIPELINE).size == 62
-    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(old), "--num-demos", "2",
+    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(old), "--num-expert-trajs", "2",
                                   "--run-dir", str(tmp_path / "run")])
     assert "observation pipeline" in err and not (tmp_path / "run").exists()

@@ -14,7 +14,7 @@ def base_argv(tmp_path, **extra):
     demos = tmp_path / "demos"
     if not demos.exists():
         write_demos(demos)
-    argv = ["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(tmp_path / "run"),
+    argv = ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(tmp_path / "run"),
             "--eval-max-steps", "5", "--eval-every", "16", "--checkpoint-every", "24"]
     for k, v in extra.items():
         argv += [f"--{k.replace('_', '-')}", str(v)]
@@ -27,50 +27,50 @@ def steps_of(path):
 
 def test_kill_then_resume_cuts_the_logs_back_to_the_checkpoint(tmp_path):
     run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_steps=24)) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0
     # a kill -9 after step 32 leaves rows the checkpoint (step 24) does not cover
     for name in ("eval.csv", "progress.csv"):
         rows = (run / name).read_text().splitlines()
         (run / name).write_text("\n".join(rows + ["32" + rows[-1][2:]]) + "\n")
-    assert ma.cli(base_argv(tmp_path, total_steps=48) + ["--resume"]) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=48) + ["--resume"]) == 0
     assert steps_of(run / "eval.csv") == [16, 24, 32, 48]
     assert steps_of(run / "progress.csv") == [24, 48]
     # and resuming a finished run writes nothing twice
-    assert ma.cli(base_argv(tmp_path, total_steps=48) + ["--resume"]) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=48) + ["--resume"]) == 0
     assert steps_of(run / "eval.csv") == [16, 24, 32, 48]
 
 
 def test_resume_refuses_changed_arguments_and_keeps_the_original_record(tmp_path, capsys):
     run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_steps=24)) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0
     record = (run / "args.json").read_text()
     before = (run / "checkpoint.pt").read_bytes()
     for change, field in ((dict(batch_size=3), "batch_size"), (dict(eval_episodes=2), "eval_episodes"),
                           (dict(learning_starts=8), "learning_starts"), (dict(dense_units=32), "dense_units"),
-                          (dict(total_steps=16), "total_steps")):
-        err = one_line_error(capsys, base_argv(tmp_path, **{"total_steps": 24, **change}) + ["--resume"])
+                          (dict(total_timesteps=16), "total_timesteps")):
+        err = one_line_error(capsys, base_argv(tmp_path, **{"total_timesteps": 24, **change}) + ["--resume"])
         assert field in err, err
     assert (run / "checkpoint.pt").read_bytes() == before and (run / "args.json").read_text() == record
     # a longer budget is allowed, said, recorded beside args.json, which keeps the original
-    assert ma.cli(base_argv(tmp_path, total_steps=32) + ["--resume"]) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=32) + ["--resume"]) == 0
     assert "budget extended from 24 to 32" in capsys.readouterr().out
     assert (run / "args.json").read_text() == record
-    assert json.loads((run / "resumes.jsonl").read_text().splitlines()[-1])["total_steps"] == 32
+    assert json.loads((run / "resumes.jsonl").read_text().splitlines()[-1])["total_timesteps"] == 32
 
 
 def test_damaged_checkpoint_and_demonstrations_give_one_line(tmp_path, capsys):
     run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_steps=24)) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0
     ck = run / "checkpoint.pt"
     good = ck.read_bytes()
     ck.write_bytes(good[: len(good) // 2])  # truncated
-    assert "damaged" in one_line_error(capsys, base_argv(tmp_path, total_steps=32) + ["--resume"])
+    assert "damaged" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
     flipped = bytearray(good)
     flipped[len(good) // 2: len(good) // 2 + 4096] = bytes(b ^ 0xFF for b in flipped[len(good) // 2: len(good) // 2 + 4096])
     ck.write_bytes(bytes(flipped))  # a bit-flip torch.load would read silently
-    assert "digest" in one_line_error(capsys, base_argv(tmp_path, total_steps=32) + ["--resume"])
+    assert "digest" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
     ck.write_bytes(good)
-    assert ma.cli(base_argv(tmp_path, total_steps=32) + ["--resume"]) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=32) + ["--resume"]) == 0
     # a truncated demonstration file
     demo = tmp_path / "demos" / "traj_01.npz"
     demo.write_bytes(demo.read_bytes()[:500])
@@ -88,7 +88,7 @@ def test_meaningless_numbers_are_refused(tmp_path, capsys):
 
 def test_evaluation_logs_sampled_and_greedy_returns_and_lengths(tmp_path):
     run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_steps=24, eval_episodes=2)) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24, eval_episodes=2)) == 0
     rows = list(csv.DictReader(open(run / "eval.csv")))
     assert list(rows[0]) == ma.EVAL_COLUMNS
     for r in rows:
@@ -119,6 +119,6 @@ def test_burn_in_drops_the_warm_up_steps_and_runs(tmp_path, capsys):
     assert cut["obs"].tolist() == [[4, 5], [6, 7], [8, 9]] and cut["is_first"].shape == (3, 2)
     assert ma.after_burn_in(batch, 0)["obs"] is not None and ma.after_burn_in(batch, 0)["obs"].shape == (5, 2)
     # burn-in 4 + window 6 fits the tiny preset's 16 learning-start steps; 11 does not
-    assert ma.cli(base_argv(tmp_path, total_steps=24, eval_every=24, burn_in=4)) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24, eval_every=24, burn_in=4)) == 0
     assert json.loads((tmp_path / "run" / "args.json").read_text())["burn_in"] == 4
     assert "--burn-in" in one_line_error(capsys, base_argv(tmp_path, burn_in=11) + ["--run-dir", str(tmp_path / "r2")])

@@ -281,7 +281,7 @@ def test_paper_preset_sizes():
     assert wm.encoder.out_dim == 1536  # 48-96-192-384 channels on 2x2
     assert wm.rssm.feature_dim == 600 + 32 * 32
     assert wm.decoder(torch.zeros(1, wm.rssm.feature_dim)).shape == (1, 64, 64)
-    assert (args.batch_size, args.sequence_length, args.total_steps) == (16, 50, 100_000)
+    assert (args.batch_size, args.sequence_length, args.total_timesteps) == (16, 50, 100_000)
 
 
 # ---------------------------------------------------------------- smoke runs
@@ -289,7 +289,7 @@ def test_paper_preset_sizes():
 def test_smoke_run(tmp_path, method):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    rc = ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-demos", "2",
+    rc = ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
                  "--run-dir", str(run), "--eval-max-steps", "30"])
     assert rc == 0
     rows = (run / "eval.csv").read_text().splitlines()
@@ -318,8 +318,8 @@ def test_smoke_run(tmp_path, method):
 def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
-                   "--eval-max-steps", "10", "--total-steps", "32", "--eval-every", "32", *flags]) == 0
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
+                   "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32", *flags]) == 0
     assert json.loads((run / "args.json").read_text())["reward_form"] == flags[1]
 
 
@@ -328,7 +328,7 @@ def test_extra_world_model_and_discriminator_steps(tmp_path, wm_updates, disc_up
     # 48 tiny steps hold 5 updates (steps 16, 24, ..., 48); each takes --wm-updates Adam steps of the RSSM and --disc-updates of D
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "5", "--wm-updates", str(wm_updates), "--disc-updates", str(disc_updates)]) == 0
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
 
@@ -356,16 +356,16 @@ def test_soft_log_d_is_log_d_at_one_more_temperature():
 def test_resume_continues(tmp_path):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    base = ["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+    base = ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
             "--eval-max-steps", "10"]
-    assert ma.cli(base + ["--total-steps", "24", "--eval-every", "24"]) == 0
+    assert ma.cli(base + ["--total-timesteps", "24", "--eval-every", "24"]) == 0
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 24
-    assert ma.cli(base + ["--total-steps", "40", "--eval-every", "24", "--resume"]) == 0
+    assert ma.cli(base + ["--total-timesteps", "40", "--eval-every", "24", "--resume"]) == 0
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 40
     steps = [r.split(",")[0] for r in (run / "eval.csv").read_text().splitlines()[1:]]
     assert steps == ["24", "40"]
     # resuming with another method or size is refused in one line
-    assert ma.cli(base + ["--total-steps", "56", "--method", "cnn-airl", "--resume"]) == 2
+    assert ma.cli(base + ["--total-timesteps", "56", "--method", "cnn-airl", "--resume"]) == 2
 
 
 # ---------------------------------------------------------------- bad input
@@ -383,11 +383,11 @@ def test_bad_input_one_line(tmp_path, capsys):
     assert "unknown --disc-negatives" in one_line_error(capsys, ["--disc-negatives", "old", "--preset", "tiny"])
     assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"])
     bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
-    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-demos", "2",
+    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-expert-trajs", "2",
                                   "--run-dir", str(tmp_path / "r1")])
     assert "BattleZone" in err and "SpaceInvaders" in err
     odd = write_demos(tmp_path / "odd", shape=(84, 84))
-    assert "64, 64" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(odd), "--num-demos", "2",
+    assert "64, 64" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(odd), "--num-expert-trajs", "2",
                                                "--run-dir", str(tmp_path / "r2")])
     assert "holds 2" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good),
                                                 "--run-dir", str(tmp_path / "r3")])
@@ -396,13 +396,13 @@ def test_bad_input_one_line(tmp_path, capsys):
     used = tmp_path / "used"
     used.mkdir()
     (used / "eval.csv").write_text("keep\n")
-    assert "not empty" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-demos", "2",
+    assert "not empty" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
                                                   "--run-dir", str(used)])
     assert (used / "eval.csv").read_text() == "keep\n"
     # planted failure: a good command passes the same helper's rc check only when it really fails
     with pytest.raises(AssertionError):
-        one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-demos", "2",
-                                "--run-dir", str(tmp_path / "ok"), "--total-steps", "16", "--eval-every", "16",
+        one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
+                                "--run-dir", str(tmp_path / "ok"), "--total-timesteps", "16", "--eval-every", "16",
                                 "--eval-max-steps", "5"])
 
 
@@ -455,7 +455,7 @@ def test_probe_classifier_separates_only_separable_inputs():
 def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "5"]) == 0
     before = (run / "checkpoint.pt").read_bytes()
     out = tmp_path / "probe.csv"
@@ -469,8 +469,8 @@ def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     assert probe.cli(["--run-dir", str(run), "--out", str(tmp_path / "p3.csv"), "--demo-dir", str(tmp_path / "none")]) == 2
     assert "no traj_" in capsys.readouterr().err  # --demo-dir overrides the run's demonstrations
     cnn = tmp_path / "cnn"
-    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-demos", "2",
-                   "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-steps", "24", "--eval-every", "24"]) == 0
+    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
     capsys.readouterr()
     assert probe.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "p2.csv")]) == 2
     assert "cnn-airl run" in capsys.readouterr().err

@@ -797,8 +797,8 @@ def sac_losses(sac: DiscreteSAC, s, actions, reward, s_next, done, gamma, target
 
 
 # ---------------------------------------------------------------- agent wrapper for acting
-class Actor:
-    """Keeps the online state (RSSM posterior or frame stack) while playing one env."""
+class Player:
+    """Plays one env with the current policy: keeps the online state (RSSM posterior or frame stack)."""
 
     def __init__(self, method, wm, sac, n_actions, frame_stack, device):
         self.method, self.wm, self.sac, self.n_actions, self.k, self.device = method, wm, sac, n_actions, frame_stack, device
@@ -831,7 +831,7 @@ class Actor:
         return action
 
 
-def evaluate(actor: Actor, env: gym.Env, seed: int, episodes: int, max_steps: int,
+def evaluate(actor: Player, env: gym.Env, seed: int, episodes: int, max_steps: int,
              greedy: bool = False) -> tuple[list[float], list[int]]:
     """Game scores and lengths (agent steps) of the sampled or greedy policy on episodes reset with
     seeds seed, seed + 1, ... (a seeded reset fixes the sticky-action draws too)."""
@@ -876,7 +876,12 @@ def main(args: Args) -> None:
     demos = load_demos(demo_dir, args.game, n_actions, args.num_expert_trajs)
     if demos.size < args.sequence_length + args.burn_in:
         raise UsageError(f"demonstrations hold {demos.size} steps, fewer than --sequence-length + --burn-in")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
+    except OSError as e:
+        raise UsageError(f"cannot write to --run-dir {run_dir} ({e.strerror})") from None
 
     # ---- networks and optimisers
     target_entropy = args.target_entropy_scale * float(np.log(n_actions))
@@ -900,7 +905,7 @@ def main(args: Args) -> None:
     if wm is not None:
         modules.update(wm=wm, wm_opt=wm_opt)
     buffer = SequenceBuffer(args.buffer_size)
-    actor = Actor(args.method, wm, sac, n_actions, args.frame_stack, dev)
+    actor = Player(args.method, wm, sac, n_actions, args.frame_stack, dev)
 
     global_step, episodes, elapsed_before = 0, 0, 0.0
     if ck is not None:
@@ -1062,7 +1067,7 @@ def main(args: Args) -> None:
                       + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()), flush=True)
         if global_step % args.eval_every == 0 or global_step == args.total_timesteps:
             eval_t0, eval_c0 = time.time(), time.process_time()
-            eval_actor = Actor(args.method, wm, sac, n_actions, args.frame_stack, dev)
+            eval_actor = Player(args.method, wm, sac, n_actions, args.frame_stack, dev)
             row = []
             for greedy in (False, True):  # the same episode seeds for both
                 rets, lens = evaluate(eval_actor, eval_env, args.seed + 100_000 + global_step, args.eval_episodes,

@@ -106,7 +106,7 @@ def test_greedy_action_is_the_most_probable_one():
             p = torch.tensor([[0.1, 0.7, 0.2]])
             return p, p.log()
 
-    actor = ma.Actor("cnn-airl", None, Policy(), 3, 2, "cpu")
+    actor = ma.Player("cnn-airl", None, Policy(), 3, 2, "cpu")
     actor.reset(np.zeros((64, 64), np.uint8))
     torch.manual_seed(0)
     assert {actor.act(np.zeros((64, 64), np.uint8), greedy=True) for _ in range(20)} == {1}
@@ -122,3 +122,10 @@ def test_burn_in_drops_the_warm_up_steps_and_runs(tmp_path, capsys):
     assert ma.cli(base_argv(tmp_path, total_timesteps=24, eval_every=24, burn_in=4)) == 0
     assert json.loads((tmp_path / "run" / "args.json").read_text())["burn_in"] == 4
     assert "--burn-in" in one_line_error(capsys, base_argv(tmp_path, burn_in=11) + ["--run-dir", str(tmp_path / "r2")])
+
+
+def test_an_unwritable_run_dir_is_refused_before_any_work(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("keep\n")
+    assert "cannot write" in one_line_error(capsys, base_argv(tmp_path) + ["--run-dir", str(blocker / "run")])
+    assert blocker.read_text() == "keep\n"

@@ -61,8 +61,7 @@ class Args:
     lr: float = 3e-4
     """classifier learning rate (meirl_atari's --disc-lr default)"""
     split: str = "trajectories"
-    """held-out split: trajectories (expert: the last 20% of the demonstrations; agent: every fifth block of
-    5000 replay rows), or transitions (random transitions of the same sequences: neighbouring frames leak)"""
+    """held-out split: trajectories (whole demonstrations and replay blocks) or transitions"""
     frames_classifier: bool = True
     """also train a CNN-AIRL-sized CNN on 4 stacked frames (state only) at the first probe point"""
     seed: int = 0

@@ -1,4 +1,4 @@
-"""Issue 7: meirl_atari.py (RSSM maths, shaping, data layout, smoke runs, bad input) and the PPO expert."""
+"""meirl_atari.py (RSSM maths, shaping, data layout, smoke runs, bad input) and the PPO expert."""
 
 import importlib.util
 import json
@@ -31,14 +31,15 @@ def tiny_args(**kw):
     return ma.resolve(ma.Args(preset="tiny", **kw))
 
 
-def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0):
+def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0, pipeline=ma.OBS_PIPELINE):
     path.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
+    extra = {} if pipeline is None else dict(obs_pipeline=np.str_(pipeline))
     for i in range(n):
         np.savez_compressed(
             path / f"traj_{i:02d}.npz", frames=rng.integers(0, 255, (T + 1, *shape), dtype=np.uint8),
             actions=rng.integers(0, n_actions, T), rewards=np.zeros(T, np.float32),
-            terminated=np.bool_(i == 0), game=np.str_(game), n_actions=np.int64(n_actions))
+            terminated=np.bool_(i == 0), game=np.str_(game), n_actions=np.int64(n_actions), **extra)
     return path
 
 
@@ -173,6 +174,29 @@ def test_free_nats_apply_to_the_averaged_kl():
     assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0  # under free nats: no gradient
 
 
+def test_prior_gets_gradient_on_every_update():
+    # a tiny world model trained on random sequences: with the defaults (Dreamer-v2 Atari: free nats 0,
+    # KL scale 0.1) the prior's gradient is non-zero on every update
+    def prior_norms(**kw):
+        torch.manual_seed(0)
+        args = tiny_args(**kw)
+        wm = ma.WorldModel(6, args)
+        opt = torch.optim.Adam(wm.parameters(), lr=args.wm_lr, eps=1e-5)
+        rng = np.random.default_rng(0)
+        buf = ma.SequenceBuffer(200)
+        for t in range(200):
+            buf.add(rng.integers(0, 255, (64, 64), dtype=np.uint8), int(rng.integers(6)), t % 50 == 0, t % 50 == 49)
+        norms = []
+        for _ in range(8):
+            b = {k: torch.as_tensor(v) for k, v in buf.sample_sequences(2, 6, rng).items()}
+            norms.append(ma.world_model_step(wm, opt, b, b, 6, args)[1]["prior_grad_norm"])
+        return norms
+
+    assert min(prior_norms()) > 0
+    # planted failure: free nats 1.0 on the averaged KL (the paper table's setting) starves the prior here
+    assert min(prior_norms(free_nats=1.0, kl_scale=1.0)) == 0
+
+
 # ---------------------------------------------------------------- shaping and discriminator
 def test_shaped_reward_and_discriminator_identities():
     R, phi_s, phi_n = torch.tensor([1.0, 0.5]), torch.tensor([0.2, -0.3]), torch.tensor([2.0, 4.0])
@@ -257,7 +281,7 @@ def test_paper_preset_sizes():
     assert wm.encoder.out_dim == 1536  # 48-96-192-384 channels on 2x2
     assert wm.rssm.feature_dim == 600 + 32 * 32
     assert wm.decoder(torch.zeros(1, wm.rssm.feature_dim)).shape == (1, 64, 64)
-    assert (args.batch_size, args.sequence_length, args.total_steps) == (16, 50, 100_000)
+    assert (args.batch_size, args.sequence_length, args.total_timesteps) == (16, 50, 100_000)
 
 
 # ---------------------------------------------------------------- smoke runs
@@ -265,7 +289,7 @@ def test_paper_preset_sizes():
 def test_smoke_run(tmp_path, method):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    rc = ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-demos", "2",
+    rc = ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
                  "--run-dir", str(run), "--eval-max-steps", "30"])
     assert rc == 0
     rows = (run / "eval.csv").read_text().splitlines()
@@ -294,8 +318,8 @@ def test_smoke_run(tmp_path, method):
 def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
-                   "--eval-max-steps", "10", "--total-steps", "32", "--eval-every", "32", *flags]) == 0
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
+                   "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32", *flags]) == 0
     assert json.loads((run / "args.json").read_text())["reward_form"] == flags[1]
 
 
@@ -304,7 +328,7 @@ def test_extra_world_model_and_discriminator_steps(tmp_path, wm_updates, disc_up
     # 48 tiny steps hold 5 updates (steps 16, 24, ..., 48); each takes --wm-updates Adam steps of the RSSM and --disc-updates of D
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "5", "--wm-updates", str(wm_updates), "--disc-updates", str(disc_updates)]) == 0
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
 
@@ -332,16 +356,16 @@ def test_soft_log_d_is_log_d_at_one_more_temperature():
 def test_resume_continues(tmp_path):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    base = ["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+    base = ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
             "--eval-max-steps", "10"]
-    assert ma.cli(base + ["--total-steps", "24", "--eval-every", "24"]) == 0
+    assert ma.cli(base + ["--total-timesteps", "24", "--eval-every", "24"]) == 0
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 24
-    assert ma.cli(base + ["--total-steps", "40", "--eval-every", "40", "--resume"]) == 0
+    assert ma.cli(base + ["--total-timesteps", "40", "--eval-every", "24", "--resume"]) == 0
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 40
     steps = [r.split(",")[0] for r in (run / "eval.csv").read_text().splitlines()[1:]]
     assert steps == ["24", "40"]
     # resuming with another method or size is refused in one line
-    assert ma.cli(base + ["--total-steps", "56", "--method", "cnn-airl", "--resume"]) == 2
+    assert ma.cli(base + ["--total-timesteps", "56", "--method", "cnn-airl", "--resume"]) == 2
 
 
 # ---------------------------------------------------------------- bad input
@@ -359,11 +383,11 @@ def test_bad_input_one_line(tmp_path, capsys):
     assert "unknown --disc-negatives" in one_line_error(capsys, ["--disc-negatives", "old", "--preset", "tiny"])
     assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"])
     bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
-    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-demos", "2",
+    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-expert-trajs", "2",
                                   "--run-dir", str(tmp_path / "r1")])
     assert "BattleZone" in err and "SpaceInvaders" in err
     odd = write_demos(tmp_path / "odd", shape=(84, 84))
-    assert "64, 64" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(odd), "--num-demos", "2",
+    assert "64, 64" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(odd), "--num-expert-trajs", "2",
                                                "--run-dir", str(tmp_path / "r2")])
     assert "holds 2" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good),
                                                 "--run-dir", str(tmp_path / "r3")])
@@ -372,13 +396,13 @@ def test_bad_input_one_line(tmp_path, capsys):
     used = tmp_path / "used"
     used.mkdir()
     (used / "eval.csv").write_text("keep\n")
-    assert "not empty" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-demos", "2",
+    assert "not empty" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
                                                   "--run-dir", str(used)])
     assert (used / "eval.csv").read_text() == "keep\n"
     # planted failure: a good command passes the same helper's rc check only when it really fails
     with pytest.raises(AssertionError):
-        one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-demos", "2",
-                                "--run-dir", str(tmp_path / "ok"), "--total-steps", "16", "--eval-every", "16",
+        one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
+                                "--run-dir", str(tmp_path / "ok"), "--total-timesteps", "16", "--eval-every", "16",
                                 "--eval-max-steps", "5"])
 
 
@@ -400,10 +424,11 @@ def test_expert_script_trains_ships_and_demos_load(tmp_path):
     out = tmp_path / "experts"
     args = atari_expert.Args(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8, update_epochs=1,
                              num_trajectories=2, max_trajectory_steps=20, run_dir=str(tmp_path / "run"),
-                             out_dir=str(out))
+                             out_dir=str(out), ship=True)
     atari_expert.main(args)
     man = json.loads((out / "manifest.json").read_text())["SpaceInvaders"]
     assert man["agent_steps"] == 32 and man["num_trajectories"] == 2 and len(man["returns"]) == 2
+    assert man["observation_pipeline"] == ma.OBS_PIPELINE and man["args"]["total_timesteps"] == 32
     assert man["paper_expert_return"] == [445.5, 129.0]
     weights = torch.load(out / "SpaceInvaders-v5" / "ppo_agent.pt")
     assert weights["actor.weight"].shape == (6, 256)
@@ -430,7 +455,7 @@ def test_probe_classifier_separates_only_separable_inputs():
 def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-demos", "2", "--run-dir", str(run),
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "5"]) == 0
     before = (run / "checkpoint.pt").read_bytes()
     out = tmp_path / "probe.csv"
@@ -444,8 +469,8 @@ def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     assert probe.cli(["--run-dir", str(run), "--out", str(tmp_path / "p3.csv"), "--demo-dir", str(tmp_path / "none")]) == 2
     assert "no traj_" in capsys.readouterr().err  # --demo-dir overrides the run's demonstrations
     cnn = tmp_path / "cnn"
-    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-demos", "2",
-                   "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-steps", "24", "--eval-every", "24"]) == 0
+    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
     capsys.readouterr()
     assert probe.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "p2.csv")]) == 2
     assert "cnn-airl run" in capsys.readouterr().err
@@ -493,7 +518,7 @@ def test_shipped_atari_expert_matches_its_manifest(game, n_actions):
     assert buf.size == sum(entry["trajectory_lengths"]) + entry["num_trajectories"]
     returns = [float(np.load(gdir / f"traj_{i:02d}.npz")["rewards"].sum()) for i in range(entry["num_trajectories"])]
     assert returns == entry["returns"] and np.isclose(np.mean(returns), entry["return_mean"])
-    assert (gdir / "ppo_agent.pt").exists()
+    assert (gdir / "ppo_agent.pt").exists() and entry["observation_pipeline"] == ma.OBS_PIPELINE
 
 
 def test_results_collector_seed_table(tmp_path):

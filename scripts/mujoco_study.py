@@ -74,7 +74,7 @@ def main(cli: Cli) -> int:
             print(f"error: --group must be LABEL=GLOB, got {g!r}", file=sys.stderr)
             return 2
         label, pattern = g.split("=", 1)
-        runs = sorted((Path(p) for p in glob.glob(pattern) if (Path(p) / "eval.csv").exists()), key=lambda p: p.name)
+        runs = sorted((Path(p) for p in glob.glob(pattern) if (Path(p) / "eval.csv").exists()), key=lambda p: int(p.name.rsplit("seed", 1)[-1]) if p.name.rsplit("seed", 1)[-1].isdigit() else 0)
         if not runs:
             print(f"error: no run folder with an eval.csv matches {pattern!r}", file=sys.stderr)
             return 2

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from runfiles import UsageError
+from runfiles import UsageError, check_writable_dir, sha256_file
 
 ROOT = Path(__file__).resolve().parent
 EXPERT_DIR = ROOT / "experts"
@@ -184,22 +184,41 @@ def save_actor(actor: Actor, path: Path, meta: dict) -> None:
 
 
 def load_actor(path: Path) -> tuple[Actor, dict]:
-    if not Path(path).is_file():
+    """An actor written by save_actor; DemoError for a missing, truncated or foreign file."""
+    path = Path(path)
+    if not path.is_file():
         raise DemoError(f"expert weights not found: {path}")
-    blob = torch.load(path, map_location="cpu", weights_only=True)
-    actor = Actor(blob["obs_dim"], blob["act_dim"], np.zeros(blob["act_dim"]), np.ones(blob["act_dim"]), blob["hidden"])
-    actor.load_state_dict(blob["state_dict"])
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        actor = Actor(blob["obs_dim"], blob["act_dim"], np.zeros(blob["act_dim"]), np.ones(blob["act_dim"]),
+                      blob["hidden"])
+        actor.load_state_dict(blob["state_dict"])
+        meta = json.loads(blob["meta"])
+    except Exception as e:  # truncated zip, an .npz, a foreign checkpoint: all end here
+        raise DemoError(f"{path} is not a readable expert file written by sac_expert.py ({type(e).__name__})") from None
     actor.eval()
-    return actor, json.loads(blob["meta"])
+    return actor, meta
+
+
+def check_actor_fits(actor: Actor, meta: dict, env: gym.Env, env_id: str, name: str) -> None:
+    """Refuse an expert trained on another task: by its recorded env id, else by its dimensions."""
+    if meta.get("env_id") not in (None, env_id):
+        raise DemoError(f"expert {name} was trained on {meta['env_id']}, not {env_id}")
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    if (actor.obs_dim, actor.act_dim) != (obs_dim, act_dim):
+        raise DemoError(f"expert {name} has obs/act dims {actor.obs_dim}/{actor.act_dim}, "
+                        f"{env_id} has {obs_dim}/{act_dim}")
 
 
 def atomic_torch_save(obj, path: Path) -> None:
-    """Write to a temporary file and rename, so an interruption never leaves a broken file."""
+    """Write to a temporary file, sync and rename, so an interruption never leaves a broken file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    torch.save(obj, tmp)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
@@ -251,10 +270,18 @@ def rollout(actor: Actor, env: gym.Env, seed: int) -> dict:
 
 def evaluate_actor(actor: Actor, env_id: str, noise_std: float, episodes: int, seed: int,
                    noise_mode: NoiseMode = "action") -> np.ndarray:
+    check_episodes(episodes, seed)
     env = make_env(env_id, noise_std, noise_mode)
     returns = [float(rollout(actor, env, seed + i)["rewards"].sum()) for i in range(episodes)]
     env.close()
     return np.asarray(returns)
+
+
+def check_episodes(episodes: int, seed: int, what: str = "episodes") -> None:
+    if episodes < 1:
+        raise DemoError(f"--{what} must be >= 1, got {episodes}")
+    if seed < 0 or seed + episodes > 2**32:
+        raise DemoError(f"--seed must be in [0, 2^32 - {what}], got {seed}")
 
 
 def demo_path(env_id: str, noise_std: float, num_trajs: int, seed: int, noise_mode: NoiseMode = "action") -> Path:
@@ -282,13 +309,12 @@ def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expe
     """
     check_env_id(env_id)
     if not 1 <= num_trajs <= 100_000:
-        raise DemoError(f"num_trajs must be between 1 and 100000, got {num_trajs}")
+        raise DemoError(f"--num-trajs must be between 1 and 100000, got {num_trajs}")
+    check_episodes(num_trajs, seed, "num-trajs")
     expert = Path(expert) if expert is not None else shipped_expert(env_id, noise_std)
     actor, expert_meta = load_actor(expert)
     env = make_env(env_id, noise_std, noise_mode)
-    if actor.obs_dim != env.observation_space.shape[0] or actor.act_dim != env.action_space.shape[0]:
-        raise DemoError(f"expert {expert.name} has obs/act dims {actor.obs_dim}/{actor.act_dim}, "
-                        f"{env_id} has {env.observation_space.shape[0]}/{env.action_space.shape[0]}")
+    check_actor_fits(actor, expert_meta, env, env_id, expert.name)
     from tqdm import tqdm
 
     trajs = [rollout(actor, env, seed + i) for i in tqdm(range(num_trajs), desc=f"collect {env_id}", disable=not progress)]
@@ -302,6 +328,7 @@ def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expe
     meta = {
         "format_version": DEMO_FORMAT_VERSION, "env_id": env_id, "noise_std": float(noise_std),
         "noise_mode": noise_mode, "num_trajs": num_trajs, "seed": seed, "expert_file": expert.name,
+        "expert_sha256": sha256_file(expert),
         "expert_return_mean": float(data["episode_returns"].mean()),
         "expert_return_std": float(data["episode_returns"].std()),
         "expert_manifest_return": expert_meta.get("eval_return_mean"), "versions": package_versions(),
@@ -309,9 +336,9 @@ def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expe
     data["meta"] = np.array(json.dumps(meta))
     out = Path(out) if out is not None else demo_path(env_id, noise_std, num_trajs, seed, noise_mode)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".npz")
-    os.close(fd)
-    np.savez_compressed(tmp, **data)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "wb") as f:
+        np.savez_compressed(f, **data)
     os.replace(tmp, out)
     return out
 
@@ -361,19 +388,54 @@ def load_demos(path, env_id: str | None = None, noise_std: float | None = None,
     return data
 
 
+def cache_key(expert: Path, env_id: str, noise_std: float, noise_mode: str, num_trajs: int, seed: int) -> dict:
+    """What a cached demonstration file must have been collected with to be reused."""
+    return {"expert_sha256": sha256_file(expert), "env_id": env_id, "noise_std": float(noise_std),
+            "noise_mode": noise_mode, "num_trajs": num_trajs, "seed": seed, "format_version": DEMO_FORMAT_VERSION}
+
+
+def stale_reason(meta: dict, key: dict) -> str | None:
+    """Why a cached file's meta does not match `key` (None if it matches)."""
+    for k, want in key.items():
+        if meta.get(k) != want:
+            if k == "expert_sha256":
+                return f"it was collected from another version of experts/{meta.get('expert_file', '?')}"
+            return f"it was collected with {k} {meta.get(k)!r}, not {want!r}"
+    return None
+
+
 def get_demonstrations(env_id: str, noise_std: float = 0.5, num_trajs: int = 10, seed: int = 0,
                        noise_mode: NoiseMode = "action", path: str | None = None) -> dict:
     """Demonstrations for a run: a user file if given, else the cached or freshly collected rollouts
-    of the shipped expert for (env_id, noise_std). Cached under demos/ by (env, noise, N, seed)."""
+    of the shipped expert for (env_id, noise_std). The cache under demos/ is keyed by the expert
+    file's sha256 and the collection settings; a stale or unreadable cache is rebuilt, with one line
+    on stderr. A user file that records a shipped expert since replaced is refused."""
     check_env_id(env_id)
     env = make_env(env_id, noise_std, noise_mode)
     dims = dict(obs_dim=env.observation_space.shape[0], act_dim=env.action_space.shape[0])
     env.close()
     if path is not None:
-        return load_demos(path, env_id, noise_std, **dims)
+        data = load_demos(path, env_id, noise_std, **dims)
+        shipped = EXPERT_DIR / expert_filename(env_id, noise_std)
+        recorded = data["meta"].get("expert_sha256")
+        if recorded and data["meta"].get("expert_file") == shipped.name and shipped.is_file() \
+                and recorded != sha256_file(shipped):
+            raise DemoError(f"{path} was collected from an earlier experts/{shipped.name}; recollect it with "
+                            f"python mujoco_demos.py collect --env-id {env_id} --noise-std {noise_std:g} --out {path} --force")
+        return data
+    expert = shipped_expert(env_id, noise_std)
+    key = cache_key(expert, env_id, noise_std, noise_mode, num_trajs, seed)
     cached = demo_path(env_id, noise_std, num_trajs, seed, noise_mode)
-    if not cached.is_file():
-        collect_demos(env_id, noise_std, num_trajs, seed, noise_mode=noise_mode)
+    if cached.is_file():
+        try:
+            data = load_demos(cached, env_id, noise_std, **dims)
+            reason = stale_reason(data["meta"], key)
+        except DemoError as e:
+            reason = f"it is unusable ({e})"
+        if reason is None:
+            return data
+        print(f"warning: rebuilding {cached}: {reason}", file=sys.stderr)
+    collect_demos(env_id, noise_std, num_trajs, seed, expert=expert, out=cached, noise_mode=noise_mode)
     return load_demos(cached, env_id, noise_std, **dims)
 
 
@@ -398,6 +460,8 @@ class Collect:
     """expert weights (default: the shipped expert for env and noise)"""
     out: str | None = None
     """output file (default: demos/<env>__std<s>__n<N>__seed<seed>.npz)"""
+    force: bool = False
+    """replace an existing output file"""
 
 
 @dataclasses.dataclass
@@ -416,20 +480,39 @@ class Evaluate:
     """expert weights (default: the shipped expert for env and noise)"""
 
 
+def check_output_file(out: Path, force: bool) -> None:
+    """Refuse an output that exists (unless force), is a directory, or lies where nothing can be written."""
+    if out.is_dir():
+        raise DemoError(f"--out {out} is a directory; give a file name")
+    if out.exists() and not force:
+        raise DemoError(f"--out {out} exists; pass --force to replace it or choose another --out")
+    if out.parent.exists() and not out.parent.is_dir():
+        raise DemoError(f"--out {out} lies under {out.parent}, which is a file; choose another --out")
+    check_writable_dir(out.parent, "--out folder")
+
+
 def main(argv=None) -> int:
     import tyro
 
     cmd = tyro.extras.subcommand_cli_from_dict({"collect": Collect, "evaluate": Evaluate}, args=argv)
     try:
         if isinstance(cmd, Collect):
+            out = Path(cmd.out) if cmd.out else demo_path(cmd.env_id, cmd.noise_std, cmd.num_trajs, cmd.seed,
+                                                          cmd.noise_mode)
+            check_output_file(out, cmd.force)
             out = collect_demos(cmd.env_id, cmd.noise_std, cmd.num_trajs, cmd.seed,
-                                Path(cmd.expert) if cmd.expert else None,
-                                Path(cmd.out) if cmd.out else None, cmd.noise_mode)
+                                Path(cmd.expert) if cmd.expert else None, out, cmd.noise_mode)
             meta = load_demos(out)["meta"]
             print(f"wrote {out} ({cmd.num_trajs} trajectories, return {meta['expert_return_mean']:.1f} "
                   f"+- {meta['expert_return_std']:.1f})")
         else:
-            actor, _ = load_actor(Path(cmd.expert) if cmd.expert else shipped_expert(cmd.env_id, cmd.noise_std))
+            check_env_id(cmd.env_id)
+            check_episodes(cmd.episodes, cmd.seed)
+            expert = Path(cmd.expert) if cmd.expert else shipped_expert(cmd.env_id, cmd.noise_std)
+            actor, meta = load_actor(expert)
+            env = make_env(cmd.env_id, cmd.noise_std)
+            check_actor_fits(actor, meta, env, cmd.env_id, expert.name)
+            env.close()
             r = evaluate_actor(actor, cmd.env_id, cmd.noise_std, cmd.episodes, cmd.seed)
             print(f"{cmd.env_id} noise {cmd.noise_std:g}: return {r.mean():.1f} +- {r.std():.1f} over {len(r)} episodes")
     except DemoError as e:

@@ -488,7 +488,8 @@ def main(args: Args) -> int:
             sps = (step - t0_step) / (time.time() - t0)
             if rets.mean() > best_return:
                 best_return = float(rets.mean())
-                md.save_actor(sac.actor, run_dir / "best_actor.pt", {"step": step, "eval10": best_return})
+                md.save_actor(sac.actor, run_dir / "best_actor.pt", {"step": step, "eval10": best_return,
+                                                                  "env_id": args.env_id, "noise_std": args.noise_std})
             alpha = sac.alpha_value()
             log.writerow([step, "eval", rets.mean(), rets.std(), alpha, f"{sps:.1f}"])
             log_file.flush()

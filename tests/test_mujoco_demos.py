@@ -1,4 +1,4 @@
-"""Issue 3: stochastic-dynamics wrapper, expert tooling, demonstration format, SAC expert resume."""
+"""Stochastic-dynamics wrapper, expert tooling, demonstration format and cache, SAC expert resume."""
 
 import csv
 import json
@@ -247,3 +247,96 @@ def test_sac_expert_is_seeded(tmp_path):
     b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     for k in a["actor"]:
         torch.testing.assert_close(a["actor"][k], b["actor"][k], rtol=0, atol=0)
+
+
+# ---- demonstration cache keyed by the expert's digest ------------------------------------------
+def test_cache_is_rebuilt_when_the_expert_changes(tiny_expert, capsys):
+    first = md.get_demonstrations("InvertedPendulum-v4", 0.5, num_trajs=2, seed=11)
+    assert first["meta"]["expert_sha256"] == md.sha256_file(tiny_expert)
+    torch.manual_seed(1)
+    other = md.Actor(4, 1, [-3.0], [3.0], hidden=16)  # a newly shipped expert under the same name
+    md.save_actor(other, tiny_expert, {"eval_return_mean": 2.0})
+    capsys.readouterr()
+    again = md.get_demonstrations("InvertedPendulum-v4", 0.5, num_trajs=2, seed=11)
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning")]
+    assert len(warnings) == 1 and "rebuilding" in warnings[0] and "another version" in warnings[0]
+    assert again["meta"]["expert_sha256"] == md.sha256_file(tiny_expert)
+    assert not np.array_equal(again["actions"][:5], first["actions"][:5])
+
+
+def test_corrupt_cache_is_rebuilt(tiny_expert, capsys):
+    md.get_demonstrations("InvertedPendulum-v4", 0.5, num_trajs=2, seed=11)
+    cached = md.demo_path("InvertedPendulum-v4", 0.5, 2, 11)
+    cached.write_bytes(cached.read_bytes()[:100])
+    capsys.readouterr()
+    data = md.get_demonstrations("InvertedPendulum-v4", 0.5, num_trajs=2, seed=11)
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning")]
+    assert len(warnings) == 1 and "unusable" in warnings[0]
+    assert len(data["episode_starts"]) == 2
+
+
+def test_user_demo_file_from_a_replaced_expert_is_refused(tiny_expert, tmp_path):
+    path = md.collect_demos("InvertedPendulum-v4", 0.5, 2, 0, out=tmp_path / "d.npz", progress=False)
+    md.get_demonstrations("InvertedPendulum-v4", 0.5, path=str(path))  # accepted while the expert is the same
+    md.save_actor(md.Actor(4, 1, [-3.0], [3.0], hidden=8), tiny_expert, {})
+    with pytest.raises(md.DemoError, match="earlier experts/"):
+        md.get_demonstrations("InvertedPendulum-v4", 0.5, path=str(path))
+
+
+# ---- command line: one line, exit 2, nothing changed -------------------------------------------
+def run_main(capsys, *argv):
+    code = md.main(list(argv))
+    out = capsys.readouterr()
+    return code, out.err
+
+
+def test_collect_refuses_an_existing_out_unless_forced(tiny_expert, tmp_path, capsys):
+    out = tmp_path / "d.npz"
+    assert run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "3", "--out", str(out))[0] == 0
+    before = out.read_bytes()
+    code, err = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "1", "--out", str(out))
+    assert code == 2 and err.count("\n") == 1 and "--force" in err
+    assert out.read_bytes() == before
+    code, _ = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "1", "--out", str(out),
+                       "--force")
+    assert code == 0 and len(md.load_demos(out)["episode_starts"]) == 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["evaluate", "--env-id", "InvertedPendulum-v4", "--episodes", "0"], "--episodes must be >= 1"),
+    (["evaluate", "--env-id", "InvertedPendulum-v4", "--seed", "-3"], "--seed"),
+    (["collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "0"], "--num-trajs"),
+    (["collect", "--env-id", "InvertedPendulum-v4", "--noise-std", "nan"], "noise std"),
+])
+def test_meaningless_requests_are_refused(tiny_expert, capsys, argv, message):
+    code, err = run_main(capsys, *argv)
+    assert code == 2 and err.count("\n") == 1 and message in err
+
+
+def test_bad_expert_files_are_one_line(tiny_expert, tmp_path, capsys):
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(tiny_expert.read_bytes()[:300])
+    demos = md.collect_demos("InvertedPendulum-v4", 0.5, 1, 0, out=tmp_path / "d.npz", progress=False)
+    hopper = tmp_path / "hopper.pt"
+    env = md.make_env("Hopper-v4", 0.5)
+    md.save_actor(md.Actor(11, 3, env.action_space.low, env.action_space.high, 8), hopper, {"env_id": "Hopper-v4"})
+    cheetah = tmp_path / "cheetah.pt"  # same dims as Walker2d: caught by the recorded env id
+    md.save_actor(md.Actor(17, 6, -np.ones(6), np.ones(6), 8), cheetah, {"env_id": "HalfCheetah-v4"})
+    for cmd, env_id, expert, message in (
+            ("evaluate", "InvertedPendulum-v4", truncated, "not a readable expert"),
+            ("evaluate", "InvertedPendulum-v4", demos, "not a readable expert"),
+            ("evaluate", "InvertedPendulum-v4", hopper, "trained on Hopper-v4"),
+            ("evaluate", "Walker2d-v4", cheetah, "trained on HalfCheetah-v4"),
+            ("collect", "InvertedPendulum-v4", hopper, "trained on Hopper-v4")):
+        code, err = run_main(capsys, cmd, "--env-id", env_id, "--expert", str(expert), "--episodes" if cmd ==
+                             "evaluate" else "--num-trajs", "1", *(["--out", str(tmp_path / "x.npz")] if cmd ==
+                                                                  "collect" else []))
+        assert code == 2 and err.count("\n") == 1 and message in err, (cmd, expert, err)
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_collect_out_under_a_file_is_refused(tiny_expert, tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    code, err = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--out", str(f / "d.npz"))
+    assert code == 2 and "which is a file" in err

@@ -61,6 +61,13 @@ def assert_same_run(a, b):
     np.testing.assert_array_equal(ck_a["buffer"]["obs"], ck_b["buffer"]["obs"])
 
 
+@pytest.fixture(autouse=True)
+def _private_experts(tmp_path, monkeypatch):
+    """Whatever a test does, the real experts/ stays out of reach."""
+    monkeypatch.setattr(md, "EXPERT_DIR", tmp_path / "no-experts")
+    monkeypatch.setattr(md, "MANIFEST", tmp_path / "no-experts" / "manifest.json")
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     run = tmp_path_factory.mktemp("full") / "run"
@@ -168,7 +175,7 @@ def expert_copy(tmp_path, monkeypatch):
     d = tmp_path / "experts"
     d.mkdir()
     for name in ("InvertedPendulum-v4__std0.5.pt", "manifest.json"):
-        shutil.copy(md.EXPERT_DIR / name, d / name)
+        shutil.copy(ROOT / "experts" / name, d / name)
     monkeypatch.setattr(md, "EXPERT_DIR", d)
     monkeypatch.setattr(md, "MANIFEST", d / "manifest.json")
     return d

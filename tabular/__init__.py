@@ -1,4 +1,4 @@
-"""Exact tabular MDP solvers and numerical checks of the paper's theorems (issue 2)."""
+"""Exact tabular MDP solvers and numerical checks of the paper's theorems."""
 
 from tabular.mdp import TabularMDP, gridworld, random_mdp, validate_gamma, validate_transition
 from tabular.solvers import (

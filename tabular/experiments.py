@@ -1,4 +1,4 @@
-"""Tabular comparison of the paper's reward forms (issue 4): return fraction, reward correlation,
+"""Tabular comparison of the paper's reward forms: return fraction, reward correlation,
 f vs the expert's soft advantage and reward transfer, against the number of demonstrations and
 the degree of stochasticity, on random Dirichlet MDPs (reward R(s, a), or R(s) in random_state)
 and on the slippery gridworld (docs/tabular_irl.md has the findings).
@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from runfiles import UsageError, check_writable_dir
 from tabular.irl import (
     REWARD_FORMS,
     IRLConfig,
@@ -67,7 +68,7 @@ class Args:
     out_dir: str = "runs/tabular_experiments"
     """where the table, plots and per-run CSV go"""
     quick: bool = False
-    """tiny budget for tests (2 seeds, 2 values per sweep, 10-state MDPs, 5 iterations)"""
+    """tiny budget for tests (2 seeds, 2 values per sweep, 10-state MDPs, 5 iterations); flags given keep their value"""
     overwrite: bool = False
     """replace the outputs of an earlier run in out_dir (refused otherwise)"""
     plots: bool = True
@@ -123,9 +124,37 @@ QUICK = dict(
 )
 
 
+def apply_quick(args: Args, explicit: set[str]) -> Args:
+    """--quick's small budget for every field the user did not give explicitly."""
+    return dataclasses.replace(args, **{k: v for k, v in QUICK.items() if k not in explicit})
+
+
+def explicit_fields(argv: list[str]) -> set[str]:
+    """Field names of the flags on a command line (`--n-seeds 5`, `--n-seeds=5`, `--no-plots`)."""
+    names = set()
+    for token in argv:
+        if token.startswith("--"):
+            name = token[2:].split("=", 1)[0].replace("-", "_")
+            names.add(name[3:] if name.startswith("no_") else name)
+    return names
+
+
+def memory_estimate(args: Args) -> int:
+    """Bytes of the dense transition tensors [S, A, S] (true, estimated and a solver copy) per worker."""
+    return 3 * 8 * args.n_states * args.n_actions * args.n_states * args.workers
+
+
 def validate_args(args: Args) -> None:
     if args.n_seeds < 1 or args.workers < 1:
-        raise ValueError(f"n_seeds and workers must be >= 1, got {args.n_seeds} and {args.workers}")
+        raise ValueError(f"--n-seeds and --workers must be >= 1, got {args.n_seeds} and {args.workers}")
+    cores = max(os.cpu_count() or 1, 2)
+    if args.workers > cores:
+        raise ValueError(f"--workers {args.workers} exceeds the {cores} CPU cores of this machine")
+    if not 0 <= args.seed < 2**32:
+        raise ValueError(f"--seed must be in [0, 2^32), got {args.seed}")
+    for name in ("lr", "reward_scale", "grid_reward"):
+        if not (np.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got {getattr(args, name)}")
     if args.state_reward_branching < 1:
         raise ValueError(f"state_reward_branching must be >= 1, got {args.state_reward_branching}")
     if args.n_states < 2 or args.n_actions < 2:
@@ -134,13 +163,33 @@ def validate_args(args: Args) -> None:
         raise ValueError(f"gamma must be in [0, 1), got {args.gamma}")
     if not args.demos or min(args.demos) < 1 or args.demos_stoch_sweep < 1 or args.ablation_demos < 1:
         raise ValueError("numbers of demonstrations must be >= 1")
-    if any(c < 0 for c in args.random_concentrations) or args.random_concentration < 0:
+    if any(not (np.isfinite(c) and c >= 0) for c in args.random_concentrations + (args.random_concentration,)):
         raise ValueError("concentrations must be >= 0 (0 = deterministic)")
     if any(not 0.0 <= p < 0.75 for p in args.grid_slips + (args.grid_slip,)):
         # at slip 0.75 every action moves uniformly at random: the expert equals the uniform policy
         raise ValueError("gridworld slips must be in [0, 0.75)")
     IRLConfig(n_iterations=args.n_iterations, disc_steps=args.disc_steps, lr=args.lr,
               gen_trajs=args.gen_trajs, horizon=args.horizon).validate()
+    need, have = memory_estimate(args), available_memory()
+    if have is not None and need > have:
+        raise ValueError(f"--n-states {args.n_states} and --n-actions {args.n_actions} with {args.workers} workers "
+                         f"need about {need / 2**30:.1f} GiB for the transition tensors, "
+                         f"{have / 2**30:.1f} GiB is available; lower them")
+    try:
+        check_writable_dir(args.out_dir, "--out-dir")
+    except UsageError as e:
+        raise ValueError(str(e)) from None
+
+
+def available_memory() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 def seed_int(*key) -> int:
@@ -429,9 +478,14 @@ def plot(summary: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
-def main(args: Args) -> int:
+def main(args: Args, explicit: set[str] | None = None) -> int:
+    """Run the sweep. explicit: the fields given on the command line (default: those that differ
+    from their defaults), which --quick leaves as given."""
     if args.quick:
-        args = dataclasses.replace(args, **QUICK)
+        if explicit is None:
+            defaults = Args()
+            explicit = {f.name for f in dataclasses.fields(Args) if getattr(args, f.name) != getattr(defaults, f.name)}
+        args = apply_quick(args, explicit)
     try:
         validate_args(args)
     except ValueError as e:
@@ -475,4 +529,4 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    sys.exit(main(tyro.cli(Args), explicit_fields(sys.argv[1:])))

@@ -356,7 +356,7 @@ def weighted_corr(x, y, w=None) -> float:
 
 
 def evaluate(mdp: TabularMDP, result: IRLResult, form: str, pi_expert, A_expert) -> dict:
-    """Metrics of issue 4: return fraction of the final generator; Pearson correlation of the
+    """Metrics of the tabular comparison: return fraction of the final generator; Pearson correlation of the
     learned R with the true reward over all (s, a); and how close f is to the expert's soft
     advantage A^E = log pi_E, as a correlation and an RMSE, both weighted by the expert's
     discounted state visitation (uniform over actions), since f is unconstrained elsewhere."""

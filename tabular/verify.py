@@ -17,13 +17,18 @@ from dataclasses import dataclass
 import numpy as np
 import tyro
 
+from runfiles import UsageError, check_writable_dir
 from tabular import checks
 
 
 @dataclass
 class Args:
     seed: int = 0
+    """seed of every random instance"""
     out_dir: str = "runs/tabular_verify"
+    """where records.csv and the plots go"""
+    force: bool = False
+    """replace the outputs of an earlier run in out_dir (refused otherwise)"""
     n_thm1: int = 20
     """random MDPs for Theorem 1 (adversarial ones are added)"""
     n_prop1: int = 8
@@ -33,14 +38,26 @@ class Args:
     search_trials: int = 300
     """random draws of the violation search (then a local hill climb of search_refine steps)"""
     search_refine: int = 150
+    """hill-climb steps after the random draws of the violation search"""
+
+
+# beyond these counts one run takes hours; a typo (an extra zero or three) should not start it
+MAX_COUNT = 100_000
 
 
 def validate_args(args: Args) -> None:
     for name in ("n_thm1", "n_prop1", "n_feasible", "search_trials", "search_refine"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if os.path.exists(args.out_dir) and not os.path.isdir(args.out_dir):
-        raise ValueError(f"--out-dir {args.out_dir} exists and is not a directory")
+        if not 1 <= getattr(args, name) <= MAX_COUNT:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [1, {MAX_COUNT}], got {getattr(args, name)}")
+    if not 0 <= args.seed < 2**32:
+        raise ValueError(f"--seed must be in [0, 2^32), got {args.seed}")
+    try:
+        check_writable_dir(args.out_dir, "--out-dir")
+    except UsageError as e:
+        raise ValueError(str(e)) from None
+    existing = os.path.join(args.out_dir, "records.csv")
+    if os.path.exists(existing) and not args.force:
+        raise ValueError(f"{existing} exists; pass --force to replace it or choose another --out-dir")
 
 
 def run_all(args: Args):

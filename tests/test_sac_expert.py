@@ -251,3 +251,16 @@ if __name__ == "__main__":  # rewrite the golden file (only when the numbers are
     with tempfile.TemporaryDirectory() as d:
         sac_expert.main(golden_args(Path(d) / "run"))
         GOLDEN.write_text(json.dumps(summary(Path(d) / "run"), indent=1))
+
+
+def test_failed_compilation_warns_once_and_runs_eagerly(monkeypatch, capsys):
+    def broken_compile(fn, **kw):
+        def raise_(*args):
+            raise RuntimeError("no C++ compiler")
+        return raise_
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    double = sac_expert.MaybeCompiled(lambda x: 2 * x, enabled=True)
+    assert double(3) == 6 and double(4) == 8
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "running eagerly" in err

@@ -225,3 +225,32 @@ def test_verify_bad_args_write_nothing(tmp_path, capsys):
     blocker.write_text("keep")
     assert verify.main(verify.Args(out_dir=str(blocker))) == 2
     assert blocker.read_text() == "keep"
+
+
+def test_verify_refuses_an_existing_out_dir_unless_forced(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "records.csv").write_text("earlier run")
+    assert verify.main(verify.Args(out_dir=str(out), **SMALL)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--force" in err
+    assert (out / "records.csv").read_text() == "earlier run"
+    assert verify.main(verify.Args(out_dir=str(out), force=True, **SMALL)) == 0
+    assert (out / "records.csv").read_text() != "earlier run"
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"seed": -1}, "--seed"), ({"n_thm1": 10**9}, "--n-thm1"),
+])
+def test_verify_refuses_bad_numbers(tmp_path, capsys, change, message):
+    assert verify.main(verify.Args(out_dir=str(tmp_path / "o"), **{**SMALL, **change})) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_verify_out_dir_under_a_file(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("keep")
+    assert verify.main(verify.Args(out_dir=str(blocker / "sub"), **SMALL)) == 2
+    assert "which is a file" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""Tests of tabular adversarial IRL (tabular/irl.py) and its experiment script (issue 4)."""
+"""Tests of tabular adversarial IRL (tabular/irl.py) and its experiment script."""
 
 import csv
 
@@ -299,3 +299,31 @@ def test_experiment_rejects_bad_arguments_without_writing(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err
     assert not out.exists()
+
+
+def test_quick_keeps_explicitly_given_flags():
+    assert experiments.explicit_fields(["--quick", "--n-seeds", "4", "--horizon=7", "--no-plots"]) == {
+        "quick", "n_seeds", "horizon", "plots"}
+    args = experiments.apply_quick(experiments.Args(quick=True, n_seeds=4, horizon=7), {"n_seeds", "horizon"})
+    assert args.n_seeds == 4 and args.horizon == 7
+    assert args.n_iterations == experiments.QUICK["n_iterations"] and args.n_states == experiments.QUICK["n_states"]
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"seed": -2}, "--seed"), ({"lr": float("nan")}, "--lr"), ({"reward_scale": float("inf")}, "--reward-scale"),
+    ({"workers": 10_000}, "CPU cores"), ({"n_states": 10**6}, "GiB"),
+    ({"random_concentrations": (float("nan"),)}, "concentrations"),
+])
+def test_experiment_refuses_bad_numbers_in_one_line(tmp_path, capsys, change, message):
+    out = tmp_path / "bad"
+    assert experiments.main(experiments.Args(out_dir=str(out), **change)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and message in err
+    assert not out.exists()
+
+
+def test_experiment_out_dir_that_is_a_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("keep")
+    assert experiments.main(experiments.Args(out_dir=str(f), quick=True, workers=1)) == 2
+    assert "is a file" in capsys.readouterr().err and f.read_text() == "keep"

@@ -61,6 +61,13 @@ def assert_same_run(a, b):
     np.testing.assert_array_equal(ck_a["buffer"]["obs"], ck_b["buffer"]["obs"])
 
 
+@pytest.fixture(autouse=True)
+def _private_experts(tmp_path, monkeypatch):
+    """Whatever a test does, the real experts/ stays out of reach."""
+    monkeypatch.setattr(md, "EXPERT_DIR", tmp_path / "no-experts")
+    monkeypatch.setattr(md, "MANIFEST", tmp_path / "no-experts" / "manifest.json")
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     run = tmp_path_factory.mktemp("full") / "run"
@@ -168,7 +175,7 @@ def expert_copy(tmp_path, monkeypatch):
     d = tmp_path / "experts"
     d.mkdir()
     for name in ("InvertedPendulum-v4__std0.5.pt", "manifest.json"):
-        shutil.copy(md.EXPERT_DIR / name, d / name)
+        shutil.copy(ROOT / "experts" / name, d / name)
     monkeypatch.setattr(md, "EXPERT_DIR", d)
     monkeypatch.setattr(md, "MANIFEST", d / "manifest.json")
     return d
@@ -244,3 +251,16 @@ if __name__ == "__main__":  # rewrite the golden file (only when the numbers are
     with tempfile.TemporaryDirectory() as d:
         sac_expert.main(golden_args(Path(d) / "run"))
         GOLDEN.write_text(json.dumps(summary(Path(d) / "run"), indent=1))
+
+
+def test_failed_compilation_warns_once_and_runs_eagerly(monkeypatch, capsys):
+    def broken_compile(fn, **kw):
+        def raise_(*args):
+            raise RuntimeError("no C++ compiler")
+        return raise_
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    double = sac_expert.MaybeCompiled(lambda x: 2 * x, enabled=True)
+    assert double(3) == 6 and double(4) == 8
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "running eagerly" in err

@@ -1,0 +1,661 @@
+"""Reproduce one of the paper's result tables: expand its rows into runs, run them on Ray, report.
+
+    python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 --budget-scale 0.3 --dry-run
+    python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 --budget-scale 0.3
+    python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --report
+    python scripts/reproduce.py --table ablation_policy --address auto        # join a running Ray cluster
+
+The rows come from results/paper/results.csv (the model-capacity ablation, which the paper gives as a
+figure only, from CAPACITY below). Every (row, seed) is one run of meirl_mujoco.py, meirl_atari.py or
+scripts/imitation_baselines.py (GAIL, AIRL) in its own process, launched by a Ray task holding one
+CPU. Rerunning the same command skips finished runs, resumes unfinished ones from their checkpoints,
+and reports failed ones with the last line of their log; the sweep goes on past a failure.
+--report rebuilds the statistics (interquartile mean and 95% stratified bootstrap confidence
+intervals), learning curves and a markdown table next to the paper's numbers from the eval.csv logs
+alone. docs/reproduce.md explains the statistics and the layout of --out-root.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_CSV = ROOT / "results" / "paper" / "results.csv"
+EXPERT_DIR = ROOT / "experts"
+TABLES = ("stochastic_main", "deterministic_main", "atari", "ablation_noise_std", "ablation_policy",
+          "ablation_capacity")
+# The paper's model-capacity ablation (Supplementary, "Model estimation error and reward learning"):
+# HalfCheetah-v4, noise std 0.5, 10 expert trajectories, three seeds, SAC on real trajectories only
+# (no synthetic rollouts), ensemble members 2-layer MLPs of width 8 to 256. Its results are a figure,
+# so there are no paper numbers; the widths are the powers of two in that range.
+CAPACITY = dict(env_id="HalfCheetah-v4", num_expert_trajs=10, widths=(8, 16, 32, 64, 128, 256), env_steps=1_000_000)
+
+# ---- how each of the paper's methods is run ----
+DAC_FLAGS_OLD = ("--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0")
+MUJOCO_FLAGS = {"Ours": (), "mbirl_sac": ("--no-model-rollouts",)}  # DAC: dac_flags()
+IMITATION_ALGOS = {"GAIL": "gail", "AIRL": "airl"}
+ATARI_METHODS = {"Ours": "meirl", "CNN-AIRL": "cnn-airl"}
+# Environment steps per CPU-second of one run on one core, for --dry-run's estimate. Sources (all in the
+# repository): MuJoCo ME-IRL and DAC, step / wall_s at 100k steps of results/mujoco/runs_session4_100k
+# (ME-IRL 43-46 on both pendulums, DAC 120-160) and results/mujoco/runs_session3/Hopper-v4 (44 and 127);
+# mbirl_sac, results/mujoco/components/*no-rollouts.csv vs *ME-IRL.csv at 20k (6% faster than ME-IRL);
+# GAIL and AIRL, docs/reproduce.md ("Cost"); Atari (agent steps), results/atari/throughput.csv, small
+# preset, 18k steps.
+STEPS_PER_CPU_S = {("mujoco", "Ours"): 44.0, ("mujoco", "mbirl_sac"): 47.0, ("mujoco", "DAC"): 130.0,
+                   ("imitation", "GAIL"): 2000.0, ("imitation", "AIRL"): 1500.0,
+                   ("atari", "Ours"): 28.6, ("atari", "CNN-AIRL"): 31.2}
+BENCH_NAMES = {"Ours": "ME-IRL", "DAC": "DAC", "mbirl_sac": "no-rollouts"}  # scripts/bench_learning.py layout
+LABELS = {"Ours": "ME-IRL (Ours)"}
+COLOURS = {"Ours": "tab:red", "DAC": "tab:green", "mbirl_sac": "tab:blue", "GAIL": "tab:purple", "AIRL": "tab:orange",
+           "CNN-AIRL": "tab:brown"}
+
+
+class UsageError(ValueError):
+    """A mistake in the command line; its message is one line for the user."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Rows and runs
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One cell of a paper table."""
+    table: str
+    setting: str  # stochastic | deterministic | stochastic:<std> | atari
+    env_id: str
+    num_expert_trajs: int
+    method: str
+    mean: float
+    std: float
+    env_steps: int
+    model_hidden: int | None = None  # capacity ablation only
+
+    @property
+    def noise_std(self) -> float:
+        if self.setting == "deterministic":
+            return 0.0
+        return float(self.setting.split(":")[1]) if ":" in self.setting else 0.5
+
+    @property
+    def kind(self) -> str:
+        if self.env_id.startswith("ALE/"):
+            return "atari"
+        return "imitation" if self.method in IMITATION_ALGOS else "mujoco"
+
+    @property
+    def label(self) -> str:
+        """The method as this sweep names it: capacity rows are mbirl_sac with a model width."""
+        if self.model_hidden is not None and self.model_hidden != 256:
+            return f"mbirl_sac__h{self.model_hidden}"
+        return "mbirl_sac" if self.model_hidden is not None else self.method
+
+    @property
+    def group(self) -> str:
+        """Folder of the runs: one per setting, task and demo count, shared between tables."""
+        setting = "atari" if self.kind == "atari" else f"std{self.noise_std:g}"
+        return f"{setting}/{short_env(self.env_id)}/n{self.num_expert_trajs}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    row: Row
+    seed: int
+    steps: int
+    run_dir: str
+    argv: tuple[str, ...]  # without --resume
+    demo: tuple[tuple[str, ...], str] | None = None  # (command that writes the demonstrations, its output)
+
+    @property
+    def name(self) -> str:
+        return f"{self.row.group}/{self.row.label}/seed{self.seed}"
+
+    @property
+    def cpu_hours(self) -> float:
+        return self.steps / STEPS_PER_CPU_S[(self.row.kind, self.row.method if self.row.model_hidden is None
+                                             else "mbirl_sac")] / 3600
+
+
+def short_env(env_id: str) -> str:
+    return env_id.removeprefix("ALE/")
+
+
+def read_paper_rows(table: str, path: Path = PAPER_CSV) -> list[Row]:
+    """The table's rows without the expert's (which are references, not runs)."""
+    if table == "ablation_capacity":
+        c = CAPACITY
+        return [Row(table, "stochastic", c["env_id"], c["num_expert_trajs"], "Ours", math.nan, math.nan,
+                    c["env_steps"], w) for w in c["widths"]]
+    with open(path, newline="") as f:
+        return [Row(r["table"], r["setting"], r["env_id"], int(r["num_expert_trajs"]), r["method"], float(r["mean"]),
+                    float(r["std"]), int(r["env_steps"])) for r in csv.DictReader(f)
+                if r["table"] == table and r["method"] != "Expert"]
+
+
+def read_paper_experts(path: Path = PAPER_CSV) -> dict:
+    """(table, setting, env_id, num_expert_trajs) -> (mean, std) of the paper's expert."""
+    with open(path, newline="") as f:
+        return {(r["table"], r["setting"], r["env_id"], int(r["num_expert_trajs"])): (float(r["mean"]), float(r["std"]))
+                for r in csv.DictReader(f) if r["method"] == "Expert"}
+
+
+def select_rows(rows: list[Row], envs, methods, num_trajs) -> list[Row]:
+    """Keep the rows asked for; a name that the table lacks is a usage error."""
+    for what, asked, have in (("env", envs, {r.env_id for r in rows} | {short_env(r.env_id) for r in rows}),
+                              ("method", methods, {r.method for r in rows}),
+                              ("demo count", num_trajs, {r.num_expert_trajs for r in rows})):
+        bad = [a for a in asked or () if a not in have]
+        if bad:
+            table = rows[0].table if rows else "?"
+            raise UsageError(f"{what} {', '.join(map(str, bad))} not in table {table} "
+                             f"(it has: {', '.join(sorted(map(str, have)))})")
+    return [r for r in rows if (not envs or r.env_id in envs or short_env(r.env_id) in envs)
+            and (not methods or r.method in methods) and (not num_trajs or r.num_expert_trajs in num_trajs)]
+
+
+def scaled_steps(row: Row, budget_scale: float) -> int:
+    """The run's budget: the paper's for that method times the scale (Atari: agent steps = frames / 4)."""
+    steps = row.env_steps / 4 if row.kind == "atari" else row.env_steps
+    return max(1, int(round(steps * budget_scale)))
+
+
+def shipped_expert(env_id: str, noise_std: float) -> Path:
+    return EXPERT_DIR / f"{env_id}__std{noise_std:g}.pt"  # mujoco_demos.expert_filename
+
+
+def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: str, imitation_python: str,
+           dac_flags: tuple[str, ...], run_args: tuple[str, ...] = (), atari_preset: str = "small") -> list[Run]:
+    """Every (row, seed) as the command that trains it; runs shared by two rows appear once."""
+    runs, seen = [], set()
+    for row in rows:
+        for seed in seeds:
+            steps = scaled_steps(row, budget_scale)
+            run_dir = out_root / row.group / row.label / f"seed{seed}"
+            if str(run_dir) in seen:
+                continue
+            seen.add(str(run_dir))
+            demo = None
+            if row.kind == "atari":
+                argv = (python, str(ROOT / "meirl_atari.py"), "--game", short_env(row.env_id).removesuffix("-v5"),
+                        "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed", str(seed),
+                        "--num-demos", str(row.num_expert_trajs), "--total-steps", str(steps), "--run-dir", str(run_dir))
+            else:
+                common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed", str(seed),
+                          "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps))
+                if not shipped_expert(row.env_id, row.noise_std).is_file():
+                    # the noise ablation: the std-0.5 expert's demonstrations recorded under the stronger noise
+                    demo_file = out_root / "demos" / f"{row.env_id}__std{row.noise_std:g}__n{row.num_expert_trajs}.npz"
+                    demo = ((python, str(ROOT / "mujoco_demos.py"), "collect", "--env-id", row.env_id,
+                             "--noise-std", f"{row.noise_std:g}", "--num-trajs", str(row.num_expert_trajs),
+                             "--seed", "0", "--expert", str(shipped_expert(row.env_id, 0.5)), "--out", str(demo_file)),
+                            str(demo_file))
+                    common += ("--demo-path", str(demo_file))
+                if row.kind == "imitation":
+                    argv = (imitation_python, str(ROOT / "scripts" / "imitation_baselines.py"),
+                            "--algo", IMITATION_ALGOS[row.method], *common, "--run-dir", str(run_dir))
+                else:
+                    flags = dac_flags if row.method == "DAC" else MUJOCO_FLAGS[row.label.split("__")[0]]
+                    if row.model_hidden is not None:
+                        flags = (*flags, "--model-hidden", str(row.model_hidden))
+                    argv = (python, str(ROOT / "meirl_mujoco.py"), *common, *flags, "--run-dir", str(run_dir),
+                            *run_args)
+            runs.append(Run(row, seed, steps, str(run_dir), argv, demo))
+    return runs
+
+
+def dac_flags(python: str) -> tuple[str, ...]:
+    """meirl_mujoco's own DAC (--method dac) where it has one, else the DAC reading of its flags."""
+    try:
+        out = subprocess.run([python, str(ROOT / "meirl_mujoco.py"), "--help"], capture_output=True, text=True,
+                             timeout=120, env={**os.environ, "COLUMNS": "200"}).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        out = ""
+    return ("--method", "dac") if "--method " in out or "--method {" in out else DAC_FLAGS_OLD
+
+
+# ----------------------------------------------------------------------------------------------
+# Logs: state of a run, its curve
+# ----------------------------------------------------------------------------------------------
+def read_eval(path: Path) -> list[tuple[int, float]]:
+    """(step, return_mean) rows of an eval.csv of any of the three trainers; [] if absent or unreadable."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        key = "step" if rows and "step" in rows[0] else "global_step"
+        return [(int(float(r[key])), float(r["return_mean"])) for r in rows]
+    except (OSError, KeyError, ValueError):
+        return []
+
+
+def last_step(run_dir: Path) -> int:
+    rows = read_eval(run_dir / "eval.csv")
+    return rows[-1][0] if rows else 0
+
+
+def plan(d: Path, steps: int) -> str:
+    """done | resume | fresh | restart (a folder with logs but no checkpoint: nothing to resume from)."""
+    if last_step(d) >= steps:
+        return "done"
+    if (d / "checkpoint.pt").is_file():
+        return "resume"
+    return "restart" if d.exists() and any(d.iterdir()) else "fresh"
+
+
+def last_line(path: Path) -> str:
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return "(no log)"
+    return lines[-1][-300:] if lines else "(empty log)"
+
+
+def log_path(run: Run, out_root: Path) -> Path:
+    return out_root / "logs" / (run.name.replace("/", "__") + ".log")
+
+
+def execute(spec: dict) -> dict:
+    """Train one run to its budget in a child process (the body of a Ray task); never raises."""
+    t0 = time.time()
+    run_dir, log = Path(spec["run_dir"]), Path(spec["log"])
+    log.parent.mkdir(parents=True, exist_ok=True)
+    state = plan(run_dir, spec["steps"])
+    if state == "done":
+        return {"name": spec["name"], "status": "done", "rc": 0, "last_line": "", "wall_s": 0.0}
+    if state == "restart":  # killed before its first checkpoint: keep the old files beside, start again
+        aside = run_dir.with_name(run_dir.name + ".restarted")
+        shutil.rmtree(aside, ignore_errors=True)
+        run_dir.rename(aside)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    with open(log, "a") as f:
+        commands = []
+        if spec["demo"] and not Path(spec["demo"][1]).is_file():
+            commands.append(spec["demo"][0])
+        commands.append([*spec["argv"], *(["--resume"] if state == "resume" else [])])
+        rc = 0
+        for cmd in commands:
+            f.write(f"$ {shlex.join(cmd)}\n")
+            f.flush()
+            rc = subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env=env,
+                                preexec_fn=_die_with_parent).returncode
+            if rc != 0:
+                break
+    finished = rc == 0 and last_step(run_dir) >= spec["steps"]
+    return {"name": spec["name"], "status": "finished" if finished else "failed", "rc": rc,
+            "last_line": "" if finished else last_line(log), "wall_s": time.time() - t0}
+
+
+def _die_with_parent() -> None:
+    """The trainer gets SIGTERM when its Ray worker dies (Linux), so a stopped sweep leaves no orphans."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+# ----------------------------------------------------------------------------------------------
+# Sweep
+# ----------------------------------------------------------------------------------------------
+def fmt_duration(s: float) -> str:
+    s = int(max(0, s))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def progress(runs: list[Run]) -> float:
+    """Share of the estimated CPU time of these runs that their logs show done."""
+    total = sum(r.cpu_hours for r in runs)
+    done = sum(r.cpu_hours * min(1.0, last_step(Path(r.run_dir)) / r.steps) for r in runs)
+    return done / total if total else 1.0
+
+
+def sweep(runs: list[Run], out_root: Path, engine: str, address: str | None, num_cpus: int | None,
+          progress_every: float = 60.0) -> int:
+    """Run what is not finished; 0 if every run finished, 1 if any failed."""
+    todo = [r for r in runs if plan(Path(r.run_dir), r.steps) != "done"]
+    print(f"{len(runs)} runs: {len(runs) - len(todo)} finished already (skipped), {len(todo)} to run "
+          f"({sum(r.cpu_hours for r in todo):.2f} estimated CPU-hours)", flush=True)
+    if not todo:
+        return 0
+    specs = {r.name: {"name": r.name, "run_dir": r.run_dir, "steps": r.steps, "argv": list(r.argv),
+                      "demo": [list(r.demo[0]), r.demo[1]] if r.demo else None, "log": str(log_path(r, out_root))}
+             for r in todo}
+    for r in todo:
+        print(f"  {plan(Path(r.run_dir), r.steps):7s} {r.name}", flush=True)
+    t0, f0 = time.time(), progress(todo)
+    results = []
+
+    def report_progress(n_done):
+        f = progress(todo)
+        rate = (f - f0) / max(1e-9, time.time() - t0)
+        eta = fmt_duration((1 - f) / rate) if rate > 0 else "?"
+        failed = sum(x["status"] == "failed" for x in results)
+        print(f"[{n_done}/{len(todo)} runs ended, {failed} failed] {100 * f:.0f}% of the estimated work, "
+              f"elapsed {fmt_duration(time.time() - t0)}, ETA {eta}", flush=True)
+
+    def on_result(res):
+        results.append(res)
+        extra = f" (exit {res['rc']}): {res['last_line']}" if res["status"] == "failed" else ""
+        print(f"{res['status']}: {res['name']} in {fmt_duration(res['wall_s'])}{extra}", flush=True)
+        report_progress(len(results))
+
+    if engine == "ray":
+        import ray
+
+        if execute.__module__ != "__main__":  # imported (tests): ship the function by value to the workers
+            ray.cloudpickle.register_pickle_by_value(sys.modules[execute.__module__])
+        if address:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+        try:
+            task = ray.remote(num_cpus=1, max_retries=0)(execute)
+            pending = [task.remote(s) for s in specs.values()]
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1, timeout=progress_every)
+                if not ready:
+                    report_progress(len(results))
+                for ref in ready:
+                    on_result(ray.get(ref))
+        finally:
+            ray.shutdown()
+    else:
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        with ProcessPoolExecutor(max_workers=num_cpus or os.cpu_count()) as pool:
+            pending = {pool.submit(execute, s) for s in specs.values()}
+            while pending:
+                ready, pending = wait(pending, timeout=progress_every, return_when=FIRST_COMPLETED)
+                if not ready:
+                    report_progress(len(results))
+                for fut in ready:
+                    on_result(fut.result())
+    failed = [x for x in results if x["status"] == "failed"]
+    for x in failed:
+        print(f"FAILED {x['name']}: {x['last_line']} (log: {specs[x['name']]['log']})", flush=True)
+    return 1 if failed else 0
+
+
+def dry_run(runs: list[Run], num_cpus: int | None) -> None:
+    total = 0.0
+    print(f"{'state':8s} {'CPU-h':>6s} {'steps':>9s}  run  |  command")
+    for r in runs:
+        state = plan(Path(r.run_dir), r.steps)
+        done = min(1.0, last_step(Path(r.run_dir)) / r.steps)
+        left = 0.0 if state == "done" else r.cpu_hours * (1 - done)
+        total += left
+        cmd = shlex.join(r.argv + (("--resume",) if state == "resume" else ()))
+        print(f"{state:8s} {left:6.2f} {r.steps:9d}  {r.name}  |  {cmd}")
+        if r.demo and not Path(r.demo[1]).is_file():
+            print(f"{'':8s} {'':6s} {'':9s}  (first) {shlex.join(r.demo[0])}")
+    cpus = num_cpus or os.cpu_count() or 1
+    print(f"{len(runs)} runs, {total:.1f} CPU-hours left (estimate: docs/reproduce.md, 'Cost'); "
+          f"about {fmt_duration(3600 * total / cpus)} on {cpus} CPUs if the runs fill them")
+
+
+# ----------------------------------------------------------------------------------------------
+# Statistics (Agarwal et al. 2021, "Deep RL at the edge of the statistical precipice")
+# ----------------------------------------------------------------------------------------------
+def iqm(x, axis=-1):
+    """Interquartile mean: the mean of the middle 50% (scipy.stats.trim_mean 0.25, as rliable)."""
+    from scipy.stats import trim_mean
+
+    return trim_mean(np.asarray(x, dtype=float), 0.25, axis=axis)
+
+
+def stratified_ci(strata: list, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0):
+    """Percentile CI of the IQM of all scores, resampling runs with replacement within each stratum (task).
+
+    One stratum is the plain bootstrap over seeds. (nan, nan) when a stratum has fewer than two runs.
+    """
+    from scipy.stats import bootstrap
+
+    strata = [np.asarray(s, dtype=float) for s in strata]
+    if not strata or any(len(s) < 2 for s in strata):
+        return math.nan, math.nan
+    values = np.concatenate(strata)
+    if np.all(values == values[0]):
+        return float(values[0]), float(values[0])
+
+    def stat(*xs, axis=-1):
+        return iqm(np.concatenate(xs, axis=axis), axis=axis)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = bootstrap(tuple(strata), stat, n_resamples=n_resamples, confidence_level=confidence,
+                        method="percentile", vectorized=True, paired=False, rng=np.random.default_rng(seed))
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def ordering(paper_ours: float, paper_x: float, ours: tuple, x: tuple) -> str:
+    """Is the paper's ordering of ME-IRL vs a baseline reproduced? ours, x: (iqm, lo, hi) of best returns."""
+    if any(map(math.isnan, (paper_ours, paper_x, ours[0], x[0]))):
+        return "n/a"
+    separated = not (math.isnan(ours[1]) or math.isnan(x[1])) and (ours[1] > x[2] or x[1] > ours[2])
+    if paper_ours == paper_x:
+        return "no (paper: tie; CIs apart)" if separated else "yes (tie)"
+    paper_sign, our_sign = np.sign(paper_ours - paper_x), np.sign(ours[0] - x[0])
+    word = "ME-IRL higher" if paper_sign > 0 else "ME-IRL lower"
+    if our_sign == paper_sign:
+        return f"yes ({word}, CIs apart)" if separated else f"same direction, CIs overlap ({word} in the paper)"
+    return f"no (paper: {word})"
+
+
+# ----------------------------------------------------------------------------------------------
+# Report
+# ----------------------------------------------------------------------------------------------
+def find_log(root: Path, row: Row, seed: int) -> list[tuple[int, float]]:
+    """A run's eval rows under root: this script's layout, else scripts/bench_learning.py's
+    (<env>/<method>/seed<k>, accepted when its args.json has the row's demo count and noise)."""
+    rows = read_eval(root / row.group / row.label / f"seed{seed}" / "eval.csv")
+    if rows or row.kind != "mujoco" or row.model_hidden is not None or row.method not in BENCH_NAMES:
+        return rows
+    d = root / row.env_id / BENCH_NAMES[row.method] / f"seed{seed}"
+    try:
+        a = json.loads((d / "args.json").read_text())
+    except (OSError, ValueError):
+        return []
+    ok = a.get("num_expert_trajs") == row.num_expert_trajs and math.isclose(a.get("noise_std", -1), row.noise_std)
+    return read_eval(d / "eval.csv") if ok else []
+
+
+def cell_stats(logs: dict[int, list]) -> dict:
+    """Best and final return per seed at the budget every seed reached, their IQMs and 95% CIs."""
+    budget = min(r[-1][0] for r in logs.values())
+    best = [max(v for s, v in r if s <= budget) for r in logs.values()]
+    final = [[v for s, v in r if s <= budget][-1] for r in logs.values()]
+    return {"seeds": sorted(logs), "budget": budget, "best": best, "final": final,
+            "best_iqm": float(iqm(best)), "best_ci": stratified_ci([best]),
+            "final_iqm": float(iqm(final)), "final_ci": stratified_ci([final])}
+
+
+def fmt_ci(m: float, ci: tuple) -> str:
+    if math.isnan(m):
+        return "-"
+    return f"{m:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if not math.isnan(ci[0]) else f"{m:.1f} [n=1]"
+
+
+def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path) -> str:
+    experts = read_paper_experts() if table != "ablation_capacity" else {}
+    report_dir.mkdir(parents=True, exist_ok=True)
+    cells, curves = [], {}
+    for row in rows:
+        logs = {s: r for s in seeds if (r := find_log(out_root, row, s))}
+        st = cell_stats(logs) if logs else None
+        cells.append((row, st))
+        if logs:
+            curves.setdefault((row.setting, row.env_id, row.num_expert_trajs), []).append((row, logs, st["budget"]))
+    ours = {(r.setting, r.env_id, r.num_expert_trajs): (r, st) for r, st in cells if r.method == "Ours"
+            and r.model_hidden is None}
+    lines = [f"# {table}: this repository's runs next to the paper's numbers", "",
+             "Budget: column 'steps' = the env steps every seed of the cell reached, then the paper's budget for "
+             "that method and the fraction of it (Atari: agent steps, 4 frames each). Best = the best "
+             "evaluation return during training (the paper's 'best performance'), final = the last evaluation. "
+             "IQM = interquartile mean over seeds with its 95% percentile bootstrap CI (2000 resamples); with "
+             "three seeds the IQM is the mean. Paper: mean +- std over its seeds. Ordering: is the paper's "
+             f"ME-IRL-vs-baseline order of best returns reproduced? Logs: {out_root}.", "",
+             "| setting | env | demos | method | seeds | steps (paper) | best IQM [95% CI] | final IQM [95% CI] | "
+             "paper best | paper expert | ordering vs ME-IRL |",
+             "|---|---|---:|---|---|---:|---:|---:|---:|---:|---|"]
+    out_csv = []
+    for row, st in cells:
+        e = experts.get((row.table, row.setting, row.env_id, row.num_expert_trajs), (math.nan, math.nan))
+        paper = f"{row.mean:.1f} +- {row.std:.1f}" if not math.isnan(row.mean) else "figure only"
+        method = LABELS.get(row.method, row.method) + (f", model width {row.model_hidden}" if row.model_hidden else "")
+        order = "n/a"
+        o = ours.get((row.setting, row.env_id, row.num_expert_trajs))
+        if row.method != "Ours" and o is not None:
+            if st is None or o[1] is None:
+                order = "missing"
+            else:
+                order = ordering(o[0].mean, row.mean, (o[1]["best_iqm"], *o[1]["best_ci"]),
+                                 (st["best_iqm"], *st["best_ci"]))
+        steps_paper = row.env_steps // 4 if row.kind == "atari" else row.env_steps
+        if st is None:
+            lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | - | - ({steps_paper}) "
+                         f"| missing | missing | {paper} | {e[0]:.1f} | {order} |")
+            continue
+        lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | "
+                     f"{' '.join(map(str, st['seeds']))} | {st['budget']} ({steps_paper}, "
+                     f"{st['budget'] / steps_paper:.2g}x) | "
+                     f"{fmt_ci(st['best_iqm'], st['best_ci'])} | {fmt_ci(st['final_iqm'], st['final_ci'])} | "
+                     f"{paper} | {e[0]:.1f} | {order} |")
+        out_csv.append({"table": table, "setting": row.setting, "env_id": row.env_id,
+                        "num_expert_trajs": row.num_expert_trajs, "method": row.label,
+                        "seeds": " ".join(map(str, st["seeds"])), "env_steps": st["budget"],
+                        "best_iqm": st["best_iqm"], "best_ci_low": st["best_ci"][0], "best_ci_high": st["best_ci"][1],
+                        "final_iqm": st["final_iqm"], "final_ci_low": st["final_ci"][0],
+                        "final_ci_high": st["final_ci"][1], "best_per_seed": " ".join(f"{v:.1f}" for v in st["best"]),
+                        "paper_mean": row.mean, "paper_std": row.std, "paper_env_steps": steps_paper,
+                        "ordering_vs_ours": order})
+    if table == "ablation_capacity":
+        lines += ["", "The paper gives this ablation as a figure (return and model error against the model width), "
+                  "not as numbers: there is no paper column to compare with."]
+    text = "\n".join(lines) + "\n"
+    (report_dir / f"{table}.md").write_text(text)
+    if out_csv:
+        with open(report_dir / f"{table}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(out_csv[0]))
+            w.writeheader()
+            w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()} for r in out_csv)
+    for key, entries in curves.items():
+        plot_curves(key, entries, report_dir / f"{table}__{key[0].replace(':', '')}__{short_env(key[1])}__n{key[2]}.png")
+    return text
+
+
+def curve_band(logs: dict[int, list], budget: int):
+    """Steps every seed evaluated at (up to budget) and the IQM with its 95% CI at each."""
+    common = sorted(set.intersection(*({s for s, _ in r if s <= budget} for r in logs.values())))
+    ys = np.array([[dict(r)[s] for s in common] for r in logs.values()])
+    bands = [stratified_ci([ys[:, i]], n_resamples=500) for i in range(len(common))]
+    return np.array(common), iqm(ys, axis=0), np.array([b[0] for b in bands]), np.array([b[1] for b in bands])
+
+
+def plot_curves(key, entries, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    setting, env_id, n = key
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i, (row, logs, budget) in enumerate(entries):
+        colour = COLOURS.get(row.method, f"C{i}") if row.model_hidden is None else f"C{i}"
+        x, m, lo, hi = curve_band(logs, budget)
+        name = LABELS.get(row.method, row.method) + (f" h{row.model_hidden}" if row.model_hidden else "")
+        ax.plot(x, m, color=colour, label=f"{name} ({len(logs)} seeds)")
+        if not np.all(np.isnan(lo)):
+            ax.fill_between(x, lo, hi, color=colour, alpha=0.2)
+        if not math.isnan(row.mean):
+            ax.axhline(row.mean, color=colour, ls="--", lw=1, label=f"paper {name} (best, {row.env_steps:,} steps)")
+    ax.set_xlabel("environment steps" if not env_id.startswith("ALE/") else "agent steps (x4 frames)")
+    ax.set_ylabel("evaluation return (IQM over seeds, 95% CI)")
+    ax.set_title(f"{env_id}, {setting}, {n} expert trajectories", fontsize=9)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(message)
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = Parser(description="Reproduce one of the paper's tables on Ray; see docs/reproduce.md.")
+    p.add_argument("--table", required=True, choices=TABLES, help="the paper's table to reproduce")
+    p.add_argument("--envs", nargs="+", help="tasks to keep (default: all of the table's)")
+    p.add_argument("--methods", nargs="+", help="methods to keep, the paper's names (default: all)")
+    p.add_argument("--num-expert-trajs", nargs="+", type=int, help="demo counts to keep (default: all)")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 5, 10], help="seeds (the paper's: 0 5 10)")
+    p.add_argument("--budget-scale", type=float, default=1.0, help="fraction of the paper's env steps per run")
+    p.add_argument("--out-root", default="runs/reproduce", help="where runs, logs and demonstrations go")
+    p.add_argument("--dry-run", action="store_true", help="list the runs and their CPU-hours, run nothing")
+    p.add_argument("--report", action="store_true", help="only rebuild statistics, curves and table from the logs")
+    p.add_argument("--report-dir", help="where --report writes (default: <out-root>/report)")
+    p.add_argument("--address", help="Ray cluster to join (default: start a local one)")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
+    p.add_argument("--engine", choices=("ray", "processes"), default="ray",
+                   help="ray, or a local process pool (concurrent.futures)")
+    p.add_argument("--run-args", default="", help="extra flags for every meirl_mujoco.py run (quoted)")
+    p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"), help="meirl_atari --preset")
+    p.add_argument("--imitation-python", default=str(ROOT / ".venv-imitation" / "bin" / "python"),
+                   help="python of the imitation venv (GAIL, AIRL)")
+    p.add_argument("--progress-every", type=float, default=60.0, help="seconds between progress lines")
+    a = p.parse_args(argv)
+    if not (a.budget_scale > 0 and math.isfinite(a.budget_scale)):
+        raise UsageError(f"--budget-scale must be a positive number, got {a.budget_scale}")
+    if len(set(a.seeds)) != len(a.seeds):
+        raise UsageError(f"--seeds has duplicates: {' '.join(map(str, a.seeds))}")
+    if a.dry_run and a.report:
+        raise UsageError("--dry-run and --report exclude each other")
+    if a.num_cpus is not None and a.num_cpus < 1:
+        raise UsageError(f"--num-cpus must be >= 1, got {a.num_cpus}")
+    return a
+
+
+def main(argv=None) -> int:
+    try:
+        a = parse(argv)
+        rows = select_rows(read_paper_rows(a.table), a.envs, a.methods, a.num_expert_trajs)
+        out_root = Path(a.out_root).resolve()
+        if a.report:
+            print(report(a.table, rows, a.seeds, out_root, Path(a.report_dir or out_root / "report").resolve()), end="")
+            return 0
+        if a.report_dir:
+            raise UsageError("--report-dir needs --report")
+        if any(r.kind == "imitation" for r in rows) and not a.dry_run and not Path(a.imitation_python).is_file():
+            raise UsageError(f"GAIL/AIRL rows need the imitation venv ({a.imitation_python} is missing): create it "
+                             "as docs/reproduce.md says, or leave them out with --methods")
+        dac = dac_flags(sys.executable) if any(r.method == "DAC" for r in rows) else DAC_FLAGS_OLD
+        runs = expand(rows, a.seeds, a.budget_scale, out_root, sys.executable, a.imitation_python, dac,
+                      tuple(shlex.split(a.run_args)), a.atari_preset)
+    except (UsageError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if a.dry_run:
+        dry_run(runs, a.num_cpus)
+        return 0
+    return sweep(runs, out_root, a.engine, a.address, a.num_cpus, a.progress_every)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

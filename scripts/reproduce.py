@@ -133,6 +133,11 @@ def short_env(env_id: str) -> str:
     return env_id.removeprefix("ALE/")
 
 
+def env_names(env_id: str) -> set[str]:
+    """What --envs accepts for a task: its id, without ALE/, and an Atari game's bare name."""
+    return {env_id, short_env(env_id), short_env(env_id).removesuffix("-v5")}
+
+
 def read_paper_rows(table: str, path: Path = PAPER_CSV) -> list[Row]:
     """The table's rows without the expert's (which are references, not runs)."""
     if table == "ablation_capacity":
@@ -154,15 +159,16 @@ def read_paper_experts(path: Path = PAPER_CSV) -> dict:
 
 def select_rows(rows: list[Row], envs, methods, num_trajs) -> list[Row]:
     """Keep the rows asked for; a name that the table lacks is a usage error."""
-    for what, asked, have in (("env", envs, {r.env_id for r in rows} | {short_env(r.env_id) for r in rows}),
-                              ("method", methods, {r.method for r in rows}),
-                              ("demo count", num_trajs, {r.num_expert_trajs for r in rows})):
-        bad = [a for a in asked or () if a not in have]
+    for what, asked, have, accepted in (("env", envs, {r.env_id for r in rows}, set().union(*map(env_names, {r.env_id for r in rows}))),
+                              ("method", methods, {r.method for r in rows}, {r.method for r in rows}),
+                              ("demo count", num_trajs, {r.num_expert_trajs for r in rows},
+                               {r.num_expert_trajs for r in rows})):
+        bad = [a for a in asked or () if a not in accepted]
         if bad:
             table = rows[0].table if rows else "?"
             raise UsageError(f"{what} {', '.join(map(str, bad))} not in table {table} "
                              f"(it has: {', '.join(sorted(map(str, have)))})")
-    return [r for r in rows if (not envs or r.env_id in envs or short_env(r.env_id) in envs)
+    return [r for r in rows if (not envs or env_names(r.env_id) & set(envs))
             and (not methods or r.method in methods) and (not num_trajs or r.num_expert_trajs in num_trajs)]
 
 

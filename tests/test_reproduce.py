@@ -1,0 +1,289 @@
+"""scripts/reproduce.py: rows to commands, --dry-run, the statistics against hand values, run states,
+the report from logs, and a two-run sweep on a local Ray instance that reruns idempotently."""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import reproduce as rp  # noqa: E402
+
+PY, IPY = "py", "ipy"
+DAC = rp.DAC_FLAGS_OLD
+
+
+def runs_for(table, tmp_path, scale=0.3, seeds=(0,), **select):
+    rows = rp.select_rows(rp.read_paper_rows(table), select.get("envs"), select.get("methods"), select.get("n"))
+    return rp.expand(rows, seeds, scale, tmp_path, PY, IPY, DAC)
+
+
+def tail(run, tmp_path):
+    """argv after the interpreter and script, with the output root shortened to OUT."""
+    return [a.replace(str(tmp_path), "OUT") for a in run.argv[2:]]
+
+
+# ---- rows to commands --------------------------------------------------------------------------
+def test_stochastic_hopper_rows_become_the_right_commands(tmp_path):
+    runs = runs_for("stochastic_main", tmp_path, envs=["Hopper-v4"], n=[10])
+    by = {r.row.method: r for r in runs}
+    assert sorted(by) == ["AIRL", "DAC", "GAIL", "Ours"]
+    common = ["--env-id", "Hopper-v4", "--noise-std", "0.5", "--seed", "0", "--num-expert-trajs", "10"]
+    assert by["Ours"].argv[:2] == (PY, str(ROOT / "meirl_mujoco.py"))
+    assert tail(by["Ours"], tmp_path) == [*common, "--total-timesteps", "300000",
+                                         "--run-dir", "OUT/std0.5/Hopper-v4/n10/Ours/seed0"]
+    assert tail(by["DAC"], tmp_path) == [*common, "--total-timesteps", "300000", "--reward-shaping", "none",
+                                        "--no-model-rollouts", "--model-action-ratio", "0",
+                                        "--run-dir", "OUT/std0.5/Hopper-v4/n10/DAC/seed0"]
+    # GAIL and AIRL: the imitation venv's python, the paper's 10M steps scaled
+    assert by["GAIL"].argv[:2] == (IPY, str(ROOT / "scripts" / "imitation_baselines.py"))
+    assert tail(by["AIRL"], tmp_path) == ["--algo", "airl", *common, "--total-timesteps", "3000000",
+                                         "--run-dir", "OUT/std0.5/Hopper-v4/n10/AIRL/seed0"]
+    assert all(r.demo is None for r in runs)
+
+
+def test_policy_ablation_and_deterministic_table(tmp_path):
+    pol = {r.row.method: r for r in runs_for("ablation_policy", tmp_path, scale=1.0)}
+    assert sorted(pol) == ["DAC", "Ours", "mbirl_sac"]
+    assert "--no-model-rollouts" in pol["mbirl_sac"].argv and "--reward-shaping" not in pol["mbirl_sac"].argv
+    assert "--num-expert-trajs" in pol["Ours"].argv and pol["Ours"].argv[pol["Ours"].argv.index("--num-expert-trajs") + 1] == "1000"
+    assert pol["Ours"].steps == 1_000_000
+    det = runs_for("deterministic_main", tmp_path, envs=["Walker2d-v4"], methods=["Ours"])
+    assert len(det) == 1 and det[0].argv[det[0].argv.index("--noise-std") + 1] == "0"
+    assert det[0].run_dir.endswith("std0/Walker2d-v4/n1000/Ours/seed0")
+
+
+def test_capacity_ablation_varies_the_model_width_on_sac_without_rollouts(tmp_path):
+    runs = runs_for("ablation_capacity", tmp_path, scale=0.1, seeds=(0, 5))
+    assert len(runs) == 12
+    h8 = next(r for r in runs if r.row.model_hidden == 8 and r.seed == 5)
+    assert tail(h8, tmp_path) == ["--env-id", "HalfCheetah-v4", "--noise-std", "0.5", "--seed", "5",
+                                  "--num-expert-trajs", "10", "--total-timesteps", "100000", "--no-model-rollouts",
+                                  "--model-hidden", "8", "--run-dir", "OUT/std0.5/HalfCheetah-v4/n10/mbirl_sac__h8/seed5"]
+    # width 256 is the default model: the same run as mbirl_sac, so the same folder
+    h256 = next(r for r in runs if r.row.model_hidden == 256 and r.seed == 0)
+    assert h256.run_dir.endswith("std0.5/HalfCheetah-v4/n10/mbirl_sac/seed0")
+
+
+def test_noise_ablation_records_demos_under_the_stronger_noise(tmp_path):
+    runs = {r.row.noise_std: r for r in runs_for("ablation_noise_std", tmp_path, scale=1.0)}
+    assert sorted(runs) == [0.5, 0.55, 0.6, 0.65, 0.7]
+    assert runs[0.5].demo is None and "--demo-path" not in runs[0.5].argv  # the shipped std-0.5 expert's demos
+    cmd, out = runs[0.6].demo
+    assert [a.replace(str(tmp_path), "OUT") for a in cmd[1:]] == [
+        str(ROOT / "mujoco_demos.py"), "collect", "--env-id", "InvertedPendulum-v4", "--noise-std", "0.6",
+        "--num-trajs", "100", "--seed", "0", "--expert", str(ROOT / "experts" / "InvertedPendulum-v4__std0.5.pt"),
+        "--out", "OUT/demos/InvertedPendulum-v4__std0.6__n100.npz"]
+    a = runs[0.6].argv
+    assert a[a.index("--demo-path") + 1] == out and a[a.index("--noise-std") + 1] == "0.6"
+
+
+def test_shared_runs_appear_once_and_atari_counts_agent_steps(tmp_path):
+    main = runs_for("stochastic_main", tmp_path, envs=["InvertedPendulum-v4"], methods=["Ours"], n=[100])
+    noise = runs_for("ablation_noise_std", tmp_path)
+    assert main[0].run_dir in {r.run_dir for r in noise}  # std 0.5, 100 demos: one run serves both tables
+    atari = {r.row.method: r for r in runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))}
+    assert tail(atari["Ours"], tmp_path) == ["--game", "SpaceInvaders", "--method", "meirl", "--preset", "small",
+                                            "--seed", "1", "--num-demos", "10", "--total-steps", "30000",
+                                            "--run-dir", "OUT/atari/SpaceInvaders-v5/n10/Ours/seed1"]
+    assert atari["CNN-AIRL"].argv[atari["CNN-AIRL"].argv.index("--method") + 1] == "cnn-airl"
+
+
+def test_select_rows_rejects_what_the_table_lacks():
+    rows = rp.read_paper_rows("ablation_policy")
+    with pytest.raises(rp.UsageError, match="env Walker2d-v4 not in table ablation_policy"):
+        rp.select_rows(rows, ["Walker2d-v4"], None, None)
+    with pytest.raises(rp.UsageError, match="method GAIL"):
+        rp.select_rows(rows, None, ["GAIL"], None)
+
+
+# ---- command line ------------------------------------------------------------------------------
+def cli(*args, timeout=120):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--table", "nope"], "invalid choice"),
+    (["--table", "ablation_policy", "--budget-scale", "-1", "--dry-run"], "--budget-scale must be"),
+    (["--table", "ablation_policy", "--envs", "Ant-v4", "--dry-run"], "env Ant-v4 not in table"),
+    (["--table", "ablation_policy", "--seeds", "0", "0", "--dry-run"], "duplicates"),
+    (["--table", "stochastic_main", "--methods", "GAIL", "--imitation-python", "/no/python"], "imitation venv"),
+])
+def test_user_mistakes_get_one_line_and_exit_2(tmp_path, args, msg):
+    r = cli(*args, "--out-root", str(tmp_path / "out"))
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and msg in r.stderr and r.stdout == ""
+    assert not (tmp_path / "out").exists()
+
+
+def test_dry_run_lists_runs_with_cpu_hours_and_writes_nothing(tmp_path):
+    r = cli("--table", "stochastic_main", "--envs", "Hopper-v4", "--methods", "Ours", "GAIL", "--num-expert-trajs",
+            "10", "--seeds", "0", "5", "--budget-scale", "0.3", "--dry-run", "--out-root", str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    ours = [ln for ln in lines if "/Ours/seed" in ln]
+    assert len(ours) == 2 and all(ln.split()[:3] == ["fresh", f"{300_000 / 44 / 3600:.2f}", "300000"] for ln in ours)
+    gail = [ln for ln in lines if "/GAIL/seed" in ln]
+    assert len(gail) == 2 and gail[0].split()[1] == f"{3_000_000 / 2000 / 3600:.2f}"
+    total = 2 * 300_000 / 44 / 3600 + 2 * 3_000_000 / 2000 / 3600
+    assert lines[-1].startswith(f"4 runs, {total:.1f} CPU-hours left")
+    assert not (tmp_path / "out").exists()
+
+
+# ---- statistics --------------------------------------------------------------------------------
+def test_iqm_is_the_mean_of_the_middle_half():
+    assert rp.iqm([1, 2, 3, 4, 5, 6, 7, 8]) == pytest.approx(4.5)  # mean of 3 4 5 6
+    assert rp.iqm([100, 1, 3, 2]) == pytest.approx(2.5)  # the outlier and the minimum are cut
+    assert rp.iqm([1, 2, 9]) == pytest.approx(4.0)  # three runs: 25% of 3 rounds down to none cut
+
+
+def test_bootstrap_ci_brackets_the_iqm_and_shrinks_with_more_runs():
+    x = np.arange(1.0, 11.0)
+    lo, hi = rp.stratified_ci([x])
+    assert 1 <= lo < rp.iqm(x) < hi <= 10
+    lo2, hi2 = rp.stratified_ci([np.tile(x, 10)])
+    assert hi2 - lo2 < (hi - lo) / 2
+    assert rp.stratified_ci([[7.0, 7.0, 7.0]]) == (7.0, 7.0)
+    assert all(math.isnan(v) for v in rp.stratified_ci([[3.0]]))
+
+
+def test_bootstrap_is_stratified_by_task():
+    # each task's runs agree, so resampling within tasks never changes the IQM; pooled resampling would
+    lo, hi = rp.stratified_ci([[0.0] * 4, [10.0] * 4])
+    assert (lo, hi) == pytest.approx((5.0, 5.0))
+
+
+@pytest.mark.parametrize("paper,ours,x,verdict", [
+    ((2408, 1000), (2000, 1900, 2100), (900, 800, 1000), "yes (ME-IRL higher, CIs apart)"),
+    ((2408, 1000), (2000, 1000, 2500), (900, 800, 1100), "same direction, CIs overlap (ME-IRL higher in the paper)"),
+    ((2408, 1000), (800, 700, 900), (900, 800, 1000), "no (paper: ME-IRL higher)"),
+    ((6509, 10102), (6000, 5000, 7000), (9000, 8000, 9500), "yes (ME-IRL lower, CIs apart)"),
+    ((1000, 1000), (1000, 1000, 1000), (990, 950, 1000), "yes (tie)"),
+    ((1000, 1000), (1000, 1000, 1000), (500, 400, 600), "no (paper: tie; CIs apart)"),
+    ((math.nan, 1000), (1000, 1000, 1000), (500, 400, 600), "n/a"),
+])
+def test_ordering_verdicts(paper, ours, x, verdict):
+    assert rp.ordering(*paper, ours, x) == verdict
+
+
+# ---- run states and one run ----------------------------------------------------------------------
+def write_eval(d, steps_returns, key="step"):
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / "eval.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([key, "return_mean", "return_std", "best_return"])
+        w.writerows([s, v, 0, v] for s, v in steps_returns)
+
+
+def test_plan_tells_done_resume_restart_fresh(tmp_path):
+    assert rp.plan(tmp_path / "a", 300) == "fresh"
+    write_eval(tmp_path / "a", [(150, 1.0), (300, 2.0)])
+    assert rp.plan(tmp_path / "a", 300) == "done"
+    assert rp.plan(tmp_path / "a", 600) == "restart"  # logs but no checkpoint
+    (tmp_path / "a" / "checkpoint.pt").write_bytes(b"")
+    assert rp.plan(tmp_path / "a", 600) == "resume"
+    write_eval(tmp_path / "b", [(25000, 1.0)], key="global_step")  # meirl_atari's column
+    assert rp.plan(tmp_path / "b", 25000) == "done"
+
+
+FAKE_TRAINER = """import sys, pathlib
+d = pathlib.Path(sys.argv[sys.argv.index('--run-dir') + 1]); d.mkdir(parents=True, exist_ok=True)
+print('argv', ' '.join(sys.argv[1:]))
+if '--fail' in sys.argv:
+    print('error: the planted failure'); sys.exit(3)
+(d / 'eval.csv').write_text('step,return_mean\\n300,1.0\\n')
+"""
+
+
+def spec(tmp_path, *flags):
+    script = tmp_path / "fake_trainer.py"
+    script.write_text(FAKE_TRAINER)
+    d = tmp_path / "run"
+    return {"name": "x/seed0", "run_dir": str(d), "steps": 300, "demo": None, "log": str(tmp_path / "x.log"),
+            "argv": [sys.executable, str(script), "--run-dir", str(d), *flags]}
+
+
+def test_execute_resumes_from_a_checkpoint(tmp_path):
+    s = spec(tmp_path)
+    write_eval(Path(s["run_dir"]), [(150, 1.0)])
+    (Path(s["run_dir"]) / "checkpoint.pt").write_bytes(b"")
+    res = rp.execute(s)
+    assert res["status"] == "finished" and "--resume" in Path(s["log"]).read_text()
+    assert rp.execute(s)["status"] == "done"  # finished: not started again
+
+
+def test_execute_restarts_a_run_without_checkpoint_and_keeps_its_old_files(tmp_path):
+    s = spec(tmp_path)
+    write_eval(Path(s["run_dir"]), [(150, 1.0)])
+    assert rp.execute(s)["status"] == "finished" and "--resume" not in Path(s["log"]).read_text()
+    assert (tmp_path / "run.restarted" / "eval.csv").read_text().startswith("step")
+
+
+def test_execute_reports_a_failure_with_the_last_log_line(tmp_path):
+    res = rp.execute(spec(tmp_path, "--fail"))
+    assert res == {**res, "status": "failed", "rc": 3, "last_line": "error: the planted failure"}
+
+
+# ---- report ------------------------------------------------------------------------------------
+def test_report_from_logs_table_csv_and_curves(tmp_path):
+    root = tmp_path / "runs"
+    ours = {0: [900, 1000, 950], 5: [800, 1000, 990], 10: [1000, 1000, 1000]}
+    dac = {0: [100, 200, 150], 5: [120, 180, 160], 10: [90, 210, 100]}
+    for seed in (0, 5, 10):
+        write_eval(root / "std0.5/InvertedDoublePendulum-v4/n10/Ours" / f"seed{seed}",
+                   [(1000 * (i + 1), v) for i, v in enumerate(ours[seed])])
+    # DAC in scripts/bench_learning.py's layout, found through its args.json
+    for seed in (0, 5, 10):
+        d = root / "InvertedDoublePendulum-v4/DAC" / f"seed{seed}"
+        write_eval(d, [(1000 * (i + 1), v) for i, v in enumerate(dac[seed])])
+        (d / "args.json").write_text(json.dumps({"num_expert_trajs": 10, "noise_std": 0.5}))
+    rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedDoublePendulum-v4"], None, [10])
+    text = rp.report("stochastic_main", rows, [0, 5, 10], root, tmp_path / "rep")
+    line = {ln.split(" | ")[3]: ln for ln in text.splitlines() if ln.startswith("| stochastic")}
+    assert " | 0 5 10 | 3000 (100000, 0.03x) | 1000.0 [1000.0, 1000.0] | 980.0 [" in line["ME-IRL (Ours)"]
+    best_dac = np.mean([200, 180, 210])
+    assert f"| {best_dac:.1f} [" in line["DAC"] and "yes (ME-IRL higher, CIs apart)" in line["DAC"]
+    assert "missing" in line["GAIL"]
+    rows_csv = list(csv.DictReader(open(tmp_path / "rep" / "stochastic_main.csv")))
+    assert [r["method"] for r in rows_csv] == ["DAC", "Ours"]
+    assert float(rows_csv[1]["final_iqm"]) == pytest.approx(980.0)
+    assert (tmp_path / "rep" / "stochastic_main__stochastic__InvertedDoublePendulum-v4__n10.png").stat().st_size > 0
+
+
+def test_report_ignores_bench_logs_of_another_demo_count(tmp_path):
+    d = tmp_path / "InvertedPendulum-v4/DAC/seed0"
+    write_eval(d, [(1000, 5.0)])
+    (d / "args.json").write_text(json.dumps({"num_expert_trajs": 100, "noise_std": 0.5}))
+    row = next(r for r in rp.read_paper_rows("stochastic_main") if r.env_id == "InvertedPendulum-v4"
+               and r.method == "DAC" and r.num_expert_trajs == 10)
+    assert rp.find_log(tmp_path, row, 0) == []
+
+
+# ---- a tiny sweep on a local Ray instance ------------------------------------------------------
+TINY = ("--starting-step 100 --eval-every 150 --eval-episodes 1 --model-hidden 16 --ensemble-size 2 --num-elites 1 "
+        "--critic-hidden 16 --policy-hidden 16 --disc-hidden 16")
+
+
+def test_two_run_sweep_on_ray_then_rerun_skips_both(tmp_path):
+    args = ["--table", "stochastic_main", "--envs", "InvertedPendulum-v4", "--methods", "Ours", "--num-expert-trajs",
+            "10", "--seeds", "0", "5", "--budget-scale", "0.003", "--out-root", str(tmp_path), "--num-cpus", "2",
+            "--run-args", TINY, "--progress-every", "10"]
+    r = cli(*args, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "2 runs: 0 finished already (skipped), 2 to run" in r.stdout
+    assert r.stdout.count("finished: std0.5/InvertedPendulum-v4/n10/Ours/seed") == 2
+    assert "[2/2 runs ended, 0 failed] 100% of the estimated work" in r.stdout
+    evals = [tmp_path / f"std0.5/InvertedPendulum-v4/n10/Ours/seed{s}/eval.csv" for s in (0, 5)]
+    assert [rp.read_eval(e)[-1][0] for e in evals] == [300, 300]
+    before = [e.stat().st_mtime_ns for e in evals]
+    again = cli(*args)
+    assert again.returncode == 0 and "2 runs: 2 finished already (skipped), 0 to run" in again.stdout
+    assert [e.stat().st_mtime_ns for e in evals] == before

@@ -25,6 +25,7 @@ import math
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -307,7 +308,6 @@ def _die_with_parent() -> None:
     """The trainer gets SIGTERM when its Ray worker dies (Linux), so a stopped sweep leaves no orphans."""
     try:
         import ctypes
-        import signal
 
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
@@ -660,7 +660,16 @@ def main(argv=None) -> int:
     if a.dry_run:
         dry_run(runs, a.num_cpus)
         return 0
-    return sweep(runs, out_root, a.engine, a.address, a.num_cpus, a.progress_every)
+    signal.signal(signal.SIGTERM, _interrupt)  # a killed sweep still shuts Ray down and ends its runs
+    try:
+        return sweep(runs, out_root, a.engine, a.address, a.num_cpus, a.progress_every)
+    except KeyboardInterrupt:
+        print("interrupted: the same command resumes the sweep", file=sys.stderr)
+        return 130
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

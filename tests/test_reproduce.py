@@ -106,8 +106,16 @@ def test_select_rows_rejects_what_the_table_lacks():
 
 # ---- command line ------------------------------------------------------------------------------
 def cli(*args, timeout=120):
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT)
+    """The command as a user runs it; past the timeout it gets SIGTERM, so Ray shuts down before the test fails."""
+    p = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.terminate()
+        out, err = p.communicate(timeout=60)
+        pytest.fail(f"reproduce.py {' '.join(args)} ran past {timeout} s:\n{out}{err}")
+    return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
 
 @pytest.mark.parametrize("args,msg", [
@@ -276,7 +284,7 @@ def test_two_run_sweep_on_ray_then_rerun_skips_both(tmp_path):
     args = ["--table", "stochastic_main", "--envs", "InvertedPendulum-v4", "--methods", "Ours", "--num-expert-trajs",
             "10", "--seeds", "0", "5", "--budget-scale", "0.003", "--out-root", str(tmp_path), "--num-cpus", "2",
             "--run-args", TINY, "--progress-every", "10"]
-    r = cli(*args, timeout=300)
+    r = cli(*args, timeout=600)  # about 30 s on the shared 2-core machine; the margin is for its load peaks
     assert r.returncode == 0, r.stdout + r.stderr
     assert "2 runs: 0 finished already (skipped), 2 to run" in r.stdout
     assert r.stdout.count("finished: std0.5/InvertedPendulum-v4/n10/Ours/seed") == 2
@@ -287,3 +295,81 @@ def test_two_run_sweep_on_ray_then_rerun_skips_both(tmp_path):
     again = cli(*args)
     assert again.returncode == 0 and "2 runs: 2 finished already (skipped), 0 to run" in again.stdout
     assert [e.stat().st_mtime_ns for e in evals] == before
+
+
+# ---- scripts/imitation_baselines.py: the parts that need no imitation install ----------------------
+import imitation_baselines as ib  # noqa: E402
+
+
+def demo_dict():
+    """Two episodes, of 3 and 2 steps; the first ends in a termination, the second is truncated."""
+    obs = np.arange(10, dtype=np.float32).reshape(5, 2)
+    nxt = obs + 100
+    return {"observations": obs, "next_observations": nxt, "actions": np.arange(5, dtype=np.float32)[:, None],
+            "terminated": np.array([0, 0, 1, 0, 0], bool), "episode_starts": np.array([0, 3])}
+
+
+def test_episodes_from_demos_appends_the_last_next_state_and_keeps_terminals():
+    eps = ib.episodes_from_demos(demo_dict(), 2)
+    assert [len(e["acts"]) for e in eps] == [3, 2] and [e["terminal"] for e in eps] == [True, False]
+    np.testing.assert_array_equal(eps[0]["obs"], [[0, 1], [2, 3], [4, 5], [104, 105]])
+    np.testing.assert_array_equal(eps[1]["obs"], [[6, 7], [8, 9], [108, 109]])
+    assert len(ib.episodes_from_demos(demo_dict(), 1)) == 1
+    with pytest.raises(ib.UsageError, match="hold 2 trajectories"):
+        ib.episodes_from_demos(demo_dict(), 3)
+
+
+def test_settings_from_the_librarys_tuned_json():
+    blob = {"algorithm_kwargs": {"demo_batch_size": 2048, "gen_replay_buffer_capacity": 8192,
+                                 "n_disc_updates_per_round": 16},
+            "reward": {"net_cls": {"py/type": "imitation.rewards.reward_nets.BasicShapedRewardNet"}},
+            "rl": {"batch_size": 8192, "rl_kwargs": {"gamma": 0.995, "n_epochs": 20}},
+            "policy": {"policy_kwargs": {"net_arch": [{"pi": [64, 64], "vf": [64, 64]}]}}}
+    s = ib.settings_from_tuned(blob)
+    assert s == {"reward_net": "BasicShapedRewardNet", "rl_batch_size": 8192, "ppo": {"gamma": 0.995, "n_epochs": 20},
+                 "algo": blob["algorithm_kwargs"], "net_arch": {"pi": [64, 64], "vf": [64, 64]}}
+
+
+def test_eval_points_are_whole_rounds_ending_at_or_past_the_budget():
+    assert ib.eval_points(40_000, 16_384, 8192) == [16_384, 32_768, 40_960]
+    assert ib.eval_points(8192, 100_000, 8192) == [8192]
+    assert ib.eval_points(1024, 512, 256) == [512, 1024]
+
+
+def test_imitation_script_resume_truncates_and_usage_errors(tmp_path, capsys):
+    d = tmp_path / "run"
+    d.mkdir()
+    ib.write_rows(d / "eval.csv", [{"step": s, "return_mean": 1, "return_std": 0, "best_return": 1, "sps": 1,
+                                    "wall_s": 1} for s in (100, 200, 300)])
+    ib.keep_rows_until(d / "eval.csv", 200)
+    assert [r["step"] for r in ib.read_rows(d / "eval.csv")] == ["100", "200"]
+    assert ib.main(["--algo", "gail", "--run-dir", str(d)]) == 2  # holds a run, no --resume
+    assert ib.main(["--algo", "gail", "--run-dir", str(d), "--resume"]) == 2  # no checkpoint
+    assert ib.main(["--algo", "bc", "--run-dir", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 3 and "already holds a run" in err[0] and "checkpoint.pt does not exist" in err[1]
+    assert not (tmp_path / "x").exists()
+
+
+IMITATION_PY = ROOT / ".venv-imitation" / "bin" / "python"
+TRAJ = """import sys; sys.path.insert(0, sys.argv[1])
+import numpy as np, mujoco_demos as md
+out = []
+for env_id in md.SUPPORTED_ENVS:
+    env = md.make_env(env_id, 0.5); obs, _ = env.reset(seed=3); rng = np.random.default_rng(0); out.append(obs)
+    for _ in range(100):
+        obs, r, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+        out.append(np.append(obs, r))
+        if term or trunc:
+            obs, _ = env.reset(seed=4)
+np.save(sys.argv[2], np.concatenate(out))
+"""
+
+
+@pytest.mark.skipif(not IMITATION_PY.is_file(), reason="the imitation venv (.venv-imitation) is not installed")
+def test_noise_wrapper_gives_the_same_transitions_under_gymnasium_029(tmp_path):
+    script = tmp_path / "traj.py"
+    script.write_text(TRAJ)
+    for py, name in ((sys.executable, "main"), (str(IMITATION_PY), "imitation")):
+        subprocess.run([py, str(script), str(ROOT), str(tmp_path / name)], check=True, timeout=300)
+    np.testing.assert_array_equal(np.load(tmp_path / "main.npy"), np.load(tmp_path / "imitation.npy"))

@@ -57,7 +57,7 @@ ATARI_METHODS = {"Ours": "meirl", "CNN-AIRL": "cnn-airl"}
 # GAIL and AIRL, docs/reproduce.md ("Cost"); Atari (agent steps), results/atari/throughput.csv, small
 # preset, 18k steps.
 STEPS_PER_CPU_S = {("mujoco", "Ours"): 44.0, ("mujoco", "mbirl_sac"): 47.0, ("mujoco", "DAC"): 130.0,
-                   ("imitation", "GAIL"): 2000.0, ("imitation", "AIRL"): 1500.0,
+                   ("imitation", "GAIL"): 1250.0, ("imitation", "AIRL"): 1100.0,
                    ("atari", "Ours"): 28.6, ("atari", "CNN-AIRL"): 31.2}
 BENCH_NAMES = {"Ours": "ME-IRL", "DAC": "DAC", "mbirl_sac": "no-rollouts"}  # scripts/bench_learning.py layout
 LABELS = {"Ours": "ME-IRL (Ours)"}
@@ -128,6 +128,11 @@ class Run:
     def cpu_hours(self) -> float:
         return self.steps / STEPS_PER_CPU_S[(self.row.kind, self.row.method if self.row.model_hidden is None
                                              else "mbirl_sac")] / 3600
+
+
+def shown(path: Path) -> str:
+    """A path as the docs name it: relative to the repository when inside it."""
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
 def short_env(env_id: str) -> str:
@@ -513,7 +518,7 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
              "evaluation return during training (the paper's 'best performance'), final = the last evaluation. "
              "IQM = interquartile mean over seeds with its 95% percentile bootstrap CI (2000 resamples); with "
              "three seeds the IQM is the mean. Paper: mean +- std over its seeds. Ordering: is the paper's "
-             f"ME-IRL-vs-baseline order of best returns reproduced? Logs: {out_root}.", "",
+             f"ME-IRL-vs-baseline order of best returns reproduced? Logs: {shown(out_root)}.", "",
              "| setting | env | demos | method | seeds | steps (paper) | best IQM [95% CI] | final IQM [95% CI] | "
              "paper best | paper expert | ordering vs ME-IRL |",
              "|---|---|---:|---|---|---:|---:|---:|---:|---:|---|"]

@@ -140,8 +140,8 @@ def test_dry_run_lists_runs_with_cpu_hours_and_writes_nothing(tmp_path):
     ours = [ln for ln in lines if "/Ours/seed" in ln]
     assert len(ours) == 2 and all(ln.split()[:3] == ["fresh", f"{300_000 / 44 / 3600:.2f}", "300000"] for ln in ours)
     gail = [ln for ln in lines if "/GAIL/seed" in ln]
-    assert len(gail) == 2 and gail[0].split()[1] == f"{3_000_000 / 2000 / 3600:.2f}"
-    total = 2 * 300_000 / 44 / 3600 + 2 * 3_000_000 / 2000 / 3600
+    assert len(gail) == 2 and gail[0].split()[1] == f"{3_000_000 / 1250 / 3600:.2f}"
+    total = 2 * 300_000 / 44 / 3600 + 2 * 3_000_000 / 1250 / 3600
     assert lines[-1].startswith(f"4 runs, {total:.1f} CPU-hours left")
     assert not (tmp_path / "out").exists()
 

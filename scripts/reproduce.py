@@ -165,7 +165,8 @@ def read_paper_experts(path: Path = PAPER_CSV) -> dict:
 
 def select_rows(rows: list[Row], envs, methods, num_trajs) -> list[Row]:
     """Keep the rows asked for; a name that the table lacks is a usage error."""
-    for what, asked, have, accepted in (("env", envs, {r.env_id for r in rows}, set().union(*map(env_names, {r.env_id for r in rows}))),
+    ids = {r.env_id for r in rows}
+    for what, asked, have, accepted in (("env", envs, ids, set().union(*map(env_names, ids))),
                               ("method", methods, {r.method for r in rows}, {r.method for r in rows}),
                               ("demo count", num_trajs, {r.num_expert_trajs for r in rows},
                                {r.num_expert_trajs for r in rows})):
@@ -203,7 +204,8 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
             if row.kind == "atari":
                 argv = (python, str(ROOT / "meirl_atari.py"), "--game", short_env(row.env_id).removesuffix("-v5"),
                         "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed", str(seed),
-                        "--num-demos", str(row.num_expert_trajs), "--total-steps", str(steps), "--run-dir", str(run_dir))
+                        "--num-demos", str(row.num_expert_trajs), "--total-steps", str(steps),
+                        "--run-dir", str(run_dir))
             else:
                 common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed", str(seed),
                           "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps))
@@ -564,7 +566,8 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
             w.writeheader()
             w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()} for r in out_csv)
     for key, entries in curves.items():
-        plot_curves(key, entries, report_dir / f"{table}__{key[0].replace(':', '')}__{short_env(key[1])}__n{key[2]}.png")
+        name = f"{table}__{key[0].replace(':', '')}__{short_env(key[1])}__n{key[2]}.png"
+        plot_curves(key, entries, report_dir / name)
     return text
 
 

@@ -53,7 +53,8 @@ def test_policy_ablation_and_deterministic_table(tmp_path):
     pol = {r.row.method: r for r in runs_for("ablation_policy", tmp_path, scale=1.0)}
     assert sorted(pol) == ["DAC", "Ours", "mbirl_sac"]
     assert "--no-model-rollouts" in pol["mbirl_sac"].argv and "--reward-shaping" not in pol["mbirl_sac"].argv
-    assert "--num-expert-trajs" in pol["Ours"].argv and pol["Ours"].argv[pol["Ours"].argv.index("--num-expert-trajs") + 1] == "1000"
+    a = pol["Ours"].argv
+    assert a[a.index("--num-expert-trajs") + 1] == "1000"
     assert pol["Ours"].steps == 1_000_000
     det = runs_for("deterministic_main", tmp_path, envs=["Walker2d-v4"], methods=["Ours"])
     assert len(det) == 1 and det[0].argv[det[0].argv.index("--noise-std") + 1] == "0"
@@ -66,7 +67,8 @@ def test_capacity_ablation_varies_the_model_width_on_sac_without_rollouts(tmp_pa
     h8 = next(r for r in runs if r.row.model_hidden == 8 and r.seed == 5)
     assert tail(h8, tmp_path) == ["--env-id", "HalfCheetah-v4", "--noise-std", "0.5", "--seed", "5",
                                   "--num-expert-trajs", "10", "--total-timesteps", "100000", "--no-model-rollouts",
-                                  "--model-hidden", "8", "--run-dir", "OUT/std0.5/HalfCheetah-v4/n10/mbirl_sac__h8/seed5"]
+                                  "--model-hidden", "8",
+                                  "--run-dir", "OUT/std0.5/HalfCheetah-v4/n10/mbirl_sac__h8/seed5"]
     # width 256 is the default model: the same run as mbirl_sac, so the same folder
     h256 = next(r for r in runs if r.row.model_hidden == 256 and r.seed == 0)
     assert h256.run_dir.endswith("std0.5/HalfCheetah-v4/n10/mbirl_sac/seed0")

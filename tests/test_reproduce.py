@@ -242,6 +242,22 @@ def test_execute_reports_a_failure_with_the_last_log_line(tmp_path):
     assert res == {**res, "status": "failed", "rc": 3, "last_line": "error: the planted failure"}
 
 
+def test_sweep_goes_on_past_a_failure_and_retries_it_next_time(tmp_path, capsys):
+    script = tmp_path / "fake_trainer.py"
+    script.write_text(FAKE_TRAINER)
+    row = rp.read_paper_rows("ablation_policy")[0]
+    runs = [rp.Run(row, seed, 300, str(tmp_path / f"seed{seed}"),
+                   (sys.executable, str(script), "--run-dir", str(tmp_path / f"seed{seed}"), *flags))
+            for seed, flags in ((0, ("--fail",)), (5, ()))]
+    assert rp.sweep(runs, tmp_path, "processes", None, 2, progress_every=5) == 1
+    out = capsys.readouterr().out
+    assert "finished: " + runs[1].name in out and "failed: " + runs[0].name + " in " in out
+    assert f"FAILED {runs[0].name}: error: the planted failure" in out
+    assert rp.sweep(runs, tmp_path, "processes", None, 2, progress_every=5) == 1
+    out = capsys.readouterr().out
+    assert "2 runs: 1 finished already (skipped), 1 to run" in out and "  fresh   " + runs[0].name in out  # retried
+
+
 # ---- report ------------------------------------------------------------------------------------
 def test_report_from_logs_table_csv_and_curves(tmp_path):
     root = tmp_path / "runs"

@@ -302,8 +302,8 @@ def execute(spec: dict) -> dict:
         for cmd in commands:
             f.write(f"$ {shlex.join(cmd)}\n")
             f.flush()
-            rc = subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env=env,
-                                preexec_fn=_die_with_parent).returncode
+            rc = subprocess.run(with_parent_death_signal(cmd), cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                                env=env).returncode
             if rc != 0:
                 break
     finished = rc == 0 and last_step(run_dir) >= spec["steps"]
@@ -311,14 +311,12 @@ def execute(spec: dict) -> dict:
             "last_line": "" if finished else last_line(log), "wall_s": time.time() - t0}
 
 
-def _die_with_parent() -> None:
-    """The trainer gets SIGTERM when its Ray worker dies (Linux), so a stopped sweep leaves no orphans."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+def with_parent_death_signal(cmd: list[str]) -> list[str]:
+    """The trainer gets SIGTERM when its Ray worker dies, so a stopped sweep leaves no orphans (Linux
+    util-linux setpriv; elsewhere the command unchanged). A preexec_fn would do it too, but is unsafe in a
+    threaded parent such as a Ray worker."""
+    setpriv = shutil.which("setpriv")
+    return [setpriv, "--pdeathsig", "TERM", "--", *cmd] if setpriv and sys.platform == "linux" else cmd
 
 
 # ----------------------------------------------------------------------------------------------

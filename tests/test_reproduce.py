@@ -302,7 +302,7 @@ def test_two_run_sweep_on_ray_then_rerun_skips_both(tmp_path):
     args = ["--table", "stochastic_main", "--envs", "InvertedPendulum-v4", "--methods", "Ours", "--num-expert-trajs",
             "10", "--seeds", "0", "5", "--budget-scale", "0.003", "--out-root", str(tmp_path), "--num-cpus", "2",
             "--run-args", TINY, "--progress-every", "10"]
-    r = cli(*args, timeout=600)  # about 30 s on the shared 2-core machine; the margin is for its load peaks
+    r = cli(*args, timeout=900)  # 30 s with free cores, 550 s at nice 15 behind two training runs
     assert r.returncode == 0, r.stdout + r.stderr
     assert "2 runs: 0 finished already (skipped), 2 to run" in r.stdout
     assert r.stdout.count("finished: std0.5/InvertedPendulum-v4/n10/Ours/seed") == 2

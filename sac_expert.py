@@ -238,10 +238,13 @@ def critic_loss(actor, qf1, qf2, qf1_t, qf2_t, o, a, r, o2, d, eps2, alpha, gamm
     return F.mse_loss(qf1(o, a), target) + F.mse_loss(qf2(o, a), target)
 
 
-def actor_loss(actor, qf1, qf2, o, eps, alpha):
-    """alpha log pi(a|s) - min Q(s, a), a ~ pi(.|s) reparameterised."""
+def actor_loss(actor, qf1, qf2, q1_params, q2_params, o, eps, alpha):
+    """alpha log pi(a|s) - min Q(s, a), a ~ pi(.|s) reparameterised; the critics run on detached
+    copies of their parameters (`q1_params`, `q2_params`), so no gradient of theirs is computed."""
     pi, logp, _ = actor.sample(o, eps)
-    return (alpha * logp - torch.min(qf1(o, pi), qf2(o, pi))).mean()
+    q1 = torch.func.functional_call(qf1, q1_params, (o, pi))
+    q2 = torch.func.functional_call(qf2, q2_params, (o, pi))
+    return (alpha * logp - torch.min(q1, q2)).mean()
 
 
 def alpha_loss(actor, log_alpha, o, eps, target_entropy: float):
@@ -283,8 +286,10 @@ class SAC:
         self.q_params = list(self.qf1.parameters()) + list(self.qf2.parameters())
         self.q_target_params = list(self.qf1_t.parameters()) + list(self.qf2_t.parameters())
         self.actor_params = list(self.actor.parameters())
-        self.q_opt = torch.optim.Adam(self.q_params, lr=args.q_lr)
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=args.policy_lr)
+        # fused Adam is faster but rounds differently: only compiled runs, which agree to float tolerance, use it
+        adam = dict(fused=True) if args.compile else {}
+        self.q_opt = torch.optim.Adam(self.q_params, lr=args.q_lr, **adam)
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=args.policy_lr, **adam)
         self.target_entropy = -float(act_dim)
         self.log_alpha = torch.zeros(1, requires_grad=True)
         self.a_opt = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
@@ -296,6 +301,10 @@ class SAC:
     def modules(self) -> dict:
         return {"actor": self.actor, "qf1": self.qf1, "qf2": self.qf2, "qf1_t": self.qf1_t, "qf2_t": self.qf2_t,
                 "q_opt": self.q_opt, "actor_opt": self.actor_opt, "a_opt": self.a_opt}
+
+    @staticmethod
+    def detached(net: nn.Module) -> dict:
+        return {k: v.detach() for k, v in net.named_parameters()}
 
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp() if self.args.autotune else self.fixed_alpha
@@ -322,10 +331,10 @@ class SAC:
         self.q_opt.step()
         if step % a.policy_frequency == 0:
             for _ in range(a.policy_frequency):
-                loss = self.actor_loss(self.actor, self.qf1, self.qf2, o, self.noise(len(o)), self.alpha())
+                loss = self.actor_loss(self.actor, self.qf1, self.qf2, self.detached(self.qf1), self.detached(self.qf2),
+                                       o, self.noise(len(o)), self.alpha())
                 self.actor_opt.zero_grad()
-                # the critics' gradients of this loss are never used (q_opt zeroes them first)
-                loss.backward(inputs=self.actor_params)
+                loss.backward()
                 self.actor_opt.step()
                 if a.autotune:
                     loss = self.alpha_loss(self.actor, self.log_alpha, o, self.noise(len(o)), self.target_entropy)

@@ -129,8 +129,8 @@ def test_sigkill_then_resume_equals_uninterrupted(uninterrupted, tmp_path):
     randomly = tmp_path / "random"
     proc = subprocess.Popen([sys.executable, "sac_expert.py", *cli(randomly)], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 60
-    while not (randomly / "checkpoint.pt").exists() and time.time() < deadline:
+    deadline = time.time() + 600  # a loaded machine can take long to import torch and reach step 50
+    while not (randomly / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     time.sleep(random.Random(os.getpid()).uniform(0.0, 0.5))
     proc.send_signal(signal.SIGKILL)

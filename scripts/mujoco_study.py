@@ -36,11 +36,13 @@ class Cli:
     """demonstrations of the runs (for the paper's numbers)"""
     out: str | None = None
     """write OUT.md and OUT.png (else print the table only)"""
+    max_step: int | None = None
+    """use only the evaluations up to this step (runs extended beyond a common budget)"""
 
 
-def read_eval(run: Path) -> dict[str, np.ndarray]:
+def read_eval(run: Path, max_step: int | None = None) -> dict[str, np.ndarray]:
     with open(run / "eval.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+        rows = [r for r in csv.DictReader(f) if max_step is None or int(r["step"]) <= max_step]
     return {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]}
 
 
@@ -53,8 +55,8 @@ def paper_numbers(env_id: str, n: int) -> dict[str, float]:
                 if r["table"] == "stochastic_main" and r["env_id"] == env_id and int(r["num_expert_trajs"]) == n}
 
 
-def summary(label: str, runs: list[Path]) -> dict:
-    logs = [read_eval(r) for r in runs]
+def summary(label: str, runs: list[Path], max_step: int | None = None) -> dict:
+    logs = [read_eval(r, max_step) for r in runs]
     best = [np.nanmax(g["return_mean"]) for g in logs]
     last = [g["return_mean"][-1] for g in logs]
     last3 = [np.mean(g["return_mean"][-3:]) for g in logs]
@@ -78,7 +80,7 @@ def main(cli: Cli) -> int:
         if not runs:
             print(f"error: no run folder with an eval.csv matches {pattern!r}", file=sys.stderr)
             return 2
-        groups.append(summary(label, runs))
+        groups.append(summary(label, runs, cli.max_step))
     paper = paper_numbers(cli.env_id, cli.num_expert_trajs)
     lines = [f"{cli.env_id}, noise std 0.5, {cli.num_expert_trajs} demonstrations; mean +- std over seeds.", "",
              "| method | seeds | env steps | best return | last return | mean of last 3 evals | disc_loss | expert_D "

@@ -84,7 +84,7 @@ def main(cli: Cli) -> int:
     paper = paper_numbers(cli.env_id, cli.num_expert_trajs)
     lines = [f"{cli.env_id}, noise std 0.5, {cli.num_expert_trajs} demonstrations; mean +- std over seeds.", "",
              "| method | seeds | env steps | best return | last return | mean of last 3 evals | disc_loss | expert_D "
-             "| policy_D | absorbing logit | alpha | paper (1M steps) |",
+             "| policy_D | absorbing logit | alpha | paper (its budget) |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for s in groups:
         ref = paper.get(s["label"].split()[0], float("nan"))
@@ -118,9 +118,9 @@ def plot(groups, paper, env_id, path: Path) -> None:
         ax.plot(steps, np.nanmean(r, 0), color=color, label=f"{s['label']} ({len(s['logs'])} seeds)")
         if len(r) > 1:
             ax.fill_between(steps, np.nanmin(r, 0), np.nanmax(r, 0), color=color, alpha=0.2)
-    for j, (method, value) in enumerate(sorted(paper.items())):
-        if method in ("ME-IRL", "DAC", "Expert"):
-            ax.axhline(value, color="k", ls=("--", ":", "-.")[j % 3], lw=1, label=f"paper {method} ({value:.0f})")
+    for method, style in (("ME-IRL", "--"), ("DAC", ":"), ("Expert", "-.")):
+        if method in paper:
+            ax.axhline(paper[method], color="k", ls=style, lw=1, label=f"paper {method} ({paper[method]:.0f})")
     ax.set_xlabel("environment steps (thousands)")
     ax.set_ylabel("evaluation return (10 episodes)")
     ax.set_title(f"{env_id}, noise std 0.5: mean over seeds, band = min-max")

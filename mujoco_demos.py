@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from runfiles import UsageError, check_writable_dir, sha256_file
+from runfiles import UsageError, atomic_save, check_writable_dir, sha256_file
 
 ROOT = Path(__file__).resolve().parent
 EXPERT_DIR = ROOT / "experts"
@@ -180,7 +180,7 @@ def save_actor(actor: Actor, path: Path, meta: dict) -> None:
         "hidden": actor.hidden,
         "meta": json.dumps(meta),
     }
-    atomic_torch_save(blob, path)
+    atomic_save(blob, path, checkpoint=False)
 
 
 def load_actor(path: Path) -> tuple[Actor, dict]:
@@ -208,18 +208,6 @@ def check_actor_fits(actor: Actor, meta: dict, env: gym.Env, env_id: str, name: 
     if (actor.obs_dim, actor.act_dim) != (obs_dim, act_dim):
         raise DemoError(f"expert {name} has obs/act dims {actor.obs_dim}/{actor.act_dim}, "
                         f"{env_id} has {obs_dim}/{act_dim}")
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    """Write to a temporary file, sync and rename, so an interruption never leaves a broken file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def read_manifest() -> dict:

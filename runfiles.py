@@ -70,12 +70,13 @@ def _read_digest(path: Path) -> str | None:
         return None
 
 
-def atomic_save(obj, path) -> None:
+def atomic_save(obj, path, checkpoint: bool = True) -> None:
     """torch.save `obj` so that a kill at any instant leaves a checkpoint that loads.
 
     Order: the new file and its digest are written as temporaries; the current checkpoint moves to
     `.prev.pt`, then its digest; then the new digest and file move into place. A file verifies
     against either digest on disk, so every intermediate state holds at least one good checkpoint.
+    checkpoint=False writes the file alone (no digest, no previous copy kept): shipped weights.
     """
     import torch
 
@@ -87,6 +88,10 @@ def atomic_save(obj, path) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+        if not checkpoint:
+            os.replace(tmp, path)
+            _fsync_dir(path.parent)
+            return
         digest = sha256_file(tmp)
         prev = previous_path(path)
         if path.exists():

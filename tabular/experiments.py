@@ -474,7 +474,7 @@ def plot(summary: list[dict], out: Path) -> None:
             axes[i, j].set_title(f"{env}: {metric} vs {sweep}", fontsize=10)
     axes[0, 1].legend(fontsize=7)  # the gridworld panel has all six forms
     fig.subplots_adjust(left=0.05, right=0.99, bottom=0.05, top=0.97, hspace=0.45, wspace=0.2)
-    fig.savefig(out / "tabular_irl.png", dpi=90)
+    fig.savefig(out / "tabular_irl.png", dpi=50)
     plt.close(fig)
 
 

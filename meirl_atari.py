@@ -42,17 +42,18 @@ only through E_prior[phi]); one world-model, one discriminator and one SAC updat
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
-import hashlib
+import io
 import json
-import os
 import random
 import sys
 import time
 import zipfile
 import zlib
 from pathlib import Path
+from typing import Literal, get_args
 
 import ale_py
 import gymnasium as gym
@@ -62,12 +63,16 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
+from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
+                      previous_path, remove_stale_tmp, truncate_csv)
+
 gym.register_envs(ale_py)
 
-GAMES = ("SpaceInvaders", "BattleZone")
-METHODS = ("meirl", "cnn-airl")
-REWARD_FORMS = ("soft-log-d", "log-d", "f")
-DISC_NEGATIVES = ("policy-actions", "replay")
+Game = Literal["SpaceInvaders", "BattleZone"]
+Method = Literal["meirl", "cnn-airl"]
+Preset = Literal["paper", "small", "tiny"]
+PolicyReward = Literal["soft-logit", "logit", "f"]
+DiscNegatives = Literal["policy-actions", "replay"]
 
 # Sizes per preset. "paper" is the RSSM table (Supplementary, "RSSM hyper-parameters for Atari
 # experiments") with Dreamer-v2's Atari batch 16 x 50 and the Atari100k budget of 100k agent steps
@@ -91,11 +96,11 @@ PRESETS = {
 
 @dataclasses.dataclass
 class Args:
-    game: str = "SpaceInvaders"
+    game: Game = "SpaceInvaders"
     """Atari game, SpaceInvaders or BattleZone"""
-    method: str = "meirl"
+    method: Method = "meirl"
     """meirl (RSSM, transition-aware shaping) or cnn-airl (the paper's baseline)"""
-    preset: str = "small"
+    preset: Preset = "small"
     """paper | small | tiny: fills every size/budget field left unset below"""
     seed: int = 1
     """seed of torch, numpy, python and the envs"""
@@ -171,9 +176,9 @@ class Args:
     """SAC target entropy as a fraction of log|A| (CleanRL sac_atari 0.89)"""
     num_prior_samples: int = 8
     """Monte-Carlo samples of z' ~ prior for E_RSSM[phi(z')]"""
-    reward_form: str = "soft-log-d"
-    """policy reward: soft-log-d (f at SAC temperature alpha + 1), log-d (f - log pi per pair) or f"""
-    disc_negatives: str = "policy-actions"
+    policy_reward: PolicyReward = "soft-logit"
+    """policy reward: soft-logit (f at SAC temperature alpha + 1), logit (f - log pi per pair) or f"""
+    disc_negatives: DiscNegatives = "policy-actions"
     """discriminator negatives: replay states with actions of the current pi, or the stored replay actions"""
     wm_updates: int = 1
     """world-model gradient steps per update, each on fresh sequences"""
@@ -186,21 +191,16 @@ class Args:
 
 
 # ---------------------------------------------------------------- small helpers
-class UsageError(ValueError):
-    """Bad input: reported as one line on stderr, exit status 2."""
+# the choice fields; a value outside them reaches resolve() only from Python, tyro refuses it on the command line
+CHOICES = {"game": Game, "method": Method, "preset": Preset, "policy_reward": PolicyReward,
+           "disc_negatives": DiscNegatives}
 
 
 def resolve(args: Args) -> Args:
-    if args.game not in GAMES:
-        raise UsageError(f"unknown game {args.game!r}; choose one of {', '.join(GAMES)}")
-    if args.method not in METHODS:
-        raise UsageError(f"unknown method {args.method!r}; choose one of {', '.join(METHODS)}")
-    if args.preset not in PRESETS:
-        raise UsageError(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
-    if args.reward_form not in REWARD_FORMS:
-        raise UsageError(f"unknown reward form {args.reward_form!r}; choose one of {', '.join(REWARD_FORMS)}")
-    if args.disc_negatives not in DISC_NEGATIVES:
-        raise UsageError(f"unknown --disc-negatives {args.disc_negatives!r}; choose one of {', '.join(DISC_NEGATIVES)}")
+    for name, kind in CHOICES.items():
+        if getattr(args, name) not in get_args(kind):
+            raise UsageError(f"unknown --{name.replace('_', '-')} {getattr(args, name)!r}; "
+                             f"choose one of {', '.join(get_args(kind))}")
     filled = {k: (v if getattr(args, k) is None else getattr(args, k)) for k, v in PRESETS[args.preset].items()}
     args = dataclasses.replace(args, **filled)
     if args.sequence_length < 2 or args.batch_size < 1 or args.num_expert_trajs < 1:
@@ -228,94 +228,68 @@ def resolve(args: Args) -> Args:
     return args
 
 
-def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def save_atomic(obj, path: Path) -> None:
-    """Write then rename, so a crash never leaves a half-written checkpoint; its SHA-256 goes beside
-    it (path.sha256) so that a damaged file is told apart from a good one when it is read."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    digest = path.with_suffix(path.suffix + ".sha256")
-    digest_tmp = digest.with_suffix(".sha256.tmp")
-    digest_tmp.write_text(file_digest(tmp) + "\n")
-    os.replace(tmp, path)
-    os.replace(digest_tmp, digest)
-
-
-def digest_matches(path: Path) -> bool:
-    """Whether `path` matches the digest save_atomic wrote beside it (true where none was written;
-    the pending digest counts too, for a kill between the two renames)."""
-    digest = path.with_suffix(path.suffix + ".sha256")
-    written = [d.read_text().strip() for d in (digest, digest.with_suffix(".sha256.tmp")) if d.exists()]
-    return not written or file_digest(path) in written
-
-
 EVAL_COLUMNS = ["global_step", "frames", "wall_s", "return_mean", "return_std", "returns", "length_mean", "lengths",
                 "greedy_return_mean", "greedy_return_std", "greedy_returns", "greedy_lengths"]
 PROGRESS_COLUMNS = ["global_step", "wall_s", "sps", "episode_return", "disc_loss", "q_loss", "actor_loss", "entropy",
                     "alpha", "reward_mean", "wm_loss", "kl", "episode_length", "prior_grad_norm"]
-# earlier names of Args fields, for reading checkpoints saved under them
-RENAMED_FIELDS = {"total_steps": "total_timesteps", "num_demos": "num_expert_trajs"}
+# earlier names of Args fields and of their values, for reading checkpoints saved under them
+RENAMED_FIELDS = {"total_steps": "total_timesteps", "num_demos": "num_expert_trajs", "reward_form": "policy_reward"}
+RENAMED_VALUES = {"policy_reward": {"log-d": "logit", "soft-log-d": "soft-logit"}}
 # fields a resumed run may change: they do not alter what the run computes up to its budget
-RESUME_MAY_CHANGE = ("resume", "run_dir", "threads", "total_timesteps", "checkpoint_every")
+RESUME_IGNORES = ("resume", "run_dir", "threads", "checkpoint_every")
 
 
-def read_checkpoint(path: Path, device) -> dict:
-    """torch.load with a damaged or foreign file reported as a UsageError."""
-    if not digest_matches(path):
-        raise UsageError(f"{path} does not match its digest (.sha256 beside it); it is damaged: restore it or start a new "
-                         "--run-dir")
-    try:
-        ck = torch.load(path, weights_only=False, map_location=device)
-    except Exception as e:  # torch raises many types for a truncated or bit-flipped zip
-        raise UsageError(f"{path} cannot be read ({type(e).__name__}); it is damaged: restore it or start a new "
-                         "--run-dir") from None
+def stored_args(saved: dict) -> dict:
+    """A checkpoint's arguments under the current field names and values."""
+    out = {}
+    for k, v in saved.items():
+        k = RENAMED_FIELDS.get(k, k)
+        out[k] = RENAMED_VALUES.get(k, {}).get(v, v)
+    return out
+
+
+def read_run_checkpoint(path: Path, device) -> dict:
+    """runfiles.load_checkpoint plus the check that it is a meirl_atari.py run; its args under current names."""
+    ck = load_checkpoint(path, map_location=device)
     needed = ("args", "global_step", "buffer", "sac", "disc")
     if not isinstance(ck, dict) or any(k not in ck for k in needed):
         raise UsageError(f"{path} is not a meirl_atari.py checkpoint")
-    return ck
-
-
-def resume_changes(stored: dict, args: Args) -> list[str]:
-    """Fields of `args` that differ from the checkpoint's, as 'name (stored -> given)'; a longer
-    --total-timesteps is allowed, a shorter one is a change."""
-    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
-    changed = []
-    for k, v in dataclasses.asdict(args).items():
-        before = stored.get(k, defaults[k])
-        if k == "total_timesteps" and v >= before or k != "total_timesteps" and (k in RESUME_MAY_CHANGE or v == before):
-            continue
-        changed.append(f"{k} ({before} -> {v})")
-    return changed
+    return dict(ck, args=stored_args(ck["args"]))
 
 
 def check_resume(ck: dict, args: Args, path: Path) -> None:
     pipeline = ck.get("obs_pipeline", LEGACY_OBS_PIPELINE)
     if pipeline != OBS_PIPELINE:
         raise UsageError(f"{path} was trained through another observation pipeline ({pipeline!r}); start a new --run-dir")
-    changed = resume_changes(ck["args"], args)
+    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+    changed, _ = check_resume_args(ck["args"], dataclasses.asdict(args), ignore=RESUME_IGNORES, defaults=defaults)
     if changed:
-        raise UsageError(f"--resume would change {', '.join(changed)} of {path}; only a longer --total-timesteps may "
-                         "differ")
+        raise UsageError(f"--resume with different {flag_names(changed)} than {path} was written with; only a longer "
+                         "--total-timesteps may differ")
 
 
-def truncate_log(path: Path, step: int) -> None:
-    """Keep the header and the rows up to `step` (the checkpoint's) of a CSV log, atomically."""
-    if not path.exists():
-        return
-    lines = path.read_text().splitlines(keepends=True)
-    kept = lines[:1] + [ln for ln in lines[1:] if ln.strip() and ln.split(",", 1)[0].isdigit()
-                        and int(ln.split(",", 1)[0]) <= step]
-    if kept != lines:
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text("".join(kept))
-        os.replace(tmp, path)
+def parse_cli(cls, argv: list[str] | None):
+    """tyro.cli, with its boxed parse error turned into one UsageError line."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(cls, args=argv)
+    except SystemExit as e:
+        if e.code == 0:
+            sys.stderr.write(captured.getvalue())
+            raise
+        raise UsageError(parse_error_line(captured.getvalue())) from None
+
+
+def parse_error_line(text: str) -> str:
+    """The first section of tyro's boxed error message, on one line."""
+    lines = [ln.strip().strip("│╭╮╰╯").strip() for ln in text.splitlines()[1:]]
+    first = []
+    for ln in lines:
+        if not ln.strip("─ ") or ln.startswith("──"):
+            break
+        first.append(ln)
+    return " ".join(" ".join(first or lines).split()) or "cannot parse the command line; see --help"
 
 
 def open_log(path: Path, columns: list[str]):
@@ -775,7 +749,7 @@ class DiscreteSAC(nn.Module):
 
 def sac_losses(sac: DiscreteSAC, s, actions, reward, s_next, done, gamma, target_entropy, extra_temperature=0.0):
     """Discrete SAC (Christodoulou 2019): expectations over actions are exact sums. extra_temperature is added to
-    alpha in the soft value and the actor loss (1 for soft-log-d: reward f - log pi == reward f at alpha + 1)."""
+    alpha in the soft value and the actor loss (1 for soft-logit: reward f - log pi == reward f at alpha + 1)."""
     alpha = sac.log_alpha.exp().detach() + extra_temperature
     with torch.no_grad():
         p_next, logp_next = sac.policy(s_next)
@@ -859,12 +833,15 @@ def main(args: Args) -> None:
     run_dir = Path(args.run_dir or root / "runs" / "meirl_atari" /
                    f"{args.game}__{args.method}__{args.preset}__seed{args.seed}")
     ckpt_path = run_dir / "checkpoint.pt"
-    if args.resume and not ckpt_path.exists():
+    check_writable_dir(run_dir)
+    if args.resume and not (ckpt_path.exists() or previous_path(ckpt_path).exists()):
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
     if not args.resume and run_dir.exists() and any(run_dir.iterdir()):
         raise UsageError(f"{run_dir} is not empty; pass --resume or choose another --run-dir")
-    ck = read_checkpoint(ckpt_path, dev) if args.resume else None
-    if ck is not None:
+    ck = None
+    if args.resume:
+        remove_stale_tmp(run_dir)
+        ck = read_run_checkpoint(ckpt_path, dev)
         check_resume(ck, args, ckpt_path)
 
     random.seed(args.seed)
@@ -876,12 +853,7 @@ def main(args: Args) -> None:
     demos = load_demos(demo_dir, args.game, n_actions, args.num_expert_trajs)
     if demos.size < args.sequence_length + args.burn_in:
         raise UsageError(f"demonstrations hold {demos.size} steps, fewer than --sequence-length + --burn-in")
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / ".write_test").touch()
-        (run_dir / ".write_test").unlink()
-    except OSError as e:
-        raise UsageError(f"cannot write to --run-dir {run_dir} ({e.strerror})") from None
+    run_dir.mkdir(parents=True, exist_ok=True)
 
     # ---- networks and optimisers
     target_entropy = args.target_entropy_scale * float(np.log(n_actions))
@@ -923,7 +895,7 @@ def main(args: Args) -> None:
         print(f"resumed {run_dir} at step {global_step}")
 
     def checkpoint():
-        save_atomic(dict({k: m.state_dict() for k, m in modules.items()}, buffer=buffer.state(),
+        atomic_save(dict({k: m.state_dict() for k, m in modules.items()}, buffer=buffer.state(),
                          global_step=global_step, episodes=episodes, elapsed=elapsed_before + time.time() - t0,
                          py_rng=random.getstate(), np_rng=np.random.get_state(),
                          torch_rng=torch.get_rng_state(), rng=rng, args=dataclasses.asdict(args),
@@ -940,7 +912,7 @@ def main(args: Args) -> None:
         with open(run_dir / "resumes.jsonl", "a") as fh:
             fh.write(json.dumps(dict(global_step=global_step, total_timesteps=args.total_timesteps, argv=sys.argv[1:])) + "\n")
         for name in ("eval.csv", "progress.csv"):  # rows written after the checkpoint are written again
-            truncate_log(run_dir / name, global_step)
+            truncate_csv(run_dir / name, global_step)
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=global_step if ck is not None else None)
     eval_file, eval_csv = open_log(run_dir / "eval.csv", EVAL_COLUMNS)
     prog_file, prog_csv = open_log(run_dir / "progress.csv", PROGRESS_COLUMNS)
@@ -1004,10 +976,10 @@ def main(args: Args) -> None:
         # policy reward from the updated discriminator
         with torch.no_grad():
             f_p = f_of(pol)
-            reward = airl_logit(f_p, logpi_p) if args.reward_form == "log-d" else f_p
+            reward = airl_logit(f_p, logpi_p) if args.policy_reward == "logit" else f_p
         q_loss, actor_loss, alpha_loss, entropy = sac_losses(sac, s, pol["a"], reward, s_next, pol["done"],
                                                              args.gamma, target_entropy,
-                                                             1.0 if args.reward_form == "soft-log-d" else 0.0)
+                                                             1.0 if args.policy_reward == "soft-logit" else 0.0)
         q_opt.zero_grad()
         q_loss.backward()
         q_opt.step()
@@ -1107,7 +1079,7 @@ def main(args: Args) -> None:
 def cli(argv: list[str] | None = None) -> int:
     """Entry point: bad input -> one line on stderr and exit status 2."""
     try:
-        main(tyro.cli(Args, args=argv))
+        main(parse_cli(Args, argv))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -53,7 +53,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
 
 gym.register_envs(ale_py)
 
@@ -63,7 +62,7 @@ PAPER_EXPERT_RETURN = {"SpaceInvaders": (445.5, 129.0), "BattleZone": (22300.0, 
 
 @dataclasses.dataclass
 class Args:
-    game: str = "SpaceInvaders"
+    game: Game = "SpaceInvaders"
     """Atari game, SpaceInvaders or BattleZone"""
     seed: int = 1
     """seed of torch, numpy, python and the envs"""
@@ -119,8 +118,9 @@ class Args:
 # the env and the frame preprocessing are meirl_atari.py's own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from meirl_atari import (  # noqa: E402
-    LEGACY_OBS_PIPELINE, OBS_PIPELINE, digest_matches, make_env, preprocess, save_atomic, truncate_log)
+from meirl_atari import Game, LEGACY_OBS_PIPELINE, OBS_PIPELINE, make_env, parse_cli, preprocess  # noqa: E402
+from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names,  # noqa: E402
+                      load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
 
 
 # ---------------------------------------------------------------- network
@@ -169,41 +169,20 @@ class StackedEnv:
         return np.stack(self.stack), float(r), bool(term), bool(trunc)
 
 
-def fail(msg: str) -> None:
-    print(f"error: {msg}", file=sys.stderr)
-    sys.exit(2)
-
-
 def learning_rate_at(update: int, num_updates: int, lr0: float) -> float:
     """Linear decay from lr0 at update 1 to lr0 / num_updates at the last update of the run."""
     return lr0 * (1.0 - (update - 1.0) / num_updates)
 
 
-# fields a resumed run may change: the budget (a longer one) and what does not touch the training
-RESUME_MAY_CHANGE = ("resume", "threads", "total_timesteps", "cpu_budget_s", "ship", "out_dir", "record_only",
-                     "run_dir")
+# fields a resumed run may change: they do not touch the training (a longer --total-timesteps may differ too)
+RESUME_IGNORES = ("resume", "threads", "cpu_budget_s", "ship", "out_dir", "record_only", "run_dir")
 
 
-def resume_changes(stored: dict, args: Args) -> list[str]:
-    """Fields that differ from the checkpoint's arguments, as 'name (stored -> given)'."""
-    changed = []
-    for k, v in dataclasses.asdict(args).items():
-        before = stored.get(k, v)
-        if k == "total_timesteps" and v >= before or k != "total_timesteps" and (k in RESUME_MAY_CHANGE or v == before):
-            continue
-        changed.append(f"{k} ({before} -> {v})")
-    return changed
-
-
-def read_checkpoint(path: Path) -> dict:
-    if not digest_matches(path):
-        fail(f"{path} does not match its digest; it is damaged: restore it or start a new --run-dir")
-    try:
-        ck = torch.load(path, weights_only=False)
-    except Exception as e:  # a truncated or bit-flipped zip raises several types
-        fail(f"{path} cannot be read ({type(e).__name__}); it is damaged: restore it or start a new --run-dir")
+def read_run_checkpoint(path: Path) -> dict:
+    """runfiles.load_checkpoint plus the check that it is an atari_expert.py run."""
+    ck = load_checkpoint(path)
     if not isinstance(ck, dict) or "agent" not in ck or "update" not in ck:
-        fail(f"{path} is not an atari_expert.py checkpoint")
+        raise UsageError(f"{path} is not an atari_expert.py checkpoint")
     return ck
 
 
@@ -212,7 +191,7 @@ def load_agent(path: Path, n_actions: int, frame_stack: int) -> Agent:
     try:
         agent.load_state_dict(torch.load(path, weights_only=True))
     except Exception as e:
-        fail(f"{path} holds no {n_actions}-action policy for {frame_stack} stacked frames ({type(e).__name__})")
+        raise UsageError(f"{path} holds no {n_actions}-action policy for {frame_stack} stacked frames ({type(e).__name__})") from None
     return agent
 
 
@@ -333,24 +312,24 @@ def training_of_shipped_weights(weights: Path, args: Args) -> dict:
 # ---------------------------------------------------------------- main
 def main(args: Args) -> None:
     if args.game not in PAPER_EXPERT_RETURN:
-        fail(f"unknown game {args.game!r}; choose one of {', '.join(PAPER_EXPERT_RETURN)}")
+        raise UsageError(f"unknown game {args.game!r}; choose one of {', '.join(PAPER_EXPERT_RETURN)}")
     if min(args.num_envs, args.num_steps, args.num_trajectories, args.max_trajectory_steps, args.total_timesteps,
            args.update_epochs, args.num_minibatches, args.checkpoint_every, args.frame_stack, args.threads) < 1:
-        fail("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, --total-timesteps, --update-epochs, "
-             "--num-minibatches, --checkpoint-every, --frame-stack and --threads must be >= 1")
+        raise UsageError("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, --total-timesteps, "
+                         "--update-epochs, --num-minibatches, --checkpoint-every, --frame-stack and --threads must be >= 1")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0 and args.cpu_budget_s > 0):
-        fail("--learning-rate and --cpu-budget-s must be positive")
+        raise UsageError("--learning-rate and --cpu-budget-s must be positive")
     if args.record_only is not None and args.resume:
-        fail("--record-only plays a saved policy; it takes no --resume")
+        raise UsageError("--record-only plays a saved policy; it takes no --resume")
     torch.set_num_threads(args.threads)
-    run_dir = Path(args.run_dir or ROOT / "runs" / "atari_expert" / f"{args.game}__seed{args.seed}")
+    run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / f"{args.game}__seed{args.seed}"))
     ckpt_path = run_dir / "checkpoint.pt"
     cmd = "python scripts/atari_expert.py " + " ".join(sys.argv[1:])
     if args.record_only is not None:
         if not Path(args.record_only).is_file():
-            fail(f"--record-only {args.record_only} is not a file")
+            raise UsageError(f"--record-only {args.record_only} is not a file")
         if (run_dir / "trajectories").exists():
-            fail(f"{run_dir / 'trajectories'} exists; choose another --run-dir")
+            raise UsageError(f"{run_dir / 'trajectories'} exists; choose another --run-dir")
         n_actions = int(make_env(args.game, args.seed).action_space.n)
         agent = load_agent(Path(args.record_only), n_actions, args.frame_stack)
         trajs = play_trajectories(agent, args)
@@ -359,17 +338,23 @@ def main(args: Args) -> None:
         entry.update(training_of_shipped_weights(Path(args.record_only), args), recorded_with=str(args.record_only))
         finish(trajs, entry, args, n_actions, agent, run_dir)
         return
-    if args.resume and not ckpt_path.exists():
-        fail(f"--resume given but {ckpt_path} does not exist")
-    if not args.resume and ckpt_path.exists():
-        fail(f"{ckpt_path} exists; pass --resume to continue it or choose another --run-dir")
-    ck = read_checkpoint(ckpt_path) if args.resume else None
-    if ck is not None:
+    has_checkpoint = ckpt_path.exists() or previous_path(ckpt_path).exists()
+    if args.resume and not has_checkpoint:
+        raise UsageError(f"--resume given but {ckpt_path} does not exist")
+    if not args.resume and has_checkpoint:
+        raise UsageError(f"{ckpt_path} exists; pass --resume to continue it or choose another --run-dir")
+    ck = None
+    if args.resume:
+        remove_stale_tmp(run_dir)
+        ck = read_run_checkpoint(ckpt_path)
         if ck.get("obs_pipeline") != OBS_PIPELINE:
-            fail(f"{ckpt_path} was trained through another observation pipeline; start a new --run-dir")
-        changed = resume_changes(ck.get("args", {}), args)
+            raise UsageError(f"{ckpt_path} was trained through another observation pipeline; start a new --run-dir")
+        defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+        changed, _ = check_resume_args(ck.get("args", {}), dataclasses.asdict(args), ignore=RESUME_IGNORES,
+                                       defaults=defaults)
         if changed:
-            fail(f"--resume would change {', '.join(changed)} of {ckpt_path}; only a longer budget may differ")
+            raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was written with; "
+                             "only a longer budget may differ")
     run_dir.mkdir(parents=True, exist_ok=True)
     if ck is None:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
@@ -397,7 +382,7 @@ def main(args: Args) -> None:
         if args.total_timesteps != ck["args"]["total_timesteps"]:
             print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps; "
                   f"the learning rate now decays to 0 at update {num_updates}")
-        truncate_log(run_dir / "progress.csv", global_step)
+        truncate_csv(run_dir / "progress.csv", global_step)
         print(f"resumed at step {global_step} (update {update}, {cpu_used:.0f} CPU s used)")
     cpu_start = time.process_time() - cpu_used
     csv_path = run_dir / "progress.csv"
@@ -408,7 +393,7 @@ def main(args: Args) -> None:
         writer.writerow(["global_step", "cpu_s", "episode_return", "episode_length"])
 
     def checkpoint(cpu_now: float) -> None:
-        save_atomic(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), global_step=global_step,
+        atomic_save(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), global_step=global_step,
                          update=update, cpu_used=cpu_now, py_rng=random.getstate(), np_rng=np.random.get_state(),
                          torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in envs),
                          args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE), ckpt_path)
@@ -510,5 +495,15 @@ def finish(trajs, entry: dict, args: Args, n_actions: int, agent: Agent, run_dir
         print("not shipped (pass --ship to replace the shipped expert if this one beats it)")
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """Entry point: bad input -> one line on stderr and exit status 2."""
+    try:
+        main(parse_cli(Args, argv))
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    sys.exit(cli())

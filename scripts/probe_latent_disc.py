@@ -166,12 +166,11 @@ def main(args: Args) -> list[dict]:
         raise ma.UsageError(f"unknown --split {args.split!r}; choose trajectories or transitions")
     if list(args.extra_wm_updates) != sorted(args.extra_wm_updates) or min(args.extra_wm_updates) < 0:
         raise ma.UsageError("--extra-wm-updates must be ascending and >= 0")
-    ck = ma.read_checkpoint(ck_path, "cpu")
+    ck = ma.read_run_checkpoint(ck_path, "cpu")
     if ck["args"]["method"] != "meirl":
         raise ma.UsageError(f"{ck_path} is a {ck['args']['method']} run; the probe needs a meirl run's world model")
     fields = {f.name for f in dataclasses.fields(ma.Args)}
-    stored = {ma.RENAMED_FIELDS.get(k, k): v for k, v in ck["args"].items()}  # runs saved under the older names
-    a = ma.resolve(ma.Args(**{k: v for k, v in stored.items() if k in fields}))
+    a = ma.resolve(ma.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     demo_dir = Path(args.demo_dir or a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import meirl_atari as ma
+from runfiles import UsageError
 from test_meirl_atari import atari_expert
 
 
@@ -19,12 +20,12 @@ def tiny(tmp_path, **kw):
     return atari_expert.Args(**{**base, **kw})
 
 
-def exits_2(capsys, args):
-    with pytest.raises(SystemExit) as e:
+def refused(args):
+    """The one-line UsageError that atari_expert.cli prints as `error: ...` with exit status 2."""
+    with pytest.raises(UsageError) as e:
         atari_expert.main(args)
-    err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and err.startswith("error:") and "\n" not in err, err
-    return err
+    assert "\n" not in str(e.value), str(e.value)
+    return str(e.value)
 
 
 def test_nothing_is_shipped_without_ship(tmp_path):
@@ -77,8 +78,8 @@ def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_bud
     record = (run / "args.json").read_text()
     with open(run / "progress.csv", "a") as fh:
         fh.write("999,1,0,1\n")  # written after the checkpoint by a process then killed
-    assert "clip_coef" in exits_2(capsys, tiny(tmp_path, total_timesteps=64, clip_coef=0.2, resume=True))
-    assert "total_timesteps" in exits_2(capsys, tiny(tmp_path, total_timesteps=16, resume=True))
+    assert "--clip-coef" in refused(tiny(tmp_path, total_timesteps=64, clip_coef=0.2, resume=True))
+    assert "--total-timesteps" in refused(tiny(tmp_path, total_timesteps=16, resume=True))
     atari_expert.main(tiny(tmp_path, total_timesteps=64, resume=True))
     steps = [int(r["global_step"]) for r in csv.DictReader(open(run / "progress.csv"))]
     assert 999 not in steps and steps == sorted(steps)
@@ -90,18 +91,34 @@ def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_bud
     assert [atari_expert.learning_rate_at(u, 4, 1.0) for u in (1, 2, 3, 4)] == [1.0, 0.75, 0.5, 0.25]
 
 
-def test_damaged_checkpoint_one_line(tmp_path, capsys):
+def test_damaged_checkpoints_one_line(tmp_path):
     atari_expert.main(tiny(tmp_path, total_timesteps=16))
-    ck = tmp_path / "run" / "checkpoint.pt"
-    good = ck.read_bytes()
-    ck.write_bytes(good[:1000])
-    assert "damaged" in exits_2(capsys, tiny(tmp_path, total_timesteps=32, resume=True))
+    run = tmp_path / "run"
+    ck, prev = run / "checkpoint.pt", run / "checkpoint.prev.pt"
+    good, good_prev = ck.read_bytes(), prev.read_bytes()
+    for path in (ck, prev):
+        path.write_bytes(path.read_bytes()[:1000])
+    assert "no usable checkpoint" in refused(tiny(tmp_path, total_timesteps=32, resume=True))
+    for path in run.glob("*.sha256"):  # without digests: torch's own check still applies
+        path.unlink()
+    assert "unreadable" in refused(tiny(tmp_path, total_timesteps=32, resume=True))
     ck.write_bytes(good)
-    (tmp_path / "run" / "checkpoint.pt.sha256").unlink()  # without a digest: torch's own check still applies
-    ck.write_bytes(good[:1000])
-    assert "damaged" in exits_2(capsys, tiny(tmp_path, total_timesteps=32, resume=True))
-    assert "not a file" in exits_2(capsys, tiny(tmp_path, record_only=str(tmp_path / "none.pt"),
-                                                run_dir=str(tmp_path / "r2")))
+    prev.write_bytes(good_prev)
+    assert "not a file" in refused(tiny(tmp_path, record_only=str(tmp_path / "none.pt"), run_dir=str(tmp_path / "r2")))
     npz = tmp_path / "x.pt"
     npz.write_bytes(b"not a policy")
-    assert "policy" in exits_2(capsys, tiny(tmp_path, record_only=str(npz), run_dir=str(tmp_path / "r3")))
+    assert "policy" in refused(tiny(tmp_path, record_only=str(npz), run_dir=str(tmp_path / "r3")))
+
+
+def test_a_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
+    atari_expert.main(tiny(tmp_path, total_timesteps=32))  # checkpoints after updates 1 and 2
+    run = tmp_path / "run"
+    assert torch.load(run / "checkpoint.prev.pt", weights_only=False)["update"] == 2  # the final save repeats update 2
+    ck = run / "checkpoint.pt"
+    ck.write_bytes(ck.read_bytes()[:1000])
+    capsys.readouterr()
+    atari_expert.main(tiny(tmp_path, total_timesteps=48, resume=True))
+    captured = capsys.readouterr()
+    warnings = [ln for ln in captured.err.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and "previous checkpoint" in warnings[0], captured.err
+    assert torch.load(ck, weights_only=False)["update"] == 3

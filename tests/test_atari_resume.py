@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 import meirl_atari as ma
+from runfiles import atomic_save
 from test_meirl_atari import one_line_error, write_demos
 
 
@@ -49,7 +50,7 @@ def test_resume_refuses_changed_arguments_and_keeps_the_original_record(tmp_path
                           (dict(learning_starts=8), "learning_starts"), (dict(dense_units=32), "dense_units"),
                           (dict(total_timesteps=16), "total_timesteps")):
         err = one_line_error(capsys, base_argv(tmp_path, **{"total_timesteps": 24, **change}) + ["--resume"])
-        assert field in err, err
+        assert "--" + field.replace("_", "-") in err, err
     assert (run / "checkpoint.pt").read_bytes() == before and (run / "args.json").read_text() == record
     # a longer budget is allowed, said, recorded beside args.json, which keeps the original
     assert ma.cli(base_argv(tmp_path, total_timesteps=32) + ["--resume"]) == 0
@@ -60,11 +61,12 @@ def test_resume_refuses_changed_arguments_and_keeps_the_original_record(tmp_path
 
 def test_damaged_checkpoint_and_demonstrations_give_one_line(tmp_path, capsys):
     run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0  # one checkpoint, no previous one to fall back to
     ck = run / "checkpoint.pt"
     good = ck.read_bytes()
     ck.write_bytes(good[: len(good) // 2])  # truncated
-    assert "damaged" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
+    err = one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
+    assert "no usable checkpoint" in err and "digest" in err, err
     flipped = bytearray(good)
     flipped[len(good) // 2: len(good) // 2 + 4096] = bytes(b ^ 0xFF for b in flipped[len(good) // 2: len(good) // 2 + 4096])
     ck.write_bytes(bytes(flipped))  # a bit-flip torch.load would read silently
@@ -76,6 +78,38 @@ def test_damaged_checkpoint_and_demonstrations_give_one_line(tmp_path, capsys):
     demo.write_bytes(demo.read_bytes()[:500])
     err = one_line_error(capsys, base_argv(tmp_path) + ["--run-dir", str(tmp_path / "fresh")])
     assert "traj_01.npz" in err and not (tmp_path / "fresh").exists()
+
+
+def test_a_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_timesteps=48)) == 0  # checkpoints at 24 (kept as .prev.pt) and 48
+    assert torch.load(run / "checkpoint.prev.pt", weights_only=False)["global_step"] == 24
+    ck = run / "checkpoint.pt"
+    ck.write_bytes(ck.read_bytes()[:1000])
+    (run / "checkpoint.pt.abc.tmp").write_bytes(b"left by a kill")
+    capsys.readouterr()
+    assert ma.cli(base_argv(tmp_path, total_timesteps=64) + ["--resume"]) == 0
+    captured = capsys.readouterr()
+    warnings = [ln for ln in captured.err.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and "previous checkpoint" in warnings[0], captured.err
+    assert "resumed" in captured.out and "at step 24" in captured.out
+    assert steps_of(run / "eval.csv") == [16, 32, 48, 64]  # the rows after step 24 were written again, once
+    assert torch.load(ck, weights_only=False)["global_step"] == 64
+    assert not list(run.glob("*.tmp"))
+
+
+def test_a_checkpoint_with_the_old_reward_flag_name_resumes(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    del ck["args"]["policy_reward"]
+    ck["args"]["reward_form"] = "log-d"  # stored under the old name and value of --policy-reward logit
+    atomic_save(ck, run / "checkpoint.pt")
+    assert "--policy-reward" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
+    assert ma.cli(base_argv(tmp_path, total_timesteps=32, policy_reward="logit") + ["--resume"]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 32
+    assert ma.stored_args({"reward_form": "soft-log-d", "num_demos": 3}) == {"policy_reward": "soft-logit",
+                                                                             "num_expert_trajs": 3}
 
 
 def test_meaningless_numbers_are_refused(tmp_path, capsys):
@@ -127,5 +161,6 @@ def test_burn_in_drops_the_warm_up_steps_and_runs(tmp_path, capsys):
 def test_an_unwritable_run_dir_is_refused_before_any_work(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("keep\n")
-    assert "cannot write" in one_line_error(capsys, base_argv(tmp_path) + ["--run-dir", str(blocker / "run")])
+    err = one_line_error(capsys, base_argv(tmp_path) + ["--run-dir", str(blocker / "run")])
+    assert "--run-dir" in err and "is a file" in err, err
     assert blocker.read_text() == "keep\n"

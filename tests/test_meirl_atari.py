@@ -314,13 +314,13 @@ def test_smoke_run(tmp_path, method):
     assert "tiny" in (tmp_path / "res" / "throughput.csv").read_text()
 
 
-@pytest.mark.parametrize("flags", [["--reward-form", "log-d", "--disc-negatives", "replay"], ["--reward-form", "f"]])
+@pytest.mark.parametrize("flags", [["--policy-reward", "logit", "--disc-negatives", "replay"], ["--policy-reward", "f"]])
 def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
     assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32", *flags]) == 0
-    assert json.loads((run / "args.json").read_text())["reward_form"] == flags[1]
+    assert json.loads((run / "args.json").read_text())["policy_reward"] == flags[1]
 
 
 @pytest.mark.parametrize("wm_updates,disc_updates", [(1, 1), (3, 2)])
@@ -340,7 +340,7 @@ def test_extra_world_model_and_discriminator_steps(tmp_path, wm_updates, disc_up
     assert adam_steps(ck["q_opt"]) == {5}
 
 
-def test_soft_log_d_is_log_d_at_one_more_temperature():
+def test_soft_logit_is_logit_at_one_more_temperature():
     # the soft value of discrete SAC: reward f - log pi at alpha equals reward f at alpha + 1, for every state
     torch.manual_seed(0)
     logp = torch.randn(6, 4).log_softmax(-1)
@@ -378,9 +378,13 @@ def one_line_error(capsys, argv):
 
 def test_bad_input_one_line(tmp_path, capsys):
     good = write_demos(tmp_path / "si")
-    assert "unknown game" in one_line_error(capsys, ["--game", "Pong", "--preset", "tiny"])
-    assert "unknown method" in one_line_error(capsys, ["--method", "gail", "--preset", "tiny"])
-    assert "unknown --disc-negatives" in one_line_error(capsys, ["--disc-negatives", "old", "--preset", "tiny"])
+    for flag, value in (("--game", "Pong"), ("--method", "gail"), ("--disc-negatives", "old"),
+                        ("--policy-reward", "log-d"), ("--preset", "huge")):
+        err = one_line_error(capsys, ["--preset", "tiny", flag, value])
+        assert flag in err and value in err and "invalid choice" in err, err
+    assert "--no-such-flag" in one_line_error(capsys, ["--no-such-flag", "1"])
+    with pytest.raises(ma.UsageError, match="unknown --game 'Pong'"):  # built from Python, past the parser
+        ma.resolve(ma.Args(game="Pong"))
     assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"])
     bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
     err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-expert-trajs", "2",
@@ -409,14 +413,15 @@ def test_bad_input_one_line(tmp_path, capsys):
 def test_bad_game_exit_status_subprocess():
     p = subprocess.run([sys.executable, "meirl_atari.py", "--game", "Pong"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2
-    assert p.stderr.strip().count("\n") == 0 and "unknown game" in p.stderr, p.stderr
+    assert p.stderr.strip().count("\n") == 0 and "invalid choice: 'Pong'" in p.stderr, p.stderr
 
 
 def test_expert_bad_game_one_line(capsys):
-    with pytest.raises(SystemExit) as e:
-        atari_expert.main(atari_expert.Args(game="Pong"))
+    assert atari_expert.cli(["--game", "Pong"]) == 2
     err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and "unknown game" in err and "\n" not in err
+    assert err.startswith("error:") and "--game" in err and "Pong" in err and "\n" not in err, err
+    with pytest.raises(ma.UsageError, match="unknown game"):
+        atari_expert.main(atari_expert.Args(game="Pong"))
 
 
 # ---------------------------------------------------------------- expert script

@@ -1,6 +1,6 @@
 """Uniform-random play on the sticky-action Atari tasks: the floor that the Atari returns are read against.
 
-    python scripts/atari_random.py --games SpaceInvaders BattleZone --episodes 30 --out results/atari/random_baseline.csv
+    python scripts/atari_random.py --games SpaceInvaders BattleZone --episodes 30 --out results/atari/random_play/random_baseline.csv
 
 The same emulator steps as meirl_atari.py and scripts/atari_expert.py (ALE/<Game>-v5, 4 frames per agent
 step, sticky actions 0.25, full action set of the v5 id; their max-pooling of the last two frames changes
@@ -35,7 +35,7 @@ class Args:
     """first episode's reset seed and the action generator's seed"""
     max_steps: int = 27_000
     """cap on an episode in agent steps"""
-    out: str = "results/atari/random_baseline.csv"
+    out: str = "results/atari/random_play/random_baseline.csv"
     """CSV of one row per game (mean, std, median, min, max, the returns)"""
 
 

@@ -1,7 +1,7 @@
 """Can the RSSM features of a meirl_atari.py run separate expert from agent transitions at all?
 
     python scripts/probe_latent_disc.py --run-dir runs/meirl_atari/SI_meirl_small_100k_seed2 \
-        --extra-wm-updates 0 1000 3000 6000 --out results/atari/probe/probe_seed2_100k.csv
+        --extra-wm-updates 0 1000 3000 6000 --out results/atari/latent_discriminator/probe_expert256_seed2.csv
 
 ME-IRL's online discriminator (R_theta, phi_theta on RSSM features (h, z)) stays close to chance on
 SpaceInvaders at the small preset while CNN-AIRL's (on frames) separates the two. This probe loads

@@ -440,7 +440,7 @@ def test_expert_script_trains_ships_and_demos_load(tmp_path):
     buf = ma.load_demos(out / "SpaceInvaders-v5", "SpaceInvaders", 6, 2)
     assert buf.size == sum(man["trajectory_lengths"]) + 2
     # shipped trajectories are not overwritten by a second run
-    with pytest.raises(SystemExit):
+    with pytest.raises(ma.UsageError, match="pass --resume"):
         atari_expert.main(args)
 
 

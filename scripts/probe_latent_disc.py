@@ -1,7 +1,7 @@
 """Can the RSSM features of a meirl_atari.py run separate expert from agent transitions at all?
 
     python scripts/probe_latent_disc.py --run-dir runs/meirl_atari/SI_meirl_small_100k_seed2 \
-        --extra-wm-updates 0 1000 3000 6000 --out results/atari/probe/probe_seed2_100k.csv
+        --extra-wm-updates 0 1000 3000 6000 --out results/atari/latent_discriminator/probe_expert256_seed2.csv
 
 ME-IRL's online discriminator (R_theta, phi_theta on RSSM features (h, z)) stays close to chance on
 SpaceInvaders at the small preset while CNN-AIRL's (on frames) separates the two. This probe loads
@@ -166,12 +166,11 @@ def main(args: Args) -> list[dict]:
         raise ma.UsageError(f"unknown --split {args.split!r}; choose trajectories or transitions")
     if list(args.extra_wm_updates) != sorted(args.extra_wm_updates) or min(args.extra_wm_updates) < 0:
         raise ma.UsageError("--extra-wm-updates must be ascending and >= 0")
-    ck = ma.read_checkpoint(ck_path, "cpu")
+    ck = ma.read_run_checkpoint(ck_path, "cpu")
     if ck["args"]["method"] != "meirl":
         raise ma.UsageError(f"{ck_path} is a {ck['args']['method']} run; the probe needs a meirl run's world model")
     fields = {f.name for f in dataclasses.fields(ma.Args)}
-    stored = {ma.RENAMED_FIELDS.get(k, k): v for k, v in ck["args"].items()}  # runs saved under the older names
-    a = ma.resolve(ma.Args(**{k: v for k, v in stored.items() if k in fields}))
+    a = ma.resolve(ma.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     demo_dir = Path(args.demo_dir or a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")

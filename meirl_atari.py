@@ -42,10 +42,8 @@ only through E_prior[phi]); one world-model, one discriminator and one SAC updat
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
-import io
 import json
 import random
 import sys
@@ -64,7 +62,7 @@ import torch.nn.functional as F
 import tyro
 
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
-                      previous_path, remove_stale_tmp, truncate_csv)
+                      parse_cli, previous_path, remove_stale_tmp, truncate_csv)
 
 gym.register_envs(ale_py)
 
@@ -266,30 +264,6 @@ def check_resume(ck: dict, args: Args, path: Path) -> None:
     if changed:
         raise UsageError(f"--resume with different {flag_names(changed)} than {path} was written with; only a longer "
                          "--total-timesteps may differ")
-
-
-def parse_cli(cls, argv: list[str] | None):
-    """tyro.cli, with its boxed parse error turned into one UsageError line."""
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(captured):
-            return tyro.cli(cls, args=argv)
-    except SystemExit as e:
-        if e.code == 0:
-            sys.stderr.write(captured.getvalue())
-            raise
-        raise UsageError(parse_error_line(captured.getvalue())) from None
-
-
-def parse_error_line(text: str) -> str:
-    """The first section of tyro's boxed error message, on one line."""
-    lines = [ln.strip().strip("│╭╮╰╯").strip() for ln in text.splitlines()[1:]]
-    first = []
-    for ln in lines:
-        if not ln.strip("─ ") or ln.startswith("──"):
-            break
-        first.append(ln)
-    return " ".join(" ".join(first or lines).split()) or "cannot parse the command line; see --help"
 
 
 def open_log(path: Path, columns: list[str]):

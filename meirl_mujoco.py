@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from mujoco_demos import check_env_id, get_demonstrations
 from mujoco_demos import make_env as make_noisy_env
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
-                      remove_stale_tmp, truncate_csv)
+                      parse_cli, remove_stale_tmp, truncate_csv)
 from sac_expert import env_state, rng_states, set_env_state, set_rng_states
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
@@ -1273,10 +1273,8 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    import tyro
-
     try:
-        main(tyro.cli(Args))
+        main(parse_cli(Args, None))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -236,3 +236,35 @@ def check_resume_args(stored: dict, new: dict, may_grow=("total_timesteps",), ig
 
 def flag_names(fields) -> str:
     return ", ".join(f"--{f.replace('_', '-')}" for f in fields)
+
+
+# ----------------------------------------------------------------------------------------------
+# The command line
+# ----------------------------------------------------------------------------------------------
+def parse_cli(cls, argv: list[str] | None):
+    """tyro.cli, with its boxed parse error turned into one UsageError line."""
+    import contextlib
+    import io
+
+    import tyro
+
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(cls, args=argv)
+    except SystemExit as e:
+        if e.code == 0:
+            sys.stderr.write(captured.getvalue())
+            raise
+        raise UsageError(parse_error_line(captured.getvalue())) from None
+
+
+def parse_error_line(text: str) -> str:
+    """The first section of tyro's boxed error message, on one line."""
+    lines = [ln.strip().strip("│╭╮╰╯").strip() for ln in text.splitlines()[1:]]
+    first = []
+    for ln in lines:
+        if not ln.strip("─ ") or ln.startswith("──"):
+            break
+        first.append(ln)
+    return " ".join(" ".join(first or lines).split()) or "cannot parse the command line; see --help"

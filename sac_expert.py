@@ -39,7 +39,7 @@ import tyro
 
 import mujoco_demos as md
 import runfiles as rf
-from runfiles import UsageError
+from runfiles import UsageError, parse_cli
 
 
 @dataclasses.dataclass
@@ -556,7 +556,7 @@ def ship(args: Args, run_dir: Path, step: int) -> bool:
 
 if __name__ == "__main__":
     try:
-        sys.exit(main(tyro.cli(Args)))
+        sys.exit(main(parse_cli(Args, None)))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -118,7 +118,8 @@ class Args:
 # the env and the frame preprocessing are meirl_atari.py's own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from meirl_atari import Game, LEGACY_OBS_PIPELINE, OBS_PIPELINE, make_env, parse_cli, preprocess  # noqa: E402
+from meirl_atari import Game, LEGACY_OBS_PIPELINE, OBS_PIPELINE, make_env, preprocess  # noqa: E402
+from runfiles import parse_cli  # noqa: E402
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names,  # noqa: E402
                       load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
 

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from runfiles import UsageError, atomic_save, check_writable_dir, sha256_file
+from runfiles import UsageError, atomic_save, check_writable_dir, parse_cli, sha256_file
 
 ROOT = Path(__file__).resolve().parent
 EXPERT_DIR = ROOT / "experts"
@@ -480,10 +480,8 @@ def check_output_file(out: Path, force: bool) -> None:
 
 
 def main(argv=None) -> int:
-    import tyro
-
-    cmd = tyro.extras.subcommand_cli_from_dict({"collect": Collect, "evaluate": Evaluate}, args=argv)
     try:
+        cmd = parse_cli(None, argv, {"collect": Collect, "evaluate": Evaluate})
         if isinstance(cmd, Collect):
             out = Path(cmd.out) if cmd.out else demo_path(cmd.env_id, cmd.noise_std, cmd.num_trajs, cmd.seed,
                                                           cmd.noise_mode)

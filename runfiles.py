@@ -241,8 +241,9 @@ def flag_names(fields) -> str:
 # ----------------------------------------------------------------------------------------------
 # The command line
 # ----------------------------------------------------------------------------------------------
-def parse_cli(cls, argv: list[str] | None):
-    """tyro.cli, with its boxed parse error turned into one UsageError line."""
+def parse_cli(cls, argv: list[str] | None, subcommands: dict | None = None):
+    """tyro.cli (or tyro's subcommand CLI over `subcommands`), with its boxed parse error turned into one
+    UsageError line."""
     import contextlib
     import io
 
@@ -251,6 +252,8 @@ def parse_cli(cls, argv: list[str] | None):
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
+            if subcommands is not None:
+                return tyro.extras.subcommand_cli_from_dict(subcommands, args=argv)
             return tyro.cli(cls, args=argv)
     except SystemExit as e:
         if e.code == 0:

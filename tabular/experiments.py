@@ -32,9 +32,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import tyro
 
-from runfiles import UsageError, check_writable_dir
+from runfiles import UsageError, check_writable_dir, parse_cli
 from tabular.irl import (
     REWARD_FORMS,
     IRLConfig,
@@ -529,4 +528,9 @@ def main(args: Args, explicit: set[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args), explicit_fields(sys.argv[1:])))
+    try:
+        parsed = parse_cli(Args, None)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(main(parsed, explicit_fields(sys.argv[1:])))

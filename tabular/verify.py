@@ -15,9 +15,8 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-import tyro
 
-from runfiles import UsageError, check_writable_dir
+from runfiles import UsageError, check_writable_dir, parse_cli
 from tabular import checks
 
 
@@ -234,4 +233,9 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    try:
+        parsed = parse_cli(Args, None)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(main(parsed))

@@ -1,6 +1,7 @@
 """runfiles: digest-checked checkpoints with a kept previous one, log truncation, pre-run checks."""
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -119,3 +120,20 @@ def test_check_resume_args():
     # a field the record lacks is compared with its default
     assert rf.check_resume_args(stored, {**stored, "compile": False}, defaults={"compile": False}) == ([], None)
     assert rf.check_resume_args(stored, {**stored, "compile": True}, defaults={"compile": False})[0] == ["compile"]
+
+
+def test_every_command_line_reports_a_parse_error_in_one_line(tmp_path):
+    """tyro's boxed parse errors become one line on stderr and exit code 2, on all six command lines."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    cases = [["meirl_mujoco.py", "--seed", "abc"], ["meirl_atari.py", "--game", "Pong"],
+             ["sac_expert.py", "--gamma", "x"], ["scripts/atari_expert.py", "--game", "Pong"],
+             ["mujoco_demos.py", "collect", "--num-trajs", "x"], ["-m", "tabular.verify", "--seed", "q"],
+             ["-m", "tabular.experiments", "--no-such-flag"]]
+    for argv in cases:
+        r = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=root, timeout=120)
+        err = [ln for ln in r.stderr.splitlines() if ln.strip() and "Warning" not in ln and "warn(" not in ln]
+        assert r.returncode == 2, (argv, r.stderr)
+        assert len(err) == 1 and err[0].startswith("error: "), (argv, r.stderr)

@@ -120,12 +120,16 @@ def _save(fig, path):
     plt.close(fig)
 
 
+SWEEP_YLABELS = {"thm2/": "||R^E - Rhat^E||_inf (reward units)", "thm3/practical_gap_": "value gap (return units)",
+                 "thm3/lemma_same_policy_": "value error (return units)"}
+
+
 def _plot_sweeps(plt, sweep, path):
     checks_to_plot = [("thm2/", "Theorem 2: ||R^E - Rhat^E||"),
                       ("thm3/practical_gap_", "Theorem 3: practical gap (true-T value)"),
                       ("thm3/lemma_same_policy_", "Appendix C lemma (same policy)")]
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
-    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.07, top=0.93, hspace=0.4, wspace=0.25)
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.07, top=0.93, hspace=0.4, wspace=0.3)
     for row, family in enumerate(("sweep", "sweep_off_support")):
         for col, (prefix, title) in enumerate(checks_to_plot):
             ax = axes[row, col]
@@ -140,6 +144,7 @@ def _plot_sweeps(plt, sweep, path):
                 ax.loglog(x, [r.bound if r.bound > 0 else np.nan for r in rs], style,
                           label=f"paper's bound, eps_T = {eps_name[4:]}")
             ax.set_xlabel("eps_T (worst case over (s, a))")
+            ax.set_ylabel(SWEEP_YLABELS[prefix])
             ax.set_title(f"{title}\n{family}", fontsize=9)
             ax.legend(fontsize=7)
     _save(fig, path)

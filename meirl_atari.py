@@ -395,7 +395,7 @@ class SequenceBuffer:
 
 
 def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: str = OBS_PIPELINE) -> SequenceBuffer:
-    """Expert npz files (scripts/atari_expert.py) -> a SequenceBuffer; any mismatch, a damaged file, or
+    """Expert npz files (atari_expert.py) -> a SequenceBuffer; any mismatch, a damaged file, or
     demonstrations recorded through another observation pipeline than `pipeline` is a UsageError."""
     files = sorted(demo_dir.glob("traj_*.npz"))
     if not files:
@@ -414,7 +414,7 @@ def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: st
             raise UsageError(f"{f} is not a readable demonstration file ({type(e).__name__}: {e})") from None
         if demo_pipeline != pipeline:
             raise UsageError(f"{f} was recorded through another observation pipeline ({demo_pipeline!r}, this run "
-                             f"uses {pipeline!r}); re-record it with scripts/atari_expert.py --record-only")
+                             f"uses {pipeline!r}); re-record it with atari_expert.py --record-only")
         if demo_game != game:
             raise UsageError(f"{f} holds {demo_game} demonstrations, not {game}")
         if demo_actions != n_actions:

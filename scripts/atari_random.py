@@ -2,7 +2,7 @@
 
     python scripts/atari_random.py --games SpaceInvaders BattleZone --episodes 30 --out results/atari/random_play/random_baseline.csv
 
-The same emulator steps as meirl_atari.py and scripts/atari_expert.py (ALE/<Game>-v5, 4 frames per agent
+The same emulator steps as meirl_atari.py and atari_expert.py (ALE/<Game>-v5, 4 frames per agent
 step, sticky actions 0.25, full action set of the v5 id; their max-pooling of the last two frames changes
 what is observed, not the score), one uniform-random action per agent step, raw game scores, each
 episode capped at --max-steps agent steps (ALE's own cap is 27k = 108k frames). Seeded: episode i of a

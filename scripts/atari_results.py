@@ -8,7 +8,7 @@
 --seed-table: METHOD=EVAL_CSV entries (eval.csv files or their committed copies); per method, the mean and
 std over runs of the last evaluation's mean return and of the mean of the last three evaluations; and the
 curves (mean +- std over runs) next to the paper's rows, the expert and random play, as <seed-table-name>.png.
---train-returns: scripts/atari_expert.py progress.csv files; mean and median training-episode return per
+--train-returns: atari_expert.py progress.csv files; mean and median training-episode return per
 --train-window agent steps.
 --disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean and
 median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of agent steps.

@@ -1,4 +1,4 @@
-"""scripts/atari_expert.py: shipping only when asked and only a better expert, resume, damaged checkpoints,
+"""atari_expert.py: shipping only when asked and only a better expert, resume, damaged checkpoints,
 the learning-rate schedule."""
 
 import csv

@@ -23,7 +23,7 @@ def load_script(name):
     return module
 
 
-atari_expert = load_script("atari_expert")
+atari_expert = importlib.import_module("atari_expert")
 atari_results = load_script("atari_results")
 
 

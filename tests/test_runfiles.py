@@ -129,7 +129,7 @@ def test_every_command_line_reports_a_parse_error_in_one_line(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     cases = [["meirl_mujoco.py", "--seed", "abc"], ["meirl_atari.py", "--game", "Pong"],
-             ["sac_expert.py", "--gamma", "x"], ["scripts/atari_expert.py", "--game", "Pong"],
+             ["sac_expert.py", "--gamma", "x"], ["atari_expert.py", "--game", "Pong"],
              ["mujoco_demos.py", "collect", "--num-trajs", "x"], ["-m", "tabular.verify", "--seed", "q"],
              ["-m", "tabular.experiments", "--no-such-flag"]]
     for argv in cases:

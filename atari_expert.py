@@ -1,8 +1,8 @@
 """PPO expert for the sticky-action Atari tasks, and its 10 demonstration trajectories.
 
-    python scripts/atari_expert.py --game SpaceInvaders --cpu-budget-s 1200
-    python scripts/atari_expert.py --game SpaceInvaders --cpu-budget-s 1800 --resume --ship
-    python scripts/atari_expert.py --game SpaceInvaders --record-only experts/atari/SpaceInvaders-v5/ppo_agent.pt --ship
+    python atari_expert.py --game SpaceInvaders --cpu-budget-s 1200
+    python atari_expert.py --game SpaceInvaders --cpu-budget-s 1800 --resume --ship
+    python atari_expert.py --game SpaceInvaders --record-only experts/atari/SpaceInvaders-v5/ppo_agent.pt --ship
 
 The paper's expert is Dreamer-v2 trained for 400k frames (Supplementary "Atari Experiment
 Details"). Dreamer-v2 at the paper's sizes does not train on two shared CPU cores in the time this
@@ -56,7 +56,7 @@ import torch.nn as nn
 
 gym.register_envs(ale_py)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parent
 PAPER_EXPERT_RETURN = {"SpaceInvaders": (445.5, 129.0), "BattleZone": (22300.0, 3662.0)}
 
 
@@ -117,7 +117,7 @@ class Args:
 # ---------------------------------------------------------------- env
 # the env and the frame preprocessing are meirl_atari.py's own, so the shipped demonstrations are
 # exactly what the IRL agent sees
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from meirl_atari import Game, LEGACY_OBS_PIPELINE, OBS_PIPELINE, make_env, preprocess  # noqa: E402
 from runfiles import parse_cli  # noqa: E402
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names,  # noqa: E402
@@ -325,7 +325,7 @@ def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / f"{args.game}__seed{args.seed}"))
     ckpt_path = run_dir / "checkpoint.pt"
-    cmd = "python scripts/atari_expert.py " + " ".join(sys.argv[1:])
+    cmd = "python atari_expert.py " + " ".join(sys.argv[1:])
     if args.record_only is not None:
         if not Path(args.record_only).is_file():
             raise UsageError(f"--record-only {args.record_only} is not a file")

@@ -100,7 +100,7 @@ class Args:
     """meirl (RSSM, transition-aware shaping) or cnn-airl (the paper's baseline)"""
     preset: Preset = "small"
     """paper | small | tiny: fills every size/budget field left unset below"""
-    seed: int = 1
+    seed: int = 0
     """seed of torch, numpy, python and the envs"""
     demo_dir: str | None = None
     """directory of expert traj_*.npz (default experts/atari/<game>-v5)"""

@@ -119,7 +119,7 @@ class Args:
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from meirl_atari import Game, LEGACY_OBS_PIPELINE, OBS_PIPELINE, make_env, preprocess  # noqa: E402
-from runfiles import parse_cli  # noqa: E402
+from runfiles import run_cli  # noqa: E402
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names,  # noqa: E402
                       load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
 
@@ -498,12 +498,7 @@ def finish(trajs, entry: dict, args: Args, n_actions: int, agent: Agent, run_dir
 
 def cli(argv: list[str] | None = None) -> int:
     """Entry point: bad input -> one line on stderr and exit status 2."""
-    try:
-        main(parse_cli(Args, argv))
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(main, Args, argv)
 
 
 if __name__ == "__main__":

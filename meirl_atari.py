@@ -62,7 +62,7 @@ import torch.nn.functional as F
 import tyro
 
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
-                      parse_cli, previous_path, remove_stale_tmp, truncate_csv)
+                      previous_path, remove_stale_tmp, run_cli, truncate_csv)
 
 gym.register_envs(ale_py)
 
@@ -1052,12 +1052,7 @@ def main(args: Args) -> None:
 
 def cli(argv: list[str] | None = None) -> int:
     """Entry point: bad input -> one line on stderr and exit status 2."""
-    try:
-        main(parse_cli(Args, argv))
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(main, Args, argv)
 
 
 if __name__ == "__main__":

@@ -38,8 +38,8 @@ import torch.nn.functional as F
 from mujoco_demos import check_env_id, get_demonstrations
 from mujoco_demos import make_env as make_noisy_env
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
-                      parse_cli, remove_stale_tmp, truncate_csv)
-from sac_expert import env_state, rng_states, set_env_state, set_rng_states
+                      remove_stale_tmp, run_cli, truncate_csv)
+from sac_expert import MaybeCompiled, env_state, rng_states, set_env_state, set_rng_states
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
@@ -944,8 +944,8 @@ class Kernels:
 
 
 def make_kernels(model: GaussianEnsemble, enabled: bool) -> Kernels:
-    return Kernels(compiled(model.loss, enabled, "the model loss"), compiled(critic_loss, enabled, "the critic loss"),
-                   compiled(actor_loss, enabled, "the actor loss"))
+    return Kernels(MaybeCompiled(model.loss, enabled), MaybeCompiled(critic_loss, enabled),
+                   MaybeCompiled(actor_loss, enabled))
 
 
 def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, extra_alpha: float, v_abs,
@@ -1102,26 +1102,6 @@ def run_info() -> dict:
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
-def compiled(fn, enabled: bool, name: str):
-    """torch.compile(fn) when asked; a machine where compilation fails runs eagerly after one warning line."""
-    if not enabled:
-        return fn
-    compiled_fn = torch.compile(fn)
-    state = {"fn": compiled_fn}
-
-    def call(*a, **kw):
-        try:
-            return state["fn"](*a, **kw)
-        except Exception as e:  # a compiler or toolchain failure, not a user mistake
-            if state["fn"] is fn:
-                raise
-            print(f"warning: torch.compile of {name} failed ({type(e).__name__}); running it eagerly", file=sys.stderr)
-            state["fn"] = fn
-            return fn(*a, **kw)
-
-    return call
-
-
 # ----------------------------------------------------------------------------------------------
 # Main: setup, then Algorithm 1
 # ----------------------------------------------------------------------------------------------
@@ -1273,8 +1253,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main(parse_cli(Args, None))
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(run_cli(main, Args))

@@ -271,3 +271,14 @@ def parse_error_line(text: str) -> str:
             break
         first.append(ln)
     return " ".join(" ".join(first or lines).split()) or "cannot parse the command line; see --help"
+
+
+def run_cli(main, cls, argv: list[str] | None = None) -> int:
+    """A command line's entry point: parse argv into `cls`, run `main` on it and return its exit status
+    (0 unless main returns an int); a user's mistake prints one `error: ...` line and returns 2."""
+    try:
+        result = main(parse_cli(cls, argv))
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return result if isinstance(result, int) else 0

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 import mujoco_demos as md
 import runfiles as rf
-from runfiles import UsageError, parse_cli
+from runfiles import UsageError, run_cli
 
 
 @dataclasses.dataclass
@@ -554,8 +554,4 @@ def ship(args: Args, run_dir: Path, step: int) -> bool:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main(parse_cli(Args, None)))
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(run_cli(main, Args))

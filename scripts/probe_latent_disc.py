@@ -35,11 +35,11 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_atari as ma  # noqa: E402
+from runfiles import run_cli  # noqa: E402
 
 CHANCE = 2 * float(np.log(2))
 
@@ -240,12 +240,8 @@ def main(args: Args) -> list[dict]:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    try:
-        main(tyro.cli(Args, args=argv))
-    except ma.UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    """Entry point: bad input -> one line on stderr and exit status 2."""
+    return run_cli(main, Args, argv)
 
 
 if __name__ == "__main__":

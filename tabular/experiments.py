@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runfiles import UsageError, check_writable_dir, parse_cli
+from runfiles import UsageError, check_writable_dir, run_cli
 from tabular.irl import (
     REWARD_FORMS,
     IRLConfig,
@@ -528,9 +528,4 @@ def main(args: Args, explicit: set[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        parsed = parse_cli(Args, None)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    sys.exit(main(parsed, explicit_fields(sys.argv[1:])))
+    sys.exit(run_cli(lambda args: main(args, explicit_fields(sys.argv[1:])), Args))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runfiles import UsageError, check_writable_dir, parse_cli
+from runfiles import UsageError, check_writable_dir, run_cli
 from tabular import checks
 
 
@@ -238,9 +238,4 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        parsed = parse_cli(Args, None)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    sys.exit(main(parsed))
+    sys.exit(run_cli(main, Args))

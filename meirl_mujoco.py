@@ -100,6 +100,8 @@ class Args:
     """critic learning rate"""
     alpha_lr: float = 3e-4
     """entropy-coefficient learning rate (target entropy -|A|)"""
+    entropy_bonus: Literal["sac", "target-centred", "none"] = "sac"
+    """critic target's entropy term: sac -alpha log pi; target-centred -alpha (log pi + H_target); none"""
     max_grad_norm: float = 10.0
     """gradient-norm clip for actor, critics, discriminator and model"""
     policy_hidden: int = 64
@@ -352,6 +354,13 @@ def extra_temperature(kind: str) -> float:
 def absorbing_value(r_abs, gamma):
     """Soft value of DAC's absorbing state: reward r_abs forever, no action choice, so no entropy term."""
     return r_abs / (1.0 - gamma)
+
+
+def soft_next_value(q_next, log_pi_next, alpha, entropy_ref):
+    """V(s') = min_i Q_i(s', a') + alpha (-log pi(a'|s') - entropy_ref), a' ~ pi. SAC has entropy_ref 0; below
+    zero entropy its bonus is negative, so every step survived costs alpha |A| at the target entropy -|A| and an
+    episode that ends early pays. entropy_ref = the target entropy makes the bonus zero on average there."""
+    return q_next - alpha * (log_pi_next + entropy_ref)
 
 
 def critic_target(reward, q_next, terminal, gamma, terminal_value):
@@ -615,6 +624,8 @@ def load_expert(args: Args, obs_dim: int, act_dim: int) -> dict:
 # fields that never change what a run computes; a longer --total-timesteps is allowed (the D_gen schedule
 # then stretches to the new budget); any other change is refused on --resume
 RESUME_IGNORES = ("resume", "log_every", "checkpoint_every", "run_dir")
+# what a run whose args.json predates a flag did: it is compared with this, not with today's default
+ABSENT_MEANS = {"entropy_bonus": "sac"}
 EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr", "R_corr", "model_error",
                "disc_loss", "expert_D", "policy_D", "absorbing_logit", "alpha", "synthetic_ratio", "entropy_real", "entropy_gen", "sps", "wall_s"]
 
@@ -957,7 +968,9 @@ def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, 
     alpha = sac.log_alpha.detach().exp() + extra_alpha
     with torch.no_grad():
         a2, log_pi2 = sac.actor.sample(*sac.actor(next_obs))
-        q_next = torch.min(sac.qf1_t(next_obs, a2), sac.qf2_t(next_obs, a2)) - alpha * log_pi2
+        entropy_ref = sac.target_entropy if args.entropy_bonus == "target-centred" else 0.0
+        q_next = soft_next_value(torch.min(sac.qf1_t(next_obs, a2), sac.qf2_t(next_obs, a2)), log_pi2,
+                                 0.0 if args.entropy_bonus == "none" else alpha, entropy_ref)
         target = critic_target(reward, q_next, term, args.gamma, v_abs)
     q_params = sac.q_opt.param_groups[0]["params"]
     q_loss = kernels.critic_loss(sac.qf1, sac.qf2, obs, act, target)
@@ -1079,7 +1092,7 @@ def open_run(args: Args):
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
     remove_stale_tmp(run_dir)
     ck = load_checkpoint(ckpt_path)
-    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+    defaults = {f.name: f.default for f in dataclasses.fields(Args)} | ABSENT_MEANS
     changed, note = check_resume_args(ck["args"], dataclasses.asdict(args), ignore=RESUME_IGNORES, defaults=defaults)
     if changed:
         raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was written with; "

@@ -97,3 +97,24 @@ def test_expert_table_has_the_paper_column_from_the_repository(capsys):
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| ") and "-v4" in r]
     assert len(rows) == 10 and not [r for r in rows if "n/a" in r]
     assert expert_table.PAPER.is_relative_to(ROOT)
+
+
+def test_learned_reward_table_rebuilds_from_the_committed_networks(capsys, monkeypatch):
+    """results/mujoco/idp_falling/learned_reward.md is what the script makes of the committed nets.pt files."""
+    import learned_reward_along_episodes as lr
+
+    monkeypatch.chdir(ROOT)
+    runs = ["results/mujoco/defaults_check/runs/idp_defaults_seed0", "results/mujoco/idp_falling/runs/idp_mask_seed0",
+            "results/mujoco/idp_falling/runs/idp_mask_centred_seed0"]
+    out = ""
+    for run in runs:
+        assert lr.main(lr.Cli(run_dir=Path(run))) == 0
+        out += capsys.readouterr().out + "\n"
+    assert out == (ROOT / "results" / "mujoco" / "idp_falling" / "learned_reward.md").read_text()
+
+
+def test_learned_reward_script_refuses_a_folder_without_a_run(tmp_path, capsys):
+    import learned_reward_along_episodes as lr
+
+    assert lr.run_cli(lr.main, lr.Cli, [str(tmp_path)]) == 2
+    assert capsys.readouterr().err.count("\n") == 1

@@ -18,6 +18,7 @@ import torch
 
 import meirl_mujoco as mm
 import mujoco_demos as md
+from runfiles import atomic_save
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = "InvertedPendulum-v4"
@@ -107,6 +108,16 @@ def test_critic_target_terminal_vs_truncated():
     assert t.squeeze(-1).tolist() == pytest.approx([1 + 9.0, 1 - 4.5])
     t_mask = mm.critic_target(r, q_next, terminated, 0.9, torch.zeros(1))
     assert t_mask.squeeze(-1).tolist() == pytest.approx([10.0, 1.0])
+
+
+def test_soft_next_value_sac_and_target_centred():
+    q, log_pi = torch.tensor([[10.0], [10.0]]), torch.tensor([[3.0], [1.0]])  # entropy estimates -3 and -1
+    sac = mm.soft_next_value(q, log_pi, 0.5, 0.0)
+    assert sac.squeeze(-1).tolist() == pytest.approx([8.5, 9.5])  # below zero entropy the bonus is negative
+    centred = mm.soft_next_value(q, log_pi, 0.5, -1.0)  # target entropy -|A| = -1
+    assert centred.squeeze(-1).tolist() == pytest.approx([9.0, 10.0])  # at the target (log pi = 1) the bonus is 0
+    # a survived step is worth alpha |A| more than under SAC, whatever the action: the actor's loss is unchanged
+    assert (centred - sac).squeeze(-1).tolist() == pytest.approx([0.5, 0.5])
 
 
 def test_policy_reward_equals_logit():
@@ -344,6 +355,19 @@ def test_resume_continues_where_it_stopped(demo, tmp_path):
     assert (run / "args.json").read_text() == before
     with pytest.raises(ValueError, match="different --reward-shaping"):
         mm.main(tiny_args(demo, run, total_timesteps=100, resume=True, reward_shaping="none"))
+
+
+def test_resume_of_a_record_without_a_newer_flag_compares_with_what_it_did(demo, tmp_path):
+    """A run recorded before --entropy-bonus existed ran SAC's bonus: resuming it with another value is refused."""
+    run = tmp_path / "run"
+    mm.main(tiny_args(demo, run, total_timesteps=40))
+    path = run / "checkpoint.pt"
+    ck = torch.load(path, weights_only=False)
+    del ck["args"]["entropy_bonus"]
+    atomic_save(ck, path)
+    with pytest.raises(ValueError, match="different --entropy-bonus"):
+        mm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="target-centred"))
+    assert mm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="sac"))["steps"] == 20
 
 
 # ---- bad input ----

@@ -1,0 +1,126 @@
+"""Does a run's learned reward pay for ending the episode early? Reads a run's checkpoint, no training.
+
+    python scripts/learned_reward_along_episodes.py runs/idp/idp_mask_seed0 --episodes 10
+    python scripts/learned_reward_along_episodes.py RUN --extract RUN/nets.pt   # keep what it reads (small)
+
+Scores, under the run's learned SAC reward, (1) the expert's demonstrations, (2) episodes of the
+run's own deterministic policy on the true noisy env, and prints per source: episode length, the
+learned reward per step (split into the first steps of the episode and its last three), and the
+discounted learned return sum_t gamma^t r_t including the absorbing state's value after a fall
+(--terminal-handling absorbing) or nothing (mask). A source whose discounted learned return is
+higher while its episodes are shorter is the evidence that falling pays under that reward.
+
+f here uses the observed next state, f = R + gamma (1 - done) phi(s') - phi(s) (the
+sampled-next-state estimate), not the model's expectation E_T[phi(s')] the run trained with: an
+approximation, stated in the output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import meirl_mujoco as mm  # noqa: E402
+from runfiles import UsageError, atomic_save, load_checkpoint, run_cli  # noqa: E402
+
+
+@dataclasses.dataclass
+class Cli:
+    run_dir: tyro.conf.Positional[Path]
+    """a meirl_mujoco.py run folder holding args.json and checkpoint.pt (or the nets.pt --extract wrote)"""
+    episodes: int = 10
+    """episodes of the run's policy to score (seeds from the evaluation's base)"""
+    extract: Path | None = None
+    """also write the actor and reward networks (all this script reads) to this new file"""
+
+
+NETS = ("step", "actor", "reward_net", "potential_net", "absorbing", "disc_norm")
+
+
+def learned_rewards(shaped, actor, args, obs, act, next_obs, term):
+    """The run's SAC reward of each transition (the observed s' stands in for E_T)."""
+    with torch.no_grad():
+        f = shaped(obs, act, next_obs[None], term.view(1, -1))
+        log_pi = actor.log_prob(*actor(obs), act)
+        return mm.policy_reward_from_logit(mm.discriminator_logit(f, log_pi, args.disc_form), f,
+                                           args.policy_reward).squeeze(-1).numpy()
+
+
+def summarise(name, episodes, r_abs, gamma):
+    """episodes: list of (rewards [T], terminated at the end)."""
+    lengths = [len(r) for r, _ in episodes]
+    disc = [float(np.sum(r * gamma ** np.arange(len(r)))) + (gamma ** len(r) * r_abs / (1 - gamma) if t else 0.0)
+            for r, t in episodes]
+    early = np.concatenate([r[:-3] for r, _ in episodes if len(r) > 3] or [np.array([np.nan])])
+    late = np.concatenate([r[-3:] for r, _ in episodes])
+    return (f"| {name} | {len(episodes)} | {np.mean(lengths):.1f} | {np.mean(early):.3f} | {np.mean(late):.3f} | "
+            f"{np.mean(disc):.2f} +- {np.std(disc):.2f} |")
+
+
+def main(cli: Cli) -> int:
+    ckpt = next((p for p in (cli.run_dir / "checkpoint.pt", cli.run_dir / "nets.pt") if p.is_file()), None)
+    if not (cli.run_dir / "args.json").is_file() or ckpt is None:
+        raise UsageError(f"{cli.run_dir} holds no args.json and checkpoint.pt (or nets.pt) of a meirl_mujoco.py run")
+    if cli.extract is not None and cli.extract.exists():
+        raise UsageError(f"{cli.extract} exists; choose a new file for --extract")
+    stored = json.loads((cli.run_dir / "args.json").read_text())
+    known = {f.name for f in dataclasses.fields(mm.Args)}
+    args = mm.resolve_defaults(mm.Args(**{k: v for k, v in stored.items() if k in known} | {"resume": False}))
+    ck = load_checkpoint(ckpt) if ckpt.name == "checkpoint.pt" else torch.load(ckpt, weights_only=True)
+    if cli.extract is not None:
+        atomic_save({k: ck[k] for k in NETS}, cli.extract, checkpoint=False)
+    env = mm.make_env(args)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    actor = mm.Actor(obs_dim, act_dim, low, high, args.policy_hidden)
+    actor.load_state_dict(ck["actor"])
+    shaped = mm.ShapedReward(obs_dim, act_dim, args.disc_hidden, args.reward_shaping, args.gamma,
+                             torch.as_tensor((high - low) / 2), torch.as_tensor((high + low) / 2))
+    for name, module in shaped.parts().items():
+        module.load_state_dict(ck[name])
+    absorbing = args.terminal_handling == "absorbing"
+    r_abs = float(mm.absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward)) if absorbing else 0.0
+
+    expert = mm.load_expert(args, obs_dim, act_dim)
+    term_exp = expert["terminated"].view(-1).numpy()
+    # an episode ends where the next row does not continue it (a termination or a time-limit truncation)
+    breaks = ~np.all(np.isclose(expert["next_obs"][:-1].numpy(), expert["obs"][1:].numpy()), axis=1)
+    ends = np.r_[np.flatnonzero(breaks | term_exp[:-1]), len(term_exp) - 1]
+    starts = np.r_[0, ends[:-1] + 1]
+    r_exp = learned_rewards(shaped, actor, args, expert["obs"], expert["actions"], expert["next_obs"],
+                            expert["terminated"])
+    exp_eps = [(r_exp[s:e + 1], bool(term_exp[e])) for s, e in zip(starts, ends)]
+
+    pol_eps = []
+    for i in range(cli.episodes):
+        o, _ = env.reset(seed=mm.EVAL_SEED_BASE + i)
+        rows, done, term = [], False, False
+        while not done:
+            with torch.no_grad():
+                a = actor.deterministic(actor(torch.as_tensor(o, dtype=torch.float32)[None])[0])[0].numpy()
+            o2, _, term, trunc, _ = env.step(a)
+            rows.append((o, a, o2, term))
+            o, done = o2, term or trunc
+        cols = [torch.as_tensor(np.array(c), dtype=torch.float32) for c in zip(*rows)]
+        pol_eps.append((learned_rewards(shaped, actor, args, *cols[:3], cols[3].bool()), bool(term)))
+
+    print(f"{cli.run_dir}: step {ck['step']}, {args.env_id}, --terminal-handling {args.terminal_handling}, "
+          f"--policy-reward {args.policy_reward}; absorbing reward per step {r_abs:.3f}; f from the observed s'")
+    print("| source | episodes | mean length | reward per step, before the last 3 | last 3 steps | "
+          "discounted learned return |")
+    print("|---|---:|---:|---:|---:|---:|")
+    print(summarise("expert demonstrations", exp_eps, r_abs, args.gamma))
+    print(summarise("the run's policy, deterministic", pol_eps, r_abs, args.gamma))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main, Cli))

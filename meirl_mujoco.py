@@ -100,6 +100,10 @@ class Args:
     """critic learning rate"""
     alpha_lr: float = 3e-4
     """entropy-coefficient learning rate (target entropy -|A|)"""
+    autotune: bool = True
+    """tune the entropy coefficient alpha to the target entropy; off: alpha stays at --alpha"""
+    alpha: float = 1.0
+    """initial entropy coefficient (the fixed one with --no-autotune)"""
     entropy_bonus: Literal["sac", "target-centred", "none"] = "sac"
     """critic target's entropy term: sac -alpha log pi; target-centred -alpha (log pi + H_target); none"""
     max_grad_norm: float = 10.0
@@ -236,7 +240,7 @@ def validate(args: Args) -> None:
     for name in ("gamma", "tau"):
         if not 0.0 < getattr(args, name) <= 1.0:
             raise UsageError(f"--{name} must be in (0, 1], got {getattr(args, name)}")
-    for name in ("policy_lr", "q_lr", "alpha_lr", "disc_lr", "absorbing_lr", "model_lr", "max_grad_norm"):
+    for name in ("policy_lr", "q_lr", "alpha_lr", "alpha", "disc_lr", "absorbing_lr", "model_lr", "max_grad_norm"):
         if not getattr(args, name) > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.policy_reward == "soft-logit" and args.disc_form != "airl":
@@ -730,7 +734,7 @@ def make_sac(args: Args, obs_dim, act_dim, low, high) -> SAC:
     qf1_t.load_state_dict(qf1.state_dict())
     qf2_t.load_state_dict(qf2.state_dict())
     q_opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=args.q_lr, fused=True)
-    log_alpha = torch.zeros(1, requires_grad=True)
+    log_alpha = torch.full((1,), math.log(args.alpha), requires_grad=True)
     return SAC(actor, qf1, qf2, qf1_t, qf2_t, q_opt, torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True),
                log_alpha, torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True), -float(act_dim))
 
@@ -984,10 +988,11 @@ def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, 
     loss.backward()
     nn.utils.clip_grad_norm_(sac.actor.parameters(), args.max_grad_norm, foreach=True)
     sac.actor_opt.step()
-    alpha_loss = -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean()
-    sac.alpha_opt.zero_grad(set_to_none=True)
-    alpha_loss.backward()
-    sac.alpha_opt.step()
+    if args.autotune:
+        alpha_loss = -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean()
+        sac.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        sac.alpha_opt.step()
     n_real = int((rows < 2 * batch.n_expert).sum()) if batch.n_expert else len(rows)
     with torch.no_grad():
         torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()], q_params, args.tau)

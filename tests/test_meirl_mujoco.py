@@ -481,3 +481,12 @@ def test_training_episode_seeds_are_disjoint_from_demos_and_evaluation():
     assert len(seeds) == 6000  # no two runs of the paper's seeds share an episode
     assert not seeds & set(range(100_000))  # demonstrations use seeds 0, 1, ...
     assert not seeds & set(range(mm.EVAL_SEED_BASE, mm.EVAL_SEED_BASE + 1000))
+
+
+def test_no_autotune_keeps_alpha_fixed(demo, tmp_path):
+    mm.main(tiny_args(demo, tmp_path / "fixed", autotune=False, alpha=0.2))
+    ck = torch.load(tmp_path / "fixed" / "checkpoint.pt", weights_only=False)
+    assert ck["log_alpha"].item() == pytest.approx(math.log(0.2), abs=1e-7)
+    mm.main(tiny_args(demo, tmp_path / "tuned", alpha=0.2))
+    tuned = torch.load(tmp_path / "tuned" / "checkpoint.pt", weights_only=False)["log_alpha"].item()
+    assert abs(tuned - math.log(0.2)) > 1e-6  # starts at --alpha, then tuned

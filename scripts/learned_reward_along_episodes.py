@@ -7,7 +7,8 @@ Scores, under the run's learned SAC reward, (1) the expert's demonstrations, (2)
 run's own deterministic policy on the true noisy env, and prints per source: episode length, the
 learned reward per step (split into the first steps of the episode and its last three), and the
 discounted learned return sum_t gamma^t r_t including the absorbing state's value after a fall
-(--terminal-handling absorbing) or nothing (mask). A source whose discounted learned return is
+(--terminal-handling absorbing) or nothing (mask), and the run's critic Q on the expert's (s, a): the
+value it should approximate is of the size of those returns. A source whose discounted learned return is
 higher while its episodes are shorter is the evidence that falling pays under that reward.
 
 f here uses the observed next state, f = R + gamma (1 - done) phi(s') - phi(s) (the
@@ -42,7 +43,7 @@ class Cli:
     """also write the actor and reward networks (all this script reads) to this new file"""
 
 
-NETS = ("step", "actor", "reward_net", "potential_net", "absorbing", "disc_norm")
+NETS = ("step", "actor", "qf1", "reward_net", "potential_net", "absorbing", "disc_norm")
 
 
 def learned_rewards(shaped, actor, args, obs, act, next_obs, term):
@@ -63,6 +64,18 @@ def summarise(name, episodes, r_abs, gamma):
     late = np.concatenate([r[-3:] for r, _ in episodes])
     return (f"| {name} | {len(episodes)} | {np.mean(lengths):.1f} | {np.mean(early):.3f} | {np.mean(late):.3f} | "
             f"{np.mean(disc):.2f} +- {np.std(disc):.2f} |")
+
+
+def critic_line(qf1, expert, exp_eps, starts, low, high) -> str:
+    """The critic's Q at the expert's (s, a), beside the discounted learned returns it should match, and Q at
+    the expert's first states for constant actions from the lower to the upper bound (all dimensions alike)."""
+    obs0 = expert["obs"][starts]
+    with torch.no_grad():
+        q_expert = float(qf1(expert["obs"], expert["actions"]).mean())
+        sweep = [float(qf1(obs0, torch.as_tensor(low + c * (high - low), dtype=torch.float32).expand(len(obs0), -1)).mean())
+                 for c in np.linspace(0.0, 1.0, 5)]
+    return (f"critic: mean Q(s_E, a_E) {q_expert:.1f}; at the expert's first states, constant actions from the lower "
+            f"to the upper bound: {', '.join(f'{q:.1f}' for q in sweep)}")
 
 
 def main(cli: Cli) -> int:
@@ -86,6 +99,8 @@ def main(cli: Cli) -> int:
                              torch.as_tensor((high - low) / 2), torch.as_tensor((high + low) / 2))
     for name, module in shaped.parts().items():
         module.load_state_dict(ck[name])
+    qf1 = mm.SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
+    qf1.load_state_dict(ck["qf1"])
     absorbing = args.terminal_handling == "absorbing"
     r_abs = float(mm.absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward)) if absorbing else 0.0
 
@@ -114,6 +129,7 @@ def main(cli: Cli) -> int:
 
     print(f"{cli.run_dir}: step {ck['step']}, {args.env_id}, --terminal-handling {args.terminal_handling}, "
           f"--policy-reward {args.policy_reward}; absorbing reward per step {r_abs:.3f}; f from the observed s'")
+    print(critic_line(qf1, expert, exp_eps, starts, low, high))
     print("| source | episodes | mean length | reward per step, before the last 3 | last 3 steps | "
           "discounted learned return |")
     print("|---|---:|---:|---:|---:|---:|")

@@ -105,7 +105,7 @@ def test_learned_reward_table_rebuilds_from_the_committed_networks(capsys, monke
 
     monkeypatch.chdir(ROOT)
     runs = ["results/mujoco/defaults_check/runs/idp_defaults_seed0", "results/mujoco/idp_falling/runs/idp_mask_seed0",
-            "results/mujoco/idp_falling/runs/idp_mask_centred_seed0"]
+            "results/mujoco/idp_falling/runs/idp_mask_centred_seed0", "results/mujoco/idp_falling/runs/idp_norollouts_seed0"]
     out = ""
     for run in runs:
         assert lr.main(lr.Cli(run_dir=Path(run))) == 0

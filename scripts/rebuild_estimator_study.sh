@@ -12,7 +12,8 @@ $PY scripts/mujoco_study.py --env-id Hopper-v4 --max-step 100000 --out $S/hopper
     "ME-IRL=$S/runs/gail_gp10_seed*" "DAC=$S/runs/dac_seed*" \
     "ME-IRL former defaults=$R/ME-IRL/seed*" "ME-IRL former defaults + GP 10=$R/ME-IRL-GP10/seed*"
 $PY scripts/mujoco_study.py --env-id Hopper-v4 --max-step 150000 --out $S/hopper_seed0_150k --group "ME-IRL=$S/runs/gail_gp10_seed0"
-$PY scripts/mujoco_study.py --env-id Hopper-v4 --max-step 300000 --out $S/hopper_300k --group "ME-IRL=$S/runs/gail_gp10_seed*"
+$PY scripts/mujoco_study.py --env-id Hopper-v4 --max-step 300000 --out $S/hopper_300k --group \
+    "ME-IRL (seeds 0 5 10)=$S/runs/gail_gp10_seed*" "ME-IRL (seeds 5 10)=$S/runs/gail_gp10_seed[1-9]*" "DAC (100k steps)=$S/runs/dac_seed*"
 $PY scripts/hopper_diagnostics.py $S/runs/*/ $R/*/seed0/ > $S/diagnostics.md
 $PY scripts/expert_saturation.py --env-id Hopper-v4 > $S/expert_saturation.md
 $PY scripts/mujoco_study.py --env-id InvertedPendulum-v4 --max-step 30000 --out $D/inverted_pendulum --group \

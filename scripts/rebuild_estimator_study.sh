@@ -36,5 +36,5 @@ $PY scripts/mujoco_study.py --env-id InvertedDoublePendulum-v4 --out results/muj
     "mask, target-centred=$I/idp_mask_centred_seed0" "mask, no entropy term=$I/idp_mask_noent_seed0" \
     "alpha fixed at 1=$I/idp_alpha1_seed0" "gradient penalty 0=$I/idp_gp0_seed0" \
     "airl, soft-logit=$I/idp_airl_softlogit_seed0" "former estimator=$I/idp_former_seed0" \
-    "no model rollouts=$I/idp_norollouts_seed0" "former estimator, commit 3051216=$I/former_commit_3051216_seed0" "former estimator, commit 3f85a0c~1=$I/former_commit_3f85a0c_1_seed0" \
+    "no model rollouts=$I/idp_norollouts_seed*" "former estimator, commit 3051216=$I/former_commit_3051216_seed0" "former estimator, commit 3f85a0c~1=$I/former_commit_3f85a0c_1_seed0" \
     "former estimator, committed 100k runs=results/mujoco/paper_budget/runs/InvertedDoublePendulum-v4/ME-IRL/seed*"

@@ -342,6 +342,11 @@ def policy_reward_from_logit(logit, f, kind: str):
     return logit if kind == "logit" else f
 
 
+def sac_reward(f, log_pi, args: Args):
+    """Step 3's reward of rows with shaped reward f and log pi(a|s): --disc-form's logit, then --policy-reward."""
+    return policy_reward_from_logit(discriminator_logit(f, log_pi, args.disc_form), f, args.policy_reward)
+
+
 def absorbing_reward(logit_abs, kind: str):
     """Reward of the absorbing state from its logit: no action is taken there, so no log pi term."""
     return F.softplus(logit_abs) if kind == "gail" else logit_abs
@@ -610,7 +615,7 @@ class ReplayBuffer:
 
 
 def load_expert(args: Args, obs_dim: int, act_dim: int) -> dict:
-    """D_exp: the first num_expert_trajs episodes of the demonstrations, as tensors."""
+    """D_exp: the first num_expert_trajs episodes of the demonstrations, as tensors (and their start rows)."""
     demos = get_demonstrations(args.env_id, args.noise_std, args.num_expert_trajs, args.demo_seed, args.noise_mode,
                                args.demo_path)
     starts = demos["episode_starts"]
@@ -622,6 +627,7 @@ def load_expert(args: Args, obs_dim: int, act_dim: int) -> dict:
             "actions": torch.as_tensor(demos["actions"][:end], dtype=torch.float32),
             "next_obs": torch.as_tensor(demos["next_observations"][:end], dtype=torch.float32),
             "terminated": torch.as_tensor(demos["terminated"][:end], dtype=torch.bool).view(-1, 1),
+            "episode_starts": np.asarray(starts[: args.num_expert_trajs]),
             "return_mean": float(np.mean(demos["episode_returns"][: args.num_expert_trajs]))}
 
 
@@ -937,7 +943,7 @@ def learned_reward(shaped: ShapedReward, inputs, sac_rows, args: Args):
     """Step 3's reward of SAC's rows from the updated discriminator (Section 4.1 and --policy-reward)."""
     obs, act, next_s, next_term, _, log_pi, _ = inputs
     f = shaped(obs[sac_rows], act[sac_rows], next_s[:, sac_rows], next_term[:, sac_rows])
-    return policy_reward_from_logit(discriminator_logit(f, log_pi[sac_rows], args.disc_form), f, args.policy_reward)
+    return sac_reward(f, log_pi[sac_rows], args)
 
 
 def critic_loss(qf1, qf2, obs, act, target):
@@ -1004,34 +1010,42 @@ def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, 
 # ----------------------------------------------------------------------------------------------
 # Evaluation, logging, checkpoints
 # ----------------------------------------------------------------------------------------------
-def evaluate(eval_env, actor: Actor, shaped: ShapedReward | None, model, is_terminal, args: Args):
-    """Deterministic policy on the true (noisy) env, the same episodes every time; with a discriminator, the
-    learned-vs-true reward correlation on these rollouts (of the SAC reward, and of R alone)."""
-    rets, traj = [], {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}
-    for i in range(args.eval_episodes):
-        o, _ = eval_env.reset(seed=EVAL_SEED_BASE + i)
-        done, ret = False, 0.0
+def deterministic_episodes(env, actor: Actor, episodes: int) -> list[dict]:
+    """The deterministic policy on the true (noisy) env, on the evaluation's episode seeds (the same episodes every
+    time): per episode, arrays obs, act, next_obs, term, rew and its return."""
+    out = []
+    for i in range(episodes):
+        o, _ = env.reset(seed=EVAL_SEED_BASE + i)
+        ep, done, ret = {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}, False, 0.0
         while not done:
             with torch.no_grad():
                 a = actor.deterministic(actor(torch.as_tensor(o, dtype=torch.float32)[None])[0])[0].numpy()
-            o2, r, term, trunc, _ = eval_env.step(a)
-            for k, v in zip(traj, (o, a, o2, term, r)):
-                traj[k].append(v)
+            o2, r, term, trunc, _ = env.step(a)
+            for k, v in zip(ep, (o, a, o2, term, r)):
+                ep[k].append(v)
             ret += r
             o, done = o2, term or trunc
-        rets.append(ret)
+        out.append({**{k: np.asarray(v) for k, v in ep.items()}, "return": ret})
+    return out
+
+
+def evaluate(eval_env, actor: Actor, shaped: ShapedReward | None, model, is_terminal, args: Args):
+    """Deterministic policy on the true (noisy) env, the same episodes every time; with a discriminator, the
+    learned-vs-true reward correlation on these rollouts (of the SAC reward, and of R alone)."""
+    episodes = deterministic_episodes(eval_env, actor, args.eval_episodes)
+    rets = np.asarray([e["return"] for e in episodes])
     corr, r_corr = float("nan"), float("nan")
     if shaped is not None:
-        o, a, o2 = (torch.as_tensor(np.asarray(traj[k]), dtype=torch.float32) for k in ("obs", "act", "next_obs"))
-        d = torch.as_tensor(np.asarray(traj["term"]), dtype=torch.bool).view(-1, 1)
+        traj = {k: np.concatenate([e[k] for e in episodes]) for k in ("obs", "act", "next_obs", "term", "rew")}
+        o, a, o2 = (torch.as_tensor(traj[k], dtype=torch.float32) for k in ("obs", "act", "next_obs"))
+        d = torch.as_tensor(traj["term"], dtype=torch.bool).view(-1, 1)
         with torch.no_grad():
             f = shaped(o, a, *next_states_for_f(args.reward_shaping, model, is_terminal, o, a, o2, d,
                                                 args.num_next_state_samples))
-            learned = policy_reward_from_logit(discriminator_logit(f, actor.log_prob(*actor(o), a), args.disc_form),
-                                               f, args.policy_reward)
+            learned = sac_reward(f, actor.log_prob(*actor(o), a), args)
             corr = pearson(learned.squeeze(-1).numpy(), traj["rew"])
             r_corr = pearson(shaped.R(o, a).squeeze(-1).numpy(), traj["rew"])
-    return np.asarray(rets), corr, r_corr
+    return rets, corr, r_corr
 
 
 def eval_row(step, rets, corr, r_corr, best_return, model_error, last, absorbing_logit, alpha, ratio, sps,

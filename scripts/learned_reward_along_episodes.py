@@ -50,9 +50,7 @@ def learned_rewards(shaped, actor, args, obs, act, next_obs, term):
     """The run's SAC reward of each transition (the observed s' stands in for E_T)."""
     with torch.no_grad():
         f = shaped(obs, act, next_obs[None], term.view(1, -1))
-        log_pi = actor.log_prob(*actor(obs), act)
-        return mm.policy_reward_from_logit(mm.discriminator_logit(f, log_pi, args.disc_form), f,
-                                           args.policy_reward).squeeze(-1).numpy()
+        return mm.sac_reward(f, actor.log_prob(*actor(obs), act), args).squeeze(-1).numpy()
 
 
 def summarise(name, episodes, r_abs, gamma):
@@ -66,7 +64,7 @@ def summarise(name, episodes, r_abs, gamma):
             f"{np.mean(disc):.2f} +- {np.std(disc):.2f} |")
 
 
-def critic_line(qf1, expert, exp_eps, starts, low, high) -> str:
+def critic_line(qf1, expert, starts, low, high) -> str:
     """The critic's Q at the expert's (s, a), beside the discounted learned returns it should match, and Q at
     the expert's first states for constant actions from the lower to the upper bound (all dimensions alike)."""
     obs0 = expert["obs"][starts]
@@ -93,43 +91,34 @@ def main(cli: Cli) -> int:
     env = mm.make_env(args)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
-    actor = mm.Actor(obs_dim, act_dim, low, high, args.policy_hidden)
+    sac = mm.make_sac(args, obs_dim, act_dim, low, high)  # the run's network sizes, as it built them
+    actor, qf1 = sac.actor, sac.qf1
     actor.load_state_dict(ck["actor"])
+    qf1.load_state_dict(ck["qf1"])
     shaped = mm.ShapedReward(obs_dim, act_dim, args.disc_hidden, args.reward_shaping, args.gamma,
-                             torch.as_tensor((high - low) / 2), torch.as_tensor((high + low) / 2))
+                             actor.action_scale, actor.action_bias)
     for name, module in shaped.parts().items():
         module.load_state_dict(ck[name])
-    qf1 = mm.SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
-    qf1.load_state_dict(ck["qf1"])
     absorbing = args.terminal_handling == "absorbing"
     r_abs = float(mm.absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward)) if absorbing else 0.0
 
     expert = mm.load_expert(args, obs_dim, act_dim)
     term_exp = expert["terminated"].view(-1).numpy()
-    # an episode ends where the next row does not continue it (a termination or a time-limit truncation)
-    breaks = ~np.all(np.isclose(expert["next_obs"][:-1].numpy(), expert["obs"][1:].numpy()), axis=1)
-    ends = np.r_[np.flatnonzero(breaks | term_exp[:-1]), len(term_exp) - 1]
-    starts = np.r_[0, ends[:-1] + 1]
+    starts = expert["episode_starts"]
+    ends = np.r_[starts[1:] - 1, len(term_exp) - 1]
     r_exp = learned_rewards(shaped, actor, args, expert["obs"], expert["actions"], expert["next_obs"],
                             expert["terminated"])
     exp_eps = [(r_exp[s:e + 1], bool(term_exp[e])) for s, e in zip(starts, ends)]
 
     pol_eps = []
-    for i in range(cli.episodes):
-        o, _ = env.reset(seed=mm.EVAL_SEED_BASE + i)
-        rows, done, term = [], False, False
-        while not done:
-            with torch.no_grad():
-                a = actor.deterministic(actor(torch.as_tensor(o, dtype=torch.float32)[None])[0])[0].numpy()
-            o2, _, term, trunc, _ = env.step(a)
-            rows.append((o, a, o2, term))
-            o, done = o2, term or trunc
-        cols = [torch.as_tensor(np.array(c), dtype=torch.float32) for c in zip(*rows)]
-        pol_eps.append((learned_rewards(shaped, actor, args, *cols[:3], cols[3].bool()), bool(term)))
+    for ep in mm.deterministic_episodes(env, actor, cli.episodes):
+        cols = [torch.as_tensor(ep[k], dtype=torch.float32) for k in ("obs", "act", "next_obs")]
+        term = torch.as_tensor(ep["term"], dtype=torch.bool)
+        pol_eps.append((learned_rewards(shaped, actor, args, *cols, term), bool(ep["term"][-1])))
 
     print(f"{cli.run_dir}: step {ck['step']}, {args.env_id}, --terminal-handling {args.terminal_handling}, "
           f"--policy-reward {args.policy_reward}; absorbing reward per step {r_abs:.3f}; f from the observed s'")
-    print(critic_line(qf1, expert, exp_eps, starts, low, high))
+    print(critic_line(qf1, expert, starts, low, high))
     print("| source | episodes | mean length | reward per step, before the last 3 | last 3 steps | "
           "discounted learned return |")
     print("|---|---:|---:|---:|---:|---:|")

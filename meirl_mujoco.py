@@ -77,6 +77,8 @@ class Args:
     """learning rate of the absorbing state's logit"""
     disc_negatives: Literal["policy-actions", "replay"] = "policy-actions"
     """discriminator negatives: D_env states with actions of the current pi, or the stored replay actions"""
+    disc_synthetic: bool = False
+    """the discriminator's policy side is SAC's batch, D_gen rows included (Section 3); off: D_env rows only"""
     method: Literal["meirl", "meirl-paper", "dac"] = "meirl"
     """meirl: the flags below; meirl-paper: the paper's literal estimator; dac: faithful DAC on SAC"""
     disc_form: Literal["airl", "gail"] = "gail"
@@ -488,8 +490,12 @@ class Normaliser(nn.Module):
         self.register_buffer("std", torch.ones(dim))
 
     def set(self, data):
+        """A (near-)constant dimension keeps unit scale, as in mbrl-lib's Normalizer: a floor such as 1e-3 would
+        turn the model's small errors there into inputs far outside the data, which compound over a rollout
+        (InvertedDoublePendulum's two constraint-force coordinates are 0 in every state)."""
+        std = data.std(0)
         self.mean.copy_(data.mean(0))
-        self.std.copy_(data.std(0).clamp_min(1e-3))
+        self.std.copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
 
     def forward(self, x):
         return (x - self.mean) / self.std
@@ -635,7 +641,7 @@ def load_expert(args: Args, obs_dim: int, act_dim: int) -> dict:
 # then stretches to the new budget); any other change is refused on --resume
 RESUME_IGNORES = ("resume", "log_every", "checkpoint_every", "run_dir")
 # what a run whose args.json predates a flag did: it is compared with this, not with today's default
-ABSENT_MEANS = {"entropy_bonus": "sac"}
+ABSENT_MEANS = {"entropy_bonus": "sac", "disc_synthetic": False}
 EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr", "R_corr", "model_error",
                "disc_loss", "expert_D", "policy_D", "absorbing_logit", "alpha", "synthetic_ratio", "entropy_real", "entropy_gen", "sps", "wall_s"]
 
@@ -894,17 +900,19 @@ def discriminator_inputs(shaped: ShapedReward, actor: Actor, model, is_terminal,
     """Rows f is needed for this step, with log pi(a|s) and the E_T samples: the batch's rows, plus (policy-
     actions) the D_env states with actions drawn from the current pi appended as the policy side, since
     D = exp f / (exp f + pi) is optimal at f* = log rho_E / rho only if its negatives come from this pi.
-    Returns (obs, actions, next samples, their terminal flags, terminated, log_pi, disc_rows)."""
+    With --disc-synthetic the policy side is SAC's rows, so R and phi are trained on the D_gen states whose
+    reward SAC bootstraps from. Returns (obs, actions, next samples, their terminal flags, terminated, log_pi,
+    disc_rows)."""
     B = batch.n_expert
     obs, act, term = batch.obs, batch.actions, batch.terminated
     log_pi = actor.log_prob(mean, log_std, act)
-    next_obs, disc_rows = batch.next_obs, torch.arange(2 * B)
+    neg = batch.sac_rows if args.disc_synthetic else torch.arange(B, 2 * B)
+    next_obs, disc_rows = batch.next_obs, torch.cat([torch.arange(B), neg])
     if resample_negatives:
-        a_neg, log_pi_neg = negative_samples(actor, mean[B:2 * B], log_std[B:2 * B], act[B:2 * B],
-                                             args.disc_negatives)
+        a_neg, log_pi_neg = negative_samples(actor, mean[neg], log_std[neg], act[neg], args.disc_negatives)
         n = len(obs)
-        obs, act = torch.cat([obs, obs[B:2 * B]]), torch.cat([act, a_neg])
-        next_obs, term = torch.cat([next_obs, next_obs[B:2 * B]]), torch.cat([term, term[B:2 * B]])
+        obs, act = torch.cat([obs, obs[neg]]), torch.cat([act, a_neg])
+        next_obs, term = torch.cat([next_obs, next_obs[neg]]), torch.cat([term, term[neg]])
         log_pi = torch.cat([log_pi, log_pi_neg])
         disc_rows = torch.cat([torch.arange(B), torch.arange(n, n + B)])
     next_s, next_term = next_states_for_f(args.reward_shaping, model, is_terminal, obs, act, next_obs, term,
@@ -1122,15 +1130,21 @@ def open_run(args: Args):
 
 
 def run_info() -> dict:
-    """What made this run: the command line, the code's git commit (if in a git checkout) and the start time."""
+    """What made this run: the command line, the code's git commit and the tracked files that differed from it
+    (if in a git checkout), and the start time."""
     import subprocess
 
-    try:
-        commit = subprocess.run(["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
+    def git(*cmd):
+        try:
+            return subprocess.run(["git", "-C", str(Path(__file__).parent), *cmd], capture_output=True, text=True,
+                                  timeout=10).stdout
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "HEAD").strip() or None
+    changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines() if line.strip()]
     return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git_commit": commit,
+            "uncommitted_changes": changed if commit else None,
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 

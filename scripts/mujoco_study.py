@@ -94,12 +94,12 @@ def main(cli: Cli) -> int:
     if "Expert" in paper:
         lines += ["", f"The paper's expert on this task: {paper['Expert']:.1f}."]
     text = "\n".join(lines) + "\n"
-    print(text)
-    if cli.out:
+    if cli.out:  # the files first: a closed stdout (a pipe into head) must not leave them unwritten
         out = Path(cli.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".md").write_text(text)
         plot(groups, paper, cli.env_id, out.with_suffix(".png"))
+    print(text)
     return 0
 
 

@@ -26,7 +26,7 @@ if compgen -G "$D/runs/cheetah_defaults_seed*" > /dev/null; then
     $PY scripts/mujoco_study.py --env-id HalfCheetah-v4 --out $D/half_cheetah --group "ME-IRL=$D/runs/cheetah_defaults_seed*"
 fi
 for run in $D/runs/idp_defaults_seed0 results/mujoco/idp_falling/runs/idp_mask_seed0 results/mujoco/idp_falling/runs/idp_mask_centred_seed0 \
-        results/mujoco/idp_falling/runs/idp_norollouts_seed0; do
+        results/mujoco/idp_falling/runs/idp_norollouts_seed0 results/mujoco/idp_falling/runs/idp_unitscale_seed0; do
     $PY scripts/learned_reward_along_episodes.py $run
     echo
 done > results/mujoco/idp_falling/learned_reward.md
@@ -36,5 +36,6 @@ $PY scripts/mujoco_study.py --env-id InvertedDoublePendulum-v4 --out results/muj
     "mask, target-centred=$I/idp_mask_centred_seed0" "mask, no entropy term=$I/idp_mask_noent_seed0" \
     "alpha fixed at 1=$I/idp_alpha1_seed0" "gradient penalty 0=$I/idp_gp0_seed0" \
     "airl, soft-logit=$I/idp_airl_softlogit_seed0" "former estimator=$I/idp_former_seed0" \
-    "no model rollouts=$I/idp_norollouts_seed*" "former estimator, commit 3051216=$I/former_commit_3051216_seed0" "former estimator, commit 3f85a0c~1=$I/former_commit_3f85a0c_1_seed0" \
+    "no model rollouts=$I/idp_norollouts_seed*" "discriminator sees D_gen=$I/idp_discsyn_seed0" \
+    "constant coordinates at unit scale (the fix)=$I/idp_unitscale_seed0" "former estimator, commit 3051216=$I/former_commit_3051216_seed0" "former estimator, commit 3f85a0c~1=$I/former_commit_3f85a0c_1_seed0" \
     "former estimator, committed 100k runs=results/mujoco/paper_budget/runs/InvertedDoublePendulum-v4/ME-IRL/seed*"

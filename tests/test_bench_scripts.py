@@ -105,7 +105,8 @@ def test_learned_reward_table_rebuilds_from_the_committed_networks(capsys, monke
 
     monkeypatch.chdir(ROOT)
     runs = ["results/mujoco/defaults_check/runs/idp_defaults_seed0", "results/mujoco/idp_falling/runs/idp_mask_seed0",
-            "results/mujoco/idp_falling/runs/idp_mask_centred_seed0", "results/mujoco/idp_falling/runs/idp_norollouts_seed0"]
+            "results/mujoco/idp_falling/runs/idp_mask_centred_seed0", "results/mujoco/idp_falling/runs/idp_norollouts_seed0",
+            "results/mujoco/idp_falling/runs/idp_unitscale_seed0"]
     out = ""
     for run in runs:
         assert lr.main(lr.Cli(run_dir=Path(run))) == 0
@@ -117,4 +118,26 @@ def test_learned_reward_script_refuses_a_folder_without_a_run(tmp_path, capsys):
     import learned_reward_along_episodes as lr
 
     assert lr.run_cli(lr.main, lr.Cli, [str(tmp_path)]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_synthetic_states_share_outside_the_real_box(tmp_path, capsys):
+    """Hand values: the real box is [0, 1] x [0, 0]; of four synthetic states one leaves it in the first
+    coordinate (beyond the 10% margin) and two in the constant second one."""
+    import numpy as np
+    import synthetic_states as ss
+    from runfiles import atomic_save
+
+    real = np.array([[0.0, 0.0], [1.0, 0.0]], np.float32)
+    synth = np.array([[0.5, 0.0], [1.05, 0.0], [1.2, 0.0], [0.5, 0.01], [0.5, -0.01]], np.float32)[1:]
+    share, share_varying, per = ss.outside_share(real, synth, 0.1)
+    assert share == 0.75 and share_varying == 0.25 and per.tolist() == [0.25, 0.5]
+    run = tmp_path / "run"
+    run.mkdir()
+    atomic_save({"step": 7, "rb": {"size": 2, "obs": real, "next_obs": real},
+                 "gen": {"size": 4, "obs": synth, "next_obs": synth}}, run / "checkpoint.pt")
+    assert ss.main(ss.Cli(run_dirs=[run])) == 0
+    row = capsys.readouterr().out.splitlines()[-1]
+    assert "| 7 | 2 | 4 | 0.7500 | 0.2500 | 1 (0.500), 0 (0.250) |" in row
+    assert ss.run_cli(ss.main, ss.Cli, [str(tmp_path / "missing")]) == 2
     assert capsys.readouterr().err.count("\n") == 1

@@ -160,6 +160,40 @@ def test_negative_samples_come_from_the_current_policy():
         assert lp_r.mean() < lp.mean() - 1.0
 
 
+@pytest.mark.parametrize("negatives", ["policy-actions", "replay"])
+def test_disc_synthetic_puts_the_d_gen_rows_on_the_policy_side(negatives):
+    """The discriminator's policy side: D_env rows only, or with --disc-synthetic exactly SAC's rows
+    (the first n_real D_env rows and the D_gen rows), so R and phi train where SAC takes its reward."""
+    torch.manual_seed(0)
+    B, n_gen, obs_dim, act_dim = 4, 2, 3, 1
+    actor = mm.Actor(obs_dim, act_dim, -np.ones(1, np.float32), np.ones(1, np.float32), 8)
+    # expert rows hold 0, D_env rows 1, D_gen rows 2 in every coordinate
+    obs = torch.cat([torch.zeros(B, obs_dim), torch.ones(B, obs_dim), 2 * torch.ones(n_gen, obs_dim)])
+    act = torch.zeros(len(obs), act_dim)
+    sac_rows = torch.cat([torch.arange(B, 2 * B - n_gen), torch.arange(2 * B, 2 * B + n_gen)])
+    batch = mm.Batch(obs, act, obs.clone(), torch.zeros(len(obs), 1, dtype=torch.bool), torch.zeros(B), B, sac_rows)
+    mean, log_std = actor(obs)
+    sides = {}
+    for flag in (False, True):
+        args = mm.Args(env_id=ENV, reward_shaping="none", disc_synthetic=flag, disc_negatives=negatives)
+        o, _, _, _, _, _, rows = mm.discriminator_inputs(None, actor, None, None, batch, mean, log_std, args,
+                                                         negatives == "policy-actions")
+        assert len(rows) == 2 * B and (o[rows[:B]] == 0).all()
+        sides[flag] = o[rows[B:], 0].tolist()
+    assert sides[False] == [1.0] * B
+    assert sides[True] == [1.0] * (B - n_gen) + [2.0] * n_gen
+
+
+def test_normaliser_keeps_a_constant_coordinate_at_unit_scale():
+    """A coordinate that never varies (InvertedDoublePendulum's constraint forces) is centred, not divided by a
+    floor: an error of 0.01 there stays 0.01, where a 1e-3 floor made it 10 standard units."""
+    data = torch.stack([torch.tensor([0.0, 2.0, 4.0, 6.0]), torch.zeros(4)], -1)
+    norm = mm.Normaliser(2)
+    norm.set(data)
+    torch.testing.assert_close(norm.std, torch.tensor([float(data[:, 0].std()), 1.0]))
+    torch.testing.assert_close(norm(torch.tensor([[3.0, 0.01]])), torch.tensor([[0.0, 0.01]]))
+
+
 def test_expert_log_probs_finite_at_action_bounds():
     low, high = -np.ones(2, np.float32) * 3, np.ones(2, np.float32) * 3
     actor = mm.Actor(4, 2, low, high, 8)
@@ -298,7 +332,8 @@ COMBOS += [dict(plain_sac=True), dict(terminal_handling="mask"), dict(grad_penal
            dict(disc_negatives="replay"), dict(disc_negatives="replay", reward_shaping="none", grad_penalty=1.0),
            dict(policy_reward="soft-logit", disc_form="airl"), dict(rollout_sampling="mean"),
            dict(policy_reward="soft-logit", disc_form="airl", reward_shaping="none", model_rollouts=False),
-           dict(method="dac", model_action_ratio=0.0), dict(method="meirl-paper"), dict(disc_form="airl", terminal_handling="mask")]
+           dict(method="dac", model_action_ratio=0.0), dict(method="meirl-paper"), dict(disc_form="airl", terminal_handling="mask"),
+           dict(disc_synthetic=True), dict(disc_synthetic=True, disc_negatives="replay")]
 
 
 @pytest.mark.parametrize("flags", COMBOS, ids=lambda d: "-".join(f"{k}={v}" for k, v in d.items()))

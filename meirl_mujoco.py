@@ -35,11 +35,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from mujoco_demos import check_env_id, get_demonstrations
+from mujoco_demos import check_env_id, env_state, get_demonstrations, set_env_state
 from mujoco_demos import make_env as make_noisy_env
 from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
-                      remove_stale_tmp, run_cli, truncate_csv)
-from sac_expert import MaybeCompiled, env_state, rng_states, set_env_state, set_rng_states
+                      remove_stale_tmp, rng_states, run_cli, set_rng_states, truncate_csv)
+from sac_expert import MaybeCompiled
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]

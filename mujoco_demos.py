@@ -14,6 +14,7 @@ From Python (what meirl_mujoco.py uses):
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import Literal
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -113,6 +115,33 @@ def make_env(env_id: str, noise_std: float = 0.5, noise_mode: NoiseMode = "actio
         warnings.simplefilter("ignore")  # v4 deprecation warning: the paper uses v4 on purpose
         env = gym.make(env_id)
     return GaussianDynamicsNoise(env, noise_std, noise_mode)
+
+
+# ----------------------------------------------------------------------------------------------
+# The episode in progress, saved so that a resumed run continues it exactly
+# ----------------------------------------------------------------------------------------------
+MJ_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def env_state(env) -> dict:
+    """MuJoCo integration state, time-limit counter and every RNG of the noisy env."""
+    sim = env.unwrapped
+    mj = np.empty(mujoco.mj_stateSize(sim.model, MJ_STATE))
+    mujoco.mj_getState(sim.model, sim.data, mj, MJ_STATE)
+    return {"mujoco": mj, "elapsed_steps": env.env._elapsed_steps,
+            "noise_rng": copy.deepcopy(env.noise_rng.bit_generator.state),
+            "env_rng": copy.deepcopy(sim.np_random.bit_generator.state),
+            "action_space_rng": copy.deepcopy(env.action_space.np_random.bit_generator.state)}
+
+
+def set_env_state(env, s: dict) -> None:
+    """Restore what env_state saved."""
+    sim = env.unwrapped
+    mujoco.mj_setState(sim.model, sim.data, s["mujoco"], MJ_STATE)
+    env.env._elapsed_steps = s["elapsed_steps"]
+    env.noise_rng.bit_generator.state = s["noise_rng"]
+    sim.np_random.bit_generator.state = s["env_rng"]
+    env.action_space.np_random.bit_generator.state = s["action_space_rng"]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -151,6 +151,34 @@ def remove_stale_tmp(folder) -> list[Path]:
 
 
 # ----------------------------------------------------------------------------------------------
+# Random-number states, saved so that a resumed run draws what it would have drawn
+# ----------------------------------------------------------------------------------------------
+def rng_states(rng) -> dict:
+    """The run's numpy Generator and the global torch, numpy and Python states."""
+    import random
+
+    import numpy as np
+    import torch
+
+    return {"np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "numpy_global": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_states(rng, ck: dict) -> None:
+    """Restore what rng_states saved (a checkpoint without the global states restores the other two)."""
+    import random
+
+    import numpy as np
+    import torch
+
+    rng.bit_generator.state = ck["np_rng"]
+    torch.set_rng_state(ck["torch_rng"])
+    if "numpy_global" in ck:
+        np.random.set_state(ck["numpy_global"])
+        random.setstate(ck["python"])
+
+
+# ----------------------------------------------------------------------------------------------
 # Logs
 # ----------------------------------------------------------------------------------------------
 def _step_of(row: list[str]) -> float:

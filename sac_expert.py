@@ -19,7 +19,6 @@ Differences from cleanrl/sac_continuous_action.py that matter on gymnasium 1.x:
 
 from __future__ import annotations
 
-import copy
 import csv
 import dataclasses
 import json
@@ -30,7 +29,6 @@ import sys
 import time
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -38,7 +36,8 @@ import torch.nn.functional as F
 
 import mujoco_demos as md
 import runfiles as rf
-from runfiles import UsageError, run_cli
+from mujoco_demos import env_state, set_env_state
+from runfiles import UsageError, rng_states, run_cli, set_rng_states
 
 
 @dataclasses.dataclass
@@ -343,45 +342,6 @@ class SAC:
         with torch.no_grad():
             torch._foreach_mul_(self.q_target_params, 1 - a.tau)
             torch._foreach_add_(self.q_target_params, torch._foreach_mul(self.q_params, a.tau))
-
-
-# ----------------------------------------------------------------------------------------------
-# The episode in progress, saved so that a resumed run continues it exactly
-# ----------------------------------------------------------------------------------------------
-MJ_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
-
-
-def env_state(env) -> dict:
-    """MuJoCo integration state, time-limit counter and every RNG of the noisy env."""
-    sim = env.unwrapped
-    mj = np.empty(mujoco.mj_stateSize(sim.model, MJ_STATE))
-    mujoco.mj_getState(sim.model, sim.data, mj, MJ_STATE)
-    return {"mujoco": mj, "elapsed_steps": env.env._elapsed_steps,
-            "noise_rng": copy.deepcopy(env.noise_rng.bit_generator.state),
-            "env_rng": copy.deepcopy(sim.np_random.bit_generator.state),
-            "action_space_rng": copy.deepcopy(env.action_space.np_random.bit_generator.state)}
-
-
-def set_env_state(env, s: dict) -> None:
-    sim = env.unwrapped
-    mujoco.mj_setState(sim.model, sim.data, s["mujoco"], MJ_STATE)
-    env.env._elapsed_steps = s["elapsed_steps"]
-    env.noise_rng.bit_generator.state = s["noise_rng"]
-    sim.np_random.bit_generator.state = s["env_rng"]
-    env.action_space.np_random.bit_generator.state = s["action_space_rng"]
-
-
-def rng_states(rng: np.random.Generator) -> dict:
-    return {"np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-            "numpy_global": np.random.get_state(), "python": random.getstate()}
-
-
-def set_rng_states(rng: np.random.Generator, ck: dict) -> None:
-    rng.bit_generator.state = ck["np_rng"]
-    torch.set_rng_state(ck["torch_rng"])
-    if "numpy_global" in ck:
-        np.random.set_state(ck["numpy_global"])
-        random.setstate(ck["python"])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -13,17 +13,24 @@ $PY scripts/mujoco_study.py --env-id Hopper-v4 --max-step 100000 --out $S/hopper
     "ME-IRL former defaults=$R/ME-IRL/seed*" "ME-IRL former defaults + GP 10=$R/ME-IRL-GP10/seed*"
 $PY scripts/mujoco_study.py --env-id Hopper-v4 --max-step 150000 --out $S/hopper_seed0_150k --group "ME-IRL=$S/runs/gail_gp10_seed0"
 $PY scripts/mujoco_study.py --env-id Hopper-v4 --max-step 300000 --out $S/hopper_300k --group \
-    "ME-IRL (seeds 0 5 10)=$S/runs/gail_gp10_seed*" "ME-IRL (seeds 5 10)=$S/runs/gail_gp10_seed[1-9]*" "DAC (100k steps)=$S/runs/dac_seed*"
+    "ME-IRL=$S/runs/gail_gp10_seed*" "DAC=$S/runs/dac_seed*"
 $PY scripts/hopper_diagnostics.py $S/runs/*/ $R/*/seed0/ > $S/diagnostics.md
 $PY scripts/expert_saturation.py --env-id Hopper-v4 > $S/expert_saturation.md
 $PY scripts/mujoco_study.py --env-id InvertedPendulum-v4 --max-step 30000 --out $D/inverted_pendulum --group \
     "ME-IRL=$D/runs/ip_defaults_seed*" "ME-IRL former defaults=results/mujoco/paper_budget/runs/InvertedPendulum-v4/ME-IRL/seed*"
 $PY scripts/mujoco_study.py --env-id InvertedDoublePendulum-v4 --max-step 30000 --out $D/inverted_double_pendulum --group \
-    "ME-IRL=$D/runs/idp_defaults_seed*" \
+    "ME-IRL before the normaliser fix=$D/runs/idp_defaults_seed*" "ME-IRL=$D/runs/idp_100k_seed*" \
+    "ME-IRL former defaults=results/mujoco/paper_budget/runs/InvertedDoublePendulum-v4/ME-IRL/seed*" \
+    "DAC flag, former defaults=results/mujoco/paper_budget/runs/InvertedDoublePendulum-v4/DAC/seed*"
+$PY scripts/mujoco_study.py --env-id InvertedDoublePendulum-v4 --max-step 100000 --out $D/inverted_double_pendulum_100k --group \
+    "ME-IRL=$D/runs/idp_100k_seed*" \
     "ME-IRL former defaults=results/mujoco/paper_budget/runs/InvertedDoublePendulum-v4/ME-IRL/seed*" \
     "DAC flag, former defaults=results/mujoco/paper_budget/runs/InvertedDoublePendulum-v4/DAC/seed*"
 if compgen -G "$D/runs/cheetah_defaults_seed*" > /dev/null; then
     $PY scripts/mujoco_study.py --env-id HalfCheetah-v4 --out $D/half_cheetah --group "ME-IRL=$D/runs/cheetah_defaults_seed*"
+fi
+if compgen -G "$D/runs/walker_defaults_seed*" > /dev/null; then
+    $PY scripts/mujoco_study.py --env-id Walker2d-v4 --out $D/walker2d --group "ME-IRL=$D/runs/walker_defaults_seed*"
 fi
 for run in $D/runs/idp_defaults_seed0 results/mujoco/idp_falling/runs/idp_mask_seed0 results/mujoco/idp_falling/runs/idp_mask_centred_seed0 \
         results/mujoco/idp_falling/runs/idp_norollouts_seed0 results/mujoco/idp_falling/runs/idp_unitscale_seed0; do

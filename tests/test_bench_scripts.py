@@ -143,25 +143,19 @@ def test_synthetic_states_share_outside_the_real_box(tmp_path, capsys):
     assert capsys.readouterr().err.count("\n") == 1
 
 
-def test_estimator_study_tables_rebuild_from_the_committed_logs(tmp_path, monkeypatch):
-    """The Hopper tables behind the README (100k and 300k steps) and the InvertedDoublePendulum table at
-    100k are what mujoco_study.py makes of the committed eval logs (the lines of rebuild_estimator_study.sh)."""
-    import mujoco_study as ms
+def test_estimator_study_tables_rebuild_from_the_committed_logs(tmp_path):
+    """Every committed table of the estimator studies (the Hopper, pendulum, HalfCheetah and Walker2d
+    tables behind the README) is what mujoco_study.py makes of the committed eval logs."""
+    import estimator_studies
 
-    monkeypatch.chdir(ROOT)
-    S, D = "results/mujoco/hopper_estimators", "results/mujoco/defaults_check"
-    R = "results/mujoco/reduced_budget/runs/Hopper-v4"
-    P = "results/mujoco/paper_budget/runs/InvertedDoublePendulum-v4"
-    studies = {
-        f"{S}/hopper": ("Hopper-v4", 100000, (f"ME-IRL={S}/runs/gail_gp10_seed*", f"DAC={S}/runs/dac_seed*",
-                                              f"ME-IRL former defaults={R}/ME-IRL/seed*",
-                                              f"ME-IRL former defaults + GP 10={R}/ME-IRL-GP10/seed*")),
-        f"{S}/hopper_300k": ("Hopper-v4", 300000, (f"ME-IRL={S}/runs/gail_gp10_seed*", f"DAC={S}/runs/dac_seed*")),
-        f"{D}/inverted_double_pendulum_100k": ("InvertedDoublePendulum-v4", 100000, (
-            f"ME-IRL={D}/runs/idp_100k_seed*", f"ME-IRL former defaults={P}/ME-IRL/seed*",
-            f"DAC flag, former defaults={P}/DAC/seed*")),
-    }
-    for committed, (env_id, max_step, groups) in studies.items():
-        out = tmp_path / Path(committed).name
-        assert ms.main(ms.Cli(group=groups, env_id=env_id, max_step=max_step, out=str(out))) == 0
-        assert out.with_suffix(".md").read_text() == (ROOT / f"{committed}.md").read_text(), committed
+    for study in estimator_studies.STUDIES:
+        out = tmp_path / Path(study.out).name
+        assert estimator_studies.rebuild(study, out) == 0, study.out
+        assert out.with_suffix(".md").read_text() == (ROOT / f"{study.out}.md").read_text(), study.out
+
+
+def test_estimator_studies_refuse_an_unknown_study(capsys):
+    import estimator_studies
+
+    assert estimator_studies.main(estimator_studies.Cli(only=("results/mujoco/nowhere",))) == 2
+    assert capsys.readouterr().err.count("\n") == 1

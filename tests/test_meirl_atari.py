@@ -174,6 +174,24 @@ def test_free_nats_apply_to_the_averaged_kl():
     assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0  # under free nats: no gradient
 
 
+def test_free_nats_per_step_clip_each_step():
+    # the batch of test_free_nats_apply_to_the_averaged_kl: one step above 1 nat, one at 0, mean under 1.7
+    post = torch.tensor([[[2.0, -1.0]], [[0.0, 0.0]]], requires_grad=True)
+    prior = torch.tensor([[[-2.0, 1.0]], [[0.0, 0.0]]], requires_grad=True)
+    kls = ma.categorical_kl(post, prior).detach()
+    free = float(kls.mean()) + 0.1  # above the batch average, below the first step's KL
+    loss, mean = ma.kl_balanced_loss(post, prior, 0.8, free_nats=free, per_step=True)
+    assert np.isclose(mean.item(), kls.mean().item())
+    assert np.isclose(loss.item(), (kls[0].item() + free) / 2)  # step 0 kept, step 1 clipped to the free nats
+    loss.backward()
+    assert prior.grad[0].abs().sum() > 0 and post.grad[0].abs().sum() > 0  # the step above passes gradient
+    assert prior.grad[1].abs().sum() == 0 and post.grad[1].abs().sum() == 0  # the step under passes none
+    # planted failure: clipping the batch average at the same free nats passes no gradient at all
+    post.grad, prior.grad = None, None
+    ma.kl_balanced_loss(post, prior, 0.8, free_nats=free)[0].backward()
+    assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0
+
+
 def test_prior_gets_gradient_on_every_update():
     # a tiny world model trained on random sequences: with the defaults (Dreamer-v2 Atari: free nats 0,
     # KL scale 0.1) the prior's gradient is non-zero on every update

@@ -156,6 +156,8 @@ class Args:
     """free nats of the KL terms (Dreamer-v2 Atari 0; paper table 1.0)"""
     free_nats_per_step: bool = False
     """apply the free nats to each step's KL (DreamerV3's free bits), not to the batch average (Dreamer-v2)"""
+    free_nats_prior: bool = True
+    """the free nats clip the prior's KL term too (Dreamer-v2, DreamerV3); off: the posterior's only"""
     kl_scale: float = 0.1
     """KL regulariser scale (Dreamer-v2 Atari 0.1; paper table 1.0)"""
     wm_lr: float = 2e-4
@@ -452,17 +454,21 @@ def categorical_kl(p_logits: torch.Tensor, q_logits: torch.Tensor) -> torch.Tens
     return (p_log.exp() * (p_log - q_log)).sum(-1).sum(-1)
 
 
-def kl_balanced_loss(post_logits, prior_logits, alpha: float, free_nats: float, per_step: bool = False):
+def kl_balanced_loss(post_logits, prior_logits, alpha: float, free_nats: float, per_step: bool = False,
+                     clip_prior: bool = True):
     """Dreamer-v2 KL balancing: alpha KL(sg(post)||prior) + (1-alpha) KL(post||sg(prior)). Free nats
-    clip each term from below: on its batch average (Dreamer-v2), where a term under the free nats
+    clip a term from below: on its batch average (Dreamer-v2), where a term under the free nats
     passes no gradient at all, or on each step before averaging (DreamerV3's free bits), where only
-    the steps under the free nats pass none. Returns (loss, mean KL)."""
+    the steps under the free nats pass none. With clip_prior off only the posterior's term is clipped:
+    the free nats still keep the posterior from collapsing onto the prior, and the prior, which
+    E_prior[phi(z')] needs, is trained on every update. Returns (loss, mean KL)."""
     lhs = categorical_kl(post_logits.detach(), prior_logits)
     rhs = categorical_kl(post_logits, prior_logits.detach())
-    free = torch.tensor(free_nats, dtype=lhs.dtype, device=lhs.device)
     if not per_step:
         lhs, rhs = lhs.mean(), rhs.mean()
-    loss = alpha * torch.maximum(lhs, free).mean() + (1 - alpha) * torch.maximum(rhs, free).mean()
+    free = torch.tensor(free_nats, dtype=lhs.dtype, device=lhs.device)
+    prior_term = torch.maximum(lhs, free) if clip_prior else lhs
+    loss = alpha * prior_term.mean() + (1 - alpha) * torch.maximum(rhs, free).mean()
     return loss, lhs.detach().mean()
 
 
@@ -594,7 +600,7 @@ def world_model_loss(wm: WorldModel, batch: dict, n_actions: int, a: Args):
     image_nll = 0.5 * ((recon - target) ** 2).sum((-1, -2)).mean()
     cont_logits = wm.continue_head(feat).squeeze(-1)
     cont_nll = F.binary_cross_entropy_with_logits(cont_logits, 1.0 - batch["is_terminal"].float())
-    kl_loss, kl = kl_balanced_loss(post, prior, a.kl_balance, a.free_nats, a.free_nats_per_step)
+    kl_loss, kl = kl_balanced_loss(post, prior, a.kl_balance, a.free_nats, a.free_nats_per_step, a.free_nats_prior)
     loss = image_nll + cont_nll + a.kl_scale * kl_loss
     return loss, dict(image_nll=image_nll.item(), cont_nll=cont_nll.item(), kl=kl.item()), h, z
 

@@ -192,6 +192,17 @@ def test_free_nats_per_step_clip_each_step():
     assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0
 
 
+def test_free_nats_on_the_posterior_only_leave_the_prior_its_gradient():
+    post = torch.tensor([[[2.0, -1.0]], [[0.0, 0.0]]], requires_grad=True)
+    prior = torch.tensor([[[-2.0, 1.0]], [[0.0, 0.0]]], requires_grad=True)
+    kls = ma.categorical_kl(post, prior).detach()
+    loss, _ = ma.kl_balanced_loss(post, prior, 0.8, free_nats=10.0, clip_prior=False)
+    assert np.isclose(loss.item(), 0.8 * kls.mean().item() + 0.2 * 10.0)  # the prior's term is not clipped
+    loss.backward()
+    assert prior.grad[0].abs().sum() > 0  # the prior learns under any free nats
+    assert post.grad.abs().sum() == 0  # the posterior's term is under the free nats: no pull to the prior
+
+
 def test_prior_gets_gradient_on_every_update():
     # a tiny world model trained on random sequences: with the defaults (Dreamer-v2 Atari: free nats 0,
     # KL scale 0.1) the prior's gradient is non-zero on every update

@@ -10,6 +10,9 @@ std over runs of the last evaluation's mean return and of the mean of the last t
 curves (mean +- std over runs) next to the paper's rows, the expert and random play, as <seed-table-name>.png.
 --train-returns: atari_expert.py progress.csv files; mean and median training-episode return per
 --train-window agent steps.
+--kl-table: progress.csv files of meirl_atari.py runs; per --kl-window agent steps, the median of the
+posterior's KL to the prior and of the world-model loss, and how many logged updates gave the prior no
+gradient (prior_grad_norm 0).
 --disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean and
 median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of agent steps.
 """
@@ -45,6 +48,10 @@ class Args:
     """progress.csv files whose discriminator loss is summarised per --bce-windows"""
     bce_windows: tuple[int, ...] = (0, 10_000, 20_000, 40_000, 60_000, 80_000, 100_000)
     """window edges in agent steps for --disc-bce (a window is (lo, hi])"""
+    kl_table: list[str] = dataclasses.field(default_factory=list)
+    """progress.csv files of meirl runs, tabulated into kl_table.csv"""
+    kl_window: int = 10_000
+    """agent steps per row of --kl-table"""
     game: str = "SpaceInvaders"
     """game of the --seed-table runs, whose paper rows and expert the figure marks"""
     expert_return: float | None = None
@@ -124,6 +131,11 @@ def plot_seed_curves(a: Args, curves: dict, path: Path) -> None:
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     fig.tight_layout()
     save(fig, path)
+
+
+def median(values: list[float]) -> float:
+    v = sorted(values)
+    return (v[(len(v) - 1) // 2] + v[len(v) // 2]) / 2
 
 
 def main(a: Args) -> None:
@@ -209,6 +221,28 @@ def main(a: Args) -> None:
         write_csv(out / "disc_bce.csv", rows)
         print_table(["log", "agent steps", "BCE mean", "BCE median", "policy entropy"], "llrrr",
                     [[Path(r["log"]).name, r["steps"], r["bce_mean"], r["bce_median"], r["entropy_mean"]] for r in rows])
+    if a.kl_table:
+        rows = []
+        for path in map(Path, a.kl_table):
+            if not path.exists():
+                fail(f"{path} does not exist")
+            with open(path) as f:
+                logged = [r for r in csv.DictReader(f) if r.get("kl") and r.get("prior_grad_norm")]
+            last = max((int(r["global_step"]) for r in logged), default=0)
+            for lo in range(0, last, a.kl_window):
+                win = [r for r in logged if lo <= int(r["global_step"]) < lo + a.kl_window]
+                if win:
+                    rows.append(dict(log=str(path), steps=f"{lo}-{lo + a.kl_window}", rows=len(win),
+                                     kl_median=float(f"{median([float(r['kl']) for r in win]):.3g}"),
+                                     wm_loss_median=round(median([float(r["wm_loss"]) for r in win]), 2),
+                                     zero_prior_grad=sum(float(r["prior_grad_norm"]) == 0 for r in win)))
+        if not rows:
+            fail("no logged KL and prior gradient in the --kl-table files")
+        write_csv(out / "kl_table.csv", rows)
+        print_table(["log", "agent steps", "logged updates", "KL median (nats)", "world-model loss median",
+                     "zero prior gradient"], "llrrrr",
+                    [[Path(r["log"]).name, r["steps"], r["rows"], r["kl_median"], r["wm_loss_median"],
+                      r["zero_prior_grad"]] for r in rows])
     if a.returns:
         paper = paper_rows(ROOT / a.paper_csv)
         manifest_path = ROOT / "experts" / "atari" / "manifest.json"

@@ -193,5 +193,9 @@ def main(args: Args) -> int:
     return 0
 
 
+def cli(argv: list[str] | None = None) -> int:
+    return run_cli(main, Args, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(run_cli(main, Args))
+    sys.exit(cli())

@@ -5,7 +5,7 @@
 
 The world model is meirl_atari.py's (the sizes of --preset, overridable here), trained with its own
 loss and optimiser (world_model_loss, Adam with its clipping) on 16-step windows of 8 of the shipped
-demonstrations; the other 2 are held out. Every --log-every updates it writes the image NLL on
+demonstrations; the other 2 are held out (--num-expert-trajs, --held-out). Every --log-every updates it writes the image NLL on
 held-out windows, next to the NLL of predicting each held-out frame by the mean frame of the
 training demonstrations (a model with no information about the sprites does no better than that),
 and the posterior's KL to the prior (nats; an upper bound on what z adds about the frame beyond h).
@@ -35,7 +35,13 @@ class Args:
     out: str
     """CSV to write (refused if it exists, unless --force)"""
     game: str = "SpaceInvaders"
-    """the game whose shipped demonstrations are fitted"""
+    """the game whose demonstrations are fitted"""
+    demo_dir: str | None = None
+    """demonstrations (default: the shipped experts/atari/<game>-v5)"""
+    num_expert_trajs: int = 10
+    """demonstrations used, the last --held-out of them held out"""
+    held_out: int = 2
+    """demonstrations held out for the image NLL"""
     preset: str = "small"
     """meirl_atari.py's preset of the sizes"""
     updates: int = 3000
@@ -76,6 +82,8 @@ def main(args: Args) -> int:
         raise ma.UsageError(f"{out} exists; pass --force to replace it")
     if args.updates < 1 or args.log_every < 1 or args.eval_windows < 1:
         raise ma.UsageError("--updates, --log-every and --eval-windows must be >= 1")
+    if not 1 <= args.held_out < args.num_expert_trajs:
+        raise ma.UsageError("need 1 <= --held-out < --num-expert-trajs")
     if args.preset not in ma.PRESETS:
         raise ma.UsageError(f"unknown --preset {args.preset!r}; choose one of {', '.join(ma.PRESETS)}")
     over = {k: v for k, v in dict(cnn_multiplier=args.cnn_multiplier, wm_lr=args.wm_lr, free_nats=args.free_nats,
@@ -88,10 +96,10 @@ def main(args: Args) -> int:
     env = ma.make_env(a.game, 0)
     n_actions = int(env.action_space.n)
     env.close()
-    demo_dir = ROOT / "experts" / "atari" / f"{a.game}-v5"
-    ma.load_demos(demo_dir, a.game, n_actions, 10)  # validates all ten files
-    files = sorted(demo_dir.glob("traj_*.npz"))[:10]
-    train, test = buffer_of(files[:8]), buffer_of(files[8:])
+    demo_dir = Path(args.demo_dir) if args.demo_dir else ROOT / "experts" / "atari" / f"{a.game}-v5"
+    ma.load_demos(demo_dir, a.game, n_actions, args.num_expert_trajs)  # validates the files
+    files = sorted(demo_dir.glob("traj_*.npz"))[:args.num_expert_trajs]
+    train, test = buffer_of(files[:-args.held_out]), buffer_of(files[-args.held_out:])
     fixed = {k: torch.as_tensor(v) for k, v in
              test.sample_sequences(args.eval_windows, a.sequence_length, np.random.default_rng(args.seed + 1)).items()}
     mean = (train.obs[:train.size].astype(np.float64) / 255.0 - 0.5).mean(0)
@@ -135,5 +143,9 @@ def buffer_of(files: list[Path]) -> ma.SequenceBuffer:
     return buf
 
 
+def cli(argv: list[str] | None = None) -> int:
+    return run_cli(main, Args, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(run_cli(main, Args))
+    sys.exit(cli())

@@ -10,9 +10,11 @@ from test_meirl_atari import atari_expert, load_script
 
 probe = load_script("probe_latent_disc")
 random_play = load_script("atari_random")
+frame_information = load_script("atari_frame_information")
+world_model_fit = load_script("atari_world_model_fit")
 
 
-@pytest.mark.parametrize("module", [ma, atari_expert, probe, random_play], ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [ma, atari_expert, probe, random_play, frame_information, world_model_fit], ids=lambda m: m.__name__)
 def test_every_flag_has_one_short_line_of_help_without_history(module):
     source = inspect.getsource(module.Args)
     fields = [f.name for f in module.Args.__dataclass_fields__.values()]

@@ -1,0 +1,80 @@
+"""Do the Atari agents see the frames? The two measuring scripts, the KL table, on tiny runs and hand values."""
+
+import numpy as np
+
+import meirl_atari as ma
+from test_meirl_atari import atari_results, load_script, write_demos
+
+info = load_script("atari_frame_information")
+fit = load_script("atari_world_model_fit")
+
+
+def test_mean_and_previous_frame_nll_against_hand_values():
+    a = np.zeros((2, 64, 64), np.uint8)
+    a[1] = 255  # x = -0.5 and +0.5: the mean frame is 0, each frame is 0.5 away in every pixel
+    assert np.isclose(info.mean_frame_nll(a), 0.5 * 0.25 * 4096)
+    assert np.isclose(info.previous_frame_nll([a]), 0.5 * 1.0 * 4096)  # one step, from -0.5 to +0.5
+    assert info.previous_frame_nll([np.repeat(a[:1], 3, 0)]) == 0.0  # a still picture is its own prediction
+
+
+def test_frame_information_tells_a_policy_on_frames_from_a_blind_one(tmp_path, capsys):
+    demos = write_demos(tmp_path / "demos")
+    cnn = tmp_path / "cnn"
+    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
+    meirl = tmp_path / "meirl"
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(meirl),
+                   "--eval-max-steps", "5"]) == 0
+    before = (meirl / "checkpoint.pt").read_bytes()
+    rows = {}
+    for name, run in (("cnn", cnn), ("meirl", meirl)):
+        out = tmp_path / f"{name}.csv"
+        assert info.cli(["--run-dir", str(run), "--out", str(out), "--episodes", "2", "--windows", "2",
+                         "--max-steps", "40"]) == 0
+        rows[name] = {r.split(",")[0]: r.split(",")[1] for r in out.read_text().splitlines()[1:]}
+    # a CNN on the frame stack reacts to the frames (planted positive: TV 0 here would mean a broken shadow)
+    assert float(rows["cnn"]["tv_real_vs_first_frame"]) > 1e-4
+    assert "image_nll_world_model" not in rows["cnn"]
+    assert {"image_nll_world_model", "image_nll_mean_frame", "kl_window_first_step"} <= set(rows["meirl"])
+    assert (meirl / "checkpoint.pt").read_bytes() == before  # the run is only read
+    capsys.readouterr()
+    assert info.cli(["--run-dir", str(meirl), "--out", str(tmp_path / "meirl.csv")]) == 2  # never overwrites
+    assert info.cli(["--run-dir", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.csv")]) == 2
+    assert capsys.readouterr().err.count("\n") == 2
+
+
+def test_blind_player_gets_the_first_frame_only(monkeypatch):
+    seen = []
+    monkeypatch.setattr(ma.Player, "act", lambda self, frame, rng=None, greedy=False: seen.append(frame) or 0)
+    p = info.BlindPlayer("cnn-airl", None, None, 6, 1, "cpu")
+    p.reset("first")
+    p.act("second")
+    p.act("third")
+    assert seen == ["first", "first"]
+
+
+def test_world_model_fit_on_tiny_demonstrations(tmp_path, capsys):
+    demos = write_demos(tmp_path / "demos", n=3, T=30)
+    out = tmp_path / "fit.csv"
+    assert fit.cli(["--out", str(out), "--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "3",
+                    "--held-out", "1", "--updates", "4", "--log-every", "2", "--eval-windows", "2"]) == 0
+    rows = out.read_text().splitlines()
+    assert rows[0].startswith("update,held_out_image_nll,mean_frame_nll,ratio,kl")
+    assert [r.split(",")[0] for r in rows[1:]] == ["2", "4"]
+    nll, mean, ratio = (float(x) for x in rows[1].split(",")[1:4])
+    assert np.isclose(ratio, nll / mean, rtol=1e-3)
+    capsys.readouterr()
+    assert fit.cli(["--out", str(out), "--preset", "tiny", "--demo-dir", str(demos)]) == 2  # exists
+    assert fit.cli(["--out", str(tmp_path / "b.csv"), "--demo-dir", str(demos), "--num-expert-trajs", "3",
+                    "--held-out", "3"]) == 2
+    assert capsys.readouterr().err.count("\n") == 2
+
+
+def test_kl_table_counts_updates_without_prior_gradient(tmp_path):
+    log = tmp_path / "progress.csv"
+    log.write_text("global_step,kl,wm_loss,prior_grad_norm\n100,,,\n2000,0.5,9.0,0\n5000,0.7,8.0,0.1\n"
+                   "9000,0.9,7.0,0\n12000,0.001,6.0,0.2\n")
+    atari_results.main(atari_results.Args(kl_table=[str(log)], kl_window=10_000, out_dir=str(tmp_path / "res")))
+    rows = (tmp_path / "res" / "kl_table.csv").read_text().splitlines()
+    assert rows[1].split(",")[1:] == ["0-10000", "3", "0.7", "8.0", "2"]  # the row without a KL is skipped
+    assert rows[2].split(",")[1:] == ["10000-20000", "1", "0.001", "6.0", "0"]

@@ -107,7 +107,11 @@ def main(args: Args) -> int:
     mean_nll = float(0.5 * ((target - mean) ** 2).sum((-1, -2)).mean())
     wm = ma.WorldModel(n_actions, a)
     opt = torch.optim.Adam(wm.parameters(), lr=a.wm_lr, eps=1e-5)
-    rows, t0 = [], time.time()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    f = open(out, "w", newline="")  # rows are written as they come: a stopped fit keeps its measurements
+    w = csv.DictWriter(f, fieldnames=["update", "held_out_image_nll", "mean_frame_nll", "ratio", "kl", "wall_s"])
+    w.writeheader()
+    t0 = time.time()
     for u in range(1, args.updates + 1):
         b = {k: torch.as_tensor(v) for k, v in train.sample_sequences(batch, a.sequence_length, rng).items()}
         loss, _, _, _ = ma.world_model_loss(wm, b, n_actions, a)
@@ -117,16 +121,13 @@ def main(args: Args) -> int:
         opt.step()
         if u % args.log_every == 0 or u == args.updates:
             nll, kl = held_out_nll(wm, fixed, n_actions)
-            rows.append(dict(update=u, held_out_image_nll=round(nll, 4), mean_frame_nll=round(mean_nll, 4),
-                             ratio=round(nll / mean_nll, 4), kl=round(kl, 6), wall_s=round(time.time() - t0, 1)))
+            w.writerow(dict(update=u, held_out_image_nll=round(nll, 4), mean_frame_nll=round(mean_nll, 4),
+                            ratio=round(nll / mean_nll, 4), kl=round(kl, 6), wall_s=round(time.time() - t0, 1)))
+            f.flush()
             print(f"update {u}/{args.updates}: held-out image NLL {nll:.3f} (mean frame {mean_nll:.3f}, "
                   f"ratio {nll / mean_nll:.3f}) KL {kl:.4g} ETA {(time.time() - t0) / u * (args.updates - u) / 60:.0f} min",
                   flush=True)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    f.close()
     return 0
 
 

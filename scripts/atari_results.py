@@ -156,13 +156,17 @@ def main(a: Args) -> None:
                       r["sps_per_cpu_second"]] for r in rows])
     if a.seed_table:
         runs: dict[str, list[tuple[float, float, int]]] = {}
+        greedy: dict[str, list[float]] = {}  # last greedy evaluation, where the logs have one
         curves: dict[str, list[list[tuple[int, float]]]] = {}
         for entry in a.seed_table:
             method, sep, path = entry.partition("=")
             if not sep or not Path(path).exists():
                 fail(f"--seed-table entry {entry!r} is not METHOD=EXISTING_EVAL_CSV")
             with open(path) as f:
-                means = [(int(r["global_step"]), float(r["return_mean"])) for r in csv.DictReader(f)]
+                evals = list(csv.DictReader(f))
+            means = [(int(r["global_step"]), float(r["return_mean"])) for r in evals]
+            if evals and evals[-1].get("greedy_return_mean"):
+                greedy.setdefault(method, []).append(float(evals[-1]["greedy_return_mean"]))
             if len(means) < 3:
                 fail(f"{path} holds fewer than 3 evaluations")
             runs.setdefault(method, []).append((means[-1][1], sum(m for _, m in means[-3:]) / 3, means[-1][0]))
@@ -181,11 +185,19 @@ def main(a: Args) -> None:
                              last_three_mean=ms(three)[0], last_three_std_over_runs=ms(three)[1],
                              last_per_run=" ".join(f"{x:g}" for x in last),
                              last_three_per_run=" ".join(f"{x:.1f}" for x in three)))
+            if all(len(greedy.get(m, [])) == len(r) for m, r in runs.items()):  # only logs with greedy evaluations
+                g = greedy[method]
+                rows[-1].update(greedy_last_mean=ms(g)[0], greedy_last_std_over_runs=ms(g)[1],
+                                greedy_last_per_run=" ".join(f"{x:g}" for x in g))
         write_csv(out / a.seed_table_name, rows)
+        with_greedy = "greedy_last_mean" in rows[0]
         print_table(["method", "runs", "last evaluation (mean +- std over runs)", "mean of the last three",
-                     "per run (last)"], "lrrrl",
+                     "per run (last)"] + (["greedy, last evaluation", "greedy per run"] if with_greedy else []),
+                    "lrrrl" + ("rl" if with_greedy else ""),
                     [[r["method"], r["runs"], f"{r['last_mean']} +- {r['last_std_over_runs']}",
-                      f"{r['last_three_mean']} +- {r['last_three_std_over_runs']}", r["last_per_run"]] for r in rows])
+                      f"{r['last_three_mean']} +- {r['last_three_std_over_runs']}", r["last_per_run"]]
+                     + ([f"{r['greedy_last_mean']} +- {r['greedy_last_std_over_runs']}", r["greedy_last_per_run"]]
+                        if with_greedy else []) for r in rows])
         plot_seed_curves(a, curves, out / (Path(a.seed_table_name).stem + ".png"))
     if a.train_returns:
         rows = []

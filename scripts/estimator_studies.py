@@ -47,6 +47,9 @@ STUDIES = (
     Study(f"{D}/inverted_pendulum", "InvertedPendulum-v4", (
         f"ME-IRL={D}/runs/ip_defaults_seed*",
         f"ME-IRL former defaults={P}/InvertedPendulum-v4/ME-IRL/seed*"), 30_000),
+    Study(f"{D}/inverted_pendulum_100k", "InvertedPendulum-v4", (
+        f"ME-IRL={D}/runs/ip_100k_seed*",
+        f"ME-IRL former defaults={P}/InvertedPendulum-v4/ME-IRL/seed*"), 100_000),
     Study(f"{D}/inverted_double_pendulum", "InvertedDoublePendulum-v4", (
         f"ME-IRL before the normaliser fix={D}/runs/idp_defaults_seed*", f"ME-IRL={D}/runs/idp_100k_seed*",
         f"ME-IRL former defaults={P}/InvertedDoublePendulum-v4/ME-IRL/seed*",

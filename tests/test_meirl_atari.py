@@ -1,5 +1,6 @@
 """meirl_atari.py (RSSM maths, shaping, data layout, smoke runs, bad input) and the PPO expert."""
 
+import csv
 import importlib.util
 import json
 import subprocess
@@ -568,6 +569,23 @@ def test_results_collector_seed_table(tmp_path):
     assert row[:7] == ["A", "2", "40", "300.0", "100.0", "233.3", "66.7"]
     with pytest.raises(SystemExit):
         atari_results.main(atari_results.Args(seed_table=[paths[0].partition("=")[2]], out_dir=str(tmp_path / "res")))
+
+
+def test_results_collector_seed_table_reports_greedy_evaluations_where_logged(tmp_path):
+    paths = []
+    for i, (vals, g) in enumerate([((100, 200, 300), 270), ((0, 100, 200), 90)]):
+        p = tmp_path / f"g{i}.csv"
+        p.write_text("global_step,return_mean,greedy_return_mean\n"
+                     + "".join(f"{(k + 1) * 10},{v},{g}\n" for k, v in enumerate(vals)))
+        paths.append(f"A={p}")
+    atari_results.main(atari_results.Args(seed_table=paths, out_dir=str(tmp_path / "res")))
+    rows = list(csv.DictReader(open(tmp_path / "res" / "seed_table.csv")))
+    assert (rows[0]["greedy_last_mean"], rows[0]["greedy_last_std_over_runs"]) == ("180.0", "90.0")
+    assert rows[0]["greedy_last_per_run"] == "270 90"
+    old = tmp_path / "old.csv"  # a log without greedy evaluations: no greedy columns at all
+    old.write_text("global_step,return_mean\n10,1\n20,2\n30,3\n")
+    atari_results.main(atari_results.Args(seed_table=[paths[0], f"B={old}"], out_dir=str(tmp_path / "res2")))
+    assert "greedy_last_mean" not in (tmp_path / "res2" / "seed_table.csv").read_text()
 
 
 def test_results_collector_training_returns(tmp_path):

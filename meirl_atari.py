@@ -770,7 +770,8 @@ class Player:
             self.stack = [frame] * self.k
 
     @torch.no_grad()
-    def act(self, frame, rng: np.random.Generator | None = None, greedy: bool = False) -> int:
+    def observe(self, frame) -> torch.Tensor:
+        """Advance the online state by one frame; returns the policy's input (1, .)."""
         if self.method == "meirl":
             embed = self.wm.encoder(torch.as_tensor(frame, device=self.device)[None])
             a = F.one_hot(torch.tensor([self.prev_action], device=self.device), self.n_actions).float()
@@ -781,6 +782,11 @@ class Player:
             self.stack = self.stack[1:] + [frame]
             x = torch.as_tensor(np.stack(self.stack), device=self.device)[None]
         self.first = False
+        return x
+
+    @torch.no_grad()
+    def act(self, frame, rng: np.random.Generator | None = None, greedy: bool = False) -> int:
+        x = self.observe(frame)
         if rng is not None:  # uniform exploration before learning starts (state still tracked)
             action = int(rng.integers(self.n_actions))
         else:

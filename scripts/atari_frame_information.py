@@ -125,17 +125,7 @@ def sight(player: ma.Player, shadow: ma.Player, env, seed: int, max_steps: int) 
 
 def action_probs(player: ma.Player, frame) -> torch.Tensor:
     """The policy's action distribution at `frame`, advancing the player's online state (as Player.act)."""
-    if player.method == "meirl":
-        embed = player.wm.encoder(torch.as_tensor(frame)[None])
-        a = torch.nn.functional.one_hot(torch.tensor([player.prev_action]), player.n_actions).float()
-        player.h, player.z, _, _ = player.wm.rssm.observe_step(player.h, player.z, a, embed,
-                                                               torch.tensor([player.first]))
-        x = torch.cat([player.h, player.z], -1)
-    else:
-        player.stack = player.stack[1:] + [frame]
-        x = torch.as_tensor(np.stack(player.stack))[None]
-    player.first = False
-    return player.sac.policy(x)[0][0]
+    return player.sac.policy(player.observe(frame))[0][0]
 
 
 class BlindPlayer(ma.Player):

@@ -589,15 +589,20 @@ def filter_sequences(wm: WorldModel, batch: dict, n_actions: int):
     return wm.rssm.observe(embed, actions, batch["is_first"])
 
 
+def image_nll_of(decoder, feat, obs_u8):
+    """Unit-Gaussian NLL of (T, B) uint8 frames under the decoder's means at features feat (T, B, .),
+    summed over pixels of x / 255 - 0.5, averaged over frames (Dreamer-v2's image loss)."""
+    T, B = obs_u8.shape[:2]
+    recon = decoder(feat.flatten(0, 1)).view(T, B, 64, 64)
+    return 0.5 * ((recon - (obs_u8.float() / 255.0 - 0.5)) ** 2).sum((-1, -2)).mean()
+
+
 def world_model_loss(wm: WorldModel, batch: dict, n_actions: int, a: Args):
     """Dreamer-v2 loss on real sequences: image NLL (unit Gaussian) + continue NLL + KL term.
     Returns (loss, metrics, h, z) with h, z the filtered posterior states (T, B, .)."""
-    T, B = batch["obs"].shape[:2]
     h, z, post, prior = filter_sequences(wm, batch, n_actions)
     feat = torch.cat([h, z], -1)
-    recon = wm.decoder(feat.flatten(0, 1)).view(T, B, 64, 64)
-    target = batch["obs"].float() / 255.0 - 0.5
-    image_nll = 0.5 * ((recon - target) ** 2).sum((-1, -2)).mean()
+    image_nll = image_nll_of(wm.decoder, feat, batch["obs"])
     cont_logits = wm.continue_head(feat).squeeze(-1)
     cont_nll = F.binary_cross_entropy_with_logits(cont_logits, 1.0 - batch["is_terminal"].float())
     kl_loss, kl = kl_balanced_loss(post, prior, a.kl_balance, a.free_nats, a.free_nats_per_step, a.free_nats_prior)

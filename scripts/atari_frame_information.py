@@ -95,11 +95,8 @@ def reconstruction(wm, demos, a, n_actions: int, windows: int, rng) -> dict:
     """World-model image NLL and per-position KL(post || prior) on `windows` demonstration windows."""
     batch = {k: torch.as_tensor(v) for k, v in demos.sample_sequences(windows, a.sequence_length, rng).items()}
     h, z, post, prior = ma.filter_sequences(wm, batch, n_actions)
-    T, B = batch["obs"].shape[:2]
-    recon = wm.decoder(torch.cat([h, z], -1).flatten(0, 1)).view(T, B, 64, 64)
-    target = batch["obs"].float() / 255.0 - 0.5
     kl = ma.categorical_kl(post, prior).mean(1)  # (T,)
-    return dict(image_nll=float(0.5 * ((recon - target) ** 2).sum((-1, -2)).mean()),
+    return dict(image_nll=float(ma.image_nll_of(wm.decoder, torch.cat([h, z], -1), batch["obs"])),
                 kl_first=float(kl[0]), kl_rest=float(kl[1:].mean()))
 
 

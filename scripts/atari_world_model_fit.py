@@ -70,10 +70,8 @@ def held_out_nll(wm, batch: dict, n_actions: int) -> tuple[float, float]:
     """(image NLL, mean KL(post || prior)) of the world model on one fixed batch of windows."""
     with torch.no_grad():
         h, z, post, prior = ma.filter_sequences(wm, batch, n_actions)
-        T, B = batch["obs"].shape[:2]
-        recon = wm.decoder(torch.cat([h, z], -1).flatten(0, 1)).view(T, B, 64, 64)
-        target = batch["obs"].float() / 255.0 - 0.5
-        return float(0.5 * ((recon - target) ** 2).sum((-1, -2)).mean()), float(ma.categorical_kl(post, prior).mean())
+        nll = ma.image_nll_of(wm.decoder, torch.cat([h, z], -1), batch["obs"])
+        return float(nll), float(ma.categorical_kl(post, prior).mean())
 
 
 def main(args: Args) -> int:

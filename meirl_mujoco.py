@@ -1066,15 +1066,25 @@ def eval_row(step, rets, corr, r_corr, best_return, model_error, last, absorbing
             "entropy_gen": float(last["entropy_gen"]), "sps": sps, "wall_s": wall_s}
 
 
+def uses_model(args: Args) -> bool:
+    """Whether the run trains the dynamics ensemble: for the shaping term, the rollouts or the action mixing."""
+    return not args.plain_sac and (args.reward_shaping == "transition-aware" or args.model_rollouts
+                                   or args.model_action_ratio > 0)
+
+
 def progress_line(args: Args, step: int, last: dict, best_return: float, model_error: float, sps: float) -> str:
     """One line per --log-every steps: the phase, the latest evaluation, speed and the time left."""
     eta = (args.total_timesteps - step) / max(sps, 1e-9)
     head = f"{args.env_id} {Path(args.run_dir).name} step {step}/{args.total_timesteps}:"
-    if step <= args.starting_step:
+    if step <= args.starting_step and uses_model(args):
         body = f"pre-training the model (STARTING_STEP {args.starting_step}) model_err {model_error:.4f}"
+    elif step <= args.starting_step:
+        body = f"random actions before learning (STARTING_STEP {args.starting_step})"
     else:
-        body = (f"return {last['return']:.1f} (best {best_return:.1f}) disc_loss {float(last['disc_loss']):.3f} "
-                f"model_err {model_error:.4f}")
+        body = (f"return {last['return']:.1f} (best {best_return:.1f})" if math.isfinite(best_return)
+                else "no evaluation yet")
+        body += f" disc_loss {float(last['disc_loss']):.3f}" if not args.plain_sac else ""
+        body += f" model_err {model_error:.4f}" if uses_model(args) else ""
     return f"{head} {body} SPS {sps:.0f} ETA {eta / 60:.0f} min"
 
 
@@ -1174,8 +1184,7 @@ def main(args: Args) -> dict:
 
     # ---- networks (hyper-parameter table) ----
     use_disc = not args.plain_sac
-    use_model = use_disc and (args.reward_shaping == "transition-aware" or args.model_rollouts
-                              or args.model_action_ratio > 0)
+    use_model = uses_model(args)
     use_absorbing = use_disc and args.terminal_handling == "absorbing"
     resample_negatives = (use_disc and args.disc_negatives == "policy-actions"
                           and args.reward_shaping != "sampled-next-state")

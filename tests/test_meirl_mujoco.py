@@ -511,6 +511,20 @@ def test_method_presets_set_their_fields_and_refuse_clashes(tmp_path):
         mm.validate(mm.resolve_defaults(mm.Args(env_id=ENV, policy_reward="soft-logit")))
 
 
+def test_progress_line_names_the_phase_before_learning(tmp_path):
+    last = {"return": float("nan"), "disc_loss": float("nan")}
+    meirl = mm.resolve_defaults(mm.Args(env_id=ENV, run_dir=str(tmp_path / "r")))
+    dac = mm.resolve_defaults(mm.Args(env_id=ENV, method="dac", run_dir=str(tmp_path / "r")))
+    assert mm.uses_model(meirl) and not mm.uses_model(dac)
+    early = meirl.starting_step // 2
+    assert "pre-training the model" in mm.progress_line(meirl, early, last, -math.inf, 0.5, 100.0)
+    line = mm.progress_line(dac, early, last, -math.inf, float("nan"), 100.0)
+    assert "random actions before learning" in line and "model" not in line and "nan" not in line
+    assert "no evaluation yet" in mm.progress_line(dac, dac.starting_step + 1, last, -math.inf, math.nan, 100.0)
+    line = mm.progress_line(dac, dac.starting_step + 1, {"return": 1.0, "disc_loss": 0.5}, 1.0, math.nan, 100.0)
+    assert "return 1.0 (best 1.0) disc_loss 0.500" in line and "nan" not in line
+
+
 def test_training_episode_seeds_are_disjoint_from_demos_and_evaluation():
     seeds = {mm.training_episode_seed(s, e) for s in (0, 5, 10) for e in range(2000)}
     assert len(seeds) == 6000  # no two runs of the paper's seeds share an episode

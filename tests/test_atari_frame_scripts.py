@@ -78,3 +78,29 @@ def test_kl_table_counts_updates_without_prior_gradient(tmp_path):
     rows = (tmp_path / "res" / "kl_table.csv").read_text().splitlines()
     assert rows[1].split(",")[1:] == ["0-10000", "3", "0.7", "8.0", "2"]  # the row without a KL is skipped
     assert rows[2].split(",")[1:] == ["10000-20000", "1", "0.001", "6.0", "0"]
+
+
+def test_burn_in_gap_measures_against_the_episode_filtering(tmp_path, capsys):
+    import torch
+    gap = load_script("atari_burn_in_gap")
+    h, z = torch.randn(5, 4), torch.randn(5, 3)
+    sac = ma.DiscreteSAC(7, 6, 8, 1)
+    tv, h_gap = gap.gaps(sac, h, z, h, z)
+    assert np.allclose(tv, 0) and np.allclose(h_gap, 0)
+    tv, h_gap = gap.gaps(sac, torch.zeros_like(h), z, h, z)  # a zero state against a filtered one
+    assert np.allclose(h_gap, 1) and (tv >= 0).all() and (tv <= 1).all()
+    demos = write_demos(tmp_path / "demos", n=2, T=30)
+    meirl, cnn = tmp_path / "meirl", tmp_path / "cnn"
+    common = ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--eval-max-steps", "5"]
+    assert ma.cli(common + ["--run-dir", str(meirl)]) == 0
+    out = tmp_path / "gap.csv"
+    assert gap.cli(["--run-dir", str(meirl), "--out", str(out), "--windows", "2", "--positions", "8"]) == 0
+    rows = out.read_text().splitlines()
+    assert rows[0] == "position,tv,h_gap" and [r.split(",")[0] for r in rows[1:]] == [*map(str, range(8)), "floor"]
+    assert float(rows[1].split(",")[2]) > 0  # a window's first state is not the episode's
+    capsys.readouterr()
+    assert gap.cli(["--run-dir", str(meirl), "--out", str(out)]) == 2  # never overwrites
+    assert ma.cli(common + ["--method", "cnn-airl", "--run-dir", str(cnn), "--total-timesteps", "24",
+                            "--eval-every", "24"]) == 0
+    assert gap.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "c.csv")]) == 2  # needs a world model
+    assert capsys.readouterr().err.count("\n") == 2

@@ -15,6 +15,8 @@ posterior's KL to the prior and of the world-model loss, and how many logged upd
 gradient (prior_grad_norm 0).
 --disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean and
 median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of agent steps.
+--episode-table: progress.csv files of meirl_atari.py runs; per --episode-window agent steps, the training
+episodes that ended there (their mean length and return) and the mean learned reward of the logged updates.
 """
 
 from __future__ import annotations
@@ -52,6 +54,10 @@ class Args:
     """progress.csv files of meirl runs, tabulated into kl_table.csv"""
     kl_window: int = 10_000
     """agent steps per row of --kl-table"""
+    episode_table: list[str] = dataclasses.field(default_factory=list)
+    """progress.csv files of meirl_atari.py runs, tabulated into episode_table.csv"""
+    episode_window: int = 20_000
+    """agent steps per row of --episode-table"""
     game: str = "SpaceInvaders"
     """game of the --seed-table runs, whose paper rows and expert the figure marks"""
     expert_return: float | None = None
@@ -255,6 +261,36 @@ def main(a: Args) -> None:
                      "zero prior gradient"], "llrrrr",
                     [[Path(r["log"]).name, r["steps"], r["rows"], r["kl_median"], r["wm_loss_median"],
                       r["zero_prior_grad"]] for r in rows])
+    if a.episode_table:
+        rows = []
+        for path in map(Path, a.episode_table):
+            if not path.exists():
+                fail(f"{path} does not exist")
+            with open(path) as f:
+                logged = list(csv.DictReader(f))
+            # each row repeats the last finished episode: a new (return, length) pair is a new episode
+            episodes, prev = [], None
+            for r in logged:
+                key = (r.get("episode_return", ""), r.get("episode_length", ""))
+                if key != prev and key[1] not in ("", "nan") and key[0] not in ("", "nan"):
+                    episodes.append((int(r["global_step"]), float(key[0]), float(key[1])))
+                prev = key
+            last = max((int(r["global_step"]) for r in logged), default=0)
+            for lo in range(0, last, a.episode_window):
+                ep = [e for e in episodes if lo <= e[0] < lo + a.episode_window]
+                rew = [float(r["reward_mean"]) for r in logged
+                       if lo <= int(r["global_step"]) < lo + a.episode_window and r.get("reward_mean")]
+                if ep:
+                    rows.append(dict(log=str(path), steps=f"{lo}-{lo + a.episode_window}", episodes=len(ep),
+                                     length_mean=round(sum(e[2] for e in ep) / len(ep), 1),
+                                     return_mean=round(sum(e[1] for e in ep) / len(ep), 1),
+                                     reward_mean=round(sum(rew) / len(rew), 3) if rew else ""))
+        if not rows:
+            fail("no finished episode in the --episode-table files")
+        write_csv(out / "episode_table.csv", rows)
+        print_table(["log", "agent steps", "episodes", "length mean", "return mean", "learned reward mean"], "llrrrr",
+                    [[Path(r["log"]).name, r["steps"], r["episodes"], r["length_mean"], r["return_mean"],
+                      r["reward_mean"]] for r in rows])
     if a.returns:
         paper = paper_rows(ROOT / a.paper_csv)
         manifest_path = ROOT / "experts" / "atari" / "manifest.json"

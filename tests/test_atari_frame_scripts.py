@@ -104,3 +104,13 @@ def test_burn_in_gap_measures_against_the_episode_filtering(tmp_path, capsys):
                             "--eval-every", "24"]) == 0
     assert gap.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "c.csv")]) == 2  # needs a world model
     assert capsys.readouterr().err.count("\n") == 2
+
+
+def test_episode_table_counts_each_training_episode_once(tmp_path):
+    log = tmp_path / "progress.csv"
+    log.write_text("global_step,episode_return,episode_length,reward_mean\n100,nan,,\n200,5.0,10,\n"
+                   "300,5.0,10,-1.0\n400,7.0,30,-3.0\n25000,7.0,30,-2.0\n26000,9.0,20,\n")
+    atari_results.main(atari_results.Args(episode_table=[str(log)], episode_window=20_000, out_dir=str(tmp_path / "r")))
+    rows = (tmp_path / "r" / "episode_table.csv").read_text().splitlines()
+    assert rows[1].split(",")[1:] == ["0-20000", "2", "20.0", "6.0", "-2.0"]  # episodes (5, 10) and (7, 30)
+    assert rows[2].split(",")[1:] == ["20000-40000", "1", "20.0", "9.0", "-2.0"]  # the repeated (7, 30) is not new

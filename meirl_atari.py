@@ -399,15 +399,21 @@ class SequenceBuffer:
 
 
 def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: str = OBS_PIPELINE) -> SequenceBuffer:
-    """Expert npz files (atari_expert.py) -> a SequenceBuffer; any mismatch, a damaged file, or
-    demonstrations recorded through another observation pipeline than `pipeline` is a UsageError."""
+    """The first `num` expert npz files (atari_expert.py) of demo_dir -> a SequenceBuffer; any mismatch, a
+    damaged file, or demonstrations recorded through another observation pipeline than `pipeline` is a
+    UsageError."""
     files = sorted(demo_dir.glob("traj_*.npz"))
     if not files:
         raise UsageError(f"no traj_*.npz demonstrations in {demo_dir}")
     if len(files) < num:
         raise UsageError(f"{demo_dir} holds {len(files)} demonstrations, --num-expert-trajs asks for {num}")
+    return demo_buffer(read_demos(files[:num], game, n_actions, pipeline))
+
+
+def read_demos(files: list[Path], game: str, n_actions: int, pipeline: str = OBS_PIPELINE) -> list[tuple]:
+    """(frames, actions, terminated) of each expert npz file, validated as load_demos says."""
     trajs = []
-    for f in files[:num]:
+    for f in files:
         try:
             with np.load(f) as d:
                 frames, actions, demo_game = d["frames"], d["actions"], str(d["game"])
@@ -430,6 +436,11 @@ def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: st
         if actions.min() < 0 or actions.max() >= n_actions:
             raise UsageError(f"{f}: actions outside 0..{n_actions - 1}")
         trajs.append((frames, actions, terminated))
+    return trajs
+
+
+def demo_buffer(trajs: list[tuple]) -> SequenceBuffer:
+    """Whole demonstrations one after another: frame t with the action before it, the first flagged."""
     buf = SequenceBuffer(sum(len(t[0]) for t in trajs))
     for frames, actions, terminated in trajs:
         T = len(actions)

@@ -85,13 +85,14 @@ def main(args: Args) -> int:
     if wm is None:
         raise ma.UsageError(f"{args.run_dir} is a {a.method} run; the burn-in gap needs --method meirl")
     demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
-    files = sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs]
+    pipeline = ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE)
+    ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs, pipeline)  # the same errors as a training run
+    trajs = ma.read_demos(sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs], a.game, n_actions, pipeline)
     K = args.positions
     tv, hg, tv_floor, hg_floor = [], [], [], []
-    for path in files:
-        with np.load(path) as d:
-            frames = torch.as_tensor(d["frames"])
-            prev = torch.as_tensor(np.concatenate([[0], d["actions"]]), dtype=torch.long)
+    for frames, actions, _ in trajs:
+        frames = torch.as_tensor(frames)
+        prev = torch.as_tensor(np.concatenate([[0], actions]), dtype=torch.long)
         if len(frames) <= K:
             continue
         h_ep, z_ep = filter_episode(wm, frames, prev, n_actions)

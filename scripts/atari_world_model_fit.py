@@ -95,9 +95,9 @@ def main(args: Args) -> int:
     n_actions = int(env.action_space.n)
     env.close()
     demo_dir = Path(args.demo_dir) if args.demo_dir else ROOT / "experts" / "atari" / f"{a.game}-v5"
-    ma.load_demos(demo_dir, a.game, n_actions, args.num_expert_trajs)  # validates the files
-    files = sorted(demo_dir.glob("traj_*.npz"))[:args.num_expert_trajs]
-    train, test = buffer_of(files[:-args.held_out]), buffer_of(files[-args.held_out:])
+    ma.load_demos(demo_dir, a.game, n_actions, args.num_expert_trajs)  # the same errors as a training run
+    trajs = ma.read_demos(sorted(demo_dir.glob("traj_*.npz"))[:args.num_expert_trajs], a.game, n_actions)
+    train, test = ma.demo_buffer(trajs[:-args.held_out]), ma.demo_buffer(trajs[-args.held_out:])
     fixed = {k: torch.as_tensor(v) for k, v in
              test.sample_sequences(args.eval_windows, a.sequence_length, np.random.default_rng(args.seed + 1)).items()}
     mean = (train.obs[:train.size].astype(np.float64) / 255.0 - 0.5).mean(0)
@@ -127,19 +127,6 @@ def main(args: Args) -> int:
                   flush=True)
     f.close()
     return 0
-
-
-def buffer_of(files: list[Path]) -> ma.SequenceBuffer:
-    """The demonstrations of `files` in one SequenceBuffer, laid out as meirl_atari.load_demos does."""
-    trajs = []
-    for f in files:
-        with np.load(f) as d:
-            trajs.append((d["frames"], d["actions"], bool(d["terminated"])))
-    buf = ma.SequenceBuffer(sum(len(t[0]) for t in trajs))
-    for frames, actions, terminated in trajs:
-        for t in range(len(actions) + 1):
-            buf.add(frames[t], actions[t - 1] if t > 0 else 0, t == 0, terminated and t == len(actions))
-    return buf
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -20,6 +20,8 @@ Design notes:
   (meirl_atari.OBS_PIPELINE), so the IRL agent sees what the expert saw (the expert additionally
   stacks the last 4) and demonstrations from another pipeline are refused.
 - training rewards are sign-clipped (as in CleanRL); reported returns are the raw game scores.
+- --life-loss-done ends the return at each lost life in training (CleanRL's EpisodicLifeEnv, off by
+  default); the game goes on, and evaluation and the demonstrations are whole games.
 - training stops at --total-timesteps agent steps or when this process has used --cpu-budget-s
   seconds of CPU time, whichever first; the steps reached go into the manifest.
 - the learning rate decays linearly to 0 over --total-timesteps of the run as resumed, so a run
@@ -94,6 +96,8 @@ class Args:
     """gradient clipping norm"""
     frame_stack: int = 4
     """frames stacked as the policy input"""
+    life_loss_done: bool = False
+    """in training only, a lost life ends the return (CleanRL's EpisodicLifeEnv); the game itself goes on"""
     checkpoint_every: int = 20
     """full checkpoint every this many updates"""
     num_trajectories: int = 10
@@ -157,10 +161,12 @@ class StackedEnv:
         f = preprocess(frame)
         self.stack = [f] * self.k
         self.frames, self.actions, self.rewards, self.ret = [f], [], [], 0.0
+        self.lives, self.life_lost = self.env.unwrapped.ale.lives(), False
         return np.stack(self.stack)
 
     def step(self, action: int):
-        frame, r, term, trunc, _ = self.env.step(action)
+        frame, r, term, trunc, info = self.env.step(action)
+        self.life_lost, self.lives = info["lives"] < self.lives, info["lives"]
         f = preprocess(frame)
         self.stack = self.stack[1:] + [f]
         self.frames.append(f)
@@ -168,6 +174,12 @@ class StackedEnv:
         self.rewards.append(r)
         self.ret += r
         return np.stack(self.stack), float(r), bool(term), bool(trunc)
+
+
+def training_done(term: bool, trunc: bool, life_lost: bool, life_loss_done: bool) -> float:
+    """1.0 where GAE stops bootstrapping: game over, the step cap (rare: a truncation is treated as a
+    termination here), and with --life-loss-done a lost life, while the game itself goes on."""
+    return float(term or trunc or (life_loss_done and life_lost))
 
 
 def learning_rate_at(update: int, num_updates: int, lr0: float) -> float:
@@ -431,8 +443,7 @@ def main(args: Args) -> None:
                     writer.writerow([global_step, round(time.process_time() - cpu_start, 1), e.ret, len(e.actions)])
                     recent = (recent + [e.ret])[-20:]
                     o = e.reset()
-                # a truncation is treated as a termination here (rare: 27k-step cap)
-                dones.append(float(term or trunc))
+                dones.append(training_done(term, trunc, e.life_lost, args.life_loss_done))
                 obs_list.append(o)
             next_obs, next_done = torch.as_tensor(np.stack(obs_list)), torch.tensor(dones)
         # ---- GAE

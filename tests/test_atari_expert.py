@@ -122,3 +122,26 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     warnings = [ln for ln in captured.err.splitlines() if ln.startswith("warning:")]
     assert len(warnings) == 1 and "previous checkpoint" in warnings[0], captured.err
     assert torch.load(ck, weights_only=False)["update"] == 3
+
+
+def test_life_loss_ends_the_return_only_when_asked():
+    assert atari_expert.training_done(False, False, True, True) == 1.0
+    assert atari_expert.training_done(False, False, True, False) == 0.0
+    assert atari_expert.training_done(True, False, False, False) == atari_expert.training_done(False, True, False, True) == 1.0
+    assert atari_expert.training_done(False, False, False, True) == 0.0
+    env = atari_expert.StackedEnv("SpaceInvaders", 0, 4)
+    env.reset()
+    start, lost, rng = env.lives, 0, np.random.default_rng(0)
+    for _ in range(5000):
+        before = env.lives
+        _, _, term, trunc = env.step(int(rng.integers(6)))
+        assert env.life_lost == (env.lives < before)
+        lost += env.life_lost
+        if term or trunc:
+            break
+    assert term and start == 3 and lost == 3  # a game over of SpaceInvaders takes all three lives
+
+
+def test_training_with_life_loss_done_runs_and_resume_keeps_it(tmp_path):
+    atari_expert.main(tiny(tmp_path, life_loss_done=True, total_timesteps=16))
+    assert "--life-loss-done" in refused(tiny(tmp_path, resume=True, total_timesteps=32))

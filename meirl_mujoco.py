@@ -3,17 +3,19 @@
 Reads top to bottom next to Algorithm 1 of the paper ("Enhancing Inverse Reinforcement Learning
 through Encoding Dynamic Information in Reward Shaping", appendix "Algorithmic Framework"):
 
-    python meirl_mujoco.py --env-id Hopper-v4                      # the paper's method and settings
-    python meirl_mujoco.py --env-id InvertedPendulum-v4 --reward-shaping none --no-model-rollouts \
-        --model-action-ratio 0                                     # the DAC baseline
+    python meirl_mujoco.py --env-id Hopper-v4                      # ME-IRL at the project's defaults
+    python meirl_mujoco.py --env-id Hopper-v4 --method meirl-paper # the paper's estimator read literally
+    python meirl_mujoco.py --env-id Hopper-v4 --method dac         # the DAC baseline (Kostrikov et al., on SAC)
     python meirl_mujoco.py --env-id Hopper-v4 --resume             # continue runs/meirl/<name>/
 
 Per environment step t (Algorithm 1):
   interact with pi (Section 4.2 mixes in actions taken from model-predicted states) -> D_env;
   t < STARTING_STEP: pre-train the transition model T_hat by maximum likelihood on D_env;
   otherwise  Step 1: one MLE step of T_hat on D_env, H-step model rollouts -> D_gen;
-             Step 2: one discriminator step, expert batch vs D_env batch, BCE of eq. (disc_loss);
-             Step 3: one SAC step on a D_env + D_gen batch, reward log D - log(1 - D).
+             Step 2: one discriminator step on f = R + gamma E_T[phi(s')] - phi(s) (Eq. 1), expert batch
+                     vs policy batch, cross-entropy (with a gradient penalty by default);
+             Step 3: one SAC step on a D_env + D_gen batch under the learned reward (by default
+                     GAIL's -log(1 - D); the paper's log D - log(1 - D) with --method meirl-paper).
 
 Decisions where the paper is silent are documented in docs/meirl_mujoco.md and next to the code.
 """

@@ -13,7 +13,7 @@
    The mean total-variation distance between the two action distributions is 0 for a policy that
    ignores the frames; the score of the shadow playing on its own (sampled, the same episode seeds) is
    the score of play without sight. ME-IRL runs see the frames through the RSSM; CNN-AIRL runs through
-   their frame stack.
+   their frame stack. With --greedy the greedy policy's scores on real and on frozen frames are added.
 
 The checkpoint is only read (checkpoints are not committed: rerun the run's training command first).
 One CSV row per measure; the numbers are seeded (--seed) and reproducible on one machine.
@@ -49,6 +49,8 @@ class Args:
     """agent steps per episode at most"""
     seed: int = 0
     """seed of torch and numpy; episode seeds are 3_000_000 + seed + i"""
+    greedy: bool = False
+    """also play the greedy policy on real frames and on the first frame only (the same episode seeds)"""
     force: bool = False
     """overwrite --out"""
 
@@ -168,6 +170,10 @@ def main(args: Args) -> int:
              dict(measure="score_first_frame_only", value=float(np.mean(blind)), detail=" ".join(f"{b:g}" for b in blind)),
              dict(measure="tv_real_vs_first_frame", value=float(np.mean([p[1] for p in played])),
                   detail=" ".join(f"{p[1]:.4f}" for p in played))]
+    if args.greedy:
+        for measure, cls in (("greedy_score_real_frames", ma.Player), ("greedy_score_first_frame_only", BlindPlayer)):
+            scores = [ma.evaluate(make(cls), env, s, 1, args.max_steps, greedy=True)[0][0] for s in seeds]
+            rows.append(dict(measure=measure, value=float(np.mean(scores)), detail=" ".join(f"{x:g}" for x in scores)))
     env.close()
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:

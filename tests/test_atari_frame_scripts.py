@@ -30,11 +30,12 @@ def test_frame_information_tells_a_policy_on_frames_from_a_blind_one(tmp_path, c
     for name, run in (("cnn", cnn), ("meirl", meirl)):
         out = tmp_path / f"{name}.csv"
         assert info.cli(["--run-dir", str(run), "--out", str(out), "--episodes", "2", "--windows", "2",
-                         "--max-steps", "40"]) == 0
+                         "--max-steps", "40", "--greedy"]) == 0
         rows[name] = {r.split(",")[0]: r.split(",")[1] for r in out.read_text().splitlines()[1:]}
     # a CNN on the frame stack reacts to the frames (planted positive: TV 0 here would mean a broken shadow)
     assert float(rows["cnn"]["tv_real_vs_first_frame"]) > 1e-4
     assert "image_nll_world_model" not in rows["cnn"]
+    assert {"greedy_score_real_frames", "greedy_score_first_frame_only"} <= set(rows["cnn"])
     assert {"image_nll_world_model", "image_nll_mean_frame", "kl_window_first_step"} <= set(rows["meirl"])
     assert (meirl / "checkpoint.pt").read_bytes() == before  # the run is only read
     capsys.readouterr()

@@ -48,7 +48,7 @@ STUDIES = (
         f"ME-IRL={D}/runs/ip_defaults_seed*",
         f"ME-IRL former defaults={P}/InvertedPendulum-v4/ME-IRL/seed*"), 30_000),
     Study(f"{D}/inverted_pendulum_100k", "InvertedPendulum-v4", (
-        f"ME-IRL={D}/runs/ip_100k_seed*",
+        f"ME-IRL={D}/runs/ip_100k_seed*", f"DAC={D}/runs/dac_ip_100k_seed*",
         f"ME-IRL former defaults={P}/InvertedPendulum-v4/ME-IRL/seed*"), 100_000),
     Study(f"{D}/inverted_pendulum_50k", "InvertedPendulum-v4", (
         f"ME-IRL at --total-timesteps 50000={D}/runs/ip_50k_seed5", f"ME-IRL at the paper's 100k={D}/runs/ip_100k_seed5")),

@@ -57,7 +57,7 @@ STUDIES = (
         f"ME-IRL former defaults={P}/InvertedDoublePendulum-v4/ME-IRL/seed*",
         f"DAC flag, former defaults={P}/InvertedDoublePendulum-v4/DAC/seed*"), 30_000),
     Study(f"{D}/inverted_double_pendulum_100k", "InvertedDoublePendulum-v4", (
-        f"ME-IRL={D}/runs/idp_100k_seed*",
+        f"ME-IRL={D}/runs/idp_100k_seed*", f"DAC={D}/runs/dac_idp_100k_seed*",
         f"ME-IRL former defaults={P}/InvertedDoublePendulum-v4/ME-IRL/seed*",
         f"DAC flag, former defaults={P}/InvertedDoublePendulum-v4/DAC/seed*"), 100_000),
     Study(f"{D}/half_cheetah", "HalfCheetah-v4", (f"ME-IRL={D}/runs/cheetah_defaults_seed*",)),

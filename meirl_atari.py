@@ -402,12 +402,17 @@ def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: st
     """The first `num` expert npz files (atari_expert.py) of demo_dir -> a SequenceBuffer; any mismatch, a
     damaged file, or demonstrations recorded through another observation pipeline than `pipeline` is a
     UsageError."""
+    return demo_buffer(read_demos(demo_files(demo_dir, num), game, n_actions, pipeline))
+
+
+def demo_files(demo_dir: Path, num: int) -> list[Path]:
+    """The first `num` traj_*.npz files of demo_dir; too few is a UsageError."""
     files = sorted(demo_dir.glob("traj_*.npz"))
     if not files:
         raise UsageError(f"no traj_*.npz demonstrations in {demo_dir}")
     if len(files) < num:
         raise UsageError(f"{demo_dir} holds {len(files)} demonstrations, --num-expert-trajs asks for {num}")
-    return demo_buffer(read_demos(files[:num], game, n_actions, pipeline))
+    return files[:num]
 
 
 def read_demos(files: list[Path], game: str, n_actions: int, pipeline: str = OBS_PIPELINE) -> list[tuple]:

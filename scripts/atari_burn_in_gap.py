@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -54,11 +53,10 @@ class Args:
 @torch.no_grad()
 def filter_episode(wm, frames: torch.Tensor, prev_actions: torch.Tensor, n_actions: int) -> tuple:
     """(h, z) of each step of one sequence filtered from a zero state, its first step flagged first."""
-    T = len(frames)
-    is_first = torch.zeros(T, 1, dtype=torch.bool)
+    is_first = torch.zeros(len(frames), 1, dtype=torch.bool)
     is_first[0] = True
-    embed = wm.encoder(frames).view(T, 1, -1)
-    h, z, _, _ = wm.rssm.observe(embed, F.one_hot(prev_actions, n_actions).float()[:, None], is_first)
+    h, z, _, _ = ma.filter_sequences(wm, dict(obs=frames[:, None], prev_action=prev_actions[:, None],
+                                               is_first=is_first), n_actions)
     return h[:, 0], z[:, 0]
 
 
@@ -85,9 +83,8 @@ def main(args: Args) -> int:
     if wm is None:
         raise ma.UsageError(f"{args.run_dir} is a {a.method} run; the burn-in gap needs --method meirl")
     demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
-    pipeline = ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE)
-    ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs, pipeline)  # the same errors as a training run
-    trajs = ma.read_demos(sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs], a.game, n_actions, pipeline)
+    trajs = ma.read_demos(ma.demo_files(demo_dir, a.num_expert_trajs), a.game, n_actions,
+                          ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
     K = args.positions
     tv, hg, tv_floor, hg_floor = [], [], [], []
     for frames, actions, _ in trajs:

@@ -95,8 +95,7 @@ def main(args: Args) -> int:
     n_actions = int(env.action_space.n)
     env.close()
     demo_dir = Path(args.demo_dir) if args.demo_dir else ROOT / "experts" / "atari" / f"{a.game}-v5"
-    ma.load_demos(demo_dir, a.game, n_actions, args.num_expert_trajs)  # the same errors as a training run
-    trajs = ma.read_demos(sorted(demo_dir.glob("traj_*.npz"))[:args.num_expert_trajs], a.game, n_actions)
+    trajs = ma.read_demos(ma.demo_files(demo_dir, args.num_expert_trajs), a.game, n_actions)
     train, test = ma.demo_buffer(trajs[:-args.held_out]), ma.demo_buffer(trajs[-args.held_out:])
     fixed = {k: torch.as_tensor(v) for k, v in
              test.sample_sequences(args.eval_windows, a.sequence_length, np.random.default_rng(args.seed + 1)).items()}

@@ -20,6 +20,7 @@ import mujoco_demos as md
 import runfiles as rf
 import sac_expert
 from conftest import ROOT
+from test_meirl_mujoco_golden import fingerprint, mismatches
 
 GOLDEN = ROOT / "tests" / "golden" / "sac_expert_tiny.json"
 NETS = ("actor", "qf1", "qf2", "qf1_t", "qf2_t")
@@ -32,17 +33,24 @@ def golden_args(run_dir, **kw):
     return sac_expert.Args(**{**base, **kw})
 
 
-def summary(run_dir):
+def progress(run_dir) -> list[list[str]]:
+    """progress.csv's rows, header included, less column 5 (wall-clock SPS)."""
+    with open(Path(run_dir) / "progress.csv", newline="") as f:
+        return [r[:5] for r in csv.reader(f)]
+
+
+def summary(run_dir) -> dict:
+    """The golden record: every network tensor's fingerprint and the progress rows, compared to float
+    rounding by test_meirl_mujoco_golden.mismatches (whose docstring says why CPUs differ)."""
     ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
-    sums = {f"{k}.{n}": float(v.double().sum()) for k in NETS for n, v in ck[k].items()}
-    sums["log_alpha"] = float(ck["log_alpha"].double().sum())
-    rows = list(csv.reader(open(Path(run_dir) / "progress.csv")))
-    return {"sums": sums, "progress": [r[:5] for r in rows]}  # column 5 is wall-clock SPS
+    header, *rows = progress(run_dir)
+    return {"networks": fingerprint({k: ck[k] for k in NETS + ("log_alpha",)}),
+            "eval": [dict(zip(header, r)) for r in rows]}
 
 
 def final_state(run_dir):
     ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
-    return ck, summary(run_dir)["progress"]
+    return ck, progress(run_dir)
 
 
 def assert_same_run(a, b):
@@ -76,7 +84,14 @@ def uninterrupted(tmp_path_factory):
 
 
 def test_eager_update_reproduces_the_golden_run(uninterrupted):
-    assert summary(uninterrupted) == json.loads(GOLDEN.read_text())
+    expected = json.loads(GOLDEN.read_text())
+    assert mismatches(summary(uninterrupted), expected) == []
+
+
+def test_golden_tolerance_sees_a_real_change(tmp_path):
+    """Planted failure: a discount of 0.985 instead of 0.99 is caught by the golden comparison."""
+    sac_expert.main(golden_args(tmp_path / "run", gamma=0.985))
+    assert mismatches(summary(tmp_path / "run"), json.loads(GOLDEN.read_text())) != []
 
 
 def test_stop_and_resume_equals_uninterrupted(uninterrupted, tmp_path):

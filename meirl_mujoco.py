@@ -1141,9 +1141,10 @@ def open_run(args: Args):
     return run_dir, ckpt_path, ck
 
 
-def run_info() -> dict:
+def run_info(demo_return: float) -> dict:
     """What made this run: the command line, the code's git commit and the tracked files that differed from it
-    (if in a git checkout), and the start time."""
+    (if in a git checkout), the start time, the CPU's vector unit and the mean return of the demonstrations
+    it imitates (both differ between machines: docs/mujoco_experts.md)."""
     import subprocess
 
     def git(*cmd):
@@ -1157,7 +1158,8 @@ def run_info() -> dict:
     changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines() if line.strip()]
     return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git_commit": commit,
             "uncommitted_changes": changed if commit else None,
-            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "demo_return_mean": demo_return}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1219,7 +1221,8 @@ def main(args: Args) -> dict:
         print(f"resumed {ckpt_path} at step {start_step}", flush=True)
     else:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-        (run_dir / "run_info.json").write_text(json.dumps(run_info(), indent=2) + "\n")
+        info = run_info(None if expert is None else expert["return_mean"])
+        (run_dir / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
 
     # ---- logging ----
     from torch.utils.tensorboard import SummaryWriter

@@ -5,6 +5,7 @@ uses InvertedPendulum-v4 with budgets of a few dozen steps.
 """
 
 import csv
+import json
 import dataclasses
 import math
 import subprocess
@@ -359,6 +360,14 @@ def test_same_seed_same_run(demo, tmp_path):
     assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
     mm.main(tiny_args(demo, tmp_path / "c", total_timesteps=60, eval_every=20, seed=1))
     assert [r["disc_loss"] for r in read_eval(tmp_path / "c")] != [r["disc_loss"] for r in a]  # planted
+
+
+def test_run_info_names_the_demonstrations_return_and_the_cpu(demo, tmp_path):
+    mm.main(tiny_args(demo, tmp_path / "run"))
+    info = json.loads((tmp_path / "run" / "run_info.json").read_text())
+    with np.load(demo) as f:
+        assert info["demo_return_mean"] == pytest.approx(float(np.mean(f["episode_returns"][:2])))
+    assert info["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_same_seed_same_networks_whether_or_not_demos_were_cached(tmp_path, monkeypatch):

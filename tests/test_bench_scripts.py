@@ -163,13 +163,14 @@ def test_estimator_studies_refuse_an_unknown_study(capsys):
 
 def test_reproduce_report_of_the_defaults_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
     """results/reproduce/stochastic_main_defaults/ is what reproduce.py --report makes of the committed runs
-    that its runs/ folder links to (ME-IRL and DAC at the defaults, 10 stochastic demonstrations)."""
+    that its runs/ folder links to or holds (ME-IRL and DAC at the defaults, GAIL and AIRL through imitation, 10
+    stochastic demonstrations)."""
     import reproduce
 
     monkeypatch.chdir(ROOT)
     view = "results/reproduce/stochastic_main_defaults"
-    assert reproduce.main(["--table", "stochastic_main", "--num-expert-trajs", "10", "--methods", "Ours", "DAC",
-                           "--envs", "InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4", "HalfCheetah-v4",
+    assert reproduce.main(["--table", "stochastic_main", "--num-expert-trajs", "10", "--methods", "GAIL", "AIRL",
+                           "Ours", "DAC", "--envs", "InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4", "HalfCheetah-v4",
                            "Walker2d-v4", "--report", "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
     capsys.readouterr()
     assert (tmp_path / "stochastic_main.md").read_text() == (ROOT / view / "stochastic_main.md").read_text()

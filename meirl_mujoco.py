@@ -1141,7 +1141,7 @@ def open_run(args: Args):
     return run_dir, ckpt_path, ck
 
 
-def run_info(demo_return: float) -> dict:
+def run_info(demo_return: float | None) -> dict:
     """What made this run: the command line, the code's git commit and the tracked files that differed from it
     (if in a git checkout), the start time, the CPU's vector unit and the mean return of the demonstrations
     it imitates (both differ between machines: docs/mujoco_experts.md)."""

@@ -5,8 +5,8 @@ uses InvertedPendulum-v4 with budgets of a few dozen steps.
 """
 
 import csv
-import json
 import dataclasses
+import json
 import math
 import subprocess
 import sys

@@ -9,9 +9,11 @@ show that it changed nothing.
 
 Why a tolerance and not a hash: CPUs with different vector units round float32 matmuls differently
 (oneDNN picks its kernels by instruction set). The same code on an Intel AVX-512 machine and an AMD
-AVX2 machine gives network sums that differ by about 3e-6 relative after these runs; RTOL is 30 times
-that, and test_tolerance_sees_a_real_change plants a small real change that it catches. Bit-exact
-equality on one machine is what the resume tests check.
+AVX2 machine gave network sums that differ by at most 1.8e-7 of each tensor's sum of |x| after
+sac_expert.py's tiny golden run (test_sac_expert.py compares it the same way); RTOL is 500 times that.
+Real changes of one hyper-parameter move these runs' sums by 8e-4 to 2.5e-3 of it, and
+test_tolerance_sees_a_real_change plants one. Bit-exact equality on one machine is what the resume
+tests check.
 """
 
 import csv
@@ -86,7 +88,7 @@ def fingerprint(obj, prefix="") -> dict:
     if isinstance(obj, (list, tuple)):
         return {k: v for i, x in enumerate(obj) for k, v in fingerprint(x, f"{prefix}{i}.").items()}
     if isinstance(obj, torch.Tensor):
-        obj = obj.detach().cpu().double().numpy()
+        obj = obj.detach().cpu().double().numpy()  # numpy has no bfloat16
     if isinstance(obj, np.ndarray):
         x = obj.astype(np.float64)
         return {prefix.rstrip("."): [float(x.sum()), float(np.abs(x).sum())]}

@@ -817,6 +817,14 @@ class Player:
         return action
 
 
+def eta_text(step: int, total: int, learn_step0: int | None, learn_t0: float | None, now: float | None = None) -> str:
+    """The time left at the wall-clock rate since the first update (evaluations included); none before it."""
+    if learn_step0 is None or step <= learn_step0:
+        return "ETA after the first update"
+    rate = (step - learn_step0) / max((time.time() if now is None else now) - learn_t0, 1e-9)
+    return f"ETA {(total - step) / rate / 60:.0f} min"
+
+
 def evaluate(actor: Player, env: gym.Env, seed: int, episodes: int, max_steps: int,
              greedy: bool = False) -> tuple[list[float], list[int]]:
     """Game scores and lengths (agent steps) of the sampled or greedy policy on episodes reset with
@@ -1047,8 +1055,8 @@ def main(args: Args) -> None:
                               + [last_len, metrics.get("prior_grad_norm", "")])
             prog_file.flush()
             if global_step % 1000 == 0 or global_step == args.total_timesteps:
-                print(f"step {global_step} SPS {sps:.1f} last_return {last_ret:.1f} "
-                      + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()), flush=True)
+                print(f"step {global_step}/{args.total_timesteps} SPS {sps:.1f} {eta_text(global_step, args.total_timesteps, learn_step0, learn_t0)} "
+                      f"last_return {last_ret:.1f} " + " ".join(f"{k} {v:.3g}" for k, v in metrics.items()), flush=True)
         if global_step % args.eval_every == 0 or global_step == args.total_timesteps:
             eval_t0, eval_c0 = time.time(), time.process_time()
             eval_actor = Player(args.method, wm, sac, n_actions, args.frame_stack, dev)

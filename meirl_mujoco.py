@@ -1074,20 +1074,23 @@ def uses_model(args: Args) -> bool:
                                    or args.model_action_ratio > 0)
 
 
-def progress_line(args: Args, step: int, last: dict, best_return: float, model_error: float, sps: float) -> str:
-    """One line per --log-every steps: the phase, the latest evaluation, speed and the time left."""
-    eta = (args.total_timesteps - step) / max(sps, 1e-9)
+def progress_line(args: Args, step: int, last: dict, best_return: float, model_error: float, sps: float,
+                  learn_sps: float = math.nan) -> str:
+    """One line per --log-every steps: the phase, the latest evaluation, speed and the time left.
+
+    The ETA counts at the learning phase's own rate (learn_sps), several times slower than STARTING_STEP's;
+    before learning it says only when learning starts, since that rate is not known yet."""
     head = f"{args.env_id} {Path(args.run_dir).name} step {step}/{args.total_timesteps}:"
-    if step <= args.starting_step and uses_model(args):
-        body = f"pre-training the model (STARTING_STEP {args.starting_step}) model_err {model_error:.4f}"
-    elif step <= args.starting_step:
-        body = f"random actions before learning (STARTING_STEP {args.starting_step})"
-    else:
-        body = (f"return {last['return']:.1f} (best {best_return:.1f})" if math.isfinite(best_return)
-                else "no evaluation yet")
-        body += f" disc_loss {float(last['disc_loss']):.3f}" if not args.plain_sac else ""
-        body += f" model_err {model_error:.4f}" if uses_model(args) else ""
-    return f"{head} {body} SPS {sps:.0f} ETA {eta / 60:.0f} min"
+    if step <= args.starting_step:
+        body = (f"pre-training the model (STARTING_STEP {args.starting_step}) model_err {model_error:.4f}"
+                if uses_model(args) else f"random actions before learning (STARTING_STEP {args.starting_step})")
+        return f"{head} {body} SPS {sps:.0f}, learning starts in {(args.starting_step - step) / max(sps, 1e-9) / 60:.0f} min"
+    body = (f"return {last['return']:.1f} (best {best_return:.1f})" if math.isfinite(best_return)
+            else "no evaluation yet")
+    body += f" disc_loss {float(last['disc_loss']):.3f}" if not args.plain_sac else ""
+    body += f" model_err {model_error:.4f}" if uses_model(args) else ""
+    rate = learn_sps if math.isfinite(learn_sps) and learn_sps > 0 else sps
+    return f"{head} {body} SPS {rate:.0f} ETA {(args.total_timesteps - step) / max(rate, 1e-9) / 60:.0f} min"
 
 
 def checkpoint_state(modules: dict, sac: SAC, rb, gen, env, ep: Episode, step: int, best_return: float,
@@ -1297,7 +1300,8 @@ def main(args: Args) -> dict:
             writer.add_scalar("losses/q_loss", float(last["q_loss"]), step)
             last["return"] = row["return_mean"]
         if step % args.log_every == 0:
-            print(progress_line(args, step, last, best_return, model_error, sps), flush=True)
+            print(progress_line(args, step, last, best_return, model_error, sps,
+                                train_steps / train_time if train_steps else math.nan), flush=True)
             writer.add_scalar("charts/SPS", sps, step)
         if step % args.checkpoint_every == 0 or step == args.total_timesteps:
             atomic_save(checkpoint_state(modules, sac, rb, gen, env, ep, step, best_return, model_error, last, rng,

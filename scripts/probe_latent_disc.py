@@ -189,13 +189,17 @@ def main(args: Args) -> list[dict]:
         a_tr, a_te, e_tr, e_te = split_buffers(buf, demos)
     rows, done, t0 = [], 0, time.time()
     for target in args.extra_wm_updates:
-        m = []
+        m, done0, t_wm = [], done, time.time()
         while done < target:
             pb = tensors(buf.sample_sequences(a.batch_size, a.sequence_length, train_rng))
             eb = tensors(demos.sample_sequences(a.batch_size, a.sequence_length, train_rng))
             _, mm, _, _ = ma.world_model_step(wm, opt, pb, eb, n_actions, a)
             m.append((mm["image_nll"], mm["kl"]))
             done += 1
+            if done % 250 == 0 or done == target:
+                rate = (done - done0) / max(time.time() - t_wm, 1e-9)
+                print(f"[{time.time() - t0:.0f}s] world-model update {done}/{target}, "
+                      f"ETA {(target - done) / rate / 60:.0f} min to the next probe", flush=True)
         # the same probe sequences at every point: a fixed rng per side; with the trajectory split the
         # classifier is tested on demonstrations (and replay blocks) it never saw
         if args.split == "transitions":
@@ -215,6 +219,8 @@ def main(args: Args) -> list[dict]:
         row = dict(extra_wm_updates=target, transitions_agent=len(p["a"]), transitions_expert=len(e["a"]),
                    image_nll=float(np.mean(m[-250:], 0)[0]) if m else float("nan"),
                    kl=float(np.mean(m[-250:], 0)[1]) if m else float("nan"))
+        print(f"[{time.time() - t0:.0f}s] probe {len(rows) + 1}/{len(args.extra_wm_updates)}: "
+              f"{len(inputs)} classifiers x {args.classifier_steps} steps", flush=True)
         for name, fn in inputs.items():
             test, train = held_out_bce(fn(p), fn(e), a.dense_units, a.mlp_layers, args.classifier_steps, args.lr,
                                        args.seed, n_p, n_e)

@@ -398,6 +398,13 @@ def test_resume_continues(tmp_path):
     assert ma.cli(base + ["--total-timesteps", "56", "--method", "cnn-airl", "--resume"]) == 2
 
 
+def test_eta_counts_from_the_first_update():
+    assert ma.eta_text(500, 100_000, None, None) == "ETA after the first update"
+    assert ma.eta_text(1600, 100_000, 1600, 10.0, now=20.0) == "ETA after the first update"
+    # 1000 steps in 50 s since the first update: 20 steps/s, 97,400 steps left -> 81 min
+    assert ma.eta_text(2600, 100_000, 1600, 10.0, now=60.0) == "ETA 81 min"
+
+
 # ---------------------------------------------------------------- bad input
 def one_line_error(capsys, argv):
     rc = ma.cli(argv)
@@ -496,6 +503,8 @@ def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     out = tmp_path / "probe.csv"
     assert probe.cli(["--run-dir", str(run), "--out", str(out), "--extra-wm-updates", "0", "2",
                       "--probe-batches", "1", "--classifier-steps", "3"]) == 0
+    printed = capsys.readouterr().out  # progress: the updates towards each probe point, then each probe
+    assert "world-model update 2/2, ETA 0 min" in printed and "probe 2/2: 4 classifiers x 3 steps" in printed
     rows = out.read_text().splitlines()
     assert rows[0].startswith("extra_wm_updates") and [r.split(",")[0] for r in rows[1:]] == ["0", "2"]
     assert (run / "checkpoint.pt").read_bytes() == before  # the run is only read

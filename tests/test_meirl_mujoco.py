@@ -534,6 +534,17 @@ def test_progress_line_names_the_phase_before_learning(tmp_path):
     assert "return 1.0 (best 1.0) disc_loss 0.500" in line and "nan" not in line
 
 
+def test_progress_eta_counts_at_the_learning_rate(tmp_path):
+    last = {"return": 1.0, "disc_loss": 0.5}
+    args = mm.resolve_defaults(mm.Args(env_id=ENV, total_timesteps=70_000, starting_step=9_000,
+                                       run_dir=str(tmp_path / "r")))
+    line = mm.progress_line(args, 4000, last, -math.inf, 0.5, 100.0)
+    assert line.endswith("SPS 100, learning starts in 1 min") and "ETA" not in line  # 5000 steps at 100/s
+    # 60k steps left: at the pre-training average of 100/s it would say 10 min; at the learning rate, 50 min
+    assert mm.progress_line(args, 10_000, last, 1.0, 0.5, 100.0, learn_sps=20.0).endswith("SPS 20 ETA 50 min")
+    assert mm.progress_line(args, 10_000, last, 1.0, 0.5, 100.0).endswith("SPS 100 ETA 10 min")
+
+
 def test_training_episode_seeds_are_disjoint_from_demos_and_evaluation():
     seeds = {mm.training_episode_seed(s, e) for s in (0, 5, 10) for e in range(2000)}
     assert len(seeds) == 6000  # no two runs of the paper's seeds share an episode

@@ -421,7 +421,7 @@ def main(args: Args) -> None:
     next_obs = torch.as_tensor(np.stack([e.reset() for e in envs]))
     next_done = torch.zeros(args.num_envs)
     recent: list[float] = []
-    t0, step0 = time.time(), global_step
+    t0, step0, cpu_start_run = time.time(), global_step, time.process_time()
 
     while update < num_updates and time.process_time() - cpu_start < args.cpu_budget_s:
         update += 1
@@ -481,8 +481,12 @@ def main(args: Args) -> None:
         cpu_now = time.process_time() - cpu_start
         sps = (global_step - step0) / max(time.time() - t0, 1e-9)
         mean_ret = np.mean(recent) if recent else float("nan")
-        print(f"step {global_step} upd {update} cpu {cpu_now:.0f}s SPS {sps:.0f} "
-              f"return(last20) {mean_ret:.1f}", flush=True)
+        # the run stops at whichever comes first: the step budget or the CPU budget (at this session's CPU/wall ratio)
+        cpu_per_s = (cpu_now - (cpu_start_run - cpu_start)) / max(time.time() - t0, 1e-9)
+        eta = min((args.total_timesteps - global_step) / max(sps, 1e-9),
+                  (args.cpu_budget_s - cpu_now) / max(cpu_per_s, 1e-9))
+        print(f"step {global_step}/{args.total_timesteps} upd {update} cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s "
+              f"SPS {sps:.0f} ETA {max(eta, 0) / 60:.0f} min return(last20) {mean_ret:.1f}", flush=True)
         if update % args.checkpoint_every == 0:
             checkpoint(cpu_now)
     cpu_total = time.process_time() - cpu_start

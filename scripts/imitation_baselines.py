@@ -219,8 +219,8 @@ def train(a: argparse.Namespace) -> None:
                     "best_return": best, "wall_s": wall}, tmp)
         os.replace(tmp, ckpt)
         write_rows(run_dir / "eval.csv", rows)
-        print(f"step {step}: return {np.mean(rets):.1f} +- {np.std(rets):.1f} (best {best:.1f}), {sps:.0f} sps",
-              flush=True)
+        print(f"step {step}/{a.total_timesteps}: return {np.mean(rets):.1f} +- {np.std(rets):.1f} (best {best:.1f}), "
+              f"{sps:.0f} sps, ETA {(a.total_timesteps - step) / max(sps, 1e-9) / 60:.0f} min", flush=True)
     eval_env.close()
     venv.close()
 

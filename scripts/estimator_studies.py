@@ -64,7 +64,7 @@ STUDIES = (
     Study(f"{D}/half_cheetah_300k", "HalfCheetah-v4", (
         f"ME-IRL={D}/runs/cheetah_300k_seed0", f"DAC={D}/runs/dac_cheetah_100k_seed0")),
     Study(f"{D}/half_cheetah_100k", "HalfCheetah-v4", (
-        f"ME-IRL={D}/runs/cheetah_300k_seed0", f"DAC={D}/runs/dac_cheetah_100k_seed0"), 100_000),
+        f"ME-IRL={D}/runs/cheetah_[13]00k_seed*", f"DAC={D}/runs/dac_cheetah_100k_seed*"), 100_000),
     Study(f"{D}/walker2d", "Walker2d-v4", (f"ME-IRL={D}/runs/walker_defaults_seed*",)),
     Study("results/mujoco/idp_falling/idp", "InvertedDoublePendulum-v4", (
         f"defaults={D}/runs/idp_defaults_seed0", f"mask={F}/idp_mask_seed0", f"target-centred={F}/idp_centred_seed0",

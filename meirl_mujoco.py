@@ -49,6 +49,9 @@ Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"
 
 @dataclasses.dataclass
 class Args:
+    """ME-IRL (Algorithm 1) on stochastic MuJoCo. The default budget takes about 40 min (the pendulums' 100k
+    steps) to 6 h (1M steps) of one core of an AVX-512 CPU, about twice that on AVX2; progress prints an ETA."""
+
     # ---- task and data ----
     env_id: str = "Hopper-v4"
     """one of the five MuJoCo v4 tasks"""

@@ -64,11 +64,24 @@ def episodes_from_demos(demos: dict, num_trajs: int) -> list[dict]:
 
 
 def settings_from_tuned(blob: dict) -> dict:
-    """The fields of one of imitation's tuned_hps JSON files that this script uses, as plain values."""
+    """The fields of one of imitation's tuned_hps JSON files that this script uses, as plain values.
+
+    The policy is an SB3 MlpPolicy with the file's net_arch and activation, or imitation's
+    FeedForward32Policy (HalfCheetah's files): two hidden layers of 32 per network at SB3's default Tanh."""
     net = blob["reward"]["net_cls"]["py/type"].rsplit(".", 1)[1]
+    policy = blob["policy"]
+    kwargs = policy["policy_kwargs"]
+    cls = policy.get("policy_cls", "MlpPolicy")
+    if isinstance(cls, dict) and cls.get("py/type", "").endswith(".FeedForward32Policy"):
+        net_arch, activation = [32, 32], "Tanh"
+    elif cls == "MlpPolicy":
+        net_arch = kwargs["net_arch"][0]
+        activation = kwargs.get("activation_fn", {}).get("py/type", "Tanh").rsplit(".", 1)[-1]
+    else:
+        raise UsageError(f"imitation's tuned policy {cls!r} is not one this script builds")
     return {"reward_net": net, "rl_batch_size": int(blob["rl"]["batch_size"]),
             "ppo": dict(blob["rl"]["rl_kwargs"]), "algo": dict(blob["algorithm_kwargs"]),
-            "net_arch": blob["policy"]["policy_kwargs"]["net_arch"][0]}
+            "net_arch": net_arch, "activation": activation}
 
 
 def eval_points(total: int, eval_every: int, round_steps: int) -> list[int]:
@@ -177,7 +190,7 @@ def train(a: argparse.Namespace) -> None:
         learner = PPO.load(run_dir / "ppo.zip", env=venv, device="cpu")
     else:
         learner = PPO("MlpPolicy", venv, n_steps=batch // a.num_envs, seed=a.seed, device="cpu", verbose=0,
-                      policy_kwargs=dict(activation_fn=torch.nn.ReLU, net_arch=s["net_arch"],
+                      policy_kwargs=dict(activation_fn=getattr(torch.nn, s["activation"]), net_arch=s["net_arch"],
                                          features_extractor_class=NormalizeFeaturesExtractor,
                                          features_extractor_kwargs=dict(normalize_class=RunningNorm)),
                       **s["ppo"])

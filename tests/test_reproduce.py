@@ -342,10 +342,20 @@ def test_settings_from_the_librarys_tuned_json():
                                  "n_disc_updates_per_round": 16},
             "reward": {"net_cls": {"py/type": "imitation.rewards.reward_nets.BasicShapedRewardNet"}},
             "rl": {"batch_size": 8192, "rl_kwargs": {"gamma": 0.995, "n_epochs": 20}},
-            "policy": {"policy_kwargs": {"net_arch": [{"pi": [64, 64], "vf": [64, 64]}]}}}
+            "policy": {"policy_cls": "MlpPolicy", "policy_kwargs": {
+                "activation_fn": {"py/type": "torch.nn.modules.activation.ReLU"},
+                "net_arch": [{"pi": [64, 64], "vf": [64, 64]}]}}}
     s = ib.settings_from_tuned(blob)
     assert s == {"reward_net": "BasicShapedRewardNet", "rl_batch_size": 8192, "ppo": {"gamma": 0.995, "n_epochs": 20},
-                 "algo": blob["algorithm_kwargs"], "net_arch": {"pi": [64, 64], "vf": [64, 64]}}
+                 "algo": blob["algorithm_kwargs"], "net_arch": {"pi": [64, 64], "vf": [64, 64]},
+                 "activation": "ReLU"}
+    # HalfCheetah's files name imitation's FeedForward32Policy and no net_arch: 32 x 32 at SB3's default Tanh
+    blob["policy"] = {"policy_cls": {"py/type": "imitation.policies.base.FeedForward32Policy"},
+                      "policy_kwargs": {"features_extractor_class": {"py/type": "NormalizeFeaturesExtractor"}}}
+    assert (ib.settings_from_tuned(blob)["net_arch"], ib.settings_from_tuned(blob)["activation"]) == ([32, 32], "Tanh")
+    blob["policy"]["policy_cls"] = {"py/type": "imitation.policies.base.SAC1024Policy"}
+    with pytest.raises(ib.UsageError, match="not one this script builds"):
+        ib.settings_from_tuned(blob)
 
 
 def test_eval_points_are_whole_rounds_ending_at_or_past_the_budget():

@@ -456,12 +456,18 @@ def ordering(paper_ours: float, paper_x: float, ours: tuple, x: tuple) -> str:
     """Is the paper's ordering of ME-IRL vs a baseline reproduced? ours, x: (iqm, lo, hi) of best returns."""
     if any(map(math.isnan, (paper_ours, paper_x, ours[0], x[0]))):
         return "n/a"
-    separated = not (math.isnan(ours[1]) or math.isnan(x[1])) and (ours[1] > x[2] or x[1] > ours[2])
+    one_seed = math.isnan(ours[1]) or math.isnan(x[1])  # a single seed has no interval to compare
+    separated = not one_seed and (ours[1] > x[2] or x[1] > ours[2])
+    our_sign = np.sign(ours[0] - x[0])
     if paper_ours == paper_x:
+        if one_seed and our_sign != 0:
+            return f"undecided, one seed (paper: tie; ME-IRL {'higher' if our_sign > 0 else 'lower'} here)"
         return "no (paper: tie; CIs apart)" if separated else "yes (tie)"
-    paper_sign, our_sign = np.sign(paper_ours - paper_x), np.sign(ours[0] - x[0])
+    paper_sign = np.sign(paper_ours - paper_x)
     word = "ME-IRL higher" if paper_sign > 0 else "ME-IRL lower"
     if our_sign == paper_sign:
+        if one_seed:
+            return f"same direction, one seed ({word} in the paper)"
         return f"yes ({word}, CIs apart)" if separated else f"same direction, CIs overlap ({word} in the paper)"
     return f"no (paper: {word})"
 

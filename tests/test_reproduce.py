@@ -179,6 +179,11 @@ def test_bootstrap_is_stratified_by_task():
     ((1000, 1000), (1000, 1000, 1000), (990, 950, 1000), "yes (tie)"),
     ((1000, 1000), (1000, 1000, 1000), (500, 400, 600), "no (paper: tie; CIs apart)"),
     ((math.nan, 1000), (1000, 1000, 1000), (500, 400, 600), "n/a"),
+    # one seed of the baseline: no interval, so neither "CIs overlap" nor "CIs apart" can be said
+    ((1000, 1000), (1000, 1000, 1000), (208, math.nan, math.nan), "undecided, one seed (paper: tie; ME-IRL higher here)"),
+    ((1000, 1000), (1000, 1000, 1000), (1000, math.nan, math.nan), "yes (tie)"),
+    ((2408, 1000), (2000, 1900, 2100), (900, math.nan, math.nan), "same direction, one seed (ME-IRL higher in the paper)"),
+    ((2408, 1000), (800, 700, 900), (900, math.nan, math.nan), "no (paper: ME-IRL higher)"),
 ])
 def test_ordering_verdicts(paper, ours, x, verdict):
     assert rp.ordering(*paper, ours, x) == verdict

@@ -481,8 +481,9 @@ def main(args: Args) -> None:
         cpu_now = time.process_time() - cpu_start
         sps = (global_step - step0) / max(time.time() - t0, 1e-9)
         mean_ret = np.mean(recent) if recent else float("nan")
-        # the run stops at whichever comes first: the step budget or the CPU budget (at this session's CPU/wall ratio)
-        cpu_per_s = (cpu_now - (cpu_start_run - cpu_start)) / max(time.time() - t0, 1e-9)
+        # the run stops at whichever comes first: the step budget or the CPU budget, here at the CPU seconds per
+        # wall second this process has used since it started or resumed
+        cpu_per_s = (time.process_time() - cpu_start_run) / max(time.time() - t0, 1e-9)
         eta = min((args.total_timesteps - global_step) / max(sps, 1e-9),
                   (args.cpu_budget_s - cpu_now) / max(cpu_per_s, 1e-9))
         print(f"step {global_step}/{args.total_timesteps} upd {update} cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s "

@@ -3,7 +3,7 @@
 # checkpoint exists is resumed (and, if it already reached its budget, only re-shipped).
 #   nohup bash scripts/train_experts.sh A > runs/experts_A.log 2>&1 &
 #   nohup bash scripts/train_experts.sh B > runs/experts_B.log 2>&1 &
-# Budgets are what two CPU cores shared with other jobs allowed (15-40 env steps/s per queue while
+# Budgets are what two CPU cores shared with other jobs allowed (15-60 env steps/s per queue while
 # other jobs ran; about 80 on an idle core); the paper's experts train for 1M steps.
 set -u
 cd "$(dirname "$0")/.."
@@ -28,7 +28,7 @@ case "${1:-A}" in
     ;;
   B)
     run Hopper-v4 0.5 130000   # ran to 80k in the queue, then resumed to 130k
-    run Walker2d-v4 0.5 60000
+    run Walker2d-v4 0.5 300000
     run Hopper-v4 0 40000
     run Walker2d-v4 0 40000
     ;;

@@ -50,6 +50,14 @@ class UsageError(ValueError):
 # ----------------------------------------------------------------------------------------------
 # Pure parts (no imitation import): demonstrations, settings, schedule, log
 # ----------------------------------------------------------------------------------------------
+def run_info(demos: dict, num_trajs: int) -> dict:
+    """What made this run: the command line, the start time, and the mean return of the demonstrations it
+    imitates (it differs between CPUs for some tasks: docs/mujoco_experts.md), as meirl_mujoco.py records it."""
+    return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]],
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "demo_return_mean": float(np.mean(demos["episode_returns"][:num_trajs]))}
+
+
 def episodes_from_demos(demos: dict, num_trajs: int) -> list[dict]:
     """The first num_trajs episodes of a demonstration file as (obs[T+1], acts[T], terminal)."""
     starts = list(demos["episode_starts"])
@@ -195,6 +203,7 @@ def train(a: argparse.Namespace) -> None:
                                          features_extractor_kwargs=dict(normalize_class=RunningNorm)),
                       **s["ppo"])
         (run_dir / "args.json").write_text(json.dumps({**vars(a), "tuned": s}, indent=2) + "\n")
+        (run_dir / "run_info.json").write_text(json.dumps(run_info(demos, a.num_expert_trajs), indent=2) + "\n")
     net_cls = {"BasicRewardNet": BasicRewardNet, "BasicShapedRewardNet": BasicShapedRewardNet}[s["reward_net"]]
     reward_net = NormalizedRewardNet(net_cls(venv.observation_space, venv.action_space,
                                              normalize_input_layer=RunningNorm), normalize_output_layer=RunningNorm)

@@ -475,19 +475,46 @@ def ordering(paper_ours: float, paper_x: float, ours: tuple, x: tuple) -> str:
 # ----------------------------------------------------------------------------------------------
 # Report
 # ----------------------------------------------------------------------------------------------
-def find_log(root: Path, row: Row, seed: int) -> list[tuple[int, float]]:
-    """A run's eval rows under root: this script's layout, else scripts/bench_learning.py's
+def find_run(root: Path, row: Row, seed: int) -> Path | None:
+    """A run's folder under root, if it has evaluations: this script's layout, else scripts/bench_learning.py's
     (<env>/<method>/seed<k>, accepted when its args.json has the row's demo count and noise)."""
-    rows = read_eval(root / row.group / row.label / f"seed{seed}" / "eval.csv")
-    if rows or row.kind != "mujoco" or row.model_hidden is not None or row.method not in BENCH_NAMES:
-        return rows
+    d = root / row.group / row.label / f"seed{seed}"
+    if read_eval(d / "eval.csv"):
+        return d
+    if row.kind != "mujoco" or row.model_hidden is not None or row.method not in BENCH_NAMES:
+        return None
     d = root / row.env_id / BENCH_NAMES[row.method] / f"seed{seed}"
     try:
         a = json.loads((d / "args.json").read_text())
     except (OSError, ValueError):
-        return []
+        return None
     ok = a.get("num_expert_trajs") == row.num_expert_trajs and math.isclose(a.get("noise_std", -1), row.noise_std)
-    return read_eval(d / "eval.csv") if ok else []
+    return d if ok and read_eval(d / "eval.csv") else None
+
+
+def find_log(root: Path, row: Row, seed: int) -> list[tuple[int, float]]:
+    """A run's eval rows under root (find_run's folder), or none."""
+    d = find_run(root, row, seed)
+    return read_eval(d / "eval.csv") if d is not None else []
+
+
+def demo_returns(dirs: list[Path]) -> str:
+    """The mean return of the demonstrations the runs imitated, as each recorded it in run_info.json: one value,
+    several joined by ' / ' where the runs imitated different files (collected on different CPUs), with
+    '(k of n runs)' where only some recorded it, '-' where none did."""
+    seen, recorded = [], 0
+    for d in dirs:
+        try:
+            v = json.loads((d / "run_info.json").read_text()).get("demo_return_mean")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(v, (int, float)):
+            recorded += 1
+            if f"{v:.1f}" not in seen:
+                seen.append(f"{v:.1f}")
+    if not seen:
+        return "-"
+    return " / ".join(seen) + (f" ({recorded} of {len(dirs)} runs)" if recorded < len(dirs) else "")
 
 
 def cell_stats(logs: dict[int, list]) -> dict:
@@ -511,8 +538,11 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
     report_dir.mkdir(parents=True, exist_ok=True)
     cells, curves = [], {}
     for row in rows:
-        logs = {s: r for s in seeds if (r := find_log(out_root, row, s))}
+        dirs = {s: d for s in seeds if (d := find_run(out_root, row, s)) is not None}
+        logs = {s: read_eval(d / "eval.csv") for s, d in dirs.items()}
         st = cell_stats(logs) if logs else None
+        if st is not None:
+            st["demos"] = demo_returns(list(dirs.values()))
         cells.append((row, st))
         if logs:
             curves.setdefault((row.setting, row.env_id, row.num_expert_trajs), []).append((row, logs, st["budget"]))
@@ -523,11 +553,14 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
              "that method and the fraction of it (Atari: agent steps, 4 frames each). Best = the best "
              "evaluation return during training (the paper's 'best performance'), final = the last evaluation. "
              "IQM = interquartile mean over seeds with its 95% percentile bootstrap CI (2000 resamples); with "
-             "three seeds the IQM is the mean. Paper: mean +- std over its seeds. Ordering: is the paper's "
+             "three seeds the IQM is the mean. Paper: mean +- std over its seeds. Demos here: the mean return of "
+             "the demonstrations this cell's runs imitated, as each run recorded it ('-': none recorded it; "
+             "'(k of n runs)': k of its n runs did; two values: files collected on different CPUs, "
+             "docs/mujoco_experts.md). Ordering: is the paper's "
              f"ME-IRL-vs-baseline order of best returns reproduced? Logs: {shown(out_root)}.", "",
              "| setting | env | demos | method | seeds | steps (paper) | best IQM [95% CI] | final IQM [95% CI] | "
-             "paper best | paper expert | ordering vs ME-IRL |",
-             "|---|---|---:|---|---|---:|---:|---:|---:|---:|---|"]
+             "paper best | paper expert | demos here | ordering vs ME-IRL |",
+             "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|"]
     out_csv = []
     for row, st in cells:
         e = experts.get((row.table, row.setting, row.env_id, row.num_expert_trajs), (math.nan, math.nan))
@@ -544,13 +577,13 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
         steps_paper = row.env_steps // 4 if row.kind == "atari" else row.env_steps
         if st is None:
             lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | - | - ({steps_paper}) "
-                         f"| missing | missing | {paper} | {e[0]:.1f} | {order} |")
+                         f"| missing | missing | {paper} | {e[0]:.1f} | - | {order} |")
             continue
         lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | "
                      f"{' '.join(map(str, st['seeds']))} | {st['budget']} ({steps_paper}, "
                      f"{st['budget'] / steps_paper:.2g}x) | "
                      f"{fmt_ci(st['best_iqm'], st['best_ci'])} | {fmt_ci(st['final_iqm'], st['final_ci'])} | "
-                     f"{paper} | {e[0]:.1f} | {order} |")
+                     f"{paper} | {e[0]:.1f} | {st['demos']} | {order} |")
         out_csv.append({"table": table, "setting": row.setting, "env_id": row.env_id,
                         "num_expert_trajs": row.num_expert_trajs, "method": row.label,
                         "seeds": " ".join(map(str, st["seeds"])), "env_steps": st["budget"],
@@ -558,6 +591,7 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
                         "final_iqm": st["final_iqm"], "final_ci_low": st["final_ci"][0],
                         "final_ci_high": st["final_ci"][1], "best_per_seed": " ".join(f"{v:.1f}" for v in st["best"]),
                         "paper_mean": row.mean, "paper_std": row.std, "paper_env_steps": steps_paper,
+                        "demo_return_here": st["demos"],
                         "ordering_vs_ours": order})
     if table == "ablation_capacity":
         lines += ["", "The paper gives this ablation as a figure (return and model error against the model width), "

@@ -276,10 +276,14 @@ def test_report_from_logs_table_csv_and_curves(tmp_path):
         d = root / "InvertedDoublePendulum-v4/DAC" / f"seed{seed}"
         write_eval(d, [(1000 * (i + 1), v) for i, v in enumerate(dac[seed])])
         (d / "args.json").write_text(json.dumps({"num_expert_trajs": 10, "noise_std": 0.5}))
+    for seed in (0, 5):  # seed 10 records no demonstration return
+        (root / "std0.5/InvertedDoublePendulum-v4/n10/Ours" / f"seed{seed}" / "run_info.json").write_text(
+            json.dumps({"demo_return_mean": 159.54}))
     rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedDoublePendulum-v4"], None, [10])
     text = rp.report("stochastic_main", rows, [0, 5, 10], root, tmp_path / "rep")
     line = {ln.split(" | ")[3]: ln for ln in text.splitlines() if ln.startswith("| stochastic")}
     assert " | 0 5 10 | 3000 (100000, 0.03x) | 1000.0 [1000.0, 1000.0] | 980.0 [" in line["ME-IRL (Ours)"]
+    assert "| 131.3 | 159.5 (2 of 3 runs) | n/a |" in line["ME-IRL (Ours)"] and "| 131.3 | - |" in line["DAC"]
     best_dac = np.mean([200, 180, 210])
     assert f"| {best_dac:.1f} [" in line["DAC"] and "yes (ME-IRL higher, CIs apart)" in line["DAC"]
     assert "missing" in line["GAIL"]
@@ -287,6 +291,18 @@ def test_report_from_logs_table_csv_and_curves(tmp_path):
     assert [r["method"] for r in rows_csv] == ["DAC", "Ours"]
     assert float(rows_csv[1]["final_iqm"]) == pytest.approx(980.0)
     assert (tmp_path / "rep" / "stochastic_main__stochastic__InvertedDoublePendulum-v4__n10.png").stat().st_size > 0
+
+
+def test_demo_returns_from_run_info(tmp_path):
+    dirs = [tmp_path / f"seed{s}" for s in range(4)]
+    for d, v in zip(dirs, (1549.84, 1501.1, 1501.12)):
+        d.mkdir()
+        (d / "run_info.json").write_text(json.dumps({"demo_return_mean": v}))
+    dirs[3].mkdir()
+    (dirs[3] / "run_info.json").write_text("{not json")
+    assert rp.demo_returns(dirs[:3]) == "1549.8 / 1501.1"
+    assert rp.demo_returns(dirs) == "1549.8 / 1501.1 (3 of 4 runs)"
+    assert rp.demo_returns(dirs[3:]) == "-" and rp.demo_returns([]) == "-"
 
 
 def test_report_ignores_bench_logs_of_another_demo_count(tmp_path):
@@ -330,6 +346,11 @@ def demo_dict():
     nxt = obs + 100
     return {"observations": obs, "next_observations": nxt, "actions": np.arange(5, dtype=np.float32)[:, None],
             "terminated": np.array([0, 0, 1, 0, 0], bool), "episode_starts": np.array([0, 3])}
+
+
+def test_run_info_records_the_mean_return_of_the_demonstrations_used():
+    info = ib.run_info({"episode_returns": np.array([10.0, 20.0, 90.0])}, 2)
+    assert info["demo_return_mean"] == 15.0 and info["started_utc"].endswith("Z") and info["command"]
 
 
 def test_episodes_from_demos_appends_the_last_next_state_and_keeps_terminals():

@@ -469,7 +469,9 @@ def ordering(paper_ours: float, paper_x: float, ours: tuple, x: tuple) -> str:
         if one_seed:
             return f"same direction, one seed ({word} in the paper)"
         return f"yes ({word}, CIs apart)" if separated else f"same direction, CIs overlap ({word} in the paper)"
-    return f"no (paper: {word})"
+    if one_seed:
+        return f"reversed, one seed (paper: {word})"
+    return f"no (paper: {word}; CIs apart)" if separated else f"reversed, CIs overlap (paper: {word})"
 
 
 # ----------------------------------------------------------------------------------------------

@@ -174,7 +174,8 @@ def test_bootstrap_is_stratified_by_task():
 @pytest.mark.parametrize("paper,ours,x,verdict", [
     ((2408, 1000), (2000, 1900, 2100), (900, 800, 1000), "yes (ME-IRL higher, CIs apart)"),
     ((2408, 1000), (2000, 1000, 2500), (900, 800, 1100), "same direction, CIs overlap (ME-IRL higher in the paper)"),
-    ((2408, 1000), (800, 700, 900), (900, 800, 1000), "no (paper: ME-IRL higher)"),
+    ((2408, 1000), (800, 700, 900), (900, 800, 1000), "reversed, CIs overlap (paper: ME-IRL higher)"),
+    ((2408, 1000), (800, 700, 850), (900, 860, 1000), "no (paper: ME-IRL higher; CIs apart)"),
     ((6509, 10102), (6000, 5000, 7000), (9000, 8000, 9500), "yes (ME-IRL lower, CIs apart)"),
     ((1000, 1000), (1000, 1000, 1000), (990, 950, 1000), "yes (tie)"),
     ((1000, 1000), (1000, 1000, 1000), (500, 400, 600), "no (paper: tie; CIs apart)"),
@@ -183,7 +184,7 @@ def test_bootstrap_is_stratified_by_task():
     ((1000, 1000), (1000, 1000, 1000), (208, math.nan, math.nan), "undecided, one seed (paper: tie; ME-IRL higher here)"),
     ((1000, 1000), (1000, 1000, 1000), (1000, math.nan, math.nan), "yes (tie)"),
     ((2408, 1000), (2000, 1900, 2100), (900, math.nan, math.nan), "same direction, one seed (ME-IRL higher in the paper)"),
-    ((2408, 1000), (800, 700, 900), (900, math.nan, math.nan), "no (paper: ME-IRL higher)"),
+    ((2408, 1000), (800, 700, 900), (900, math.nan, math.nan), "reversed, one seed (paper: ME-IRL higher)"),
 ])
 def test_ordering_verdicts(paper, ours, x, verdict):
     assert rp.ordering(*paper, ours, x) == verdict

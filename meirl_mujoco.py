@@ -833,6 +833,9 @@ def real_split(n, holdout_every):
     return ids[~held], ids[held]
 
 
+ELITE_SCORING_ROWS = 5000  # the newest held-out transitions the elites are scored on
+
+
 def refresh_model(model: GaussianEnsemble, rb: ReplayBuffer, args: Args) -> float:
     """Refresh T_hat's input normaliser from D_env and pick the elites by held-out error."""
     train_ids, held_ids = real_split(rb.size, args.holdout_every)
@@ -840,7 +843,7 @@ def refresh_model(model: GaussianEnsemble, rb: ReplayBuffer, args: Args) -> floa
     model.input_norm.set(torch.cat([o, a], -1))
     if len(held_ids) == 0:
         return float("nan")
-    o, a, o2, _, _ = rb.get(held_ids[-5000:])
+    o, a, o2, _, _ = rb.get(held_ids[-ELITE_SCORING_ROWS:])
     err = model.heldout_mse(o[None], a[None], o2[None])
     model.elites.copy_(select_elites(err, args.num_elites))
     return float(err[model.elites].mean())

@@ -58,16 +58,21 @@ class Cli:
     """seed of the row choice and the noise"""
 
 
+def check_supported(env_id: str) -> None:
+    """Refuse a task whose observation does not determine the simulator state."""
+    if env_id not in ROOT_X_DROPPED and env_id not in FULL_STATE:
+        raise UsageError(f"{env_id}: its observation does not determine the simulator state; supported: "
+                         f"{', '.join([*ROOT_X_DROPPED, *FULL_STATE])}")
+
+
 def state_from_obs(env_id: str, obs: np.ndarray, nq: int):
     """(qpos, qvel) that produce obs, or None where obs does not determine them (a clipped velocity)."""
+    check_supported(env_id)
     if env_id in ROOT_X_DROPPED:
         qpos, qvel = np.concatenate([[0.0], obs[:nq - 1]]), obs[nq - 1:]
         clip = ROOT_X_DROPPED[env_id]
-    elif env_id in FULL_STATE:
-        qpos, qvel, clip = obs[:nq], obs[nq:], FULL_STATE[env_id]
     else:
-        raise UsageError(f"{env_id}: its observation does not determine the simulator state; supported: "
-                         f"{', '.join([*ROOT_X_DROPPED, *FULL_STATE])}")
+        qpos, qvel, clip = obs[:nq], obs[nq:], FULL_STATE[env_id]
     if clip is not None and np.any(np.abs(qvel) >= clip - 1e-6):
         return None
     return qpos.astype(np.float64), qvel.astype(np.float64)
@@ -132,7 +137,7 @@ def run_row(run: Path, cli: Cli) -> dict:
         raise UsageError(f"{run}: only the action-noise mode is supported")
     rb = ck["rb"]
     _, held = mm.real_split(rb["size"], a["holdout_every"])
-    held = held[-5000:]  # the rows refresh_model scores the elites on
+    held = held[-mm.ELITE_SCORING_ROWS:]  # the rows refresh_model scores the elites on
     if len(held) == 0:
         raise UsageError(f"{run}: its D_env has no held-out rows yet")
     rng = np.random.default_rng(cli.seed)
@@ -166,10 +171,8 @@ def main(cli: Cli) -> int:
         raise UsageError(f"no checkpoint.pt in {', '.join(missing)}")
     if cli.rows < 1 or cli.draws < 2:
         raise UsageError(f"--rows must be >= 1 and --draws >= 2, got {cli.rows} and {cli.draws}")
-    unsupported = [e for e in cli.demo_env_ids if e not in ROOT_X_DROPPED and e not in FULL_STATE]
-    if unsupported:
-        raise UsageError(f"{unsupported[0]}: its observation does not determine the simulator state; supported: "
-                         f"{', '.join([*ROOT_X_DROPPED, *FULL_STATE])}")
+    for env_id in cli.demo_env_ids:
+        check_supported(env_id)
     print("| source | step | rows (skipped) | noise floor | observed s' vs simulated mean | elites vs observed s' "
           "| elites vs simulated mean (reducible) | elites' predicted variance |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")

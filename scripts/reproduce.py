@@ -608,6 +608,8 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
     for key, entries in curves.items():
         name = f"{table}__{key[0].replace(':', '')}__{short_env(key[1])}__n{key[2]}.png"
         plot_curves(key, entries, report_dir / name)
+    if len(curves) > 1:
+        plot_overview(curves, report_dir / f"{table}__overview.png")
     return text
 
 
@@ -619,14 +621,10 @@ def curve_band(logs: dict[int, list], budget: int):
     return np.array(common), iqm(ys, axis=0), np.array([b[0] for b in bands]), np.array([b[1] for b in bands])
 
 
-def plot_curves(key, entries, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def draw_curves(ax, key, entries, title_size: float = 9, paper_in_legend: bool = True) -> None:
+    """One cell group's learning curves on ax: each method's IQM over seeds with its 95% CI band, and the
+    paper's best as a dashed line of the method's colour."""
     setting, env_id, n = key
-    fig, ax = plt.subplots(figsize=(6, 4))
     for i, (row, logs, budget) in enumerate(entries):
         colour = COLOURS.get(row.method, f"C{i}") if row.model_hidden is None else f"C{i}"
         x, m, lo, hi = curve_band(logs, budget)
@@ -635,13 +633,49 @@ def plot_curves(key, entries, path: Path) -> None:
         if not np.all(np.isnan(lo)):
             ax.fill_between(x, lo, hi, color=colour, alpha=0.2)
         if not math.isnan(row.mean):
-            ax.axhline(row.mean, color=colour, ls="--", lw=1, label=f"paper {name} (best, {row.env_steps:,} steps)")
+            ax.axhline(row.mean, color=colour, ls="--", lw=1,
+                       label=f"paper {name} (best, {row.env_steps:,} steps)" if paper_in_legend else None)
     ax.set_xlabel("environment steps" if not env_id.startswith("ALE/") else "agent steps (x4 frames)")
-    ax.set_ylabel("evaluation return (IQM over seeds, 95% CI)")
-    ax.set_title(f"{env_id}, {setting}, {n} expert trajectories", fontsize=9)
+    ax.set_title(f"{env_id}, {setting}, {n} expert trajectories", fontsize=title_size)
     ax.legend(fontsize=6)
+
+
+def plot_curves(key, entries, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    draw_curves(ax, key, entries)
+    ax.set_ylabel("evaluation return (IQM over seeds, 95% CI)")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_overview(curves: dict, path: Path, columns: int = 3) -> None:
+    """Every cell group of the report in one figure, one panel each, in the table's order. The step axis is
+    logarithmic, since the on-policy rows run 10x the off-policy rows' budget."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_rows = -(-len(curves) // columns)
+    fig, axes = plt.subplots(n_rows, columns, figsize=(5 * columns, 3.6 * n_rows), squeeze=False)
+    for ax, (key, entries) in zip(axes.flat, curves.items()):
+        draw_curves(ax, key, entries, title_size=8, paper_in_legend=False)
+        ax.set_xscale("log")
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(curves):]:
+        ax.axis("off")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("evaluation return (IQM, 95% CI)")
+    fig.suptitle("IQM over seeds with 95% CI bands; dashed: the paper's best return of the method of the same "
+                 "colour, at the paper's budget", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 

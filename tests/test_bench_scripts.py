@@ -174,3 +174,4 @@ def test_reproduce_report_of_the_defaults_rebuilds_from_the_committed_logs(tmp_p
                            "Walker2d-v4", "--report", "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
     capsys.readouterr()
     assert (tmp_path / "stochastic_main.md").read_text() == (ROOT / view / "stochastic_main.md").read_text()
+    assert (tmp_path / "stochastic_main__overview.png").stat().st_size > 0

@@ -70,6 +70,9 @@ STUDIES = (
         f"ME-IRL={D}/runs/walker_100k_seed*", f"DAC={D}/runs/dac_walker_100k_seed*"), 100_000),
     Study(f"{D}/walker2d_200k", "Walker2d-v4", (
         f"ME-IRL={D}/runs/walker_200k_seed*", f"DAC={D}/runs/dac_walker_200k_seed*")),
+    Study(f"{D}/walker2d_300k", "Walker2d-v4", (
+        f"ME-IRL (seed 0, extended from 200k)={D}/runs/walker_300k_seed0",
+        f"DAC (seed 0, extended from 200k)={D}/runs/dac_walker_300k_seed0")),
     Study("results/mujoco/idp_falling/idp", "InvertedDoublePendulum-v4", (
         f"defaults={D}/runs/idp_defaults_seed0", f"mask={F}/idp_mask_seed0", f"target-centred={F}/idp_centred_seed0",
         f"mask, target-centred={F}/idp_mask_centred_seed0", f"mask, no entropy term={F}/idp_mask_noent_seed0",

@@ -1,6 +1,6 @@
 """Markdown table of the shipped MuJoCo experts (experts/manifest.json) next to the paper's Expert column.
 
-    python scripts/expert_table.py            # prints the table that README.md shows
+    python scripts/expert_table.py            # prints the table that docs/mujoco_experts.md shows
 
 The paper's stochastic expert returns differ with the number of demonstrations (they are the
 returns of the sampled trajectories); the table shows the 10-trajectory row for std 0.5 and the

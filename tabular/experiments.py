@@ -5,7 +5,7 @@ and on the slippery gridworld (docs/tabular_irl.md has the findings).
 
     python -m tabular.experiments                 # default run, writes runs/tabular_experiments/
     python -m tabular.experiments --quick --out-dir /tmp/tab_quick
-    python -m tabular.experiments --overwrite     # replace an earlier run's outputs
+    python -m tabular.experiments --force         # replace an earlier run's outputs
 
 Outputs: results.csv (one row per run), summary.csv and summary.md (mean and std over seeds, and
 paired differences transition-aware minus each baseline, also in paired.csv), state_only_check.csv
@@ -68,7 +68,7 @@ class Args:
     """where the table, plots and per-run CSV go"""
     quick: bool = False
     """tiny budget for tests (2 seeds, 2 values per sweep, 10-state MDPs, 5 iterations); flags given keep their value"""
-    overwrite: bool = False
+    force: bool = False
     """replace the outputs of an earlier run in out_dir (refused otherwise)"""
     plots: bool = True
     """write the PNG plots (--no-plots skips them)"""
@@ -491,8 +491,8 @@ def main(args: Args, explicit: set[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out_dir)
-    if (out / "results.csv").exists() and not args.overwrite:
-        print(f"error: {out / 'results.csv'} exists; pass --overwrite or another --out-dir", file=sys.stderr)
+    if (out / "results.csv").exists() and not args.force:
+        print(f"error: {out / 'results.csv'} exists; pass --force or another --out-dir", file=sys.stderr)
         return 2
     tasks = build_tasks(args)
     t0 = time.time()

@@ -285,7 +285,8 @@ def test_quick_experiment_writes_outputs_is_deterministic_and_refuses_to_overwri
     before = (out / "results.csv").read_bytes()
     # a second run into the same folder is refused with one line and leaves the outputs alone
     assert experiments.main(args) == 2
-    assert "exists" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "exists" in err and "--force" in err
     assert (out / "results.csv").read_bytes() == before
     # the same seed again (elsewhere) reproduces every number
     again = tmp_path / "again"

@@ -60,8 +60,8 @@ STUDIES = (
         f"ME-IRL at the paper's 100k, seed 5={D}/runs/ip_100k_seed5",
         f"ME-IRL at --total-timesteps 50000, seed 5={D}/runs/ip_50k_seed5")),
     Study(f"{D}/inverted_pendulum_share025", "InvertedPendulum-v4", (
-        f"ME-IRL --max-synthetic-ratio 0.25, seed 5={D}/runs/ip_100k_share025_seed5",
-        f"ME-IRL at the defaults (0.5), seed 5={D}/runs/ip_100k_seed5")),
+        f"ME-IRL --max-synthetic-ratio 0.25={D}/runs/ip_100k_share025_seed*",
+        f"ME-IRL at the defaults (0.5)={D}/runs/ip_100k_seed*")),
     Study(f"{D}/inverted_double_pendulum", "InvertedDoublePendulum-v4", (
         f"ME-IRL before the normaliser fix={D}/runs/idp_defaults_seed*", f"ME-IRL={D}/runs/idp_100k_seed*",
         f"ME-IRL former defaults={P}/InvertedDoublePendulum-v4/ME-IRL/seed*",

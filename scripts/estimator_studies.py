@@ -64,7 +64,8 @@ STUDIES = (
         f"ME-IRL at the defaults (0.5)={D}/runs/ip_100k_seed*")),
     Study(f"{D}/hopper_share025", "Hopper-v4", (
         f"ME-IRL --max-synthetic-ratio 0.25={D}/runs/hopper_100k_share025_seed*",
-        f"ME-IRL at the defaults (0.5), seeds 0 5={S}/runs/gail_gp10_seed[05]"), 100_000),
+        f"ME-IRL at the defaults (0.5)={S}/runs/gail_gp10_seed*",
+        f"ME-IRL at the defaults (0.5), seed 0 at commit 4dc4d2b={D}/runs/hopper_100k_seed0"), 100_000),
     Study(f"{D}/inverted_double_pendulum", "InvertedDoublePendulum-v4", (
         f"ME-IRL before the normaliser fix={D}/runs/idp_defaults_seed*", f"ME-IRL={D}/runs/idp_100k_seed*",
         f"ME-IRL former defaults={P}/InvertedDoublePendulum-v4/ME-IRL/seed*",

@@ -74,6 +74,10 @@ STUDIES = (
         f"ME-IRL={D}/runs/idp_100k_seed*", f"DAC={D}/runs/dac_idp_100k_seed*",
         f"ME-IRL former defaults={P}/InvertedDoublePendulum-v4/ME-IRL/seed*",
         f"DAC flag, former defaults={P}/InvertedDoublePendulum-v4/DAC/seed*"), 100_000),
+    Study(f"{D}/inverted_double_pendulum_share025", "InvertedDoublePendulum-v4", (
+        f"ME-IRL --max-synthetic-ratio 0.25, 30k budget={D}/runs/idp_30k_share025_seed0",
+        f"ME-IRL at the defaults (0.5), 30k budget={D}/runs/idp_30k_seed0",
+        f"ME-IRL at the defaults (0.5), 100k budget={D}/runs/idp_100k_seed0"), 30_000),
     Study(f"{D}/half_cheetah", "HalfCheetah-v4", (f"ME-IRL={D}/runs/cheetah_defaults_seed*",)),
     Study(f"{D}/half_cheetah_300k", "HalfCheetah-v4", (
         f"ME-IRL={D}/runs/cheetah_300k_seed0", f"DAC={D}/runs/dac_cheetah_100k_seed0")),

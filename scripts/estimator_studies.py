@@ -88,6 +88,10 @@ STUDIES = (
         f"ME-IRL at the defaults (0.5), seeds 5 10 (100k budget)={D}/runs/cheetah_100k_seed*",
         f"ME-IRL at the defaults (0.5), seed 0 (300k budget)={D}/runs/cheetah_300k_seed0"), 100_000),
     Study(f"{D}/walker2d", "Walker2d-v4", (f"ME-IRL={D}/runs/walker_defaults_seed*",)),
+    Study(f"{D}/walker2d_share025", "Walker2d-v4", (
+        f"ME-IRL --max-synthetic-ratio 0.25, 100k budget={D}/runs/walker_100k_share025_seed0",
+        f"ME-IRL at the defaults (0.5), 100k budget={D}/runs/walker_control_100k_seed0",
+        f"ME-IRL at the defaults (0.5), 200k budget={D}/runs/walker_200k_seed0"), 100_000),
     Study(f"{D}/walker2d_100k", "Walker2d-v4", (
         f"ME-IRL={D}/runs/walker_100k_seed*", f"DAC={D}/runs/dac_walker_100k_seed*"), 100_000),
     Study(f"{D}/walker2d_200k", "Walker2d-v4", (

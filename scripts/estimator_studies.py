@@ -78,6 +78,13 @@ STUDIES = (
         f"ME-IRL --max-synthetic-ratio 0.25, 30k budget={D}/runs/idp_30k_share025_seed0",
         f"ME-IRL at the defaults (0.5), 30k budget={D}/runs/idp_30k_seed0",
         f"ME-IRL at the defaults (0.5), 100k budget={D}/runs/idp_100k_seed0"), 30_000),
+    Study(f"{D}/inverted_double_pendulum_100k_share025", "InvertedDoublePendulum-v4", (
+        f"ME-IRL --max-synthetic-ratio 0.25, seed 0={D}/runs/idp_100k_share025_seed0",
+        f"ME-IRL at the defaults (0.5), seed 0={D}/runs/idp_100k_seed0",
+        f"ME-IRL at the defaults (0.5), seeds 0 5 10={D}/runs/idp_100k_seed*"), 100_000),
+    Study(f"{D}/inverted_double_pendulum_100k_share025_60k", "InvertedDoublePendulum-v4", (
+        f"ME-IRL --max-synthetic-ratio 0.25, seeds 0 5={D}/runs/idp_100k_share025_seed*",
+        f"ME-IRL at the defaults (0.5), seeds 0 5={D}/runs/idp_100k_seed[05]"), 60_000),
     Study(f"{D}/half_cheetah", "HalfCheetah-v4", (f"ME-IRL={D}/runs/cheetah_defaults_seed*",)),
     Study(f"{D}/half_cheetah_300k", "HalfCheetah-v4", (
         f"ME-IRL={D}/runs/cheetah_300k_seed0", f"DAC={D}/runs/dac_cheetah_100k_seed0")),
@@ -96,6 +103,9 @@ STUDIES = (
         f"ME-IRL={D}/runs/walker_100k_seed*", f"DAC={D}/runs/dac_walker_100k_seed*"), 100_000),
     Study(f"{D}/walker2d_200k", "Walker2d-v4", (
         f"ME-IRL={D}/runs/walker_200k_seed*", f"DAC={D}/runs/dac_walker_200k_seed*")),
+    Study(f"{D}/walker2d_200k_share025", "Walker2d-v4", (
+        f"ME-IRL --max-synthetic-ratio 0.25, seed 10, 200k budget={D}/runs/walker_200k_share025_seed10",
+        f"ME-IRL at the defaults (0.5), seed 10, 200k budget={D}/runs/walker_200k_seed10"), 150_000),
     Study(f"{D}/walker2d_300k", "Walker2d-v4", (
         f"ME-IRL (seed 0, extended from 200k)={D}/runs/walker_300k_seed0",
         f"DAC (seed 0, extended from 200k)={D}/runs/dac_walker_300k_seed0")),

@@ -154,8 +154,8 @@ class Args:
     """start rollout_every * rollout_batch_size rollouts every rollout_every steps (same data rate, fewer calls)"""
     rollout_sampling: Literal["sample", "mean"] = "sample"
     """synthetic s': a sample of a random elite's Gaussian (MBPO), or that elite's mean (no sampled noise)"""
-    max_synthetic_ratio: float = 0.5
-    """final share of D_gen data in SAC batches (grows linearly from 0 after STARTING_STEP)"""
+    max_synthetic_ratio: float | None = None
+    """final share of D_gen rows in SAC batches, grown from 0 after STARTING_STEP (0.25 InvertedPendulum, else 0.5)"""
     gen_buffer_size: int = 1_000_000
     """final capacity of D_gen (grows linearly from 0 after STARTING_STEP)"""
     model_action_ratio: float = 0.1
@@ -214,6 +214,8 @@ def resolve_defaults(args: Args) -> Args:
         fill["starting_step"] = 1_000 if small else 10_000
     if args.eval_every is None:
         fill["eval_every"] = 1_000 if small else 10_000
+    if args.max_synthetic_ratio is None:  # docs/mujoco_learning.md, hypothesis 16
+        fill["max_synthetic_ratio"] = 0.25 if args.env_id == "InvertedPendulum-v4" else 0.5
     if args.run_dir is None:
         method = ("sac" if args.plain_sac else args.method if args.method != "meirl"
                   else args.reward_shaping + ("" if args.model_rollouts else "__norollouts"))

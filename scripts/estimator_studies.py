@@ -48,7 +48,7 @@ STUDIES = (
         f"ME-IRL={D}/runs/ip_defaults_seed*",
         f"ME-IRL former defaults={P}/InvertedPendulum-v4/ME-IRL/seed*"), 30_000),
     Study(f"{D}/inverted_pendulum_100k", "InvertedPendulum-v4", (
-        f"ME-IRL={D}/runs/ip_100k_seed*", f"DAC={D}/runs/dac_ip_100k_seed*",
+        f"ME-IRL --max-synthetic-ratio 0.5={D}/runs/ip_100k_seed*", f"DAC={D}/runs/dac_ip_100k_seed*",
         f"ME-IRL former defaults={P}/InvertedPendulum-v4/ME-IRL/seed*"), 100_000),
     Study(f"{D}/inverted_pendulum_50k", "InvertedPendulum-v4", (
         f"ME-IRL at --total-timesteps 50000, seed 5={D}/runs/ip_50k_seed5",
@@ -60,8 +60,8 @@ STUDIES = (
         f"ME-IRL at the paper's 100k, seed 5={D}/runs/ip_100k_seed5",
         f"ME-IRL at --total-timesteps 50000, seed 5={D}/runs/ip_50k_seed5")),
     Study(f"{D}/inverted_pendulum_share025", "InvertedPendulum-v4", (
-        f"ME-IRL --max-synthetic-ratio 0.25={D}/runs/ip_100k_share025_seed*",
-        f"ME-IRL at the defaults (0.5)={D}/runs/ip_100k_seed*")),
+        f"ME-IRL at InvertedPendulum's default share 0.25={D}/runs/ip_100k_share025_seed*",
+        f"ME-IRL --max-synthetic-ratio 0.5={D}/runs/ip_100k_seed*")),
     Study(f"{D}/hopper_share025", "Hopper-v4", (
         f"ME-IRL --max-synthetic-ratio 0.25={D}/runs/hopper_100k_share025_seed*",
         f"ME-IRL at the defaults (0.5)={S}/runs/gail_gp10_seed*",

@@ -520,6 +520,16 @@ def test_method_presets_set_their_fields_and_refuse_clashes(tmp_path):
         mm.validate(mm.resolve_defaults(mm.Args(env_id=ENV, policy_reward="soft-logit")))
 
 
+def test_synthetic_share_cap_is_per_task_and_a_given_value_stays(tmp_path):
+    share = {env: mm.resolve_defaults(mm.Args(env_id=env, run_dir=str(tmp_path / "r"))).max_synthetic_ratio
+             for env in ("InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4")}
+    assert share == {"InvertedPendulum-v4": 0.25, "InvertedDoublePendulum-v4": 0.5, "Hopper-v4": 0.5}
+    given = mm.resolve_defaults(mm.Args(env_id="InvertedPendulum-v4", max_synthetic_ratio=0.5, run_dir=str(tmp_path)))
+    assert given.max_synthetic_ratio == 0.5
+    with pytest.raises(mm.UsageError, match="--max-synthetic-ratio must be in"):
+        mm.validate(mm.resolve_defaults(mm.Args(env_id="Hopper-v4", max_synthetic_ratio=1.5)))
+
+
 def test_progress_line_names_the_phase_before_learning(tmp_path):
     last = {"return": float("nan"), "disc_loss": float("nan")}
     meirl = mm.resolve_defaults(mm.Args(env_id=ENV, run_dir=str(tmp_path / "r")))

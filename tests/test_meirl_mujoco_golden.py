@@ -56,7 +56,7 @@ def tiny_args(run_dir, **kw):
                 starting_step=20, batch_size=16, model_batch_size=16, model_hidden=16, ensemble_size=3,
                 num_elites=2, policy_hidden=16, critic_hidden=16, disc_hidden=16, rollout_batch_size=4,
                 elite_every=10, eval_every=20, eval_episodes=1, log_every=10**6, checkpoint_every=60,
-                run_dir=str(run_dir), model_action_ratio=0.5, compile=False)
+                run_dir=str(run_dir), model_action_ratio=0.5, max_synthetic_ratio=0.5, compile=False)
     base.update(kw)
     fields = {f.name for f in mm.dataclasses.fields(mm.Args)}
     return mm.Args(**{k: v for k, v in base.items() if k in fields})

@@ -29,7 +29,7 @@ case "${1:-A}" in
   B)
     run Hopper-v4 0.5 130000   # ran to 80k in the queue, then resumed to 130k
     run Walker2d-v4 0.5 300000
-    run Hopper-v4 0 40000
-    run Walker2d-v4 0 40000
+    run Hopper-v4 0 300000     # 40k at first, then 300k from scratch (results/mujoco/expert_training/)
+    run Walker2d-v4 0 300000   # the same
     ;;
 esac

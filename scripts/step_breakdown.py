@@ -3,13 +3,15 @@ functions in meirl_mujoco.py, over a short Hopper-v4 run at the paper's settings
 
     python scripts/step_breakdown.py                      # 300 pre-training + 500 training steps
     python scripts/step_breakdown.py --model-bf16 --rollout-every 10
+    python scripts/step_breakdown.py --torch-profile 15  # and torch.profiler's 15 most costly operators
 
-Flags after the script's own are meirl_mujoco.py flags. Demonstrations come from a randomly initialised
+`--torch-profile N` is the script's own flag; every other flag is a meirl_mujoco.py flag. Demonstrations come from a randomly initialised
 actor (speed does not depend on their quality).
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
 import sys
 import tempfile
@@ -29,7 +31,24 @@ STEPS = ("interact", "update_model", "refresh_model", "synthetic_rollouts", "sam
          "update_discriminator", "learned_reward", "update_sac")
 
 
+def operator_table(prof: torch.profiler.profile, top: int) -> list[str]:
+    """Markdown rows of the `top` operators by self CPU time: the profile's top entries."""
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    rows = ["| operator | self CPU share | self CPU ms | calls |", "|---|---:|---:|---:|"]
+    for e in events[:top]:
+        rows.append(f"| `{e.key}` | {100 * e.self_cpu_time_total / total:.1f}% | "
+                    f"{e.self_cpu_time_total / 1e3:.0f} | {e.count} |")
+    return rows
+
+
 def main(argv: list[str]) -> int:
+    own = argparse.ArgumentParser(add_help=False)
+    own.add_argument("--torch-profile", type=int, default=0, metavar="N")
+    ns, argv = own.parse_known_args(argv)
+    if ns.torch_profile < 0:
+        print("error: --torch-profile takes a number of operators >= 0", file=sys.stderr)
+        return 2
     timed, calls = collections.Counter(), collections.Counter()
     for name in STEPS:
         fn = getattr(mm, name)
@@ -50,7 +69,11 @@ def main(argv: list[str]) -> int:
         try:
             args = tyro.cli(mm.Args, args=argv, default=defaults)
             torch.set_num_threads(1)
-            out = mm.main(args)
+            if ns.torch_profile:
+                with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+                    out = mm.main(args)
+            else:
+                out = mm.main(args)
         except mm.UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -60,6 +83,9 @@ def main(argv: list[str]) -> int:
     print("|---|---:|---:|")
     for name, total in timed.most_common():
         print(f"| {name} | {1e3 * total / calls[name]:.2f} | {calls[name]} |")
+    if ns.torch_profile:
+        print()
+        print("\n".join(operator_table(prof, ns.torch_profile)))
     return 0
 
 

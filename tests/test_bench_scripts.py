@@ -175,3 +175,28 @@ def test_reproduce_report_of_the_defaults_rebuilds_from_the_committed_logs(tmp_p
     capsys.readouterr()
     assert (tmp_path / "stochastic_main.md").read_text() == (ROOT / view / "stochastic_main.md").read_text()
     assert (tmp_path / "stochastic_main__overview.png").stat().st_size > 0
+
+
+def test_step_breakdown_operator_table_ranks_by_self_cpu_time():
+    import torch
+
+    import step_breakdown
+
+    a = torch.randn(256, 256)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        for _ in range(20):
+            a @ a
+        torch.relu(torch.randn(4))
+    rows = step_breakdown.operator_table(prof, 3)
+    assert rows[:2] == ["| operator | self CPU share | self CPU ms | calls |", "|---|---:|---:|---:|"]
+    assert len(rows) == 5
+    shares = [float(r.split("|")[2].strip().rstrip("%")) for r in rows[2:]]
+    assert shares == sorted(shares, reverse=True) and 0 < shares[0] <= 100
+    assert any("aten::mm" in r for r in rows[2:])
+
+
+def test_step_breakdown_rejects_a_negative_profile_size(capsys):
+    import step_breakdown
+
+    assert step_breakdown.main(["--torch-profile", "-1"]) == 2
+    assert capsys.readouterr().err.startswith("error: --torch-profile")

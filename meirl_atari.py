@@ -174,8 +174,8 @@ class Args:
     """discount factor of the shaping and of SAC"""
     tau: float = 0.005
     """critic target smoothing"""
-    target_entropy_scale: float = 0.89
-    """SAC target entropy as a fraction of log|A| (CleanRL sac_atari 0.89)"""
+    target_entropy_scale: float = 0.43
+    """SAC target entropy as a fraction of log|A| (CleanRL sac_atari: 0.89)"""
     num_prior_samples: int = 8
     """Monte-Carlo samples of z' ~ prior for E_RSSM[phi(z')]"""
     policy_reward: PolicyReward = "soft-logit"

@@ -90,6 +90,26 @@ def test_atari_seed_table_rebuilds_from_the_committed_logs(tmp_path, capsys):
     assert "| ME-IRL | 3 | 245.8 +- 25.6 |" in capsys.readouterr().out
 
 
+def test_atari_entropy_target_table_rebuilds_from_the_committed_logs(tmp_path):
+    import atari_results
+
+    atari = ROOT / "results" / "atari"
+    study = atari / "spaceinvaders_100k_entropy"
+    default_target = {1: atari / "spaceinvaders_100k_maxpool", 2: atari / "spaceinvaders_100k_cnn16",
+                      3: atari / "spaceinvaders_100k_cnn16"}
+    entries = []
+    for name, flag in (("ME-IRL", "meirl"), ("CNN-AIRL", "cnn-airl")):
+        for s in (1, 2, 3):
+            folder = atari / "spaceinvaders_100k_cnn16" if flag == "cnn-airl" else default_target[s]
+            entries.append(f"{name} target 0.89={folder}/SpaceInvaders_{flag}_cnn16_small_100k_seed{s}_eval.csv")
+        entries += [f"{name} target 0.43={study}/SpaceInvaders_{flag}_cnn16_ent043_small_100k_seed{s}_eval.csv"
+                    for s in (1, 2, 3)]
+    atari_results.main(atari_results.Args(seed_table=entries, seed_table_name="seed_table_both_seeds123.csv",
+                                          out_dir=str(tmp_path)))
+    name = "seed_table_both_seeds123.csv"
+    assert (tmp_path / name).read_text() == (study / name).read_text()
+
+
 def test_expert_table_has_the_paper_column_from_the_repository(capsys):
     import expert_table
 

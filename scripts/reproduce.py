@@ -190,7 +190,8 @@ def shipped_expert(env_id: str, noise_std: float) -> Path:
 
 
 def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: str, imitation_python: str,
-           dac_flags: tuple[str, ...], run_args: tuple[str, ...] = (), atari_preset: str = "small") -> list[Run]:
+           dac_flags: tuple[str, ...], run_args: tuple[str, ...] = (), atari_preset: str = "small",
+           atari_args: tuple[str, ...] = ()) -> list[Run]:
     """Every (row, seed) as the command that trains it; runs shared by two rows appear once."""
     runs, seen = [], set()
     for row in rows:
@@ -205,7 +206,7 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
                 argv = (python, str(ROOT / "meirl_atari.py"), "--game", short_env(row.env_id).removesuffix("-v5"),
                         "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed", str(seed),
                         "--num-demos", str(row.num_expert_trajs), "--total-steps", str(steps),
-                        "--run-dir", str(run_dir))
+                        "--run-dir", str(run_dir), *atari_args)
             else:
                 common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed", str(seed),
                           "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps))
@@ -705,6 +706,7 @@ def parse(argv=None) -> argparse.Namespace:
                    help="ray, or a local process pool (concurrent.futures)")
     p.add_argument("--run-args", default="", help="extra flags for every meirl_mujoco.py run (quoted)")
     p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"), help="meirl_atari --preset")
+    p.add_argument("--atari-args", default="", help="extra flags for every meirl_atari.py run (quoted)")
     p.add_argument("--imitation-python", default=str(ROOT / ".venv-imitation" / "bin" / "python"),
                    help="python of the imitation venv (GAIL, AIRL)")
     p.add_argument("--progress-every", type=float, default=60.0, help="seconds between progress lines")
@@ -735,7 +737,7 @@ def main(argv=None) -> int:
                              "as docs/reproduce.md says, or leave them out with --methods")
         dac = dac_flags(sys.executable) if any(r.method == "DAC" for r in rows) else DAC_FLAGS_OLD
         runs = expand(rows, a.seeds, a.budget_scale, out_root, sys.executable, a.imitation_python, dac,
-                      tuple(shlex.split(a.run_args)), a.atari_preset)
+                      tuple(shlex.split(a.run_args)), a.atari_preset, tuple(shlex.split(a.atari_args)))
     except (UsageError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -197,6 +197,20 @@ def test_reproduce_report_of_the_defaults_rebuilds_from_the_committed_logs(tmp_p
     assert (tmp_path / "stochastic_main__overview.png").stat().st_size > 0
 
 
+def test_reproduce_report_of_spaceinvaders_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
+    """results/reproduce/atari_spaceinvaders_cnn16/ is what reproduce.py --report makes of the SpaceInvaders
+    runs its runs/ folder links to (ME-IRL and CNN-AIRL, --cnn-multiplier 16, seeds 1 2 3)."""
+    import reproduce
+
+    monkeypatch.chdir(ROOT)
+    view = "results/reproduce/atari_spaceinvaders_cnn16"
+    assert reproduce.main(["--table", "atari", "--envs", "SpaceInvaders", "--seeds", "1", "2", "3", "--report",
+                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "atari.md").read_text() == (ROOT / view / "atari.md").read_text()
+    assert (tmp_path / "atari.csv").read_text() == (ROOT / view / "atari.csv").read_text()
+
+
 def test_step_breakdown_operator_table_ranks_by_self_cpu_time():
     import torch
 

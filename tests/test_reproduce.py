@@ -98,6 +98,15 @@ def test_shared_runs_appear_once_and_atari_counts_agent_steps(tmp_path):
     assert atari["CNN-AIRL"].argv[atari["CNN-AIRL"].argv.index("--method") + 1] == "cnn-airl"
 
 
+def test_extra_flags_go_to_their_own_trainer_only(tmp_path):
+    rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedPendulum-v4"], ["Ours"], [10])
+    rows += rp.select_rows(rp.read_paper_rows("atari"), ["SpaceInvaders"], ["Ours"], None)
+    mujoco, atari = rp.expand(rows, (1,), 0.3, tmp_path, PY, IPY, DAC, run_args=("--max-synthetic-ratio", "0.25"),
+                              atari_args=("--cnn-multiplier", "16"))
+    assert mujoco.argv[-2:] == ("--max-synthetic-ratio", "0.25") and "--cnn-multiplier" not in mujoco.argv
+    assert atari.argv[-2:] == ("--cnn-multiplier", "16") and "--max-synthetic-ratio" not in atari.argv
+
+
 def test_select_rows_rejects_what_the_table_lacks():
     rows = rp.read_paper_rows("ablation_policy")
     with pytest.raises(rp.UsageError, match="env Walker2d-v4 not in table ablation_policy"):

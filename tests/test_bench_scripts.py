@@ -211,6 +211,21 @@ def test_reproduce_report_of_spaceinvaders_rebuilds_from_the_committed_logs(tmp_
     assert (tmp_path / "atari.csv").read_text() == (ROOT / view / "atari.csv").read_text()
 
 
+def test_reproduce_report_of_the_policy_ablation_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
+    """results/reproduce/ablation_policy_100k/ is what reproduce.py --report makes of its committed runs, with
+    the main table's expert beside the ablation, which has none."""
+    import reproduce
+
+    monkeypatch.chdir(ROOT)
+    view = "results/reproduce/ablation_policy_100k"
+    assert reproduce.main(["--table", "ablation_policy", "--seeds", "0", "5", "10", "--budget-scale", "0.1",
+                           "--report", "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    table = (tmp_path / "ablation_policy.md").read_text()
+    assert table == (ROOT / view / "ablation_policy.md").read_text()
+    assert "| 1516.0 |" in table
+
+
 def test_step_breakdown_operator_table_ranks_by_self_cpu_time():
     import torch
 

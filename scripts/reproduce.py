@@ -566,9 +566,9 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
              "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|"]
     out_csv = []
     for row, st in cells:
-        # the policy ablation has no Expert row: its setting's is the main table's for the same task and demo count
-        e = experts.get((row.table, row.setting, row.env_id, row.num_expert_trajs),
-                        experts.get(("stochastic_main", row.setting, row.env_id, row.num_expert_trajs), (math.nan, math.nan)))
+        # a table without an Expert row (the policy ablation) has the main table's for the same task and demo count
+        key = (row.setting, row.env_id, row.num_expert_trajs)
+        e = experts.get((row.table, *key), experts.get(("stochastic_main", *key), (math.nan, math.nan)))
         paper = f"{row.mean:.1f} +- {row.std:.1f}" if not math.isnan(row.mean) else "figure only"
         method = LABELS.get(row.method, row.method) + (f", model width {row.model_hidden}" if row.model_hidden else "")
         order = "n/a"

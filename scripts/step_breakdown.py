@@ -5,14 +5,15 @@ functions in meirl_mujoco.py, over a short Hopper-v4 run at the paper's settings
     python scripts/step_breakdown.py --model-bf16 --rollout-every 10
     python scripts/step_breakdown.py --torch-profile 15  # and torch.profiler's 15 most costly operators
 
-`--torch-profile N` is the script's own flag; every other flag is a meirl_mujoco.py flag. Demonstrations come from a randomly initialised
-actor (speed does not depend on their quality).
+`--torch-profile N` is the script's own flag; every other flag is a meirl_mujoco.py flag. Demonstrations
+come from a randomly initialised actor (speed does not depend on their quality).
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import sys
 import tempfile
 import time
@@ -69,10 +70,9 @@ def main(argv: list[str]) -> int:
         try:
             args = tyro.cli(mm.Args, args=argv, default=defaults)
             torch.set_num_threads(1)
-            if ns.torch_profile:
-                with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-                    out = mm.main(args)
-            else:
+            profiler = (torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) if ns.torch_profile
+                        else contextlib.nullcontext())
+            with profiler as prof:
                 out = mm.main(args)
         except mm.UsageError as e:
             print(f"error: {e}", file=sys.stderr)

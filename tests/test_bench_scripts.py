@@ -95,12 +95,10 @@ def test_atari_entropy_target_table_rebuilds_from_the_committed_logs(tmp_path):
 
     atari = ROOT / "results" / "atari"
     study = atari / "spaceinvaders_100k_entropy"
-    default_target = {1: atari / "spaceinvaders_100k_maxpool", 2: atari / "spaceinvaders_100k_cnn16",
-                      3: atari / "spaceinvaders_100k_cnn16"}
     entries = []
     for name, flag in (("ME-IRL", "meirl"), ("CNN-AIRL", "cnn-airl")):
-        for s in (1, 2, 3):
-            folder = atari / "spaceinvaders_100k_cnn16" if flag == "cnn-airl" else default_target[s]
+        for s in (1, 2, 3):  # ME-IRL seed 1 at the default target is in the max-pool study, the rest in cnn16's
+            folder = atari / ("spaceinvaders_100k_maxpool" if (flag, s) == ("meirl", 1) else "spaceinvaders_100k_cnn16")
             entries.append(f"{name} target 0.89={folder}/SpaceInvaders_{flag}_cnn16_small_100k_seed{s}_eval.csv")
         entries += [f"{name} target 0.43={study}/SpaceInvaders_{flag}_cnn16_ent043_small_100k_seed{s}_eval.csv"
                     for s in (1, 2, 3)]

@@ -330,6 +330,8 @@ def main(args: Args) -> None:
            args.update_epochs, args.num_minibatches, args.checkpoint_every, args.frame_stack, args.threads) < 1:
         raise UsageError("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, --total-timesteps, "
                          "--update-epochs, --num-minibatches, --checkpoint-every, --frame-stack and --threads must be >= 1")
+    if not 0 <= args.seed < 2**31:
+        raise UsageError(f"--seed must be in [0, 2^31), got {args.seed}")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0 and args.cpu_budget_s > 0):
         raise UsageError("--learning-rate and --cpu-budget-s must be positive")
     if args.record_only is not None and args.resume:

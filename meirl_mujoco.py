@@ -237,6 +237,9 @@ def validate(args: Args) -> None:
     for name in positive:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("seed", "demo_seed"):
+        if not 0 <= getattr(args, name) < 2**31:
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 2^31), got {getattr(args, name)}")
     if not 0 <= args.starting_step < args.total_timesteps:
         raise UsageError(f"--starting-step must be in [0, total-timesteps), got {args.starting_step}")
     if args.holdout_every < 2:

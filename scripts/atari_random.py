@@ -37,6 +37,8 @@ class Args:
     """cap on an episode in agent steps"""
     out: str = "results/atari/random_play/random_baseline.csv"
     """CSV of one row per game (mean, std, median, min, max, the returns)"""
+    force: bool = False
+    """replace --out if it exists"""
 
 
 def play(game: str, episodes: int, seed: int, max_steps: int) -> list[float]:
@@ -59,6 +61,12 @@ def main(args: Args) -> list[dict]:
     if bad or args.episodes < 1 or args.max_steps < 1:
         print(f"error: need games among {', '.join(GAMES)} (got {', '.join(bad) or 'ok'}), --episodes >= 1, "
               "--max-steps >= 1", file=sys.stderr)
+        sys.exit(2)
+    if not 0 <= args.seed < 2**31:
+        print(f"error: --seed must be in [0, 2^31), got {args.seed}", file=sys.stderr)
+        sys.exit(2)
+    if Path(args.out).exists() and not args.force:
+        print(f"error: {args.out} exists: pass --force to replace it or choose another --out", file=sys.stderr)
         sys.exit(2)
     rows = []
     for game in args.games:

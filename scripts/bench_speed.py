@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402
 import sac_expert  # noqa: E402
+from runfiles import UsageError  # noqa: E402
 
 EXPERT_SAC = "plain SAC (sac_expert.py)"
 SMALL_SAC = "plain SAC (meirl_mujoco --plain-sac)"
@@ -70,6 +71,8 @@ class Bench:
     """free text about the machine's load, written under the table"""
     out: str = "results/mujoco/speed/bench_speed"
     """output path without extension (.csv and .md are written)"""
+    force: bool = False
+    """replace the .csv and .md at --out if they exist"""
 
 
 def random_actor_demos(env_id: str, folder: Path) -> Path:
@@ -100,7 +103,17 @@ def main(b: Bench) -> int:
     if unknown or b.steps <= 0 or b.starting_step <= 0:
         print(f"error: unknown variants {unknown} or non-positive --steps/--starting-step", file=sys.stderr)
         return 2
-    md.check_env_id(b.env_id)
+    out_path = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
+    existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md")) if p.exists()]
+    try:
+        md.check_env_id(b.env_id)
+        if not 0 <= b.seed < 2**31:
+            raise UsageError(f"--seed must be in [0, 2^31), got {b.seed}")
+        if existing and not b.force:
+            raise UsageError(f"{existing[0]} exists: pass --force to replace it or choose another --out")
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -140,9 +153,8 @@ def main(b: Bench) -> int:
         for r in rows:
             r[key] = round((r["sps"] / base) if key == "speedup_vs_baseline" else (base / r["sps"]), 2) \
                 if r["sps"] else float("nan")
-    out = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.with_suffix(".csv"), "w", newline="") as f:
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(out_path.with_suffix(".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
@@ -156,7 +168,7 @@ def main(b: Bench) -> int:
               f"{r['speedup_vs_baseline']}x |"
               for r in rows]
     text = "\n".join(lines) + "\n"
-    out.with_suffix(".md").write_text(text)
+    out_path.with_suffix(".md").write_text(text)
     print(text)
     return 0
 

@@ -34,6 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import mujoco_demos as md  # noqa: E402  (the same noise wrapper and demonstrations as meirl_mujoco.py)
+from runfiles import UsageError  # noqa: E402
 
 ALGOS = ("gail", "airl")
 TUNED_TASK = {"Hopper-v4": "hopper", "HalfCheetah-v4": "half_cheetah", "Walker2d-v4": "walker",
@@ -41,10 +42,6 @@ TUNED_TASK = {"Hopper-v4": "hopper", "HalfCheetah-v4": "half_cheetah", "Walker2d
 NUM_ENVS = 8  # imitation's train_adversarial default (environment ingredient num_vec)
 EVAL_SEED = 10_000_000  # meirl_mujoco.py's evaluation episodes
 EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "sps", "wall_s"]
-
-
-class UsageError(ValueError):
-    """A mistake in the command line; its message is one line for the user."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -145,6 +142,8 @@ def parse(argv=None) -> argparse.Namespace:
     for name in ("num_expert_trajs", "total_timesteps", "eval_every", "eval_episodes", "num_envs", "threads"):
         if getattr(a, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+    if not 0 <= a.seed < 2**31:
+        raise UsageError(f"--seed must be in [0, 2^31), got {a.seed}")
     if a.rl_batch_size is not None and a.rl_batch_size < a.num_envs:
         raise UsageError(f"--rl-batch-size must be >= --num-envs ({a.num_envs}), got {a.rl_batch_size}")
     if not (math.isfinite(a.noise_std) and a.noise_std >= 0):
@@ -268,9 +267,6 @@ def main(argv=None) -> int:
     except ImportError as e:
         print(f"error: {e.name} is missing: run this script with the imitation venv (docs/reproduce.md)",
               file=sys.stderr)
-        return 2
-    except md.DemoError as e:
-        print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
 

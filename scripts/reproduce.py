@@ -35,6 +35,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from runfiles import UsageError  # noqa: E402
+
 PAPER_CSV = ROOT / "results" / "paper" / "results.csv"
 EXPERT_DIR = ROOT / "experts"
 TABLES = ("stochastic_main", "deterministic_main", "atari", "ablation_noise_std", "ablation_policy",
@@ -63,10 +66,6 @@ BENCH_NAMES = {"Ours": "ME-IRL", "DAC": "DAC", "mbirl_sac": "no-rollouts"}  # sc
 LABELS = {"Ours": "ME-IRL (Ours)"}
 COLOURS = {"Ours": "tab:red", "DAC": "tab:green", "mbirl_sac": "tab:blue", "GAIL": "tab:purple", "AIRL": "tab:orange",
            "CNN-AIRL": "tab:brown"}
-
-
-class UsageError(ValueError):
-    """A mistake in the command line; its message is one line for the user."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -715,6 +714,10 @@ def parse(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if not (a.budget_scale > 0 and math.isfinite(a.budget_scale)):
         raise UsageError(f"--budget-scale must be a positive number, got {a.budget_scale}")
+    if any(not 0 <= s < 2**31 for s in a.seeds):
+        raise UsageError(f"--seeds must be in [0, 2^31), got {' '.join(map(str, a.seeds))}")
+    if not (a.progress_every > 0 and math.isfinite(a.progress_every)):
+        raise UsageError(f"--progress-every must be a positive number of seconds, got {a.progress_every}")
     if len(set(a.seeds)) != len(a.seeds):
         raise UsageError(f"--seeds has duplicates: {' '.join(map(str, a.seeds))}")
     if a.dry_run and a.report:

@@ -145,3 +145,8 @@ def test_life_loss_ends_the_return_only_when_asked():
 def test_training_with_life_loss_done_runs_and_resume_keeps_it(tmp_path):
     atari_expert.main(tiny(tmp_path, life_loss_done=True, total_timesteps=16))
     assert "--life-loss-done" in refused(tiny(tmp_path, resume=True, total_timesteps=32))
+
+
+def test_a_negative_seed_is_refused_before_anything_is_written(tmp_path):
+    assert "--seed must be in" in refused(tiny(tmp_path, seed=-1))
+    assert not any(tmp_path.iterdir())

@@ -114,7 +114,7 @@ def test_a_checkpoint_with_the_old_reward_flag_name_resumes(tmp_path, capsys):
 
 def test_meaningless_numbers_are_refused(tmp_path, capsys):
     for flag, value in (("eval_episodes", 0), ("eval_max_steps", 0), ("num_prior_samples", 0), ("gamma", 1.5),
-                        ("target_entropy_scale", -0.1), ("wm_lr", "nan"), ("free_nats", -1)):
+                        ("target_entropy_scale", -0.1), ("wm_lr", "nan"), ("free_nats", -1), ("seed", -1)):
         err = one_line_error(capsys, base_argv(tmp_path, **{flag: value}))
         assert flag.replace("_", "-") in err, err
     assert not (tmp_path / "run").exists()

@@ -29,6 +29,14 @@ def test_bench_speed_rejects_unknown_variant(tmp_path, capsys):
     assert not (tmp_path / "x.csv").exists()
 
 
+def test_bench_speed_keeps_an_existing_table_and_refuses_a_bad_seed(tmp_path, capsys):
+    (tmp_path / "x.md").write_text("measured")
+    assert bench_speed.main(bench_speed.Bench(out=str(tmp_path / "x"))) == 2
+    assert "pass --force" in capsys.readouterr().err and (tmp_path / "x.md").read_text() == "measured"
+    assert bench_speed.main(bench_speed.Bench(seed=-1, out=str(tmp_path / "y"))) == 2
+    assert "--seed must be in" in capsys.readouterr().err and not (tmp_path / "y.csv").exists()
+
+
 def write_eval(path, returns):
     path.mkdir(parents=True)
     with open(path / "eval.csv", "w", newline="") as f:

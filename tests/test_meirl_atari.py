@@ -552,6 +552,11 @@ def test_random_baseline_script_is_seeded_and_refuses_bad_input(tmp_path, capsys
     with pytest.raises(SystemExit) as e:
         rb.main(rb.Args(games=("Pong",), out=str(tmp_path / "c.csv")))
     assert e.value.code == 2 and "Pong" in capsys.readouterr().err and not (tmp_path / "c.csv").exists()
+    with pytest.raises(SystemExit) as e:
+        rb.main(rb.Args(out=str(tmp_path / "a.csv"), **args))  # an existing table is kept without --force
+    assert e.value.code == 2 and "--force" in capsys.readouterr().err
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    assert rb.main(rb.Args(out=str(tmp_path / "a.csv"), force=True, **args)) == one
 
 
 @pytest.mark.parametrize("game,n_actions", [("SpaceInvaders", 6), ("BattleZone", 18)])

@@ -433,6 +433,8 @@ def bad_args_cases(demo, tmp_path):
         (dict(method="dac", grad_penalty=1.0), "--method dac sets"),
         (dict(policy_reward="soft-logit"), "needs --disc-form airl"),
         (dict(threads=0), "threads"),
+        (dict(seed=-1), "--seed must be in"),
+        (dict(demo_seed=2**31), "--demo-seed must be in"),
     ]
 
 

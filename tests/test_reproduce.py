@@ -134,6 +134,9 @@ def cli(*args, timeout=120):
     (["--table", "ablation_policy", "--budget-scale", "-1", "--dry-run"], "--budget-scale must be"),
     (["--table", "ablation_policy", "--envs", "Ant-v4", "--dry-run"], "env Ant-v4 not in table"),
     (["--table", "ablation_policy", "--seeds", "0", "0", "--dry-run"], "duplicates"),
+    (["--table", "ablation_policy", "--seeds", "-1", "--dry-run"], "--seeds must be in [0, 2^31)"),
+    (["--table", "ablation_policy", "--seeds", "-1"], "--seeds must be in [0, 2^31)"),
+    (["--table", "ablation_policy", "--progress-every", "0"], "--progress-every must be"),
     (["--table", "stochastic_main", "--methods", "GAIL", "--imitation-python", "/no/python"], "imitation venv"),
 ])
 def test_user_mistakes_get_one_line_and_exit_2(tmp_path, args, msg):

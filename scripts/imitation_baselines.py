@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 import os
@@ -34,6 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import mujoco_demos as md  # noqa: E402  (the same noise wrapper and demonstrations as meirl_mujoco.py)
+import runfiles as rf  # noqa: E402
 from runfiles import UsageError  # noqa: E402
 
 ALGOS = ("gail", "airl")
@@ -193,8 +195,10 @@ def train(a: argparse.Namespace) -> None:
     venv.seed(a.seed)
     ckpt = run_dir / "checkpoint.pt"
     run_dir.mkdir(parents=True, exist_ok=True)
-    if a.resume:
-        learner = PPO.load(run_dir / "ppo.zip", env=venv, device="cpu")
+    ck = rf.load_checkpoint(ckpt) if a.resume else None
+    if ck is not None:
+        saved = io.BytesIO(ck["ppo_zip"]) if "ppo_zip" in ck else run_dir / "ppo.zip"  # older runs: a file beside it
+        learner = PPO.load(saved, env=venv, device="cpu")
     else:
         learner = PPO("MlpPolicy", venv, n_steps=batch // a.num_envs, seed=a.seed, device="cpu", verbose=0,
                       policy_kwargs=dict(activation_fn=getattr(torch.nn, s["activation"]), net_arch=s["net_arch"],
@@ -211,8 +215,7 @@ def train(a: argparse.Namespace) -> None:
                           allow_variable_horizon=True, init_tensorboard=False,
                           custom_logger=imit_logger.configure(str(run_dir / "imitation_log"), ["csv"]), **s["algo"])
     step, best, wall_before = 0, -math.inf, 0.0
-    if a.resume:
-        ck = torch.load(ckpt, weights_only=False)
+    if ck is not None:
         reward_net.load_state_dict(ck["reward_net"])
         trainer._disc_opt.load_state_dict(ck["disc_opt"])
         step, best, wall_before = ck["step"], ck["best_return"], ck["wall_s"]
@@ -232,14 +235,14 @@ def train(a: argparse.Namespace) -> None:
         wall = wall_before + time.time() - t0
         rows.append({"step": step, "return_mean": f"{np.mean(rets):.6g}", "return_std": f"{np.std(rets):.6g}",
                      "best_return": f"{best:.6g}", "sps": f"{sps:.6g}", "wall_s": f"{wall:.6g}"})
-        learner.save(run_dir / "ppo_tmp.zip")
-        os.replace(run_dir / "ppo_tmp.zip", run_dir / "ppo.zip")
-        fd, tmp = tempfile.mkstemp(dir=run_dir, suffix=".tmp")
-        os.close(fd)
-        torch.save({"reward_net": reward_net.state_dict(), "disc_opt": trainer._disc_opt.state_dict(), "step": step,
-                    "best_return": best, "wall_s": wall}, tmp)
-        os.replace(tmp, ckpt)
+        # the log first, then one checkpoint file (PPO inside it): a kill anywhere leaves a checkpoint whose
+        # policy and reward net belong to the same step, and a resume cuts the log back to that step
         write_rows(run_dir / "eval.csv", rows)
+        ppo_zip = io.BytesIO()
+        learner.save(ppo_zip)
+        rf.atomic_save({"ppo_zip": ppo_zip.getvalue(), "reward_net": reward_net.state_dict(),
+                        "disc_opt": trainer._disc_opt.state_dict(), "step": step, "best_return": best, "wall_s": wall},
+                       ckpt)
         print(f"step {step}/{a.total_timesteps}: return {np.mean(rets):.1f} +- {np.std(rets):.1f} (best {best:.1f}), "
               f"{sps:.0f} sps, ETA {(a.total_timesteps - step) / max(sps, 1e-9) / 60:.0f} min", flush=True)
     eval_env.close()

@@ -440,3 +440,18 @@ def test_noise_wrapper_gives_the_same_transitions_under_gymnasium_029(tmp_path):
     for py, name in ((sys.executable, "main"), (str(IMITATION_PY), "imitation")):
         subprocess.run([py, str(script), str(ROOT), str(tmp_path / name)], check=True, timeout=300)
     np.testing.assert_array_equal(np.load(tmp_path / "main.npy"), np.load(tmp_path / "imitation.npy"))
+
+
+@pytest.mark.skipif(not IMITATION_PY.is_file(), reason="the imitation venv (.venv-imitation) is not installed")
+def test_imitation_run_resumes_from_one_checkpoint_file_and_survives_a_damaged_one(tmp_path):
+    run = tmp_path / "run"
+    base = [str(IMITATION_PY), str(ROOT / "scripts" / "imitation_baselines.py"), "--algo", "gail", "--env-id",
+            "InvertedPendulum-v4", "--eval-every", "1024", "--rl-batch-size", "1024", "--eval-episodes", "1",
+            "--run-dir", str(run)]
+    subprocess.run(base + ["--total-timesteps", "2048"], check=True, timeout=600, capture_output=True)
+    assert not (run / "ppo.zip").exists()  # the policy lives inside checkpoint.pt, saved with the reward net
+    (run / "checkpoint.pt").write_bytes(b"garbled")  # a kill mid-write: the previous checkpoint (step 1024) loads
+    r = subprocess.run(base + ["--total-timesteps", "3072", "--resume"], timeout=600, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "resumed" in r.stdout and "at step 1024" in r.stdout and "does not match" in r.stderr
+    assert [row["step"] for row in ib.read_rows(run / "eval.csv")] == ["1024", "2048", "3072"]

@@ -489,6 +489,8 @@ class Evaluate:
     """one of the five MuJoCo v4 tasks"""
     noise_std: float = 0.5
     """std of the dynamics noise (0 = deterministic)"""
+    noise_mode: NoiseMode = "action"
+    """where the noise enters: the executed action (default) or the joint velocities"""
     episodes: int = 50
     """number of evaluation episodes"""
     seed: int = 100_000
@@ -528,8 +530,9 @@ def main(argv=None) -> int:
             env = make_env(cmd.env_id, cmd.noise_std)
             check_actor_fits(actor, meta, env, cmd.env_id, expert.name)
             env.close()
-            r = evaluate_actor(actor, cmd.env_id, cmd.noise_std, cmd.episodes, cmd.seed)
-            print(f"{cmd.env_id} noise {cmd.noise_std:g}: return {r.mean():.1f} +- {r.std():.1f} over {len(r)} episodes")
+            r = evaluate_actor(actor, cmd.env_id, cmd.noise_std, cmd.episodes, cmd.seed, cmd.noise_mode)
+            print(f"{cmd.env_id} noise {cmd.noise_std:g} ({cmd.noise_mode}): return {r.mean():.1f} +- {r.std():.1f} "
+                  f"over {len(r)} episodes")
     except DemoError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

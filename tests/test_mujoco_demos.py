@@ -313,6 +313,18 @@ def test_meaningless_requests_are_refused(tiny_expert, capsys, argv, message):
     assert code == 2 and err.count("\n") == 1 and message in err
 
 
+def test_evaluate_runs_the_noise_mode_it_is_given(tiny_expert, capsys):
+    actor, _ = md.load_actor(tiny_expert)
+    for mode in ("action", "state"):
+        assert md.main(["evaluate", "--env-id", "InvertedPendulum-v4", "--noise-std", "3", "--noise-mode", mode,
+                        "--episodes", "3", "--expert", str(tiny_expert)]) == 0
+        r = md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000, mode)
+        assert capsys.readouterr().out.strip() == (f"InvertedPendulum-v4 noise 3 ({mode}): return {r.mean():.1f} "
+                                                   f"+- {r.std():.1f} over 3 episodes")
+    assert not np.array_equal(md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000, "action"),
+                              md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000, "state"))
+
+
 def test_bad_expert_files_are_one_line(tiny_expert, tmp_path, capsys):
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(tiny_expert.read_bytes()[:300])

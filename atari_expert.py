@@ -124,8 +124,8 @@ class Args:
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from meirl_atari import Game, LEGACY_OBS_PIPELINE, OBS_PIPELINE, make_env, preprocess  # noqa: E402
 from runfiles import run_cli  # noqa: E402
-from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names,  # noqa: E402
-                      load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
+from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir,  # noqa: E402
+                      flag_names, load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
 
 
 # ---------------------------------------------------------------- network
@@ -330,8 +330,7 @@ def main(args: Args) -> None:
            args.update_epochs, args.num_minibatches, args.checkpoint_every, args.frame_stack, args.threads) < 1:
         raise UsageError("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, --total-timesteps, "
                          "--update-epochs, --num-minibatches, --checkpoint-every, --frame-stack and --threads must be >= 1")
-    if not 0 <= args.seed < 2**31:
-        raise UsageError(f"--seed must be in [0, 2^31), got {args.seed}")
+    check_seed(args.seed)
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0 and args.cpu_budget_s > 0):
         raise UsageError("--learning-rate and --cpu-budget-s must be positive")
     if args.record_only is not None and args.resume:

@@ -61,8 +61,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
-                      previous_path, remove_stale_tmp, run_cli, truncate_csv)
+from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir, flag_names,
+                      load_checkpoint, previous_path, remove_stale_tmp, run_cli, truncate_csv)
 
 gym.register_envs(ale_py)
 
@@ -205,8 +205,7 @@ def resolve(args: Args) -> Args:
                              f"choose one of {', '.join(get_args(kind))}")
     filled = {k: (v if getattr(args, k) is None else getattr(args, k)) for k, v in PRESETS[args.preset].items()}
     args = dataclasses.replace(args, **filled)
-    if not 0 <= args.seed < 2**31:
-        raise UsageError(f"--seed must be in [0, 2^31), got {args.seed}")
+    check_seed(args.seed)
     if args.sequence_length < 2 or args.batch_size < 1 or args.num_expert_trajs < 1:
         raise UsageError("need --sequence-length >= 2, --batch-size >= 1, --num-expert-trajs >= 1")
     if args.burn_in < 0:

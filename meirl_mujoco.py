@@ -39,8 +39,8 @@ import torch.nn.functional as F
 
 from mujoco_demos import check_env_id, env_state, get_demonstrations, set_env_state
 from mujoco_demos import make_env as make_noisy_env
-from runfiles import (UsageError, atomic_save, check_resume_args, check_writable_dir, flag_names, load_checkpoint,
-                      remove_stale_tmp, rng_states, run_cli, set_rng_states, truncate_csv)
+from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir, flag_names,
+                      load_checkpoint, remove_stale_tmp, rng_states, run_cli, set_rng_states, truncate_csv)
 from sac_expert import MaybeCompiled
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
@@ -238,8 +238,7 @@ def validate(args: Args) -> None:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("seed", "demo_seed"):
-        if not 0 <= getattr(args, name) < 2**31:
-            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 2^31), got {getattr(args, name)}")
+        check_seed(getattr(args, name), f"--{name.replace('_', '-')}")
     if not 0 <= args.starting_step < args.total_timesteps:
         raise UsageError(f"--starting-step must be in [0, total-timesteps), got {args.starting_step}")
     if args.holdout_every < 2:

@@ -211,6 +211,12 @@ def truncate_csv(path, max_step: int) -> None:
 # ----------------------------------------------------------------------------------------------
 # Checks made before a run starts
 # ----------------------------------------------------------------------------------------------
+def check_seed(seed: int, flag: str = "--seed") -> None:
+    """Seeds every generator here accepts (numpy's legacy seeding stops at 2^32 - 1; episode offsets are added)."""
+    if not 0 <= seed < 2**31:
+        raise UsageError(f"{flag} must be in [0, 2^31), got {seed}")
+
+
 def check_writable_dir(path, flag: str = "--run-dir") -> Path:
     """Refuse an output dir that is a file, lies under a file, or cannot be written; creates nothing."""
     path = Path(path)

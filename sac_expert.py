@@ -182,8 +182,7 @@ def validate(args: Args) -> None:
                  "final_eval_episodes", "hidden", "policy_frequency", "buffer_size", "threads"):
         if getattr(args, name) <= 0:
             raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
-    if not 0 <= args.seed < 2**31:
-        raise UsageError(f"--seed must be in [0, 2^31), got {args.seed}")
+    rf.check_seed(args.seed)
     if args.learning_starts < 0:
         raise UsageError(f"--learning-starts must be >= 0, got {args.learning_starts}")
     for name, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):

@@ -1,6 +1,7 @@
 """Uniform-random play on the sticky-action Atari tasks: the floor that the Atari returns are read against.
 
-    python scripts/atari_random.py --games SpaceInvaders BattleZone --episodes 30 --out results/atari/random_play/random_baseline.csv
+    python scripts/atari_random.py --games SpaceInvaders BattleZone --episodes 30 \
+        --out results/atari/random_play/random_baseline.csv --force   # --force: replace the committed table
 
 The same emulator steps as meirl_atari.py and atari_expert.py (ALE/<Game>-v5, 4 frames per agent
 step, sticky actions 0.25, full action set of the v5 id; their max-pooling of the last two frames changes

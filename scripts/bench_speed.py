@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402
 import sac_expert  # noqa: E402
-from runfiles import UsageError  # noqa: E402
+from runfiles import UsageError, check_seed  # noqa: E402
 
 EXPERT_SAC = "plain SAC (sac_expert.py)"
 SMALL_SAC = "plain SAC (meirl_mujoco --plain-sac)"
@@ -107,8 +107,7 @@ def main(b: Bench) -> int:
     existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md")) if p.exists()]
     try:
         md.check_env_id(b.env_id)
-        if not 0 <= b.seed < 2**31:
-            raise UsageError(f"--seed must be in [0, 2^31), got {b.seed}")
+        check_seed(b.seed)
         if existing and not b.force:
             raise UsageError(f"{existing[0]} exists: pass --force to replace it or choose another --out")
     except UsageError as e:

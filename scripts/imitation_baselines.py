@@ -144,8 +144,7 @@ def parse(argv=None) -> argparse.Namespace:
     for name in ("num_expert_trajs", "total_timesteps", "eval_every", "eval_episodes", "num_envs", "threads"):
         if getattr(a, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
-    if not 0 <= a.seed < 2**31:
-        raise UsageError(f"--seed must be in [0, 2^31), got {a.seed}")
+    rf.check_seed(a.seed)
     if a.rl_batch_size is not None and a.rl_batch_size < a.num_envs:
         raise UsageError(f"--rl-batch-size must be >= --num-envs ({a.num_envs}), got {a.rl_batch_size}")
     if not (math.isfinite(a.noise_std) and a.noise_std >= 0):

@@ -36,7 +36,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from runfiles import UsageError  # noqa: E402
+from runfiles import UsageError, check_seed  # noqa: E402
 
 PAPER_CSV = ROOT / "results" / "paper" / "results.csv"
 EXPERT_DIR = ROOT / "experts"
@@ -714,8 +714,8 @@ def parse(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if not (a.budget_scale > 0 and math.isfinite(a.budget_scale)):
         raise UsageError(f"--budget-scale must be a positive number, got {a.budget_scale}")
-    if any(not 0 <= s < 2**31 for s in a.seeds):
-        raise UsageError(f"--seeds must be in [0, 2^31), got {' '.join(map(str, a.seeds))}")
+    for seed in a.seeds:
+        check_seed(seed, "--seeds")
     if not (a.progress_every > 0 and math.isfinite(a.progress_every)):
         raise UsageError(f"--progress-every must be a positive number of seconds, got {a.progress_every}")
     if len(set(a.seeds)) != len(a.seeds):

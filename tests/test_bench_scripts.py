@@ -232,6 +232,45 @@ def test_reproduce_report_of_the_policy_ablation_rebuilds_from_the_committed_log
     assert "| 1516.0 |" in table
 
 
+def test_reproduce_report_of_the_deterministic_table_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
+    """results/reproduce/deterministic_main/ is what reproduce.py --report makes of its committed runs (1000
+    noise-free demonstrations; the pendulums and Hopper at their stated fractions of the paper's budget)."""
+    import reproduce
+
+    monkeypatch.chdir(ROOT)
+    view = "results/reproduce/deterministic_main"
+    assert reproduce.main(["--table", "deterministic_main", "--envs", "InvertedPendulum-v4",
+                           "InvertedDoublePendulum-v4", "Hopper-v4", "--seeds", "0", "5", "10", "--report",
+                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "deterministic_main.md").read_text() == (ROOT / view / "deterministic_main.md").read_text()
+    assert (tmp_path / "deterministic_main.csv").read_text() == (ROOT / view / "deterministic_main.csv").read_text()
+
+
+def test_policy_gait_table_rebuilds_from_the_committed_actors(capsys, monkeypatch):
+    """results/reproduce/deterministic_main/hopper_gait.md is what policy_gait.py makes of the committed actor.pt
+    files (the final policies of the deterministic Hopper runs)."""
+    import policy_gait
+
+    monkeypatch.chdir(ROOT)
+    d = "results/reproduce/deterministic_main/runs/std0/Hopper-v4/n1000"
+    runs = [Path(f"{d}/{r}") for r in ("Ours/seed0", "DAC/seed0", "DAC/seed5", "DAC/seed10")]
+    assert policy_gait.main(policy_gait.Cli(runs=tuple(runs))) == 0
+    assert capsys.readouterr().out == (ROOT / "results/reproduce/deterministic_main/hopper_gait.md").read_text()
+
+
+def test_policy_gait_refuses_a_folder_without_a_run_and_a_second_extract(tmp_path, capsys):
+    import policy_gait
+
+    assert policy_gait.run_cli(policy_gait.main, policy_gait.Cli, [str(tmp_path)]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    run = ROOT / "results/reproduce/deterministic_main/runs/std0/Hopper-v4/n1000/DAC/seed0"
+    kept = tmp_path / "actor.pt"
+    kept.write_bytes(b"kept")
+    assert policy_gait.run_cli(policy_gait.main, policy_gait.Cli, [str(run), "--extract", str(kept)]) == 2
+    assert kept.read_bytes() == b"kept"
+
+
 def test_step_breakdown_operator_table_ranks_by_self_cpu_time():
     import torch
 

@@ -203,6 +203,14 @@ def apply_preset(args: Args) -> dict:
     return dict(preset)
 
 
+def stored_args(run_dir: Path) -> Args:
+    """The Args of a finished or interrupted run, from its args.json: keys a later version dropped are ignored,
+    fields the run predates take today's defaults."""
+    stored = json.loads((Path(run_dir) / "args.json").read_text())
+    known = {f.name for f in dataclasses.fields(Args)}
+    return resolve_defaults(Args(**{k: v for k, v in stored.items() if k in known} | {"resume": False}))
+
+
 def resolve_defaults(args: Args) -> Args:
     """Fill the paper's per-task defaults (Implementation Details, hyper-parameter table)."""
     check_env_id(args.env_id)
@@ -1032,10 +1040,12 @@ def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, 
 # ----------------------------------------------------------------------------------------------
 def deterministic_episodes(env, actor: Actor, episodes: int) -> list[dict]:
     """The deterministic policy on the true (noisy) env, on the evaluation's episode seeds (the same episodes every
-    time): per episode, arrays obs, act, next_obs, term, rew and its return."""
+    time): per episode, arrays obs, act, next_obs, term, rew, its return and x_distance, how far the root joint
+    moved along x (qpos[0], which the locomotion tasks' observations leave out)."""
     out = []
     for i in range(episodes):
         o, _ = env.reset(seed=EVAL_SEED_BASE + i)
+        x0 = float(env.unwrapped.data.qpos[0])
         ep, done, ret = {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}, False, 0.0
         while not done:
             with torch.no_grad():
@@ -1045,7 +1055,8 @@ def deterministic_episodes(env, actor: Actor, episodes: int) -> list[dict]:
                 ep[k].append(v)
             ret += r
             o, done = o2, term or trunc
-        out.append({**{k: np.asarray(v) for k, v in ep.items()}, "return": ret})
+        out.append({**{k: np.asarray(v) for k, v in ep.items()}, "return": ret,
+                    "x_distance": float(env.unwrapped.data.qpos[0]) - x0})
     return out
 
 

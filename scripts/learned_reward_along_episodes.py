@@ -19,7 +19,6 @@ approximation, stated in the output.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -82,9 +81,7 @@ def main(cli: Cli) -> int:
         raise UsageError(f"{cli.run_dir} holds no args.json and checkpoint.pt (or nets.pt) of a meirl_mujoco.py run")
     if cli.extract is not None and cli.extract.exists():
         raise UsageError(f"{cli.extract} exists; choose a new file for --extract")
-    stored = json.loads((cli.run_dir / "args.json").read_text())
-    known = {f.name for f in dataclasses.fields(mm.Args)}
-    args = mm.resolve_defaults(mm.Args(**{k: v for k, v in stored.items() if k in known} | {"resume": False}))
+    args = mm.stored_args(cli.run_dir)
     ck = load_checkpoint(ckpt) if ckpt.name == "checkpoint.pt" else torch.load(ckpt, weights_only=True)
     if cli.extract is not None:
         atomic_save({k: ck[k] for k in NETS}, cli.extract, checkpoint=False)

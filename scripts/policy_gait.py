@@ -3,8 +3,9 @@
     python scripts/policy_gait.py RUN_DIR [RUN_DIR ...] [--episodes 10]
     python scripts/policy_gait.py RUN_DIR --extract RUN_DIR/actor.pt   # keep what it reads (a few kB)
 
-For each run folder (its args.json and checkpoint.pt, or the actor.pt --extract wrote) it rebuilds the actor, plays the deterministic
-policy on the run's own evaluation episodes (the same env, noise and episode seeds as eval.csv's rows)
+For each run folder (its args.json and checkpoint.pt, or the actor.pt --extract wrote) it rebuilds the
+actor, plays the deterministic policy on the run's own evaluation episodes (meirl_mujoco's
+deterministic_episodes: the same env, noise and episode seeds as eval.csv's rows)
 and reports per run the mean return, the mean episode length and the mean distance the torso's root
 joint moved along x (qpos[0]) by the episode's end. On Hopper-v4 a return near 1000 is either a
 hop forward that falls early or an episode of 1000 steps that barely moves (the alive bonus is 1 per
@@ -15,7 +16,6 @@ the policy is the one at the end of the run, not the best evaluation's.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -42,20 +42,13 @@ class Cli:
     """with one run: also write its actor and checkpoint step (all this script reads) to this new file"""
 
 
-def run_args(run: Path) -> mm.Args:
-    """The run's Args from its args.json; keys a later version dropped are ignored, new ones keep defaults."""
-    saved = json.loads((run / "args.json").read_text())
-    names = {f.name for f in dataclasses.fields(mm.Args)}
-    return mm.Args(**{k: v for k, v in saved.items() if k in names})
-
-
 def actor_file(run: Path) -> Path | None:
     return next((p for p in (run / "checkpoint.pt", run / "actor.pt") if p.is_file()), None)
 
 
 def gait(run: Path, episodes: int, extract: Path | None = None) -> dict:
     """Mean return, length and x distance of the run's final deterministic policy on its evaluation episodes."""
-    args = run_args(run)
+    args = mm.stored_args(run)
     env = mm.make_env(args)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = mm.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high, args.policy_hidden)
@@ -64,21 +57,12 @@ def gait(run: Path, episodes: int, extract: Path | None = None) -> dict:
     if extract is not None:
         atomic_save({"step": ck["step"], "actor": ck["actor"]}, extract, checkpoint=False)
     actor.load_state_dict(ck["actor"])
-    rets, lens, dists = [], [], []
-    for i in range(episodes):
-        o, _ = env.reset(seed=mm.EVAL_SEED_BASE + i)
-        x0, done, ret, n = float(env.unwrapped.data.qpos[0]), False, 0.0, 0
-        while not done:
-            with torch.no_grad():
-                a = actor.deterministic(actor(torch.as_tensor(o, dtype=torch.float32)[None])[0])[0].numpy()
-            o, r, term, trunc, _ = env.step(a)
-            ret, n, done = ret + r, n + 1, term or trunc
-        rets.append(ret)
-        lens.append(n)
-        dists.append(float(env.unwrapped.data.qpos[0]) - x0)
+    played = mm.deterministic_episodes(env, actor, episodes)
     env.close()
-    return {"run": run.as_posix(), "step": int(ck["step"]), "return": float(np.mean(rets)),
-            "length": float(np.mean(lens)), "distance": float(np.mean(dists)), "episodes": episodes}
+    return {"run": run.as_posix(), "step": int(ck["step"]), "episodes": episodes,
+            "return": float(np.mean([e["return"] for e in played])),
+            "length": float(np.mean([len(e["rew"]) for e in played])),
+            "distance": float(np.mean([e["x_distance"] for e in played]))}
 
 
 def table(rows: list[dict]) -> str:
@@ -91,7 +75,8 @@ def table(rows: list[dict]) -> str:
 def main(cli: Cli) -> int:
     missing = [str(r) for r in cli.runs if not (r / "args.json").is_file() or actor_file(r) is None]
     if missing:
-        raise UsageError(f"no args.json and checkpoint.pt (or actor.pt) of a meirl_mujoco.py run in: {', '.join(missing)}")
+        raise UsageError("no args.json and checkpoint.pt (or actor.pt) of a meirl_mujoco.py run in: "
+                         f"{', '.join(missing)}")
     if cli.episodes < 1:
         raise UsageError(f"--episodes must be positive, got {cli.episodes}")
     if cli.extract is not None and (len(cli.runs) != 1 or cli.extract.exists()):

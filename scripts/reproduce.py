@@ -243,13 +243,13 @@ def dac_flags(python: str) -> tuple[str, ...]:
 # ----------------------------------------------------------------------------------------------
 # Logs: state of a run, its curve
 # ----------------------------------------------------------------------------------------------
-def read_eval(path: Path) -> list[tuple[int, float]]:
-    """(step, return_mean) rows of an eval.csv of any of the three trainers; [] if absent or unreadable."""
+def read_eval(path: Path, column: str = "return_mean") -> list[tuple[int, float]]:
+    """(step, column) rows of an eval.csv of any of the three trainers; [] if absent or unreadable."""
     try:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
         key = "step" if rows and "step" in rows[0] else "global_step"
-        return [(int(float(r[key])), float(r["return_mean"])) for r in rows]
+        return [(int(float(r[key])), float(r[column])) for r in rows]
     except (OSError, KeyError, ValueError):
         return []
 
@@ -538,7 +538,7 @@ def fmt_ci(m: float, ci: tuple) -> str:
 def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path) -> str:
     experts = read_paper_experts() if table != "ablation_capacity" else {}
     report_dir.mkdir(parents=True, exist_ok=True)
-    cells, curves = [], {}
+    cells, curves, run_dirs = [], {}, {}
     for row in rows:
         dirs = {s: d for s in seeds if (d := find_run(out_root, row, s)) is not None}
         logs = {s: read_eval(d / "eval.csv") for s, d in dirs.items()}
@@ -546,6 +546,7 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
         if st is not None:
             st["demos"] = demo_returns(list(dirs.values()))
         cells.append((row, st))
+        run_dirs[row] = dirs
         if logs:
             curves.setdefault((row.setting, row.env_id, row.num_expert_trajs), []).append((row, logs, st["budget"]))
     ours = {(r.setting, r.env_id, r.num_expert_trajs): (r, st) for r, st in cells if r.method == "Ours"
@@ -599,7 +600,8 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
                         "ordering_vs_ours": order})
     if table == "ablation_capacity":
         lines += ["", "The paper gives this ablation as a figure (return and model error against the model width), "
-                  "not as numbers: there is no paper column to compare with."]
+                  "not as numbers: there is no paper column to compare with.", ""]
+        lines += capacity_lines(cells, run_dirs, report_dir / f"{table}__model_error.png")
     text = "\n".join(lines) + "\n"
     (report_dir / f"{table}.md").write_text(text)
     if out_csv:
@@ -613,6 +615,53 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
     if len(curves) > 1:
         plot_overview(curves, report_dir / f"{table}__overview.png")
     return text
+
+
+def capacity_lines(cells: list, run_dirs: dict, png: Path) -> list[str]:
+    """The capacity ablation's second half: the model's held-out error (eval.csv's model_error: the elites'
+    one-step mean squared error on the newest held-out real transitions) at the last evaluation every seed
+    reached, against the width, beside the best return; and the error's curves, the paper's other figure."""
+    lines = ["| model width | seeds | model error at the last evaluation, IQM [95% CI] | best return IQM [95% CI] |",
+             "|---:|---|---:|---:|"]
+    errors = {}
+    for row, st in cells:
+        if st is None:
+            lines.append(f"| {row.model_hidden} | - | missing | missing |")
+            continue
+        errs = {s: [(k, v) for k, v in read_eval(d / "eval.csv", "model_error") if k <= st["budget"]]
+                for s, d in run_dirs[row].items()}
+        errors[row.model_hidden] = errs
+        last = [e[-1][1] for e in errs.values() if e]
+        m, ci = (float(iqm(last)), stratified_ci([last])) if last else (math.nan, (math.nan, math.nan))
+        cell = f"{m:.4f} [{ci[0]:.4f}, {ci[1]:.4f}]" if not math.isnan(ci[0]) else f"{m:.4f} [n=1]"
+        lines.append(f"| {row.model_hidden} | {' '.join(map(str, st['seeds']))} | {cell if last else '-'} | "
+                     f"{fmt_ci(st['best_iqm'], st['best_ci'])} |")
+    if errors:
+        plot_model_error(errors, png)
+    return lines
+
+
+def plot_model_error(errors: dict[int, dict], path: Path) -> None:
+    """The model's held-out error against env steps, one line per width (IQM over seeds at common steps)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i, (width, errs) in enumerate(sorted(errors.items())):
+        common = sorted(set.intersection(*({k for k, v in e if math.isfinite(v)} for e in errs.values())))
+        if common:
+            ys = np.array([[dict(e)[k] for k in common] for e in errs.values()])
+            ax.plot(common, iqm(ys, axis=0), color=f"C{i}", label=f"width {width} ({len(errs)} seed(s))")
+    ax.set_yscale("log")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("model error (held-out one-step MSE, IQM)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def curve_band(logs: dict[int, list], budget: int):

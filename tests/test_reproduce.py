@@ -277,6 +277,29 @@ def test_sweep_goes_on_past_a_failure_and_retries_it_next_time(tmp_path, capsys)
 
 
 # ---- report ------------------------------------------------------------------------------------
+def test_capacity_report_gives_the_model_error_per_width(tmp_path):
+    """The error column is the last evaluation's model_error at the budget every seed reached, per width."""
+    root = tmp_path / "runs"
+    widths = {8: "mbirl_sac__h8", 256: "mbirl_sac"}
+    errors = {8: {0: [0.9, 0.5, 0.4], 5: [0.8, 0.6, 0.2]}, 256: {0: [0.5, 0.1, 0.05], 5: [0.4, 0.2, 0.07]}}
+    for width, label in widths.items():
+        for seed, errs in errors[width].items():
+            d = root / "std0.5/HalfCheetah-v4/n10" / label / f"seed{seed}"
+            d.mkdir(parents=True)
+            with open(d / "eval.csv", "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(["step", "return_mean", "model_error"])
+                w.writerows([1000 * (i + 1), 10.0 * width + i, e] for i, e in enumerate(errs))
+    rows = [r for r in rp.read_paper_rows("ablation_capacity") if r.model_hidden in (8, 16, 256)]
+    text = rp.report("ablation_capacity", rows, [0, 5], root, tmp_path / "rep")
+    err = {ln.split(" | ")[0]: ln for ln in text.splitlines() if ln.startswith("| 8 |") or ln.startswith("| 256 |")
+           or ln.startswith("| 16 |")}
+    assert err["| 8"] == "| 8 | 0 5 | 0.3000 [0.2000, 0.4000] | 82.0 [82.0, 82.0] |"
+    assert err["| 256"].startswith("| 256 | 0 5 | 0.0600 [0.0500, 0.0700] | 2562.0")
+    assert err["| 16"] == "| 16 | - | missing | missing |"
+    assert (tmp_path / "rep" / "ablation_capacity__model_error.png").stat().st_size > 0
+
+
 def test_report_from_logs_table_csv_and_curves(tmp_path):
     root = tmp_path / "runs"
     ours = {0: [900, 1000, 950], 5: [800, 1000, 990], 10: [1000, 1000, 1000]}

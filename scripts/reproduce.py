@@ -529,6 +529,10 @@ def cell_stats(logs: dict[int, list]) -> dict:
             "final_iqm": float(iqm(final)), "final_ci": stratified_ci([final])}
 
 
+def fmt_num(v: float) -> str:
+    return "-" if math.isnan(v) else f"{v:.1f}"
+
+
 def fmt_ci(m: float, ci: tuple) -> str:
     if math.isnan(m):
         return "-"
@@ -570,7 +574,7 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
         key = (row.setting, row.env_id, row.num_expert_trajs)
         e = experts.get((row.table, *key), experts.get(("stochastic_main", *key), (math.nan, math.nan)))
         paper = f"{row.mean:.1f} +- {row.std:.1f}" if not math.isnan(row.mean) else "figure only"
-        method = LABELS.get(row.method, row.method) + (f", model width {row.model_hidden}" if row.model_hidden else "")
+        method = f"mbirl_sac, model width {row.model_hidden}" if row.model_hidden else LABELS.get(row.method, row.method)
         order = "n/a"
         o = ours.get((row.setting, row.env_id, row.num_expert_trajs))
         if row.method != "Ours" and o is not None:
@@ -582,13 +586,13 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
         steps_paper = row.env_steps // 4 if row.kind == "atari" else row.env_steps
         if st is None:
             lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | - | - ({steps_paper}) "
-                         f"| missing | missing | {paper} | {e[0]:.1f} | - | {order} |")
+                         f"| missing | missing | {paper} | {fmt_num(e[0])} | - | {order} |")
             continue
         lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | "
                      f"{' '.join(map(str, st['seeds']))} | {st['budget']} ({steps_paper}, "
                      f"{st['budget'] / steps_paper:.2g}x) | "
                      f"{fmt_ci(st['best_iqm'], st['best_ci'])} | {fmt_ci(st['final_iqm'], st['final_ci'])} | "
-                     f"{paper} | {e[0]:.1f} | {st['demos']} | {order} |")
+                     f"{paper} | {fmt_num(e[0])} | {st['demos']} | {order} |")
         out_csv.append({"table": table, "setting": row.setting, "env_id": row.env_id,
                         "num_expert_trajs": row.num_expert_trajs, "method": row.label,
                         "seeds": " ".join(map(str, st["seeds"])), "env_steps": st["budget"],

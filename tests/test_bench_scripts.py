@@ -232,6 +232,22 @@ def test_reproduce_report_of_the_policy_ablation_rebuilds_from_the_committed_log
     assert "| 1516.0 |" in table
 
 
+def test_reproduce_report_of_the_capacity_ablation_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
+    """results/reproduce/ablation_capacity_30k/ is what reproduce.py --report makes of its committed runs: the
+    return and the model's held-out error per width."""
+    import reproduce
+
+    monkeypatch.chdir(ROOT)
+    view = "results/reproduce/ablation_capacity_30k"
+    assert reproduce.main(["--table", "ablation_capacity", "--seeds", "0", "--budget-scale", "0.03", "--report",
+                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    table = (tmp_path / "ablation_capacity.md").read_text()
+    assert table == (ROOT / view / "ablation_capacity.md").read_text()
+    assert "| 8 | 0 | 11.4818 [n=1] | 603.4 [n=1] |" in table
+    assert (tmp_path / "ablation_capacity.csv").read_text() == (ROOT / view / "ablation_capacity.csv").read_text()
+
+
 def test_reproduce_report_of_the_deterministic_table_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
     """results/reproduce/deterministic_main/ is what reproduce.py --report makes of its committed runs (1000
     noise-free demonstrations; the pendulums and Hopper at their stated fractions of the paper's budget)."""

@@ -533,10 +533,12 @@ def fmt_num(v: float) -> str:
     return "-" if math.isnan(v) else f"{v:.1f}"
 
 
-def fmt_ci(m: float, ci: tuple) -> str:
+def fmt_ci(m: float, ci: tuple, digits: int = 1) -> str:
     if math.isnan(m):
         return "-"
-    return f"{m:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if not math.isnan(ci[0]) else f"{m:.1f} [n=1]"
+    if math.isnan(ci[0]):
+        return f"{m:.{digits}f} [n=1]"
+    return f"{m:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
 def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path) -> str:
@@ -637,8 +639,7 @@ def capacity_lines(cells: list, run_dirs: dict, png: Path) -> list[str]:
         errors[row.model_hidden] = errs
         last = [e[-1][1] for e in errs.values() if e]
         m, ci = (float(iqm(last)), stratified_ci([last])) if last else (math.nan, (math.nan, math.nan))
-        cell = f"{m:.4f} [{ci[0]:.4f}, {ci[1]:.4f}]" if not math.isnan(ci[0]) else f"{m:.4f} [n=1]"
-        lines.append(f"| {row.model_hidden} | {' '.join(map(str, st['seeds']))} | {cell if last else '-'} | "
+        lines.append(f"| {row.model_hidden} | {' '.join(map(str, st['seeds']))} | {fmt_ci(m, ci, 4)} | "
                      f"{fmt_ci(st['best_iqm'], st['best_ci'])} |")
     if errors:
         plot_model_error(errors, png)

@@ -34,6 +34,10 @@ Design notes:
   replace experts/atari/<Game>-v5 (traj_XX.npz, ppo_agent.pt, the manifest entry) only if they beat
   the shipped policy replayed on the same episodes; an entry recorded through another observation
   pipeline is replaced without that comparison, its figures kept under "replaces".
+- the policy of the best training window (the highest mean raw return of the last 20 training
+  games, after each update) is kept beside the last one (best_agent.pt, and in the checkpoint, so
+  a resumed run keeps it); --evaluate-policy best-window plays the final episodes with it instead
+  of the last policy. The window is chosen on training games; the evaluation episodes are disjoint.
 - --record-only PATH skips training and plays the episodes with the policy weights at PATH (to
   re-record demonstrations through the current observation pipeline).
 """
@@ -49,6 +53,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Literal
 
 import ale_py
 import gymnasium as gym
@@ -100,6 +105,8 @@ class Args:
     """in training only, a lost life ends the return (CleanRL's EpisodicLifeEnv); the game itself goes on"""
     checkpoint_every: int = 20
     """full checkpoint every this many updates"""
+    evaluate_policy: Literal["last", "best-window"] = "last"
+    """policy that plays the final episodes: the last one, or the one of the best 20-game training window"""
     num_trajectories: int = 10
     """episodes played at the end: evaluation and shipped demonstrations"""
     max_trajectory_steps: int = 10_000
@@ -188,7 +195,8 @@ def learning_rate_at(update: int, num_updates: int, lr0: float) -> float:
 
 
 # fields a resumed run may change: they do not touch the training (a longer --total-timesteps may differ too)
-RESUME_IGNORES = ("resume", "threads", "cpu_budget_s", "ship", "out_dir", "record_only", "run_dir")
+RESUME_IGNORES = ("resume", "threads", "cpu_budget_s", "ship", "out_dir", "record_only", "run_dir", "evaluate_policy")
+WINDOW = 20  # training games in the moving window behind the progress line and the best-window policy
 
 
 def read_run_checkpoint(path: Path) -> dict:
@@ -384,6 +392,8 @@ def main(args: Args) -> None:
     minibatch = max(1, batch_size // args.num_minibatches)
     num_updates = max(1, args.total_timesteps // batch_size)
     global_step, update, cpu_used = 0, 0, 0.0
+    recent: list[float] = []
+    best = dict(return_mean=float("-inf"), global_step=None, agent=None)  # the best training window so far
     if ck is not None:
         agent.load_state_dict(ck["agent"])
         optimizer.load_state_dict(ck["optimizer"])
@@ -393,6 +403,8 @@ def main(args: Args) -> None:
         torch.set_rng_state(ck["torch_rng"])
         for e in envs:
             e.n_resets = ck["n_resets"]
+        recent = ck.get("recent", [])
+        best = ck.get("best", best)
         if args.total_timesteps != ck["args"]["total_timesteps"]:
             print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps; "
                   f"the learning rate now decays to 0 at update {num_updates}")
@@ -410,7 +422,7 @@ def main(args: Args) -> None:
         atomic_save(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), global_step=global_step,
                          update=update, cpu_used=cpu_now, py_rng=random.getstate(), np_rng=np.random.get_state(),
                          torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in envs),
-                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE), ckpt_path)
+                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=recent, best=best), ckpt_path)
 
     # rollout storage
     obs_buf = torch.zeros((args.num_steps, args.num_envs, args.frame_stack, 64, 64), dtype=torch.uint8)
@@ -421,7 +433,6 @@ def main(args: Args) -> None:
     val_buf = torch.zeros((args.num_steps, args.num_envs))
     next_obs = torch.as_tensor(np.stack([e.reset() for e in envs]))
     next_done = torch.zeros(args.num_envs)
-    recent: list[float] = []
     t0, step0, cpu_start_run = time.time(), global_step, time.process_time()
 
     while update < num_updates and time.process_time() - cpu_start < args.cpu_budget_s:
@@ -442,7 +453,7 @@ def main(args: Args) -> None:
                 rew_buf[step, i] = float(np.sign(r))
                 if term or trunc:
                     writer.writerow([global_step, round(time.process_time() - cpu_start, 1), e.ret, len(e.actions)])
-                    recent = (recent + [e.ret])[-20:]
+                    recent = (recent + [e.ret])[-WINDOW:]
                     o = e.reset()
                 dones.append(training_done(term, trunc, e.life_lost, args.life_loss_done))
                 obs_list.append(o)
@@ -482,23 +493,40 @@ def main(args: Args) -> None:
         cpu_now = time.process_time() - cpu_start
         sps = (global_step - step0) / max(time.time() - t0, 1e-9)
         mean_ret = np.mean(recent) if recent else float("nan")
+        if len(recent) == WINDOW and mean_ret > best["return_mean"]:
+            best = dict(return_mean=float(mean_ret), global_step=global_step,
+                        agent={k: v.clone() for k, v in agent.state_dict().items()})
         # the run stops at whichever comes first: the step budget or the CPU budget, here at the CPU seconds per
         # wall second this process has used since it started or resumed
         cpu_per_s = (time.process_time() - cpu_start_run) / max(time.time() - t0, 1e-9)
         eta = min((args.total_timesteps - global_step) / max(sps, 1e-9),
                   (args.cpu_budget_s - cpu_now) / max(cpu_per_s, 1e-9))
         print(f"step {global_step}/{args.total_timesteps} upd {update} cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s "
-              f"SPS {sps:.0f} ETA {max(eta, 0) / 60:.0f} min return(last20) {mean_ret:.1f}", flush=True)
+              f"SPS {sps:.0f} ETA {max(eta, 0) / 60:.0f} min return(last{WINDOW}) {mean_ret:.1f} best {best['return_mean']:.1f}",
+              flush=True)
         if update % args.checkpoint_every == 0:
             checkpoint(cpu_now)
     cpu_total = time.process_time() - cpu_start
     checkpoint(cpu_total)
     torch.save(agent.state_dict(), run_dir / "agent.pt")
+    if best["agent"] is not None:
+        torch.save(best["agent"], run_dir / "best_agent.pt")
     csv_file.close()
     print(f"training stopped at {global_step} agent steps, {cpu_total:.0f} CPU s")
+    played = dict(policy="last", global_step=global_step)
+    if args.evaluate_policy == "best-window" and best["agent"] is None:
+        print(f"warning: fewer than {WINDOW} training games were played; the last policy plays the episodes",
+              file=sys.stderr)
+    elif args.evaluate_policy == "best-window":
+        agent.load_state_dict(best["agent"])
+        played = dict(policy="best-window", global_step=best["global_step"],
+                      training_window_return=best["return_mean"])
+        print(f"evaluating the policy of the best training window: {best['return_mean']:.1f} at step {best['global_step']}")
     trajs = play_trajectories(agent, args)
     write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
-    finish(trajs, manifest_entry(trajs, args, global_step, cpu_total, cmd, num_updates), args, n_actions, agent, run_dir)
+    entry = manifest_entry(trajs, args, global_step, cpu_total, cmd, num_updates)
+    entry["evaluated_policy"] = played
+    finish(trajs, entry, args, n_actions, agent, run_dir)
 
 
 def finish(trajs, entry: dict, args: Args, n_actions: int, agent: Agent, run_dir: Path) -> None:

@@ -3,10 +3,12 @@ the learning-rate schedule."""
 
 import csv
 import json
+import shutil
 
 import numpy as np
 import pytest
 import torch
+from gymnasium.wrappers import TimeLimit
 
 import meirl_atari as ma
 from runfiles import UsageError
@@ -150,3 +152,39 @@ def test_training_with_life_loss_done_runs_and_resume_keeps_it(tmp_path):
 def test_a_negative_seed_is_refused_before_anything_is_written(tmp_path):
     assert "--seed must be in" in refused(tiny(tmp_path, seed=-1))
     assert not any(tmp_path.iterdir())
+
+
+def test_the_best_training_window_policy_is_kept_resumed_and_played_when_asked(tmp_path, monkeypatch):
+    # games cut at 60 steps and one game per window, so a tiny run has many windows
+    monkeypatch.setattr(atari_expert, "WINDOW", 1)
+    make_env = atari_expert.make_env
+    monkeypatch.setattr(atari_expert, "make_env", lambda game, seed: TimeLimit(make_env(game, seed), 60))
+    args = tiny(tmp_path, total_timesteps=480, num_steps=60, max_trajectory_steps=50)
+    atari_expert.main(args)
+    run = tmp_path / "run"
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    games = [float(r["episode_return"]) for r in csv.DictReader(open(run / "progress.csv"))]
+    best = ck["best"]
+    assert len(games) > 5 and max(games) > min(games) and best["return_mean"] == max(games) and best["global_step"] <= ck["global_step"]
+    kept = torch.load(run / "best_agent.pt", weights_only=True)
+    assert all(torch.equal(kept[k], best["agent"][k]) for k in kept)
+    assert json.loads((run / "trajectories" / "entry.json").read_text())["evaluated_policy"]["policy"] == "last"
+    # resumed at the same budget: no training, the kept window survives, and it plays the episodes
+    shutil.rmtree(run / "trajectories")
+    players = []
+    play = atari_expert.play_trajectories
+    monkeypatch.setattr(atari_expert, "play_trajectories",
+                        lambda agent, a: players.append({k: v.clone() for k, v in agent.state_dict().items()}) or play(agent, a))
+    atari_expert.main(tiny(tmp_path, total_timesteps=480, num_steps=60, max_trajectory_steps=50, resume=True,
+                           evaluate_policy="best-window"))
+    entry = json.loads((run / "trajectories" / "entry.json").read_text())
+    assert entry["evaluated_policy"] == dict(policy="best-window", global_step=best["global_step"],
+                                             training_window_return=best["return_mean"])
+    assert all(torch.equal(players[0][k], best["agent"][k]) for k in kept)
+    last = torch.load(run / "agent.pt", weights_only=True)
+    assert not all(torch.equal(players[0][k], last[k]) for k in kept)  # the window is not the last update's
+    replay = tiny(tmp_path, max_trajectory_steps=50, record_only=str(run / "best_agent.pt"), run_dir=str(tmp_path / "r2"))
+    atari_expert.main(replay)
+    assert json.loads((tmp_path / "r2" / "trajectories" / "entry.json").read_text())["returns"] == entry["returns"]
+    for a, b in zip(sorted((run / "trajectories").glob("traj_*.npz")), sorted((tmp_path / "r2" / "trajectories").glob("traj_*.npz"))):
+        assert np.array_equal(np.load(a)["actions"], np.load(b)["actions"])

@@ -34,10 +34,12 @@ Design notes:
   replace experts/atari/<Game>-v5 (traj_XX.npz, ppo_agent.pt, the manifest entry) only if they beat
   the shipped policy replayed on the same episodes; an entry recorded through another observation
   pipeline is replaced without that comparison, its figures kept under "replaces".
-- the policy of the best training window (the highest mean raw return of the last 20 training
-  games, after each update) is kept beside the last one (best_agent.pt, and in the checkpoint, so
-  a resumed run keeps it); --evaluate-policy best-window plays the final episodes with it instead
-  of the last policy. The window is chosen on training games; the evaluation episodes are disjoint.
+- with --eval-every N, every N updates the policy plays --eval-episodes validation games (seeds
+  seed + 2e6 + i, disjoint from training and from the final episodes; sampled actions, capped at
+  --max-trajectory-steps; torch's RNG is forked, so training is the same with or without them),
+  logged to evaluations.csv; the policy of the best one is kept (best_agent.pt, and in the
+  checkpoint, so a resumed run keeps it), and --evaluate-policy best plays the final episodes with
+  it. Training games are no substitute: a long game is played by many successive policies.
 - --record-only PATH skips training and plays the episodes with the policy weights at PATH (to
   re-record demonstrations through the current observation pipeline).
 """
@@ -105,8 +107,12 @@ class Args:
     """in training only, a lost life ends the return (CleanRL's EpisodicLifeEnv); the game itself goes on"""
     checkpoint_every: int = 20
     """full checkpoint every this many updates"""
-    evaluate_policy: Literal["last", "best-window"] = "last"
-    """policy that plays the final episodes: the last one, or the one of the best 20-game training window"""
+    eval_every: int = 0
+    """every this many updates, play --eval-episodes validation games and keep the best policy (0: never)"""
+    eval_episodes: int = 3
+    """validation games per periodic evaluation"""
+    evaluate_policy: Literal["last", "best"] = "last"
+    """policy that plays the final episodes: the last one, or the best of the periodic evaluations"""
     num_trajectories: int = 10
     """episodes played at the end: evaluation and shipped demonstrations"""
     max_trajectory_steps: int = 10_000
@@ -196,7 +202,8 @@ def learning_rate_at(update: int, num_updates: int, lr0: float) -> float:
 
 # fields a resumed run may change: they do not touch the training (a longer --total-timesteps may differ too)
 RESUME_IGNORES = ("resume", "threads", "cpu_budget_s", "ship", "out_dir", "record_only", "run_dir", "evaluate_policy")
-WINDOW = 20  # training games in the moving window behind the progress line and the best-window policy
+VALIDATION_SEED = 2_000_000  # periodic evaluations play seeds seed + this + i
+WINDOW = 20  # training games in the moving mean of the progress line
 
 
 def read_run_checkpoint(path: Path) -> dict:
@@ -217,30 +224,37 @@ def load_agent(path: Path, n_actions: int, frame_stack: int) -> Agent:
 
 
 # ---------------------------------------------------------------- demonstrations
-def play_trajectories(agent: Agent, args: Args) -> list[dict]:
-    """Stochastic policy on the evaluation episodes (seeds seed + 1e6 + i, disjoint from training),
-    one dict per episode; torch's RNG is seeded from --seed so two policies see the same draws."""
+def play_trajectories(agent: Agent, args: Args, first_seed: int | None = None, n: int | None = None) -> list[dict]:
+    """Stochastic policy on `n` episodes of seeds first_seed + i (default: the final evaluation's,
+    seed + 1e6 + i, --num-trajectories of them), one dict per episode. torch's RNG is seeded from
+    first_seed inside a fork, so two policies see the same draws and the caller's RNG is untouched."""
+    first_seed = args.seed + 1_000_000 if first_seed is None else first_seed
     trajs = []
-    torch.manual_seed(args.seed + 1_000_000)
-    for i in range(args.num_trajectories):
-        env = StackedEnv(args.game, args.seed + 1_000_000 + i, args.frame_stack)
-        obs, done, truncated = env.reset(), False, False
-        while not done:
-            with torch.no_grad():
-                logits, _ = agent(torch.as_tensor(obs)[None])
-            a = int(torch.distributions.Categorical(logits=logits).sample())
-            obs, _, term, trunc = env.step(a)
-            truncated = trunc or len(env.actions) >= args.max_trajectory_steps
-            done = term or truncated
-        trajs.append(dict(
-            frames=np.stack(env.frames).astype(np.uint8),
-            actions=np.asarray(env.actions, np.int64),
-            rewards=np.asarray(env.rewards, np.float32),
-            terminated=np.bool_(not truncated),
-            ret=env.ret,
-        ))
-        print(f"trajectory {i}: return {env.ret:.1f}, {len(env.actions)} steps", flush=True)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(first_seed)
+        for i in range(args.num_trajectories if n is None else n):
+            trajs.append(play_episode(agent, args, first_seed + i))
+            print(f"trajectory {i}: return {trajs[-1]['ret']:.1f}, {len(trajs[-1]['actions'])} steps", flush=True)
     return trajs
+
+
+def play_episode(agent: Agent, args: Args, seed: int) -> dict:
+    env = StackedEnv(args.game, seed, args.frame_stack)
+    obs, done, truncated = env.reset(), False, False
+    while not done:
+        with torch.no_grad():
+            logits, _ = agent(torch.as_tensor(obs)[None])
+        a = int(torch.distributions.Categorical(logits=logits).sample())
+        obs, _, term, trunc = env.step(a)
+        truncated = trunc or len(env.actions) >= args.max_trajectory_steps
+        done = term or truncated
+    return dict(
+        frames=np.stack(env.frames).astype(np.uint8),
+        actions=np.asarray(env.actions, np.int64),
+        rewards=np.asarray(env.rewards, np.float32),
+        terminated=np.bool_(not truncated),
+        ret=env.ret,
+    )
 
 
 def write_trajectories(trajs: list[dict], gdir: Path, game: str, n_actions: int) -> None:
@@ -343,6 +357,10 @@ def main(args: Args) -> None:
         raise UsageError("--learning-rate and --cpu-budget-s must be positive")
     if args.record_only is not None and args.resume:
         raise UsageError("--record-only plays a saved policy; it takes no --resume")
+    if args.eval_every < 0 or args.eval_episodes < 1:
+        raise UsageError("--eval-every must be >= 0 and --eval-episodes >= 1")
+    if args.evaluate_policy == "best" and (args.eval_every == 0 or args.record_only is not None):
+        raise UsageError("--evaluate-policy best needs the periodic evaluations of --eval-every N (and no --record-only)")
     torch.set_num_threads(args.threads)
     run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / f"{args.game}__seed{args.seed}"))
     ckpt_path = run_dir / "checkpoint.pt"
@@ -393,7 +411,7 @@ def main(args: Args) -> None:
     num_updates = max(1, args.total_timesteps // batch_size)
     global_step, update, cpu_used = 0, 0, 0.0
     recent: list[float] = []
-    best = dict(return_mean=float("-inf"), global_step=None, agent=None)  # the best training window so far
+    best = dict(return_mean=float("-inf"), global_step=None, agent=None)  # the best periodic evaluation so far
     if ck is not None:
         agent.load_state_dict(ck["agent"])
         optimizer.load_state_dict(ck["optimizer"])
@@ -409,6 +427,7 @@ def main(args: Args) -> None:
             print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps; "
                   f"the learning rate now decays to 0 at update {num_updates}")
         truncate_csv(run_dir / "progress.csv", global_step)
+        truncate_csv(run_dir / "evaluations.csv", global_step)
         print(f"resumed at step {global_step} (update {update}, {cpu_used:.0f} CPU s used)")
     cpu_start = time.process_time() - cpu_used
     csv_path = run_dir / "progress.csv"
@@ -493,17 +512,15 @@ def main(args: Args) -> None:
         cpu_now = time.process_time() - cpu_start
         sps = (global_step - step0) / max(time.time() - t0, 1e-9)
         mean_ret = np.mean(recent) if recent else float("nan")
-        if len(recent) == WINDOW and mean_ret > best["return_mean"]:
-            best = dict(return_mean=float(mean_ret), global_step=global_step,
-                        agent={k: v.clone() for k, v in agent.state_dict().items()})
+        if args.eval_every and update % args.eval_every == 0:
+            best = periodic_evaluation(agent, args, run_dir / "evaluations.csv", global_step, cpu_now, best)
         # the run stops at whichever comes first: the step budget or the CPU budget, here at the CPU seconds per
         # wall second this process has used since it started or resumed
         cpu_per_s = (time.process_time() - cpu_start_run) / max(time.time() - t0, 1e-9)
         eta = min((args.total_timesteps - global_step) / max(sps, 1e-9),
                   (args.cpu_budget_s - cpu_now) / max(cpu_per_s, 1e-9))
         print(f"step {global_step}/{args.total_timesteps} upd {update} cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s "
-              f"SPS {sps:.0f} ETA {max(eta, 0) / 60:.0f} min return(last{WINDOW}) {mean_ret:.1f} best {best['return_mean']:.1f}",
-              flush=True)
+              f"SPS {sps:.0f} ETA {max(eta, 0) / 60:.0f} min return(last{WINDOW}) {mean_ret:.1f}", flush=True)
         if update % args.checkpoint_every == 0:
             checkpoint(cpu_now)
     cpu_total = time.process_time() - cpu_start
@@ -514,19 +531,35 @@ def main(args: Args) -> None:
     csv_file.close()
     print(f"training stopped at {global_step} agent steps, {cpu_total:.0f} CPU s")
     played = dict(policy="last", global_step=global_step)
-    if args.evaluate_policy == "best-window" and best["agent"] is None:
-        print(f"warning: fewer than {WINDOW} training games were played; the last policy plays the episodes",
-              file=sys.stderr)
-    elif args.evaluate_policy == "best-window":
+    if args.evaluate_policy == "best" and best["agent"] is None:
+        print("warning: no periodic evaluation was played; the last policy plays the episodes", file=sys.stderr)
+    elif args.evaluate_policy == "best":
         agent.load_state_dict(best["agent"])
-        played = dict(policy="best-window", global_step=best["global_step"],
-                      training_window_return=best["return_mean"])
-        print(f"evaluating the policy of the best training window: {best['return_mean']:.1f} at step {best['global_step']}")
+        played = dict(policy="best", global_step=best["global_step"], validation_return=best["return_mean"])
+        print(f"evaluating the policy of the best periodic evaluation: {best['return_mean']:.1f} at step {best['global_step']}")
     trajs = play_trajectories(agent, args)
     write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
     entry = manifest_entry(trajs, args, global_step, cpu_total, cmd, num_updates)
     entry["evaluated_policy"] = played
     finish(trajs, entry, args, n_actions, agent, run_dir)
+
+
+def periodic_evaluation(agent: Agent, args: Args, path: Path, global_step: int, cpu_s: float, best: dict) -> dict:
+    """Play the validation games, log them to `path`, and return `best` updated with this policy if
+    it scores higher."""
+    rets = [t["ret"] for t in play_trajectories(agent, args, args.seed + VALIDATION_SEED, args.eval_episodes)]
+    new = not path.exists()
+    with open(path, "a", newline="") as fh:
+        writer = csv.writer(fh)
+        if new:
+            writer.writerow(["global_step", "cpu_s", "return_mean", "returns"])
+        writer.writerow([global_step, round(cpu_s, 1), float(np.mean(rets)), " ".join(f"{r:g}" for r in rets)])
+    print(f"periodic evaluation at step {global_step}: {np.mean(rets):.1f} over {len(rets)} games "
+          f"(best so far {max(best['return_mean'], float(np.mean(rets))):.1f})", flush=True)
+    if np.mean(rets) > best["return_mean"]:
+        return dict(return_mean=float(np.mean(rets)), global_step=global_step,
+                    agent={k: v.clone() for k, v in agent.state_dict().items()})
+    return best
 
 
 def finish(trajs, entry: dict, args: Args, n_actions: int, agent: Agent, run_dir: Path) -> None:

@@ -154,37 +154,47 @@ def test_a_negative_seed_is_refused_before_anything_is_written(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
-def test_the_best_training_window_policy_is_kept_resumed_and_played_when_asked(tmp_path, monkeypatch):
-    # games cut at 60 steps and one game per window, so a tiny run has many windows
-    monkeypatch.setattr(atari_expert, "WINDOW", 1)
+def test_periodic_evaluations_keep_the_best_policy_leave_training_unchanged_and_resume(tmp_path, monkeypatch):
+    # games cut at 60 steps, so a tiny run has games to evaluate and to train on
     make_env = atari_expert.make_env
     monkeypatch.setattr(atari_expert, "make_env", lambda game, seed: TimeLimit(make_env(game, seed), 60))
-    args = tiny(tmp_path, total_timesteps=480, num_steps=60, max_trajectory_steps=50)
-    atari_expert.main(args)
+    kw = dict(total_timesteps=480, num_steps=60, max_trajectory_steps=50, eval_episodes=2)
+    atari_expert.main(tiny(tmp_path, run_dir=str(tmp_path / "plain"), **kw))
+    atari_expert.main(tiny(tmp_path, eval_every=1, **kw))
     run = tmp_path / "run"
+    # the evaluations fork torch's RNG: the training games and the final weights are those of the run without them
+    games = lambda d: [(r["global_step"], r["episode_return"], r["episode_length"]) for r in csv.DictReader(open(d / "progress.csv"))]
+    assert len(games(run)) > 5 and games(run) == games(tmp_path / "plain")
+    last = torch.load(run / "agent.pt", weights_only=True)
+    assert all(torch.equal(last[k], v) for k, v in torch.load(tmp_path / "plain" / "agent.pt", weights_only=True).items())
+    evals = list(csv.DictReader(open(run / "evaluations.csv")))
+    assert [int(r["global_step"]) for r in evals] == [120, 240, 360, 480]
+    means = [float(r["return_mean"]) for r in evals]
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
-    games = [float(r["episode_return"]) for r in csv.DictReader(open(run / "progress.csv"))]
     best = ck["best"]
-    assert len(games) > 5 and max(games) > min(games) and best["return_mean"] == max(games) and best["global_step"] <= ck["global_step"]
+    assert best["return_mean"] == max(means) and best["global_step"] == int(evals[means.index(max(means))]["global_step"])
     kept = torch.load(run / "best_agent.pt", weights_only=True)
     assert all(torch.equal(kept[k], best["agent"][k]) for k in kept)
     assert json.loads((run / "trajectories" / "entry.json").read_text())["evaluated_policy"]["policy"] == "last"
-    # resumed at the same budget: no training, the kept window survives, and it plays the episodes
+    # a validation game replays from its seed: the kept policy scores its logged mean again
+    replay = atari_expert.play_trajectories(atari_expert.load_agent(run / "best_agent.pt", 6, 4), tiny(tmp_path, **kw),
+                                            1 + atari_expert.VALIDATION_SEED, 2)
+    assert np.mean([t["ret"] for t in replay]) == best["return_mean"]
+    # resumed at the same budget: no training, the kept policy survives and plays the final episodes
     shutil.rmtree(run / "trajectories")
     players = []
     play = atari_expert.play_trajectories
     monkeypatch.setattr(atari_expert, "play_trajectories",
-                        lambda agent, a: players.append({k: v.clone() for k, v in agent.state_dict().items()}) or play(agent, a))
-    atari_expert.main(tiny(tmp_path, total_timesteps=480, num_steps=60, max_trajectory_steps=50, resume=True,
-                           evaluate_policy="best-window"))
+                        lambda agent, *a: players.append({k: v.clone() for k, v in agent.state_dict().items()}) or play(agent, *a))
+    atari_expert.main(tiny(tmp_path, eval_every=1, evaluate_policy="best", resume=True, **kw))
     entry = json.loads((run / "trajectories" / "entry.json").read_text())
-    assert entry["evaluated_policy"] == dict(policy="best-window", global_step=best["global_step"],
-                                             training_window_return=best["return_mean"])
-    assert all(torch.equal(players[0][k], best["agent"][k]) for k in kept)
-    last = torch.load(run / "agent.pt", weights_only=True)
-    assert not all(torch.equal(players[0][k], last[k]) for k in kept)  # the window is not the last update's
-    replay = tiny(tmp_path, max_trajectory_steps=50, record_only=str(run / "best_agent.pt"), run_dir=str(tmp_path / "r2"))
-    atari_expert.main(replay)
-    assert json.loads((tmp_path / "r2" / "trajectories" / "entry.json").read_text())["returns"] == entry["returns"]
-    for a, b in zip(sorted((run / "trajectories").glob("traj_*.npz")), sorted((tmp_path / "r2" / "trajectories").glob("traj_*.npz"))):
-        assert np.array_equal(np.load(a)["actions"], np.load(b)["actions"])
+    assert entry["evaluated_policy"] == dict(policy="best", global_step=best["global_step"],
+                                             validation_return=best["return_mean"])
+    assert len(players) == 1 and all(torch.equal(players[0][k], best["agent"][k]) for k in kept)
+    assert len(list(csv.DictReader(open(run / "evaluations.csv")))) == 4
+
+
+def test_best_policy_without_periodic_evaluations_is_refused(tmp_path):
+    assert "--eval-every" in refused(tiny(tmp_path, evaluate_policy="best"))
+    assert "--eval-every" in refused(tiny(tmp_path, eval_every=-1))
+    assert not any(tmp_path.iterdir())

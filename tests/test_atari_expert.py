@@ -4,6 +4,7 @@ the learning-rate schedule."""
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -198,3 +199,18 @@ def test_best_policy_without_periodic_evaluations_is_refused(tmp_path):
     assert "--eval-every" in refused(tiny(tmp_path, evaluate_policy="best"))
     assert "--eval-every" in refused(tiny(tmp_path, eval_every=-1))
     assert not any(tmp_path.iterdir())
+
+
+def test_the_policy_probe_plays_one_game_and_probes_value_and_entropy(tmp_path, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    import atari_policy_probe as probe
+
+    weights = tmp_path / "agent.pt"
+    torch.save(atari_expert.Agent(6).state_dict(), weights)
+    assert probe.main(probe.Args(str(weights), game="SpaceInvaders", seed=3, max_steps=30, probe_frames=20)) is None
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["steps"] == sum(out["action_counts"]) == 30 and len(out["action_counts"]) == 6
+    assert out["probe_frames"] == 21 and 0 < out["entropy_mean"] <= out["entropy_max"] == pytest.approx(np.log(6))
+    assert out["most_frequent_share"] == max(out["action_counts"]) / 30
+    assert probe.run_cli(probe.main, probe.Args, [str(tmp_path / "none.pt")]) == 2
+    assert "not a file" in capsys.readouterr().err

@@ -204,7 +204,7 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
             if row.kind == "atari":
                 argv = (python, str(ROOT / "meirl_atari.py"), "--game", short_env(row.env_id).removesuffix("-v5"),
                         "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed", str(seed),
-                        "--num-demos", str(row.num_expert_trajs), "--total-steps", str(steps),
+                        "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps),
                         "--run-dir", str(run_dir), *atari_args)
             else:
                 common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed", str(seed),

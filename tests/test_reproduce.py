@@ -93,7 +93,7 @@ def test_shared_runs_appear_once_and_atari_counts_agent_steps(tmp_path):
     assert main[0].run_dir in {r.run_dir for r in noise}  # std 0.5, 100 demos: one run serves both tables
     atari = {r.row.method: r for r in runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))}
     assert tail(atari["Ours"], tmp_path) == ["--game", "SpaceInvaders", "--method", "meirl", "--preset", "small",
-                                            "--seed", "1", "--num-demos", "10", "--total-steps", "30000",
+                                            "--seed", "1", "--num-expert-trajs", "10", "--total-timesteps", "30000",
                                             "--run-dir", "OUT/atari/SpaceInvaders-v5/n10/Ours/seed1"]
     assert atari["CNN-AIRL"].argv[atari["CNN-AIRL"].argv.index("--method") + 1] == "cnn-airl"
 
@@ -105,6 +105,28 @@ def test_extra_flags_go_to_their_own_trainer_only(tmp_path):
                               atari_args=("--cnn-multiplier", "16"))
     assert mujoco.argv[-2:] == ("--max-synthetic-ratio", "0.25") and "--cnn-multiplier" not in mujoco.argv
     assert atari.argv[-2:] == ("--cnn-multiplier", "16") and "--max-synthetic-ratio" not in atari.argv
+
+
+def test_every_trainer_command_parses_under_its_trainers_own_arguments(tmp_path):
+    """The commands reproduce.py writes must be accepted by meirl_mujoco.py's and meirl_atari.py's parsers
+    (a renamed trainer flag left in reproduce.py fails here, not an hour into a sweep)."""
+    sys.path.insert(0, str(ROOT))
+    import meirl_atari
+    import meirl_mujoco
+    from runfiles import UsageError, parse_cli
+
+    trainers = {"meirl_mujoco.py": meirl_mujoco.Args, "meirl_atari.py": meirl_atari.Args}
+    runs = runs_for("stochastic_main", tmp_path, envs=["Hopper-v4"], methods=["Ours", "DAC"], n=[10])
+    runs += runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))
+    checked = 0
+    for run in runs:
+        script = Path(run.argv[1]).name
+        if script in trainers:
+            parse_cli(trainers[script], list(run.argv[2:]))
+            checked += 1
+    assert checked >= 3
+    with pytest.raises(UsageError, match="--num-demos"):  # the planted failure: a flag the trainer lacks
+        parse_cli(meirl_atari.Args, ["--game", "SpaceInvaders", "--num-demos", "10"])
 
 
 def test_select_rows_rejects_what_the_table_lacks():

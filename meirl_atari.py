@@ -62,7 +62,7 @@ import torch.nn.functional as F
 import tyro
 
 from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir, flag_names,
-                      load_checkpoint, previous_path, remove_stale_tmp, run_cli, truncate_csv)
+                      load_checkpoint, previous_path, remove_stale_tmp, run_cli, run_info, truncate_csv)
 
 gym.register_envs(ale_py)
 
@@ -414,6 +414,15 @@ def demo_files(demo_dir: Path, num: int) -> list[Path]:
     if len(files) < num:
         raise UsageError(f"{demo_dir} holds {len(files)} demonstrations, --num-expert-trajs asks for {num}")
     return files[:num]
+
+
+def demo_return_mean(files: list[Path]) -> float:
+    """The mean game score of the demonstration files (the sum of each file's rewards)."""
+    totals = []
+    for f in files:
+        with np.load(f) as d:
+            totals.append(float(d["rewards"].sum()))
+    return float(np.mean(totals))
 
 
 def read_demos(files: list[Path], game: str, n_actions: int, pipeline: str = OBS_PIPELINE) -> list[tuple]:
@@ -926,6 +935,8 @@ def main(args: Args) -> None:
 
     if ck is None:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+        info = run_info(demo_return_mean(demo_files(demo_dir, args.num_expert_trajs)))
+        (run_dir / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
     else:
         if args.total_timesteps != ck["args"]["total_timesteps"]:
             print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps "

@@ -40,7 +40,8 @@ import torch.nn.functional as F
 from mujoco_demos import check_env_id, env_state, get_demonstrations, set_env_state
 from mujoco_demos import make_env as make_noisy_env
 from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir, flag_names,
-                      load_checkpoint, remove_stale_tmp, rng_states, run_cli, set_rng_states, truncate_csv)
+                      load_checkpoint, remove_stale_tmp, rng_states, run_cli, run_info, set_rng_states,
+                      truncate_csv)
 from sac_expert import MaybeCompiled
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
@@ -1163,27 +1164,6 @@ def open_run(args: Args):
     if note:
         print(note + " (the D_gen schedule stretches to the new budget)", file=sys.stderr)
     return run_dir, ckpt_path, ck
-
-
-def run_info(demo_return: float | None) -> dict:
-    """What made this run: the command line, the code's git commit and the tracked files that differed from it
-    (if in a git checkout), the start time, the CPU's vector unit and the mean return of the demonstrations
-    it imitates (both differ between machines: docs/mujoco_experts.md)."""
-    import subprocess
-
-    def git(*cmd):
-        try:
-            return subprocess.run(["git", "-C", str(Path(__file__).parent), *cmd], capture_output=True, text=True,
-                                  timeout=10).stdout
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
-    commit = git("rev-parse", "HEAD").strip() or None
-    changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines() if line.strip()]
-    return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git_commit": commit,
-            "uncommitted_changes": changed if commit else None,
-            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "demo_return_mean": demo_return}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -7,6 +7,8 @@
 - `truncate_csv`: on resume, log rows written after the checkpoint's step are cut away.
 - `check_writable_dir`, `check_resume_args`: refuse bad output dirs and run-altering resume changes
   before any long computation starts.
+- `run_info`: what made a run (command, git commit, CPU, the demonstrations' mean return), the
+  run_info.json that the reproduction report reads.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 
@@ -316,3 +319,27 @@ def run_cli(main, cls, argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return result if isinstance(result, int) else 0
+
+
+def run_info(demo_return: float | None) -> dict:
+    """What made this run: the command line, the code's git commit and the tracked files that differed from it
+    (if in a git checkout), the start time, the CPU's vector unit and the mean return of the demonstrations
+    it imitates (both differ between machines: docs/mujoco_experts.md)."""
+    import subprocess
+
+    import torch
+
+    def git(*cmd):
+        try:
+            return subprocess.run(["git", "-C", str(Path(__file__).parent), *cmd], capture_output=True, text=True,
+                                  timeout=10).stdout
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "HEAD").strip() or None
+    changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines() if line.strip()]
+    return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git_commit": commit,
+            "uncommitted_changes": changed if commit else None,
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "demo_return_mean": None if demo_return is None else float(demo_return)}

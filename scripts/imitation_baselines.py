@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import mujoco_demos as md  # noqa: E402  (the same noise wrapper and demonstrations as meirl_mujoco.py)
 import runfiles as rf  # noqa: E402
+import runfiles  # noqa: E402
 from runfiles import UsageError  # noqa: E402
 
 ALGOS = ("gail", "airl")
@@ -50,11 +51,8 @@ EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "sps", "wall_
 # Pure parts (no imitation import): demonstrations, settings, schedule, log
 # ----------------------------------------------------------------------------------------------
 def run_info(demos: dict, num_trajs: int) -> dict:
-    """What made this run: the command line, the start time, and the mean return of the demonstrations it
-    imitates (it differs between CPUs for some tasks: docs/mujoco_experts.md), as meirl_mujoco.py records it."""
-    return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]],
-            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "demo_return_mean": float(np.mean(demos["episode_returns"][:num_trajs]))}
+    """runfiles.run_info with the mean return of the first num_trajs demonstrations, as meirl_mujoco.py records it."""
+    return runfiles.run_info(float(np.mean(demos["episode_returns"][:num_trajs])))
 
 
 def episodes_from_demos(demos: dict, num_trajs: int) -> list[dict]:

@@ -32,14 +32,16 @@ def tiny_args(**kw):
     return ma.resolve(ma.Args(preset="tiny", **kw))
 
 
-def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0, pipeline=ma.OBS_PIPELINE):
+def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0, pipeline=ma.OBS_PIPELINE,
+                reward=0.0):
+    """n demonstration files of T steps; file i scores reward * (i + 1) per step."""
     path.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     extra = {} if pipeline is None else dict(obs_pipeline=np.str_(pipeline))
     for i in range(n):
         np.savez_compressed(
             path / f"traj_{i:02d}.npz", frames=rng.integers(0, 255, (T + 1, *shape), dtype=np.uint8),
-            actions=rng.integers(0, n_actions, T), rewards=np.zeros(T, np.float32),
+            actions=rng.integers(0, n_actions, T), rewards=np.full(T, reward * (i + 1), np.float32),
             terminated=np.bool_(i == 0), game=np.str_(game), n_actions=np.int64(n_actions), **extra)
     return path
 
@@ -351,6 +353,16 @@ def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32", *flags]) == 0
     assert json.loads((run / "args.json").read_text())["policy_reward"] == flags[1]
+
+
+def test_run_info_records_the_score_of_the_demonstrations_used(tmp_path):
+    demos = write_demos(tmp_path / "demos", n=3, reward=1.0)  # scores 30, 60, 90
+    run = tmp_path / "run"
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
+                   "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
+    info = json.loads((run / "run_info.json").read_text())
+    assert info["demo_return_mean"] == 45.0  # the first two files only; all three would give 60
+    assert info["command"][0] and info["cpu_capability"]
 
 
 @pytest.mark.parametrize("wm_updates,disc_updates", [(1, 1), (3, 2)])

@@ -5,6 +5,8 @@ import csv
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
@@ -119,10 +121,29 @@ def test_atari_entropy_target_table_rebuilds_from_the_committed_logs(tmp_path):
 def test_expert_table_has_the_paper_column_from_the_repository(capsys):
     import expert_table
 
-    expert_table.main()
-    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| ") and "-v4" in r]
+    expert_table.main([])
+    out = capsys.readouterr().out
+    rows = [r for r in out.splitlines() if r.startswith("| ") and "-v4" in r]
     assert len(rows) == 10 and not [r for r in rows if "n/a" in r]
+    atari = [r for r in out.splitlines() if r.startswith("| ALE/")]
+    assert len(atari) == 2 and not [r for r in atari if "n/a" in r]
     assert expert_table.PAPER.is_relative_to(ROOT)
+
+
+def test_readme_expert_table_is_the_scripts_output(tmp_path):
+    import expert_table
+
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split(expert_table.BEGIN)[1].split(expert_table.END)[0]
+    assert block == "\n" + expert_table.tables()  # rebuild: python scripts/expert_table.py --write README.md
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"intro\n{expert_table.BEGIN}\nstale\n{expert_table.END}\nafter\n")
+    expert_table.main(["--write", str(doc)])
+    assert doc.read_text() == f"intro\n{expert_table.BEGIN}\n{expert_table.tables()}{expert_table.END}\nafter\n"
+    doc.write_text("no markers\n")
+    with pytest.raises(SystemExit) as e:  # a file without the markers is refused and left as it was
+        expert_table.main(["--write", str(doc)])
+    assert e.value.code == 2 and doc.read_text() == "no markers\n"
 
 
 def test_learned_reward_table_rebuilds_from_the_committed_networks(capsys, monkeypatch):

@@ -410,6 +410,7 @@ def main(args: Args) -> None:
     minibatch = max(1, batch_size // args.num_minibatches)
     num_updates = max(1, args.total_timesteps // batch_size)
     global_step, update, cpu_used = 0, 0, 0.0
+    commands = [cmd]  # the start and each resume, in order: the expert's training command in the manifest
     recent: list[float] = []
     best = dict(return_mean=float("-inf"), global_step=None, agent=None)  # the best periodic evaluation so far
     if ck is not None:
@@ -423,6 +424,7 @@ def main(args: Args) -> None:
             e.n_resets = ck["n_resets"]
         recent = ck.get("recent", [])
         best = ck.get("best", best)
+        commands = ck.get("commands", ["(the first command was not recorded)"]) + commands
         if args.total_timesteps != ck["args"]["total_timesteps"]:
             print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps; "
                   f"the learning rate now decays to 0 at update {num_updates}")
@@ -441,7 +443,8 @@ def main(args: Args) -> None:
         atomic_save(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), global_step=global_step,
                          update=update, cpu_used=cpu_now, py_rng=random.getstate(), np_rng=np.random.get_state(),
                          torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in envs),
-                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=recent, best=best), ckpt_path)
+                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=recent, best=best,
+                         commands=commands), ckpt_path)
 
     # rollout storage
     obs_buf = torch.zeros((args.num_steps, args.num_envs, args.frame_stack, 64, 64), dtype=torch.uint8)
@@ -540,6 +543,7 @@ def main(args: Args) -> None:
     trajs = play_trajectories(agent, args)
     write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
     entry = manifest_entry(trajs, args, global_step, cpu_total, cmd, num_updates)
+    entry["training_command"] = "; then ".join(commands)
     entry["evaluated_policy"] = played
     finish(trajs, entry, args, n_actions, agent, run_dir)
 

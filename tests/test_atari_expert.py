@@ -4,6 +4,7 @@ the learning-rate schedule."""
 import csv
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -75,15 +76,20 @@ def test_an_expert_of_another_pipeline_is_replaced_and_recorded(tmp_path):
     assert rep["return_mean"] == 999.0 and "last frame only" in rep["observation_pipeline"]
 
 
-def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_budget(tmp_path, capsys):
+def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_budget(tmp_path, capsys, monkeypatch):
     run = tmp_path / "run"
+    monkeypatch.setattr(sys, "argv", ["atari_expert.py", "--first"])
     atari_expert.main(tiny(tmp_path))  # 2 updates of 16 steps
     record = (run / "args.json").read_text()
     with open(run / "progress.csv", "a") as fh:
         fh.write("999,1,0,1\n")  # written after the checkpoint by a process then killed
     assert "--clip-coef" in refused(tiny(tmp_path, total_timesteps=64, clip_coef=0.2, resume=True))
     assert "--total-timesteps" in refused(tiny(tmp_path, total_timesteps=16, resume=True))
+    monkeypatch.setattr(sys, "argv", ["atari_expert.py", "--second"])
     atari_expert.main(tiny(tmp_path, total_timesteps=64, resume=True))
+    entry = json.loads((run / "trajectories" / "entry.json").read_text())
+    assert entry["training_command"] == "python atari_expert.py --first; then python atari_expert.py --second"
+    assert entry["command"] == "python atari_expert.py --second"
     steps = [int(r["global_step"]) for r in csv.DictReader(open(run / "progress.csv"))]
     assert 999 not in steps and steps == sorted(steps)
     assert (run / "args.json").read_text() == record

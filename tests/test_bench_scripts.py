@@ -291,7 +291,7 @@ def test_policy_gait_table_rebuilds_from_the_committed_actors(capsys, monkeypatc
 
     monkeypatch.chdir(ROOT)
     d = "results/reproduce/deterministic_main/runs/std0/Hopper-v4/n1000"
-    runs = [Path(f"{d}/{r}") for r in ("Ours/seed0", "Ours/seed5", "DAC/seed0", "DAC/seed5", "DAC/seed10")]
+    runs = [Path(f"{d}/{r}") for r in ("Ours/seed0", "Ours/seed5", "Ours/seed10", "DAC/seed0", "DAC/seed5", "DAC/seed10")]
     assert policy_gait.main(policy_gait.Cli(runs=tuple(runs))) == 0
     assert capsys.readouterr().out == (ROOT / "results/reproduce/deterministic_main/hopper_gait.md").read_text()
 

@@ -238,6 +238,21 @@ def test_reproduce_report_of_spaceinvaders_rebuilds_from_the_committed_logs(tmp_
     assert (tmp_path / "atari.csv").read_text() == (ROOT / view / "atari.csv").read_text()
 
 
+def test_reproduce_report_of_battlezone_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
+    """results/reproduce/atari_battlezone/ is what reproduce.py --report makes of its committed runs (ME-IRL and
+    CNN-AIRL, seed 1, against the life-loss PPO expert)."""
+    import reproduce
+
+    monkeypatch.chdir(ROOT)
+    view = "results/reproduce/atari_battlezone"
+    assert reproduce.main(["--table", "atari", "--envs", "BattleZone", "--seeds", "1", "--report",
+                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    table = (tmp_path / "atari.md").read_text()
+    assert table == (ROOT / view / "atari.md").read_text()
+    assert "| 15200.0 [n=1] |" in table and "| 21100.0 |" in table
+
+
 def test_reproduce_report_of_the_policy_ablation_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
     """results/reproduce/ablation_policy_100k/ is what reproduce.py --report makes of its committed runs, with
     the main table's expert beside the ablation, which has none."""

@@ -292,7 +292,7 @@ def test_reproduce_report_of_the_deterministic_table_rebuilds_from_the_committed
     monkeypatch.chdir(ROOT)
     view = "results/reproduce/deterministic_main"
     assert reproduce.main(["--table", "deterministic_main", "--envs", "InvertedPendulum-v4",
-                           "InvertedDoublePendulum-v4", "Hopper-v4", "--seeds", "0", "5", "10", "--report",
+                           "InvertedDoublePendulum-v4", "Hopper-v4", "Walker2d-v4", "--seeds", "0", "5", "10", "--report",
                            "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
     capsys.readouterr()
     assert (tmp_path / "deterministic_main.md").read_text() == (ROOT / view / "deterministic_main.md").read_text()

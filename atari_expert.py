@@ -552,16 +552,17 @@ def periodic_evaluation(agent: Agent, args: Args, path: Path, global_step: int, 
     """Play the validation games, log them to `path`, and return `best` updated with this policy if
     it scores higher."""
     rets = [t["ret"] for t in play_trajectories(agent, args, args.seed + VALIDATION_SEED, args.eval_episodes)]
+    mean = float(np.mean(rets))
     new = not path.exists()
     with open(path, "a", newline="") as fh:
         writer = csv.writer(fh)
         if new:
             writer.writerow(["global_step", "cpu_s", "return_mean", "returns"])
-        writer.writerow([global_step, round(cpu_s, 1), float(np.mean(rets)), " ".join(f"{r:g}" for r in rets)])
-    print(f"periodic evaluation at step {global_step}: {np.mean(rets):.1f} over {len(rets)} games "
-          f"(best so far {max(best['return_mean'], float(np.mean(rets))):.1f})", flush=True)
-    if np.mean(rets) > best["return_mean"]:
-        return dict(return_mean=float(np.mean(rets)), global_step=global_step,
+        writer.writerow([global_step, round(cpu_s, 1), mean, " ".join(f"{r:g}" for r in rets)])
+    print(f"periodic evaluation at step {global_step}: {mean:.1f} over {len(rets)} games "
+          f"(best so far {max(best['return_mean'], mean):.1f})", flush=True)
+    if mean > best["return_mean"]:
+        return dict(return_mean=mean, global_step=global_step,
                     agent={k: v.clone() for k, v in agent.state_dict().items()})
     return best
 

@@ -51,7 +51,7 @@ import time
 import zipfile
 import zlib
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Literal, NamedTuple, get_args
 
 import ale_py
 import gymnasium as gym
@@ -416,23 +416,22 @@ def demo_files(demo_dir: Path, num: int) -> list[Path]:
     return files[:num]
 
 
-def demo_return_mean(files: list[Path]) -> float:
-    """The mean game score of the demonstration files (the sum of each file's rewards)."""
-    totals = []
-    for f in files:
-        with np.load(f) as d:
-            totals.append(float(d["rewards"].sum()))
-    return float(np.mean(totals))
+class Demo(NamedTuple):
+    """One expert game: frames (T+1, 64, 64), actions (T,), whether it ended in game over, its score."""
+    frames: np.ndarray
+    actions: np.ndarray
+    terminated: bool
+    score: float
 
 
-def read_demos(files: list[Path], game: str, n_actions: int, pipeline: str = OBS_PIPELINE) -> list[tuple]:
-    """(frames, actions, terminated) of each expert npz file, validated as load_demos says."""
+def read_demos(files: list[Path], game: str, n_actions: int, pipeline: str = OBS_PIPELINE) -> list[Demo]:
+    """A Demo of each expert npz file, validated as load_demos says."""
     trajs = []
     for f in files:
         try:
             with np.load(f) as d:
                 frames, actions, demo_game = d["frames"], d["actions"], str(d["game"])
-                terminated = bool(d["terminated"])
+                terminated, score = bool(d["terminated"]), float(d["rewards"].sum())
                 demo_actions = int(d["n_actions"])
                 demo_pipeline = str(d["obs_pipeline"]) if "obs_pipeline" in d.files else LEGACY_OBS_PIPELINE
         except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
@@ -450,14 +449,14 @@ def read_demos(files: list[Path], game: str, n_actions: int, pipeline: str = OBS
             raise UsageError(f"{f}: need len(frames) == len(actions) + 1, got {len(frames)} and {len(actions)}")
         if actions.min() < 0 or actions.max() >= n_actions:
             raise UsageError(f"{f}: actions outside 0..{n_actions - 1}")
-        trajs.append((frames, actions, terminated))
+        trajs.append(Demo(frames, actions, terminated, score))
     return trajs
 
 
-def demo_buffer(trajs: list[tuple]) -> SequenceBuffer:
+def demo_buffer(trajs: list[Demo]) -> SequenceBuffer:
     """Whole demonstrations one after another: frame t with the action before it, the first flagged."""
-    buf = SequenceBuffer(sum(len(t[0]) for t in trajs))
-    for frames, actions, terminated in trajs:
+    buf = SequenceBuffer(sum(len(t.frames) for t in trajs))
+    for frames, actions, terminated, _ in trajs:
         T = len(actions)
         for t in range(T + 1):
             buf.add(frames[t], actions[t - 1] if t > 0 else 0, t == 0, terminated and t == T)
@@ -880,7 +879,8 @@ def main(args: Args) -> None:
     rng = np.random.default_rng(args.seed)
     env, eval_env = make_env(args.game, args.seed), make_env(args.game, args.seed)
     n_actions = int(env.action_space.n)
-    demos = load_demos(demo_dir, args.game, n_actions, args.num_expert_trajs)
+    demo_games = read_demos(demo_files(demo_dir, args.num_expert_trajs), args.game, n_actions)
+    demos = demo_buffer(demo_games)
     if demos.size < args.sequence_length + args.burn_in:
         raise UsageError(f"demonstrations hold {demos.size} steps, fewer than --sequence-length + --burn-in")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -935,7 +935,7 @@ def main(args: Args) -> None:
 
     if ck is None:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-        info = run_info(demo_return_mean(demo_files(demo_dir, args.num_expert_trajs)))
+        info = run_info(float(np.mean([g.score for g in demo_games])))
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
     else:
         if args.total_timesteps != ck["args"]["total_timesteps"]:

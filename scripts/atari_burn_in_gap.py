@@ -87,7 +87,7 @@ def main(args: Args) -> int:
                           ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
     K = args.positions
     tv, hg, tv_floor, hg_floor = [], [], [], []
-    for frames, actions, _ in trajs:
+    for frames, actions, *_ in trajs:
         frames = torch.as_tensor(frames)
         prev = torch.as_tensor(np.concatenate([[0], actions]), dtype=torch.long)
         if len(frames) <= K:

@@ -208,95 +208,50 @@ def test_estimator_studies_refuse_an_unknown_study(capsys):
     assert capsys.readouterr().err.count("\n") == 1
 
 
-def test_reproduce_report_of_the_defaults_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
-    """results/reproduce/stochastic_main_defaults/ is what reproduce.py --report makes of the committed runs
-    that its runs/ folder links to or holds (ME-IRL and DAC at the defaults, GAIL and AIRL through imitation, 10
-    stochastic demonstrations)."""
+# Each committed report folder under results/reproduce/ is what `reproduce.py --report` makes of the runs
+# its runs/ folder holds or links to; a cell's value pins that the comparison read real logs.
+REPORTS = {
+    # ME-IRL and DAC at the defaults, GAIL and AIRL through imitation, 10 stochastic demonstrations
+    "stochastic_main_defaults": (
+        ["--table", "stochastic_main", "--num-expert-trajs", "10", "--methods", "GAIL", "AIRL", "Ours", "DAC",
+         "--envs", "InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"],
+        ("stochastic_main.md",), ()),
+    # ME-IRL and CNN-AIRL, --cnn-multiplier 16, seeds 1 2 3
+    "atari_spaceinvaders_cnn16": (
+        ["--table", "atari", "--envs", "SpaceInvaders", "--seeds", "1", "2", "3"], ("atari.md", "atari.csv"), ()),
+    # ME-IRL and CNN-AIRL against the life-loss PPO expert
+    "atari_battlezone": (
+        ["--table", "atari", "--envs", "BattleZone", "--seeds", "1"], ("atari.md",),
+        ("| 15200.0 [n=1] |", "| 21100.0 |")),
+    # the main table's expert beside the ablation, which has none
+    "ablation_policy_100k": (
+        ["--table", "ablation_policy", "--seeds", "0", "5", "10", "--budget-scale", "0.1"],
+        ("ablation_policy.md",), ("| 1516.0 |",)),
+    # the return and the model's held-out error per width
+    "ablation_capacity_30k": (
+        ["--table", "ablation_capacity", "--seeds", "0", "--budget-scale", "0.03"],
+        ("ablation_capacity.md", "ablation_capacity.csv"), ("| 8 | 0 | 11.4818 [n=1] | 603.4 [n=1] |",)),
+    # 1000 noise-free demonstrations at the stated fractions of the paper's budget
+    "deterministic_main": (
+        ["--table", "deterministic_main", "--envs", "InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4",
+         "Walker2d-v4", "--seeds", "0", "5", "10"], ("deterministic_main.md", "deterministic_main.csv"), ()),
+}
+
+
+@pytest.mark.parametrize("view", sorted(REPORTS))
+def test_reproduce_report_rebuilds_from_the_committed_logs(view, tmp_path, capsys, monkeypatch):
     import reproduce
 
+    flags, compared, cells = REPORTS[view]
     monkeypatch.chdir(ROOT)
-    view = "results/reproduce/stochastic_main_defaults"
-    assert reproduce.main(["--table", "stochastic_main", "--num-expert-trajs", "10", "--methods", "GAIL", "AIRL",
-                           "Ours", "DAC", "--envs", "InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4", "HalfCheetah-v4",
-                           "Walker2d-v4", "--report", "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
+    folder = f"results/reproduce/{view}"
+    assert reproduce.main([*flags, "--report", "--out-root", f"{folder}/runs", "--report-dir", str(tmp_path)]) == 0
     capsys.readouterr()
-    assert (tmp_path / "stochastic_main.md").read_text() == (ROOT / view / "stochastic_main.md").read_text()
-    assert (tmp_path / "stochastic_main__overview.png").stat().st_size > 0
-
-
-def test_reproduce_report_of_spaceinvaders_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
-    """results/reproduce/atari_spaceinvaders_cnn16/ is what reproduce.py --report makes of the SpaceInvaders
-    runs its runs/ folder links to (ME-IRL and CNN-AIRL, --cnn-multiplier 16, seeds 1 2 3)."""
-    import reproduce
-
-    monkeypatch.chdir(ROOT)
-    view = "results/reproduce/atari_spaceinvaders_cnn16"
-    assert reproduce.main(["--table", "atari", "--envs", "SpaceInvaders", "--seeds", "1", "2", "3", "--report",
-                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
-    capsys.readouterr()
-    assert (tmp_path / "atari.md").read_text() == (ROOT / view / "atari.md").read_text()
-    assert (tmp_path / "atari.csv").read_text() == (ROOT / view / "atari.csv").read_text()
-
-
-def test_reproduce_report_of_battlezone_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
-    """results/reproduce/atari_battlezone/ is what reproduce.py --report makes of its committed runs (ME-IRL and
-    CNN-AIRL, seed 1, against the life-loss PPO expert)."""
-    import reproduce
-
-    monkeypatch.chdir(ROOT)
-    view = "results/reproduce/atari_battlezone"
-    assert reproduce.main(["--table", "atari", "--envs", "BattleZone", "--seeds", "1", "--report",
-                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
-    capsys.readouterr()
-    table = (tmp_path / "atari.md").read_text()
-    assert table == (ROOT / view / "atari.md").read_text()
-    assert "| 15200.0 [n=1] |" in table and "| 21100.0 |" in table
-
-
-def test_reproduce_report_of_the_policy_ablation_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
-    """results/reproduce/ablation_policy_100k/ is what reproduce.py --report makes of its committed runs, with
-    the main table's expert beside the ablation, which has none."""
-    import reproduce
-
-    monkeypatch.chdir(ROOT)
-    view = "results/reproduce/ablation_policy_100k"
-    assert reproduce.main(["--table", "ablation_policy", "--seeds", "0", "5", "10", "--budget-scale", "0.1",
-                           "--report", "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
-    capsys.readouterr()
-    table = (tmp_path / "ablation_policy.md").read_text()
-    assert table == (ROOT / view / "ablation_policy.md").read_text()
-    assert "| 1516.0 |" in table
-
-
-def test_reproduce_report_of_the_capacity_ablation_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
-    """results/reproduce/ablation_capacity_30k/ is what reproduce.py --report makes of its committed runs: the
-    return and the model's held-out error per width."""
-    import reproduce
-
-    monkeypatch.chdir(ROOT)
-    view = "results/reproduce/ablation_capacity_30k"
-    assert reproduce.main(["--table", "ablation_capacity", "--seeds", "0", "--budget-scale", "0.03", "--report",
-                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
-    capsys.readouterr()
-    table = (tmp_path / "ablation_capacity.md").read_text()
-    assert table == (ROOT / view / "ablation_capacity.md").read_text()
-    assert "| 8 | 0 | 11.4818 [n=1] | 603.4 [n=1] |" in table
-    assert (tmp_path / "ablation_capacity.csv").read_text() == (ROOT / view / "ablation_capacity.csv").read_text()
-
-
-def test_reproduce_report_of_the_deterministic_table_rebuilds_from_the_committed_logs(tmp_path, capsys, monkeypatch):
-    """results/reproduce/deterministic_main/ is what reproduce.py --report makes of its committed runs (1000
-    noise-free demonstrations; the pendulums and Hopper at their stated fractions of the paper's budget)."""
-    import reproduce
-
-    monkeypatch.chdir(ROOT)
-    view = "results/reproduce/deterministic_main"
-    assert reproduce.main(["--table", "deterministic_main", "--envs", "InvertedPendulum-v4",
-                           "InvertedDoublePendulum-v4", "Hopper-v4", "Walker2d-v4", "--seeds", "0", "5", "10", "--report",
-                           "--out-root", f"{view}/runs", "--report-dir", str(tmp_path)]) == 0
-    capsys.readouterr()
-    assert (tmp_path / "deterministic_main.md").read_text() == (ROOT / view / "deterministic_main.md").read_text()
-    assert (tmp_path / "deterministic_main.csv").read_text() == (ROOT / view / "deterministic_main.csv").read_text()
+    for name in compared:
+        assert (tmp_path / name).read_text() == (ROOT / folder / name).read_text(), name
+    for cell in cells:
+        assert cell in (tmp_path / compared[0]).read_text()
+    assert list(tmp_path.glob("*.png")) and all(p.stat().st_size > 0 for p in tmp_path.glob("*.png"))
 
 
 def test_policy_gait_table_rebuilds_from_the_committed_actors(capsys, monkeypatch):

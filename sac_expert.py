@@ -2,6 +2,8 @@
 
     python sac_expert.py --env-id Hopper-v4 --noise-std 0.5 --total-timesteps 300000
     python sac_expert.py --env-id Hopper-v4 --noise-std 0.5 --total-timesteps 500000 --resume --ship
+    python sac_expert.py --env-id HalfCheetah-v4 --noise-std 0 --total-timesteps 800000 \
+        --warm-start runs/experts/HalfCheetah-v4__std0__seed1/warm.pt --run-dir runs/experts/cheetah_part2
 
 Differences from cleanrl/sac_continuous_action.py that matter on gymnasium 1.x:
 - one env, stepped by hand: a time-limit truncation stores the true final observation as s' and
@@ -11,6 +13,10 @@ Differences from cleanrl/sac_continuous_action.py that matter on gymnasium 1.x:
 - a full checkpoint (networks, optimisers, alpha, replay buffer, every RNG, the episode in progress
   with its MuJoCo state) every --checkpoint-every steps, through runfiles (digest, previous kept);
   --resume continues from it and reproduces the uninterrupted run exactly on the CPU.
+- beside it, warm.pt: the networks, optimisers and alpha without the replay buffer (a few MB, small
+  enough to keep where the full checkpoint is not); --warm-start continues from it in a new run
+  directory, refilling an empty buffer with --learning-starts steps of the current policy before
+  updating again. Not exact: the continued run has lost its buffer.
 - the best actor by periodic evaluation is kept; with --ship it is evaluated at the end on
   --final-eval-episodes fresh episodes and replaces the expert in experts/ only if it beats that
   expert on the same episodes.
@@ -25,6 +31,7 @@ import json
 import os
 import random
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -86,6 +93,8 @@ class Args:
     """where checkpoints and logs go (default runs/experts/<env>__std<s>__seed<seed>)"""
     resume: bool = False
     """continue from run_dir/checkpoint.pt"""
+    warm_start: str | None = None
+    """continue from another run's warm.pt (no replay buffer) in a new --run-dir"""
     ship: bool = False
     """at the end, replace experts/<env>__std<s>.pt if the best actor beats it"""
     threads: int = 1
@@ -95,7 +104,10 @@ class Args:
 
 
 # flags that never change what a run computes: a resume may change them freely
-RESUME_FREE = ("resume", "run_dir", "ship", "threads", "compile", "checkpoint_every", "final_eval_episodes")
+RESUME_FREE = ("resume", "run_dir", "ship", "threads", "compile", "checkpoint_every", "final_eval_episodes",
+               "warm_start")
+# and those a warm start may change besides: the new run refills its own buffer
+WARM_FREE = RESUME_FREE + ("seed", "buffer_size", "learning_starts")
 FINAL_EVAL_SEED = 100_000
 PERIODIC_EVAL_SEED = 10_000_000
 BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "dones")
@@ -195,6 +207,8 @@ def validate(args: Args) -> None:
             raise UsageError(f"{flag(name)} must be a finite number > 0, got {v}")
     if not (np.isfinite(args.alpha) and args.alpha >= 0):
         raise UsageError(f"--alpha must be a finite number >= 0, got {args.alpha}")
+    if args.resume and args.warm_start:
+        raise UsageError("--resume continues this --run-dir, --warm-start starts a new one from warm.pt: pass one")
     cores = os.cpu_count() or 1
     if args.threads > cores:
         raise UsageError(f"--threads {args.threads} exceeds the {cores} CPU cores of this machine")
@@ -207,8 +221,9 @@ def check_memory(args: Args, obs_dim: int, act_dim: int) -> None:
                          f"{need / 2**30:.1f} GiB, {have / 2**30:.1f} GiB is available; lower them")
 
 
-def command_line(args: Args) -> str:
-    """The command that reproduces this run: every flag that differs from its default."""
+def command_line(args: Args, with_run_dir: bool = False) -> str:
+    """The command that reproduces this run: every flag that differs from its default (and --run-dir,
+    which a later --warm-start names, when asked)."""
     parts = ["python", "sac_expert.py", "--env-id", args.env_id, "--noise-std", f"{args.noise_std:g}",
              "--seed", str(args.seed), "--total-timesteps", str(args.total_timesteps)]
     shown = {"env_id", "noise_std", "seed", "total_timesteps", "resume", "run_dir", "ship"}
@@ -220,6 +235,8 @@ def command_line(args: Args) -> str:
             parts.append(flag(f.name) if value else "--no-" + f.name.replace("_", "-"))
         else:
             parts += [flag(f.name), f"{value:g}" if isinstance(value, float) else str(value)]
+    if with_run_dir and args.run_dir:
+        parts += ["--run-dir", args.run_dir]
     return shlex.join(parts)
 
 
@@ -346,20 +363,32 @@ class SAC:
 # ----------------------------------------------------------------------------------------------
 # Main loop
 # ----------------------------------------------------------------------------------------------
+def load_networks(sac: SAC, ck: dict) -> None:
+    """Networks, optimisers and alpha from a checkpoint or warm.pt."""
+    for k, m in sac.modules().items():
+        m.load_state_dict(ck[k])
+    with torch.no_grad():
+        sac.log_alpha.copy_(ck["log_alpha"])
+
+
 def default_run_dir(args: Args) -> Path:
     return Path(f"runs/experts/{args.env_id}__std{args.noise_std:g}__seed{args.seed}")
 
 
-def load_resume(args: Args, ckpt_path: Path) -> dict:
-    """The checkpoint to continue, after checking that the new arguments do not alter the run."""
+def load_resume(args: Args, ckpt_path: Path, how: str = "--resume") -> dict:
+    """The checkpoint (or warm.pt) to continue, after checking that the new arguments do not alter the run."""
     ck = rf.load_checkpoint(ckpt_path)
     stored = ck.get("args", {})
     defaults = {f.name: f.default for f in dataclasses.fields(Args)}
-    changed, note = rf.check_resume_args(stored, dataclasses.asdict(args), ignore=RESUME_FREE, defaults=defaults)
+    ignore = RESUME_FREE if how == "--resume" else WARM_FREE
+    changed, note = rf.check_resume_args(stored, dataclasses.asdict(args), ignore=ignore, defaults=defaults)
     if changed:
-        raise UsageError(f"--resume with different {rf.flag_names(changed)} than {ckpt_path} was written with "
+        raise UsageError(f"{how} with different {rf.flag_names(changed)} than {ckpt_path} was written with "
                          f"({', '.join(f'{k}={stored.get(k, defaults.get(k))!r}' for k in changed)}); "
                          "drop them or start a new --run-dir")
+    if how == "--warm-start" and args.total_timesteps <= ck["step"]:
+        raise UsageError(f"--total-timesteps {args.total_timesteps} is not beyond the {ck['step']} steps {ckpt_path} "
+                         "has trained")
     if note:
         print(note)
     return ck
@@ -376,10 +405,13 @@ def main(args: Args) -> int:
         raise UsageError(f"{ckpt_path} exists: pass --resume to continue it or choose another --run-dir")
     if args.resume and not has_ckpt:
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
+    if args.warm_start and not Path(args.warm_start).is_file():
+        raise UsageError(f"--warm-start {args.warm_start} is not a file")
     env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     check_memory(args, obs_dim, act_dim)
     ck = load_resume(args, ckpt_path) if args.resume else None
+    warm = load_resume(args, Path(args.warm_start), "--warm-start") if args.warm_start else None
 
     run_dir.mkdir(parents=True, exist_ok=True)
     args_file = run_dir / "args.json"
@@ -394,18 +426,30 @@ def main(args: Args) -> int:
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim)
     nets = sac.modules()
     start_step, episodes, best_return = 0, 0, -np.inf
+    update_from = args.learning_starts  # the first step that updates: after the buffer holds this many
+    commands = [command_line(args, with_run_dir=True)]  # what trained the networks, a warm start's sources first
     env.action_space.seed(args.seed)
     obs, _ = env.reset(seed=args.seed)
     ep_ret = 0.0
+    if warm is not None:
+        load_networks(sac, warm)
+        start_step, episodes, best_return = warm["step"], warm["episodes"], warm["best_return"]
+        update_from = start_step + args.learning_starts
+        commands = warm["commands"] + commands
+        source_best = Path(args.warm_start).parent / "best_actor.pt"
+        if source_best.exists() and not (run_dir / "best_actor.pt").exists():
+            shutil.copy2(source_best, run_dir / "best_actor.pt")  # --ship compares the best of the whole chain
+        env.action_space.seed(args.seed + episodes)
+        obs, _ = env.reset(seed=args.seed + episodes)
+        print(f"warm start from {args.warm_start} at step {start_step}: refilling the buffer for "
+              f"{args.learning_starts} policy steps")
     if ck is not None:
         for stale in rf.remove_stale_tmp(run_dir):
             print(f"removed {stale.name}, left by an interrupted write")
-        for k, m in nets.items():
-            m.load_state_dict(ck[k])
-        with torch.no_grad():
-            sac.log_alpha.copy_(ck["log_alpha"])
+        load_networks(sac, ck)
         rb.load(ck["buffer"])
         start_step, episodes, best_return = ck["step"], ck["episodes"], ck["best_return"]
+        update_from, commands = ck.get("update_from", args.learning_starts), ck.get("commands", commands)
         set_rng_states(rng, ck)
         if "episode" in ck:
             obs, ep_ret = ck["episode"]["obs"], ck["episode"]["return"]
@@ -417,10 +461,13 @@ def main(args: Args) -> int:
         print(f"resumed {ckpt_path} at step {start_step}")
 
     def checkpoint(step):
-        rf.atomic_save({**{k: m.state_dict() for k, m in nets.items()}, "log_alpha": sac.log_alpha.detach().clone(),
-                        "buffer": rb.state(), "step": step, "episodes": episodes, "best_return": best_return,
+        weights = {**{k: m.state_dict() for k, m in nets.items()}, "log_alpha": sac.log_alpha.detach().clone(),
+                   "step": step, "episodes": episodes, "best_return": best_return, "commands": commands,
+                   "args": dataclasses.asdict(args)}
+        rf.atomic_save({**weights, "buffer": rb.state(), "update_from": update_from,
                         "episode": {"obs": obs.copy(), "return": ep_ret, "env": env_state(env)},
-                        **rng_states(rng), "args": dataclasses.asdict(args)}, ckpt_path)
+                        **rng_states(rng)}, ckpt_path)
+        rf.atomic_save(weights, run_dir / "warm.pt")
 
     log_file = open(run_dir / "progress.csv", "a", newline="")
     log = csv.writer(log_file)
@@ -430,7 +477,8 @@ def main(args: Args) -> int:
     learn_time, learn_steps = 0.0, 0  # env steps of the learning phase and their time, for scripts/bench_speed.py
     for global_step in range(start_step, args.total_timesteps):
         t_iter = time.perf_counter()
-        # ---- act: uniform random warm-up, then a sample from the squashed Gaussian ----
+        # ---- act: uniform random warm-up (a warm start's policy acts from its first step), then a
+        # sample from the squashed Gaussian ----
         action = env.action_space.sample() if global_step < args.learning_starts else sac.act(obs)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # a truncated episode's next_obs is its real final observation: bootstrap from it
@@ -444,7 +492,7 @@ def main(args: Args) -> int:
         else:
             obs = next_obs
         # ---- learn ----
-        if global_step >= args.learning_starts:
+        if global_step >= update_from:
             sac.update(rb.sample(args.batch_size, rng), global_step)
             learn_time, learn_steps = learn_time + time.perf_counter() - t_iter, learn_steps + 1
 
@@ -473,12 +521,13 @@ def main(args: Args) -> int:
     (run_dir / "timing.json").write_text(json.dumps({"learning_steps": learn_steps, "learning_seconds": learn_time,
                                                      "learning_sps": learn_steps / max(learn_time, 1e-9)}) + "\n")
     if args.ship:
-        ship(args, run_dir, final_step)
+        ship(args, run_dir, final_step, commands[:-1])
     return 0
 
 
-def ship(args: Args, run_dir: Path, step: int) -> bool:
-    """Publish the best actor in experts/ if it beats the shipped one on the same fresh episodes."""
+def ship(args: Args, run_dir: Path, step: int, sources: list[str] = ()) -> bool:
+    """Publish the best actor in experts/ if it beats the shipped one on the same fresh episodes; `sources`
+    are the commands of the runs a warm start continued, named first in the entry's train_command."""
     best = run_dir / "best_actor.pt"
     if not best.exists():
         raise UsageError(f"no evaluated actor in {run_dir}: train past --eval-every first")
@@ -502,7 +551,7 @@ def ship(args: Args, run_dir: Path, step: int) -> bool:
         "seed": args.seed, "trained_steps": step, "selected_at_step": meta["step"],
         "eval_episodes": len(rets), "eval_seeds": f"{FINAL_EVAL_SEED}..{FINAL_EVAL_SEED + len(rets) - 1}",
         "eval_return_mean": round(float(rets.mean()), 2), "eval_return_std": round(float(rets.std()), 2),
-        "train_command": command_line(dataclasses.replace(args, total_timesteps=step)),
+        "train_command": " && ".join([*sources, command_line(dataclasses.replace(args, total_timesteps=step))]),
         "eval_command": f"python mujoco_demos.py evaluate --env-id {args.env_id} --noise-std {args.noise_std:g} "
                         f"--episodes {len(rets)}",
     }

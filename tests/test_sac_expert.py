@@ -183,6 +183,59 @@ def test_corrupt_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     assert "resumed" in out.out and "at step 200" in out.out
 
 
+# ---- warm start (networks without the replay buffer) ------------------------------------------
+def test_warm_pt_holds_the_checkpoints_networks_without_the_buffer(tmp_path):
+    run = tmp_path / "a"
+    sac_expert.main(golden_args(run, total_timesteps=200))
+    warm, ck = rf.load_checkpoint(run / "warm.pt"), torch.load(run / "checkpoint.pt", weights_only=False)
+    assert "buffer" not in warm and warm["step"] == ck["step"] == 200
+    assert (run / "warm.pt").stat().st_size < (run / "checkpoint.pt").stat().st_size
+    for k in NETS + ("log_alpha",):
+        a, b = warm[k], ck[k]
+        for x, y in (zip(a.values(), b.values()) if isinstance(a, dict) else [(a, b)]):
+            torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def test_warm_start_refills_the_buffer_before_it_updates_again(tmp_path):
+    src = tmp_path / "a"
+    sac_expert.main(golden_args(src, total_timesteps=200))
+    before = torch.load(src / "checkpoint.pt", weights_only=False)
+    # 100 refill steps without an update: the networks arrive unchanged, the buffer holds only new steps
+    refill = tmp_path / "b"
+    sac_expert.main(golden_args(refill, total_timesteps=300, learning_starts=100, warm_start=str(src / "warm.pt")))
+    ck = torch.load(refill / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 300 and len(ck["buffer"]["obs"]) == 100 and ck["update_from"] == 300
+    for k in NETS:
+        for name, v in ck[k].items():
+            torch.testing.assert_close(v, before[k][name], rtol=0, atol=0)
+    assert ck["episodes"] > before["episodes"]
+    # past the refill it learns again; the chain of commands names the source run first
+    cont = tmp_path / "c"
+    sac_expert.main(golden_args(cont, total_timesteps=400, learning_starts=100, warm_start=str(src / "warm.pt")))
+    ck = torch.load(cont / "checkpoint.pt", weights_only=False)
+    assert not torch.equal(ck["actor"]["mean.weight"], before["actor"]["mean.weight"])
+    assert len(ck["commands"]) == 2 and f"--run-dir {src}" in ck["commands"][0]
+    assert "--warm-start" in ck["commands"][1]
+    rows = progress(cont)
+    assert rows[0][0] == "step" and all(int(r[0]) > 200 for r in rows[1:]) and ["400", "eval"] == rows[-1][:2]
+    assert (cont / "best_actor.pt").exists()  # the source's best, kept for --ship's comparison
+    warm = rf.load_checkpoint(cont / "warm.pt")
+    assert warm["commands"] == ck["commands"]  # a second warm start continues the chain
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"hidden": 64}, "--hidden"), ({"total_timesteps": 200}, "not beyond"), ({"resume": True}, "pass one"),
+    ({"warm_start": "nowhere/warm.pt"}, "not a file"),
+])
+def test_warm_start_refuses_what_would_not_continue_the_run(tmp_path, change, message):
+    src = tmp_path / "a"
+    sac_expert.main(golden_args(src, total_timesteps=200))
+    kw = {"total_timesteps": 300, "warm_start": str(src / "warm.pt"), **change}
+    with pytest.raises(rf.UsageError, match=message):
+        sac_expert.main(golden_args(tmp_path / "b", **kw))
+    assert not (tmp_path / "b").exists()
+
+
 # ---- shipping ----------------------------------------------------------------------------------
 @pytest.fixture
 def expert_copy(tmp_path, monkeypatch):
@@ -229,6 +282,20 @@ def test_ship_replaces_a_beaten_expert_and_records_the_command(expert_copy, tmp_
     assert "--final-eval-episodes 2" in entry["train_command"]
     _, meta = md.load_actor(expert_copy / name)
     assert meta == entry
+
+
+def test_ship_after_a_warm_start_records_the_whole_chain(expert_copy, tmp_path):
+    name = "InvertedPendulum-v4__std0.5.pt"
+    weak = md.Actor(4, 1, [-3.0], [3.0], hidden=8)
+    with torch.no_grad():
+        weak.mean.bias.fill_(10.0)
+    md.save_actor(weak, expert_copy / name, {})
+    sac_expert.main(pendulum_args(tmp_path / "a"))
+    sac_expert.main(pendulum_args(tmp_path / "b", total_timesteps=180, learning_starts=20, ship=True,
+                                  warm_start=str(tmp_path / "a" / "warm.pt")))
+    first, second = md.read_manifest()[name]["train_command"].split(" && ")
+    assert "--total-timesteps 120" in first and f"--run-dir {tmp_path / 'a'}" in first
+    assert "--total-timesteps 180" in second and "--warm-start" in second
 
 
 # ---- arguments ---------------------------------------------------------------------------------

@@ -216,6 +216,11 @@ REPORTS = {
         ["--table", "stochastic_main", "--num-expert-trajs", "10", "--methods", "GAIL", "AIRL", "Ours", "DAC",
          "--envs", "InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"],
         ("stochastic_main.md",), ()),
+    # the 100- and 1000-demonstration rows: InvertedDoublePendulum at 20k, Hopper's linked from the policy ablation
+    "stochastic_main_100_1000_demos": (
+        ["--table", "stochastic_main", "--num-expert-trajs", "100", "1000", "--envs", "InvertedDoublePendulum-v4",
+         "Hopper-v4", "--seeds", "0", "5", "10"], ("stochastic_main.md", "stochastic_main.csv"),
+        ("| 164.9 [153.8, 176.1] |", "| 2179.5 [2033.9, 2455.6] |")),
     # ME-IRL and CNN-AIRL, --cnn-multiplier 16, seeds 1 2 3
     "atari_spaceinvaders_cnn16": (
         ["--table", "atari", "--envs", "SpaceInvaders", "--seeds", "1", "2", "3"], ("atari.md", "atari.csv"), ()),

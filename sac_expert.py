@@ -106,8 +106,9 @@ class Args:
 # flags that never change what a run computes: a resume may change them freely
 RESUME_FREE = ("resume", "run_dir", "ship", "threads", "compile", "checkpoint_every", "final_eval_episodes",
                "warm_start")
-# and those a warm start may change besides: the new run refills its own buffer
-WARM_FREE = RESUME_FREE + ("seed", "buffer_size", "learning_starts")
+# and those a warm start may change besides: the new run refills its own buffer and only has to go past
+# the step it starts from
+WARM_FREE = RESUME_FREE + ("seed", "buffer_size", "learning_starts", "total_timesteps")
 FINAL_EVAL_SEED = 100_000
 PERIODIC_EVAL_SEED = 10_000_000
 BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "dones")

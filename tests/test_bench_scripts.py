@@ -224,10 +224,10 @@ REPORTS = {
     # ME-IRL and CNN-AIRL, --cnn-multiplier 16, seeds 1 2 3
     "atari_spaceinvaders_cnn16": (
         ["--table", "atari", "--envs", "SpaceInvaders", "--seeds", "1", "2", "3"], ("atari.md", "atari.csv"), ()),
-    # ME-IRL and CNN-AIRL, seeds 1 and 2, against the life-loss PPO expert
+    # ME-IRL and CNN-AIRL, seeds 1-3, against the life-loss PPO expert
     "atari_battlezone": (
-        ["--table", "atari", "--envs", "BattleZone", "--seeds", "1", "2"], ("atari.md", "atari.csv"),
-        ("| 18300.0 [15200.0, 21400.0] |", "| 21100.0 |")),
+        ["--table", "atari", "--envs", "BattleZone", "--seeds", "1", "2", "3"], ("atari.md", "atari.csv"),
+        ("| 18266.7 [15200.0, 21400.0] |", "| 11866.7 [11600.0, 12400.0] |", "| 21100.0 |")),
     # the main table's expert beside the ablation, which has none
     "ablation_policy_100k": (
         ["--table", "ablation_policy", "--seeds", "0", "5", "10", "--budget-scale", "0.1"],

@@ -115,3 +115,29 @@ def test_episode_table_counts_each_training_episode_once(tmp_path):
     rows = (tmp_path / "r" / "episode_table.csv").read_text().splitlines()
     assert rows[1].split(",")[1:] == ["0-20000", "2", "20.0", "6.0", "-2.0"]  # episodes (5, 10) and (7, 30)
     assert rows[2].split(",")[1:] == ["20000-40000", "1", "20.0", "9.0", "-2.0"]  # the repeated (7, 30) is not new
+
+
+def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys):
+    import json
+    mass = load_script("atari_action_mass")
+    assert np.allclose(mass.shares(np.array([0, 2, 2, 5]), 6), [0.25, 0, 0.5, 0, 0, 0.25])
+    assert mass.fires(["NOOP", "FIRE", "UP", "UPFIRE"]).tolist() == [False, True, False, True]
+    demos = write_demos(tmp_path / "demos", n=2, T=30)
+    run = tmp_path / "meirl"
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--eval-max-steps", "5",
+                   "--run-dir", str(run)]) == 0
+    out = tmp_path / "mass.csv"
+    assert mass.cli(["--run-dir", str(run), "--out", str(out), "--episodes", "2", "--max-steps", "7", "--demos"]) == 0
+    rows = [r.split(",") for r in out.read_text().splitlines()]
+    assert rows[0] == ["action", "meaning", "fires", "sampled_prob_mean", "sampled_argmax_share",
+                       "sampled_taken_share", "greedy_taken_share", "demo_share"]
+    for col in range(3, 8):  # every column is a distribution over the actions
+        assert abs(sum(float(r[col]) for r in rows[1:]) - 1) < 1e-3
+    t = json.loads(out.with_suffix(".json").read_text())
+    assert t["greedy_lengths"] == [7, 7] and t["greedy_distinct_actions"] >= 1
+    # greedy play takes the arg-max, so its top action's share is at least 1/(distinct actions)
+    assert t["greedy_top_share"] >= 1 / t["greedy_distinct_actions"]
+    capsys.readouterr()
+    before = out.read_text()
+    assert mass.cli(["--run-dir", str(run), "--out", str(out)]) == 2 and out.read_text() == before
+    assert capsys.readouterr().err.count("\n") == 1

@@ -1,0 +1,148 @@
+"""Which actions does a meirl_atari.py policy take, sampled and greedy? From a finished run's checkpoint.
+
+    python scripts/atari_action_mass.py --run-dir runs/reproduce_atari_battlezone/atari/BattleZone-v5/n10/Ours/seed1 \
+        --out results/atari/greedy_actions/meirl_seed1.csv --episodes 3 --max-steps 10000 --demos
+
+Plays --episodes games with the sampled policy and the same games with the greedy (arg-max) policy.
+Per action it writes the sampled policy's mean probability, how often that action is the arg-max along
+sampled play, how often sampled play takes it, how often greedy play takes it, and with --demos its share
+of the demonstrations' actions. An action "fires" when its ALE name contains FIRE. It prints one
+markdown row per run (scores and the firing actions' totals), and writes the same numbers to a JSON
+beside the CSV.
+
+The checkpoint is only read (checkpoints are not committed: rerun the run's training command first).
+Seeded (--seed); reproducible on one machine.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import meirl_atari as ma  # noqa: E402
+from atari_frame_information import action_probs, load_run  # noqa: E402
+from runfiles import run_cli  # noqa: E402
+
+
+@dataclasses.dataclass
+class Args:
+    run_dir: str
+    """a meirl_atari.py run directory (reads checkpoint.pt only)"""
+    out: str = "runs/action_mass.csv"
+    """CSV to write, with a JSON of the totals beside it (refused if either exists, unless --force)"""
+    episodes: int = 3
+    """games of each policy (sampled, greedy), on the same episode seeds"""
+    max_steps: int = 10_000
+    """agent steps per game at most (the runs' evaluation cap)"""
+    seed: int = 0
+    """seed of torch; episode seeds are 4_000_000 + seed + i"""
+    demos: bool = False
+    """add each action's share of the run's demonstrations"""
+    force: bool = False
+    """overwrite --out and its JSON"""
+
+
+@dataclasses.dataclass
+class Play:
+    """One game: the score, the length, and per step the policy's probabilities and the action taken."""
+    score: float
+    probs: np.ndarray  # (T, A)
+    actions: np.ndarray  # (T,)
+
+
+@torch.no_grad()
+def play(player: ma.Player, env, seed: int, max_steps: int, greedy: bool) -> Play:
+    """One game of the sampled or greedy policy, recording the action distribution at every step."""
+    frame, _ = env.reset(seed=seed)
+    f = ma.preprocess(frame)
+    player.reset(f)
+    ret, done, probs, actions = 0.0, False, [], []
+    while not done and len(actions) < max_steps:
+        p = action_probs(player, f)
+        action = int(p.argmax()) if greedy else int(torch.multinomial(p, 1))
+        player.prev_action = action
+        probs.append(p.numpy())
+        actions.append(action)
+        frame, r, term, trunc, _ = env.step(action)
+        f, ret, done = ma.preprocess(frame), ret + r, term or trunc
+    return Play(ret, np.array(probs), np.array(actions, dtype=np.int64))
+
+
+def shares(actions: np.ndarray, n_actions: int) -> np.ndarray:
+    """How often each action occurs in `actions` (sums to 1)."""
+    return np.bincount(actions, minlength=n_actions) / max(len(actions), 1)
+
+
+def fires(meanings: list[str]) -> np.ndarray:
+    """Which actions press the button (ALE names with FIRE)."""
+    return np.array(["FIRE" in m for m in meanings])
+
+
+def main(args: Args) -> int:
+    out = Path(args.out)
+    side = out.with_suffix(".json")
+    if not args.force and (out.exists() or side.exists()):
+        raise ma.UsageError(f"{out if out.exists() else side} exists; pass --force to replace it")
+    if args.episodes < 1 or args.max_steps < 1:
+        raise ma.UsageError("--episodes and --max-steps must be >= 1")
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
+    env = ma.make_env(a.game, 0)
+    meanings = env.unwrapped.get_action_meanings()
+    fire = fires(meanings)
+    seeds = [4_000_000 + args.seed + i for i in range(args.episodes)]
+    make = lambda: ma.Player(a.method, wm, sac, n_actions, a.frame_stack, "cpu")  # noqa: E731
+    sampled = [play(make(), env, s, args.max_steps, greedy=False) for s in seeds]
+    greedy = [play(make(), env, s, args.max_steps, greedy=True) for s in seeds]
+    env.close()
+    probs = np.concatenate([p.probs for p in sampled])
+    cols = dict(sampled_prob_mean=probs.mean(0),
+                sampled_argmax_share=shares(probs.argmax(1), n_actions),
+                sampled_taken_share=shares(np.concatenate([p.actions for p in sampled]), n_actions),
+                greedy_taken_share=shares(np.concatenate([p.actions for p in greedy]), n_actions))
+    if args.demos:
+        demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
+        acts = np.concatenate([np.load(p)["actions"] for p in ma.demo_files(demo_dir, a.num_expert_trajs)])
+        cols["demo_share"] = shares(acts.astype(np.int64), n_actions)
+    totals = {"run": f"{a.method} {a.game} seed {a.seed}, step {ck['global_step']}",
+              "episode_seeds": seeds,
+              "sampled_scores": [p.score for p in sampled], "sampled_lengths": [len(p.actions) for p in sampled],
+              "greedy_scores": [p.score for p in greedy], "greedy_lengths": [len(p.actions) for p in greedy],
+              "greedy_distinct_actions": int(len(set(np.concatenate([p.actions for p in greedy]).tolist()))),
+              "greedy_top_action": meanings[int(np.argmax(cols["greedy_taken_share"]))],
+              "greedy_top_share": float(np.max(cols["greedy_taken_share"])),
+              **{f"firing_{k}": float(v[fire].sum()) for k, v in cols.items()},
+              "sampled_max_firing_argmax_share": float(cols["sampled_argmax_share"][fire].max())}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["action", "meaning", "fires", *cols])
+        for i in range(n_actions):
+            w.writerow([i, meanings[i], int(fire[i]), *(f"{v[i]:.4f}" for v in cols.values())])
+    side.write_text(json.dumps(totals, indent=1) + "\n")
+    t = totals
+    print("| run | sampled score | greedy score | firing: sampled mass | arg-max share (sampled) "
+          "| taken (sampled) | taken (greedy) | greedy's top action | demos |")
+    demo_cell = f"{t['firing_demo_share']:.3f}" if args.demos else "-"
+    print(f"| {t['run']} | {np.mean(t['sampled_scores']):.0f} | {np.mean(t['greedy_scores']):.0f} "
+          f"| {t['firing_sampled_prob_mean']:.3f} | {t['firing_sampled_argmax_share']:.3f} "
+          f"| {t['firing_sampled_taken_share']:.3f} | {t['firing_greedy_taken_share']:.3f} "
+          f"| {t['greedy_top_action']} ({t['greedy_top_share']:.3f}) | {demo_cell} |")
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> int:
+    return run_cli(main, Args, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

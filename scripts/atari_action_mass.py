@@ -8,7 +8,9 @@ Per action it writes the sampled policy's mean probability, how often that actio
 sampled play, how often sampled play takes it, how often greedy play takes it, and with --demos its share
 of the demonstrations' actions. An action "fires" when its ALE name contains FIRE. It prints one
 markdown row per run (scores and the firing actions' totals), and writes the same numbers to a JSON
-beside the CSV.
+beside the CSV. With --scripted it also plays greedy's most taken action held at every step, and the same
+action with the button released (its twin without FIRE) every k-th step, on the same episode seeds: does
+holding the button fire once only?
 
 The checkpoint is only read (checkpoints are not committed: rerun the run's training command first).
 Seeded (--seed); reproducible on one machine.
@@ -46,6 +48,10 @@ class Args:
     """seed of torch; episode seeds are 4_000_000 + seed + i"""
     demos: bool = False
     """add each action's share of the run's demonstrations"""
+    scripted: bool = False
+    """also play greedy's most taken action held, and released every --release-every steps (same seeds)"""
+    release_every: tuple[int, ...] = (2, 20)
+    """with --scripted: every k steps, one step takes the action's twin without FIRE (NOOP for FIRE itself)"""
     force: bool = False
     """overwrite --out and its JSON"""
 
@@ -86,6 +92,22 @@ def fires(meanings: list[str]) -> np.ndarray:
     return np.array(["FIRE" in m for m in meanings])
 
 
+def released(meanings: list[str], action: int) -> int:
+    """The action's twin with the button up: UPFIRE -> UP, FIRE -> NOOP, a non-firing action itself."""
+    return meanings.index(meanings[action].replace("FIRE", "") or "NOOP")
+
+
+def scripted_score(env, seed: int, max_steps: int, action: int, twin: int, every: int) -> float:
+    """One game of a fixed policy: `action` at every step, `twin` at every `every`-th (0: never)."""
+    env.reset(seed=seed)
+    ret, done, t = 0.0, False, 0
+    while not done and t < max_steps:
+        t += 1
+        _, r, term, trunc, _ = env.step(twin if every and t % every == 0 else action)
+        ret, done = ret + r, term or trunc
+    return ret
+
+
 def main(args: Args) -> int:
     out = Path(args.out)
     side = out.with_suffix(".json")
@@ -93,6 +115,8 @@ def main(args: Args) -> int:
         raise ma.UsageError(f"{out if out.exists() else side} exists; pass --force to replace it")
     if args.episodes < 1 or args.max_steps < 1:
         raise ma.UsageError("--episodes and --max-steps must be >= 1")
+    if any(k < 2 for k in args.release_every):
+        raise ma.UsageError("--release-every values must be >= 2")
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
@@ -103,6 +127,14 @@ def main(args: Args) -> int:
     make = lambda: ma.Player(a.method, wm, sac, n_actions, a.frame_stack, "cpu")  # noqa: E731
     sampled = [play(make(), env, s, args.max_steps, greedy=False) for s in seeds]
     greedy = [play(make(), env, s, args.max_steps, greedy=True) for s in seeds]
+    scripted = {}
+    if args.scripted:
+        top = int(np.bincount(np.concatenate([p.actions for p in greedy]), minlength=n_actions).argmax())
+        twin = released(meanings, top)
+        scripted[f"{meanings[top]} held"] = [scripted_score(env, s, args.max_steps, top, top, 0) for s in seeds]
+        for k in args.release_every:
+            scripted[f"{meanings[top]}, {meanings[twin]} every {k} steps"] = [
+                scripted_score(env, s, args.max_steps, top, twin, k) for s in seeds]
     env.close()
     probs = np.concatenate([p.probs for p in sampled])
     cols = dict(sampled_prob_mean=probs.mean(0),
@@ -121,7 +153,8 @@ def main(args: Args) -> int:
               "greedy_top_action": meanings[int(np.argmax(cols["greedy_taken_share"]))],
               "greedy_top_share": float(np.max(cols["greedy_taken_share"])),
               **{f"firing_{k}": float(v[fire].sum()) for k, v in cols.items()},
-              "sampled_max_firing_argmax_share": float(cols["sampled_argmax_share"][fire].max())}
+              "sampled_max_firing_argmax_share": float(cols["sampled_argmax_share"][fire].max()),
+              "scripted_scores": scripted}
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:
         w = csv.writer(f)
@@ -137,6 +170,8 @@ def main(args: Args) -> int:
           f"| {t['firing_sampled_prob_mean']:.3f} | {t['firing_sampled_argmax_share']:.3f} "
           f"| {t['firing_sampled_taken_share']:.3f} | {t['firing_greedy_taken_share']:.3f} "
           f"| {t['greedy_top_action']} ({t['greedy_top_share']:.3f}) | {demo_cell} |")
+    for name, scores in scripted.items():
+        print(f"scripted, {name}: {np.mean(scores):.0f} ({' '.join(f'{x:g}' for x in scores)})")
     return 0
 
 

@@ -122,12 +122,15 @@ def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys)
     mass = load_script("atari_action_mass")
     assert np.allclose(mass.shares(np.array([0, 2, 2, 5]), 6), [0.25, 0, 0.5, 0, 0, 0.25])
     assert mass.fires(["NOOP", "FIRE", "UP", "UPFIRE"]).tolist() == [False, True, False, True]
+    names = ["NOOP", "FIRE", "UP", "UPFIRE"]
+    assert [mass.released(names, i) for i in range(4)] == [0, 0, 2, 2]
     demos = write_demos(tmp_path / "demos", n=2, T=30)
     run = tmp_path / "meirl"
     assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--eval-max-steps", "5",
                    "--run-dir", str(run)]) == 0
     out = tmp_path / "mass.csv"
-    assert mass.cli(["--run-dir", str(run), "--out", str(out), "--episodes", "2", "--max-steps", "7", "--demos"]) == 0
+    assert mass.cli(["--run-dir", str(run), "--out", str(out), "--episodes", "2", "--max-steps", "7", "--demos",
+                     "--scripted", "--release-every", "3"]) == 0
     rows = [r.split(",") for r in out.read_text().splitlines()]
     assert rows[0] == ["action", "meaning", "fires", "sampled_prob_mean", "sampled_argmax_share",
                        "sampled_taken_share", "greedy_taken_share", "demo_share"]
@@ -137,7 +140,11 @@ def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys)
     assert t["greedy_lengths"] == [7, 7] and t["greedy_distinct_actions"] >= 1
     # greedy play takes the arg-max, so its top action's share is at least 1/(distinct actions)
     assert t["greedy_top_share"] >= 1 / t["greedy_distinct_actions"]
+    top = t["greedy_top_action"]
+    assert list(t["scripted_scores"]) == [f"{top} held", f"{top}, {top.replace('FIRE', '') or 'NOOP'} every 3 steps"]
+    assert all(len(v) == 2 for v in t["scripted_scores"].values())
     capsys.readouterr()
     before = out.read_text()
     assert mass.cli(["--run-dir", str(run), "--out", str(out)]) == 2 and out.read_text() == before
-    assert capsys.readouterr().err.count("\n") == 1
+    assert mass.cli(["--run-dir", str(run), "--out", str(tmp_path / "m2.csv"), "--release-every", "1"]) == 2
+    assert capsys.readouterr().err.count("\n") == 2 and not (tmp_path / "m2.csv").exists()

@@ -48,6 +48,9 @@ class Args:
     """seed of torch; episode seeds are 4_000_000 + seed + i"""
     demos: bool = False
     """add each action's share of the run's demonstrations"""
+    marginal_games: int = 0
+    """with --demos: games of a policy that ignores the state and draws each action from the demonstrations'
+    action shares (episode seeds as above)"""
     scripted: bool = False
     """also play greedy's most taken action held, and released every --release-every steps (same seeds)"""
     release_every: tuple[int, ...] = (2, 20)
@@ -97,6 +100,18 @@ def released(meanings: list[str], action: int) -> int:
     return meanings.index(meanings[action].replace("FIRE", "") or "NOOP")
 
 
+def marginal_score(env, seed: int, max_steps: int, p: np.ndarray) -> tuple[float, int]:
+    """(score, length) of one game whose actions are drawn independently from p, whatever the screen shows."""
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    ret, done, t = 0.0, False, 0
+    while not done and t < max_steps:
+        t += 1
+        _, r, term, trunc, _ = env.step(int(rng.choice(len(p), p=p)))
+        ret, done = ret + r, term or trunc
+    return ret, t
+
+
 def scripted_score(env, seed: int, max_steps: int, action: int, twin: int, every: int) -> float:
     """One game of a fixed policy: `action` at every step, `twin` at every `every`-th (0: never)."""
     env.reset(seed=seed)
@@ -115,6 +130,8 @@ def main(args: Args) -> int:
         raise ma.UsageError(f"{out if out.exists() else side} exists; pass --force to replace it")
     if args.episodes < 1 or args.max_steps < 1:
         raise ma.UsageError("--episodes and --max-steps must be >= 1")
+    if args.marginal_games < 0 or (args.marginal_games and not args.demos):
+        raise ma.UsageError("--marginal-games needs --demos and must be >= 0")
     if any(k < 2 for k in args.release_every):
         raise ma.UsageError("--release-every values must be >= 2")
     torch.set_num_threads(1)
@@ -135,6 +152,13 @@ def main(args: Args) -> int:
         for k in args.release_every:
             scripted[f"{meanings[top]}, {meanings[twin]} every {k} steps"] = [
                 scripted_score(env, s, args.max_steps, top, twin, k) for s in seeds]
+    marginal = []
+    if args.marginal_games:
+        demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
+        acts = np.concatenate([np.load(p)["actions"] for p in ma.demo_files(demo_dir, a.num_expert_trajs)])
+        p_demo = shares(acts.astype(np.int64), n_actions)
+        marginal = [marginal_score(env, 4_000_000 + args.seed + i, args.max_steps, p_demo)
+                    for i in range(args.marginal_games)]
     env.close()
     probs = np.concatenate([p.probs for p in sampled])
     cols = dict(sampled_prob_mean=probs.mean(0),
@@ -154,7 +178,8 @@ def main(args: Args) -> int:
               "greedy_top_share": float(np.max(cols["greedy_taken_share"])),
               **{f"firing_{k}": float(v[fire].sum()) for k, v in cols.items()},
               "sampled_max_firing_argmax_share": float(cols["sampled_argmax_share"][fire].max()),
-              "scripted_scores": scripted}
+              "scripted_scores": scripted,
+              "marginal_scores": [m[0] for m in marginal], "marginal_lengths": [m[1] for m in marginal]}
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:
         w = csv.writer(f)
@@ -170,6 +195,9 @@ def main(args: Args) -> int:
           f"| {t['firing_sampled_prob_mean']:.3f} | {t['firing_sampled_argmax_share']:.3f} "
           f"| {t['firing_sampled_taken_share']:.3f} | {t['firing_greedy_taken_share']:.3f} "
           f"| {t['greedy_top_action']} ({t['greedy_top_share']:.3f}) | {demo_cell} |")
+    if marginal:
+        print(f"the demonstrations' action shares, state ignored: {np.mean(t['marginal_scores']):.0f} "
+              f"({' '.join(f'{x:g}' for x in t['marginal_scores'])})")
     for name, scores in scripted.items():
         print(f"scripted, {name}: {np.mean(scores):.0f} ({' '.join(f'{x:g}' for x in scores)})")
     return 0

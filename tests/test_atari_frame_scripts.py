@@ -130,7 +130,7 @@ def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys)
                    "--run-dir", str(run)]) == 0
     out = tmp_path / "mass.csv"
     assert mass.cli(["--run-dir", str(run), "--out", str(out), "--episodes", "2", "--max-steps", "7", "--demos",
-                     "--scripted", "--release-every", "3"]) == 0
+                     "--scripted", "--release-every", "3", "--marginal-games", "2"]) == 0
     rows = [r.split(",") for r in out.read_text().splitlines()]
     assert rows[0] == ["action", "meaning", "fires", "sampled_prob_mean", "sampled_argmax_share",
                        "sampled_taken_share", "greedy_taken_share", "demo_share"]
@@ -143,8 +143,10 @@ def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys)
     top = t["greedy_top_action"]
     assert list(t["scripted_scores"]) == [f"{top} held", f"{top}, {top.replace('FIRE', '') or 'NOOP'} every 3 steps"]
     assert all(len(v) == 2 for v in t["scripted_scores"].values())
+    assert len(t["marginal_scores"]) == 2 and all(1 <= n <= 7 for n in t["marginal_lengths"])
     capsys.readouterr()
     before = out.read_text()
     assert mass.cli(["--run-dir", str(run), "--out", str(out)]) == 2 and out.read_text() == before
     assert mass.cli(["--run-dir", str(run), "--out", str(tmp_path / "m2.csv"), "--release-every", "1"]) == 2
-    assert capsys.readouterr().err.count("\n") == 2 and not (tmp_path / "m2.csv").exists()
+    assert mass.cli(["--run-dir", str(run), "--out", str(tmp_path / "m2.csv"), "--marginal-games", "2"]) == 2
+    assert capsys.readouterr().err.count("\n") == 3 and not (tmp_path / "m2.csv").exists()

@@ -95,6 +95,13 @@ def fires(meanings: list[str]) -> np.ndarray:
     return np.array(["FIRE" in m for m in meanings])
 
 
+def demo_shares(a: ma.Args, n_actions: int) -> np.ndarray:
+    """Each action's share of the actions in the run's demonstrations."""
+    demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
+    acts = np.concatenate([np.load(p)["actions"] for p in ma.demo_files(demo_dir, a.num_expert_trajs)])
+    return shares(acts.astype(np.int64), n_actions)
+
+
 def released(meanings: list[str], action: int) -> int:
     """The action's twin with the button up: UPFIRE -> UP, FIRE -> NOOP, a non-firing action itself."""
     return meanings.index(meanings[action].replace("FIRE", "") or "NOOP")
@@ -152,13 +159,9 @@ def main(args: Args) -> int:
         for k in args.release_every:
             scripted[f"{meanings[top]}, {meanings[twin]} every {k} steps"] = [
                 scripted_score(env, s, args.max_steps, top, twin, k) for s in seeds]
-    marginal = []
-    if args.marginal_games:
-        demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
-        acts = np.concatenate([np.load(p)["actions"] for p in ma.demo_files(demo_dir, a.num_expert_trajs)])
-        p_demo = shares(acts.astype(np.int64), n_actions)
-        marginal = [marginal_score(env, 4_000_000 + args.seed + i, args.max_steps, p_demo)
-                    for i in range(args.marginal_games)]
+    p_demo = demo_shares(a, n_actions) if args.demos else None
+    marginal = [marginal_score(env, 4_000_000 + args.seed + i, args.max_steps, p_demo)
+                for i in range(args.marginal_games)]
     env.close()
     probs = np.concatenate([p.probs for p in sampled])
     cols = dict(sampled_prob_mean=probs.mean(0),
@@ -166,9 +169,7 @@ def main(args: Args) -> int:
                 sampled_taken_share=shares(np.concatenate([p.actions for p in sampled]), n_actions),
                 greedy_taken_share=shares(np.concatenate([p.actions for p in greedy]), n_actions))
     if args.demos:
-        demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
-        acts = np.concatenate([np.load(p)["actions"] for p in ma.demo_files(demo_dir, a.num_expert_trajs)])
-        cols["demo_share"] = shares(acts.astype(np.int64), n_actions)
+        cols["demo_share"] = p_demo
     totals = {"run": f"{a.method} {a.game} seed {a.seed}, step {ck['global_step']}",
               "episode_seeds": seeds,
               "sampled_scores": [p.score for p in sampled], "sampled_lengths": [len(p.actions) for p in sampled],

@@ -107,27 +107,26 @@ def released(meanings: list[str], action: int) -> int:
     return meanings.index(meanings[action].replace("FIRE", "") or "NOOP")
 
 
-def marginal_score(env, seed: int, max_steps: int, p: np.ndarray) -> tuple[float, int]:
-    """(score, length) of one game whose actions are drawn independently from p, whatever the screen shows."""
+def blind_game(env, seed: int, max_steps: int, action_at) -> tuple[float, int]:
+    """(score, length) of one game whose action at step t = 1, 2, ... is action_at(t), whatever the screen shows."""
     env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
     ret, done, t = 0.0, False, 0
     while not done and t < max_steps:
         t += 1
-        _, r, term, trunc, _ = env.step(int(rng.choice(len(p), p=p)))
+        _, r, term, trunc, _ = env.step(action_at(t))
         ret, done = ret + r, term or trunc
     return ret, t
 
 
+def marginal_game(env, seed: int, max_steps: int, p: np.ndarray) -> tuple[float, int]:
+    """A game whose actions are drawn independently from p (a generator seeded by the episode seed)."""
+    rng = np.random.default_rng(seed)
+    return blind_game(env, seed, max_steps, lambda t: int(rng.choice(len(p), p=p)))
+
+
 def scripted_score(env, seed: int, max_steps: int, action: int, twin: int, every: int) -> float:
-    """One game of a fixed policy: `action` at every step, `twin` at every `every`-th (0: never)."""
-    env.reset(seed=seed)
-    ret, done, t = 0.0, False, 0
-    while not done and t < max_steps:
-        t += 1
-        _, r, term, trunc, _ = env.step(twin if every and t % every == 0 else action)
-        ret, done = ret + r, term or trunc
-    return ret
+    """Score of `action` at every step, `twin` at every `every`-th (0: never)."""
+    return blind_game(env, seed, max_steps, lambda t: twin if every and t % every == 0 else action)[0]
 
 
 def main(args: Args) -> int:
@@ -151,32 +150,33 @@ def main(args: Args) -> int:
     make = lambda: ma.Player(a.method, wm, sac, n_actions, a.frame_stack, "cpu")  # noqa: E731
     sampled = [play(make(), env, s, args.max_steps, greedy=False) for s in seeds]
     greedy = [play(make(), env, s, args.max_steps, greedy=True) for s in seeds]
+    greedy_actions = np.concatenate([p.actions for p in greedy])
+    greedy_share = shares(greedy_actions, n_actions)
+    top = int(np.argmax(greedy_share))
     scripted = {}
     if args.scripted:
-        top = int(np.bincount(np.concatenate([p.actions for p in greedy]), minlength=n_actions).argmax())
         twin = released(meanings, top)
         scripted[f"{meanings[top]} held"] = [scripted_score(env, s, args.max_steps, top, top, 0) for s in seeds]
         for k in args.release_every:
             scripted[f"{meanings[top]}, {meanings[twin]} every {k} steps"] = [
                 scripted_score(env, s, args.max_steps, top, twin, k) for s in seeds]
     p_demo = demo_shares(a, n_actions) if args.demos else None
-    marginal = [marginal_score(env, 4_000_000 + args.seed + i, args.max_steps, p_demo)
+    marginal = [marginal_game(env, 4_000_000 + args.seed + i, args.max_steps, p_demo)
                 for i in range(args.marginal_games)]
     env.close()
     probs = np.concatenate([p.probs for p in sampled])
     cols = dict(sampled_prob_mean=probs.mean(0),
                 sampled_argmax_share=shares(probs.argmax(1), n_actions),
                 sampled_taken_share=shares(np.concatenate([p.actions for p in sampled]), n_actions),
-                greedy_taken_share=shares(np.concatenate([p.actions for p in greedy]), n_actions))
+                greedy_taken_share=greedy_share)
     if args.demos:
         cols["demo_share"] = p_demo
     totals = {"run": f"{a.method} {a.game} seed {a.seed}, step {ck['global_step']}",
               "episode_seeds": seeds,
               "sampled_scores": [p.score for p in sampled], "sampled_lengths": [len(p.actions) for p in sampled],
               "greedy_scores": [p.score for p in greedy], "greedy_lengths": [len(p.actions) for p in greedy],
-              "greedy_distinct_actions": int(len(set(np.concatenate([p.actions for p in greedy]).tolist()))),
-              "greedy_top_action": meanings[int(np.argmax(cols["greedy_taken_share"]))],
-              "greedy_top_share": float(np.max(cols["greedy_taken_share"])),
+              "greedy_distinct_actions": int(len(np.unique(greedy_actions))),
+              "greedy_top_action": meanings[top], "greedy_top_share": float(greedy_share[top]),
               **{f"firing_{k}": float(v[fire].sum()) for k, v in cols.items()},
               "sampled_max_firing_argmax_share": float(cols["sampled_argmax_share"][fire].max()),
               "scripted_scores": scripted,

@@ -188,6 +188,12 @@ def shipped_expert(env_id: str, noise_std: float) -> Path:
     return EXPERT_DIR / f"{env_id}__std{noise_std:g}.pt"  # mujoco_demos.expert_filename
 
 
+def in_repo(path: Path) -> str:
+    """A path as a trainer is given it: relative to the repository, the trainers' working directory, when
+    inside it, so that the args.json and run_info.json a run records do not hold this machine's paths."""
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: str, imitation_python: str,
            dac_flags: tuple[str, ...], run_args: tuple[str, ...] = (), atari_preset: str = "small",
            atari_args: tuple[str, ...] = ()) -> list[Run]:
@@ -202,29 +208,29 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
             seen.add(str(run_dir))
             demo = None
             if row.kind == "atari":
-                argv = (python, str(ROOT / "meirl_atari.py"), "--game", short_env(row.env_id).removesuffix("-v5"),
+                argv = (python, "meirl_atari.py", "--game", short_env(row.env_id).removesuffix("-v5"),
                         "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed", str(seed),
                         "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps),
-                        "--run-dir", str(run_dir), *atari_args)
+                        "--run-dir", in_repo(run_dir), *atari_args)
             else:
                 common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed", str(seed),
                           "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps))
                 if not shipped_expert(row.env_id, row.noise_std).is_file():
                     # the noise ablation: the std-0.5 expert's demonstrations recorded under the stronger noise
                     demo_file = out_root / "demos" / f"{row.env_id}__std{row.noise_std:g}__n{row.num_expert_trajs}.npz"
-                    demo = ((python, str(ROOT / "mujoco_demos.py"), "collect", "--env-id", row.env_id,
+                    demo = ((python, "mujoco_demos.py", "collect", "--env-id", row.env_id,
                              "--noise-std", f"{row.noise_std:g}", "--num-trajs", str(row.num_expert_trajs),
-                             "--seed", "0", "--expert", str(shipped_expert(row.env_id, 0.5)), "--out", str(demo_file)),
+                             "--seed", "0", "--expert", in_repo(shipped_expert(row.env_id, 0.5)), "--out", in_repo(demo_file)),
                             str(demo_file))
-                    common += ("--demo-path", str(demo_file))
+                    common += ("--demo-path", in_repo(demo_file))
                 if row.kind == "imitation":
-                    argv = (imitation_python, str(ROOT / "scripts" / "imitation_baselines.py"),
-                            "--algo", IMITATION_ALGOS[row.method], *common, "--run-dir", str(run_dir))
+                    argv = (imitation_python, "scripts/imitation_baselines.py",
+                            "--algo", IMITATION_ALGOS[row.method], *common, "--run-dir", in_repo(run_dir))
                 else:
                     flags = dac_flags if row.method == "DAC" else MUJOCO_FLAGS[row.label.split("__")[0]]
                     if row.model_hidden is not None:
                         flags = (*flags, "--model-hidden", str(row.model_hidden))
-                    argv = (python, str(ROOT / "meirl_mujoco.py"), *common, *flags, "--run-dir", str(run_dir),
+                    argv = (python, "meirl_mujoco.py", *common, *flags, "--run-dir", in_repo(run_dir),
                             *run_args)
             runs.append(Run(row, seed, steps, str(run_dir), argv, demo))
     return runs

@@ -36,17 +36,33 @@ def test_stochastic_hopper_rows_become_the_right_commands(tmp_path):
     by = {r.row.method: r for r in runs}
     assert sorted(by) == ["AIRL", "DAC", "GAIL", "Ours"]
     common = ["--env-id", "Hopper-v4", "--noise-std", "0.5", "--seed", "0", "--num-expert-trajs", "10"]
-    assert by["Ours"].argv[:2] == (PY, str(ROOT / "meirl_mujoco.py"))
+    assert by["Ours"].argv[:2] == (PY, "meirl_mujoco.py")  # relative: the trainers run in the repository
     assert tail(by["Ours"], tmp_path) == [*common, "--total-timesteps", "300000",
                                          "--run-dir", "OUT/std0.5/Hopper-v4/n10/Ours/seed0"]
     assert tail(by["DAC"], tmp_path) == [*common, "--total-timesteps", "300000", "--reward-shaping", "none",
                                         "--no-model-rollouts", "--model-action-ratio", "0",
                                         "--run-dir", "OUT/std0.5/Hopper-v4/n10/DAC/seed0"]
     # GAIL and AIRL: the imitation venv's python, the paper's 10M steps scaled
-    assert by["GAIL"].argv[:2] == (IPY, str(ROOT / "scripts" / "imitation_baselines.py"))
+    assert by["GAIL"].argv[:2] == (IPY, "scripts/imitation_baselines.py")
     assert tail(by["AIRL"], tmp_path) == ["--algo", "airl", *common, "--total-timesteps", "3000000",
                                          "--run-dir", "OUT/std0.5/Hopper-v4/n10/AIRL/seed0"]
     assert all(r.demo is None for r in runs)
+
+
+def test_paths_inside_the_repository_are_passed_relative_to_it(tmp_path):
+    """What a trainer is given it records in args.json and run_info.json: no machine paths for runs under
+    the repository; an output root elsewhere stays absolute (the trainers' working directory is the
+    repository)."""
+    rows = rp.select_rows(rp.read_paper_rows("ablation_noise_std"), None, ["Ours"], None)
+    inside = [r for r in rp.expand(rows, (0,), 0.1, ROOT / "runs" / "x", PY, IPY, DAC) if r.demo]
+    assert inside, "the noise ablation has rows whose demonstrations are recorded first"
+    a, demo_cmd = inside[0].argv, inside[0].demo[0]
+    assert a[a.index("--run-dir") + 1] == str(Path(inside[0].run_dir).relative_to(ROOT))
+    assert a[a.index("--run-dir") + 1].startswith("runs/x/") and Path(inside[0].run_dir).is_absolute()
+    assert a[a.index("--demo-path") + 1] == demo_cmd[demo_cmd.index("--out") + 1]
+    assert not any(str(ROOT) in x for x in (*a[1:], *demo_cmd[1:]))
+    outside = rp.expand(rows, (0,), 0.1, tmp_path, PY, IPY, DAC)[0].argv
+    assert outside[outside.index("--run-dir") + 1].startswith(str(tmp_path))
 
 
 def test_policy_ablation_and_deterministic_table(tmp_path):
@@ -80,8 +96,8 @@ def test_noise_ablation_records_demos_under_the_stronger_noise(tmp_path):
     assert runs[0.5].demo is None and "--demo-path" not in runs[0.5].argv  # the shipped std-0.5 expert's demos
     cmd, out = runs[0.6].demo
     assert [a.replace(str(tmp_path), "OUT") for a in cmd[1:]] == [
-        str(ROOT / "mujoco_demos.py"), "collect", "--env-id", "InvertedPendulum-v4", "--noise-std", "0.6",
-        "--num-trajs", "100", "--seed", "0", "--expert", str(ROOT / "experts" / "InvertedPendulum-v4__std0.5.pt"),
+        "mujoco_demos.py", "collect", "--env-id", "InvertedPendulum-v4", "--noise-std", "0.6",
+        "--num-trajs", "100", "--seed", "0", "--expert", "experts/InvertedPendulum-v4__std0.5.pt",
         "--out", "OUT/demos/InvertedPendulum-v4__std0.6__n100.npz"]
     a = runs[0.6].argv
     assert a[a.index("--demo-path") + 1] == out and a[a.index("--noise-std") + 1] == "0.6"

@@ -75,6 +75,14 @@ def fail(msg: str) -> None:
     sys.exit(2)
 
 
+def read_log(path: Path) -> list[dict]:
+    """The rows of a CSV log; a missing file is the user's mistake."""
+    if not path.exists():
+        fail(f"{path} does not exist")
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
 def write_csv(path: Path, rows: list[dict]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -208,10 +216,7 @@ def main(a: Args) -> None:
     if a.train_returns:
         rows = []
         for path in map(Path, a.train_returns):
-            if not path.exists():
-                fail(f"{path} does not exist")
-            with open(path) as f:
-                eps = [(int(r["global_step"]), float(r["episode_return"])) for r in csv.DictReader(f)]
+            eps = [(int(r["global_step"]), float(r["episode_return"])) for r in read_log(path)]
             for lo in range(0, max(s for s, _ in eps) + 1, a.train_window):
                 ret = sorted(r for s, r in eps if lo <= s < lo + a.train_window)
                 if ret:
@@ -223,10 +228,7 @@ def main(a: Args) -> None:
     if a.disc_bce:
         rows = []
         for path in map(Path, a.disc_bce):
-            if not path.exists():
-                fail(f"{path} does not exist")
-            with open(path) as f:
-                logged = [r for r in csv.DictReader(f) if r.get("disc_loss")]
+            logged = [r for r in read_log(path) if r.get("disc_loss")]
             for lo, hi in zip(a.bce_windows[:-1], a.bce_windows[1:]):
                 win = [r for r in logged if lo < int(r["global_step"]) <= hi]
                 if win:
@@ -242,10 +244,7 @@ def main(a: Args) -> None:
     if a.kl_table:
         rows = []
         for path in map(Path, a.kl_table):
-            if not path.exists():
-                fail(f"{path} does not exist")
-            with open(path) as f:
-                logged = [r for r in csv.DictReader(f) if r.get("kl") and r.get("prior_grad_norm")]
+            logged = [r for r in read_log(path) if r.get("kl") and r.get("prior_grad_norm")]
             last = max((int(r["global_step"]) for r in logged), default=0)
             for lo in range(0, last, a.kl_window):
                 win = [r for r in logged if lo <= int(r["global_step"]) < lo + a.kl_window]
@@ -264,10 +263,7 @@ def main(a: Args) -> None:
     if a.episode_table:
         rows = []
         for path in map(Path, a.episode_table):
-            if not path.exists():
-                fail(f"{path} does not exist")
-            with open(path) as f:
-                logged = list(csv.DictReader(f))
+            logged = read_log(path)
             # each row repeats the last finished episode: a new (return, length) pair is a new episode
             episodes, prev = [], None
             for r in logged:

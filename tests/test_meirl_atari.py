@@ -620,3 +620,11 @@ def test_results_collector_training_returns(tmp_path):
     atari_results.main(atari_results.Args(train_returns=[str(log)], train_window=200, out_dir=str(tmp_path / "res")))
     rows = (tmp_path / "res" / "train_returns.csv").read_text().splitlines()
     assert [r.split(",")[1:] for r in rows[1:]] == [["0-200", "2", "200.0", "300.0"], ["200-400", "1", "50.0", "50.0"]]
+
+
+@pytest.mark.parametrize("flag", ["train_returns", "disc_bce", "kl_table", "episode_table"])
+def test_results_collector_refuses_a_missing_log(tmp_path, capsys, flag):
+    with pytest.raises(SystemExit) as e:
+        atari_results.main(atari_results.Args(**{flag: [str(tmp_path / "nope.csv")]}, out_dir=str(tmp_path / "res")))
+    assert e.value.code == 2 and capsys.readouterr().err == f"error: {tmp_path / 'nope.csv'} does not exist\n"
+    assert not (tmp_path / "res").exists() or not any((tmp_path / "res").iterdir())

@@ -134,8 +134,7 @@ class Args:
     sequence_length: int | None = None
     """steps per training sequence (Dreamer-v2: 50)"""
     burn_in: int = 0
-    """steps filtered before each training sequence to warm up the RSSM state (the world model trains on them,
-    SAC and the discriminator do not)"""
+    """steps filtered before each training sequence to warm the RSSM up; only the world model trains on them"""
     total_timesteps: int | None = None
     """agent steps to run (x4 frames; Atari100k = 100k)"""
     learning_starts: int | None = None

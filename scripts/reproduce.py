@@ -220,7 +220,8 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
                     demo_file = out_root / "demos" / f"{row.env_id}__std{row.noise_std:g}__n{row.num_expert_trajs}.npz"
                     demo = ((python, "mujoco_demos.py", "collect", "--env-id", row.env_id,
                              "--noise-std", f"{row.noise_std:g}", "--num-trajs", str(row.num_expert_trajs),
-                             "--seed", "0", "--expert", in_repo(shipped_expert(row.env_id, 0.5)), "--out", in_repo(demo_file)),
+                             "--seed", "0", "--expert", in_repo(shipped_expert(row.env_id, 0.5)),
+                             "--out", in_repo(demo_file)),
                             str(demo_file))
                     common += ("--demo-path", in_repo(demo_file))
                 if row.kind == "imitation":

@@ -406,6 +406,11 @@ def load_demos(demo_dir: Path, game: str, n_actions: int, num: int, pipeline: st
     return demo_buffer(read_demos(demo_files(demo_dir, num), game, n_actions, pipeline))
 
 
+def demo_dir_of(demo_dir: str | None, game: str) -> Path:
+    """The demonstrations' folder: --demo-dir, or the shipped expert's games of `game`."""
+    return Path(demo_dir) if demo_dir else Path(__file__).resolve().parent / "experts" / "atari" / f"{game}-v5"
+
+
 def demo_files(demo_dir: Path, num: int) -> list[Path]:
     """The first `num` traj_*.npz files of demo_dir; too few is a UsageError."""
     files = sorted(demo_dir.glob("traj_*.npz"))
@@ -858,7 +863,7 @@ def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     root = Path(__file__).resolve().parent
-    demo_dir = Path(args.demo_dir) if args.demo_dir else root / "experts" / "atari" / f"{args.game}-v5"
+    demo_dir = demo_dir_of(args.demo_dir, args.game)
     run_dir = Path(args.run_dir or root / "runs" / "meirl_atari" /
                    f"{args.game}__{args.method}__{args.preset}__seed{args.seed}")
     ckpt_path = run_dir / "checkpoint.pt"

@@ -97,8 +97,8 @@ def fires(meanings: list[str]) -> np.ndarray:
 
 def demo_shares(a: ma.Args, n_actions: int) -> np.ndarray:
     """Each action's share of the actions in the run's demonstrations."""
-    demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
-    acts = np.concatenate([np.load(p)["actions"] for p in ma.demo_files(demo_dir, a.num_expert_trajs)])
+    files = ma.demo_files(ma.demo_dir_of(a.demo_dir, a.game), a.num_expert_trajs)
+    acts = np.concatenate([np.load(p)["actions"] for p in files])
     return shares(acts.astype(np.int64), n_actions)
 
 

@@ -82,7 +82,7 @@ def main(args: Args) -> int:
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
     if wm is None:
         raise ma.UsageError(f"{args.run_dir} is a {a.method} run; the burn-in gap needs --method meirl")
-    demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
+    demo_dir = ma.demo_dir_of(a.demo_dir, a.game)
     trajs = ma.read_demos(ma.demo_files(demo_dir, a.num_expert_trajs), a.game, n_actions,
                           ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
     K = args.positions

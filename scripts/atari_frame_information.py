@@ -150,7 +150,7 @@ def main(args: Args) -> int:
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
     rows = [dict(measure="run", value=a.method, detail=f"{a.game} seed {a.seed}, step {ck['global_step']}")]
     if wm is not None:
-        demo_dir = Path(a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
+        demo_dir = ma.demo_dir_of(a.demo_dir, a.game)
         demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs,
                               ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
         episodes = [np.load(p)["frames"] for p in sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs]]

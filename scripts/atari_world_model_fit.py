@@ -94,7 +94,7 @@ def main(args: Args) -> int:
     env = ma.make_env(a.game, 0)
     n_actions = int(env.action_space.n)
     env.close()
-    demo_dir = Path(args.demo_dir) if args.demo_dir else ROOT / "experts" / "atari" / f"{a.game}-v5"
+    demo_dir = ma.demo_dir_of(args.demo_dir, a.game)
     trajs = ma.read_demos(ma.demo_files(demo_dir, args.num_expert_trajs), a.game, n_actions)
     train, test = ma.demo_buffer(trajs[:-args.held_out]), ma.demo_buffer(trajs[-args.held_out:])
     fixed = {k: torch.as_tensor(v) for k, v in

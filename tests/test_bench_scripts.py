@@ -146,6 +146,34 @@ def test_readme_expert_table_is_the_scripts_output(tmp_path):
     assert e.value.code == 2 and doc.read_text() == "no markers\n"
 
 
+def test_expert_curves_join_the_parts_of_a_chain_and_rebuild_the_block_means(tmp_path, capsys):
+    import expert_curves
+
+    curves = expert_curves.curves()
+    cheetah = curves[("HalfCheetah-v4", 0.0)]
+    steps = [s for s, _ in cheetah]
+    assert steps == sorted(set(steps)) and steps[0] == 5000 and 450000 in steps  # part 1 and part 2 in one curve
+    means = {(a, b): round(m) for a, b, _, m in expert_curves.block_means(cheetah, 50_000)}
+    assert means[(200_000, 250_000)] == 7682 and means[(400_000, 450_000)] == 8776  # the expert_training README
+    walker = [s for s, _ in curves[("Walker2d-v4", 0.0)]]
+    assert len(walker) == len(set(walker)) and walker[-1] == 450000  # the 450k copy replaces the 300k steps
+    assert expert_curves.block_means([(5, 1.0), (10, 3.0), (11, 5.0)], 10) == [(0, 10, 2, 2.0), (10, 20, 1, 5.0)]
+    logs = tmp_path / "logs"
+    (logs / "hopper_std0_part1").mkdir(parents=True)
+    (logs / "hopper_std0_part1" / "progress.csv").write_text("step,kind,return_mean\n5,eval,1\n6,train,9\n")
+    (logs / "hopper_std0_part2").mkdir()
+    (logs / "hopper_std0_part2" / "progress.csv").write_text("step,kind,return_mean\n10,eval,3\n")
+    (logs / "notes_std0_x").mkdir()
+    (logs / "notes_std0_x" / "progress.csv").write_text("step,kind,return_mean\n1,eval,100\n")
+    assert expert_curves.curves(logs) == {("Hopper-v4", 0.0): [(5, 1.0), (10, 3.0)]}
+    out = tmp_path / "c.png"
+    out.write_text("kept")
+    assert expert_curves.main(["--logs", str(logs), "--plot", str(out)]) == 2  # an existing figure is kept
+    assert "pass --force" in capsys.readouterr().err and out.read_text() == "kept"
+    assert expert_curves.main(["--logs", str(tmp_path / "none")]) == 2
+    assert expert_curves.main(["--logs", str(logs), "--block", "0"]) == 2
+
+
 def test_learned_reward_table_rebuilds_from_the_committed_networks(capsys, monkeypatch):
     """results/mujoco/idp_falling/learned_reward.md is what the script makes of the committed nets.pt files."""
     import learned_reward_along_episodes as lr

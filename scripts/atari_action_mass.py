@@ -146,7 +146,8 @@ def main(args: Args) -> int:
     env = ma.make_env(a.game, 0)
     meanings = env.unwrapped.get_action_meanings()
     fire = fires(meanings)
-    seeds = [4_000_000 + args.seed + i for i in range(args.episodes)]
+    episode_seed = lambda i: 4_000_000 + args.seed + i  # noqa: E731
+    seeds = [episode_seed(i) for i in range(args.episodes)]
     make = lambda: ma.Player(a.method, wm, sac, n_actions, a.frame_stack, "cpu")  # noqa: E731
     sampled = [play(make(), env, s, args.max_steps, greedy=False) for s in seeds]
     greedy = [play(make(), env, s, args.max_steps, greedy=True) for s in seeds]
@@ -161,8 +162,7 @@ def main(args: Args) -> int:
             scripted[f"{meanings[top]}, {meanings[twin]} every {k} steps"] = [
                 scripted_score(env, s, args.max_steps, top, twin, k) for s in seeds]
     p_demo = demo_shares(a, n_actions) if args.demos else None
-    marginal = [marginal_game(env, 4_000_000 + args.seed + i, args.max_steps, p_demo)
-                for i in range(args.marginal_games)]
+    marginal = [marginal_game(env, episode_seed(i), args.max_steps, p_demo) for i in range(args.marginal_games)]
     env.close()
     probs = np.concatenate([p.probs for p in sampled])
     cols = dict(sampled_prob_mean=probs.mean(0),

@@ -17,6 +17,9 @@ gradient (prior_grad_norm 0).
 median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of agent steps.
 --episode-table: progress.csv files of meirl_atari.py runs; per --episode-window agent steps, the training
 episodes that ended there (their mean length and return) and the mean learned reward of the logged updates.
+--run-summary: LABEL=EVAL_CSV entries, one per run; per run, the sampled and the greedy evaluations' mean
+over all evaluations, best and last, and the policy entropy of the progress.csv beside it (the same name
+with progress for eval) over the logged rows after --entropy-after agent steps.
 """
 
 from __future__ import annotations
@@ -58,6 +61,12 @@ class Args:
     """progress.csv files of meirl_atari.py runs, tabulated into episode_table.csv"""
     episode_window: int = 20_000
     """agent steps per row of --episode-table"""
+    run_summary: list[str] = dataclasses.field(default_factory=list)
+    """LABEL=EVAL_CSV entries, one per run, summarised into --run-summary-name"""
+    run_summary_name: str = "run_summary.csv"
+    """file name of the --run-summary output inside --out-dir"""
+    entropy_after: int = 90_000
+    """--run-summary's entropy is the mean of the logged rows after this many agent steps"""
     game: str = "SpaceInvaders"
     """game of the --seed-table runs, whose paper rows and expert the figure marks"""
     expert_return: float | None = None
@@ -150,6 +159,31 @@ def plot_seed_curves(a: Args, curves: dict, path: Path) -> None:
 def median(values: list[float]) -> float:
     v = sorted(values)
     return (v[(len(v) - 1) // 2] + v[len(v) // 2]) / 2
+
+
+def progress_beside(eval_csv: Path) -> Path:
+    """run_dir/eval.csv -> run_dir/progress.csv; a committed copy PREFIX_eval.csv -> PREFIX_progress.csv."""
+    stem = eval_csv.name[: -len("eval.csv")] if eval_csv.name.endswith("eval.csv") else None
+    if stem is None:
+        fail(f"{eval_csv} is not an eval.csv")
+    return eval_csv.with_name(stem + "progress.csv")
+
+
+def run_summary(label: str, eval_csv: Path, entropy_after: int) -> dict:
+    """One run's sampled and greedy evaluations (mean over all, best with its step, last) and late entropy."""
+    evals = read_log(eval_csv)
+    if not evals or not evals[-1].get("greedy_return_mean"):
+        fail(f"{eval_csv} holds no evaluation with a greedy return")
+    late = [float(r["entropy"]) for r in read_log(progress_beside(eval_csv))
+            if r.get("entropy") and int(r["global_step"]) > entropy_after]
+    row = dict(run=label, evaluations=len(evals), last_step=int(evals[-1]["global_step"]))
+    for kind, col in (("sampled", "return_mean"), ("greedy", "greedy_return_mean")):
+        v = [(float(r[col]), int(r["global_step"])) for r in evals]
+        best = max(v, key=lambda x: x[0])  # the first of equal bests
+        row.update({f"{kind}_mean": round(sum(x for x, _ in v) / len(v), 1), f"{kind}_best": round(best[0], 1),
+                    f"{kind}_best_step": best[1], f"{kind}_last": round(v[-1][0], 1)})
+    row["entropy_late"] = round(sum(late) / len(late), 2) if late else ""
+    return row
 
 
 def main(a: Args) -> None:
@@ -287,6 +321,19 @@ def main(a: Args) -> None:
         print_table(["log", "agent steps", "episodes", "length mean", "return mean", "learned reward mean"], "llrrrr",
                     [[Path(r["log"]).name, r["steps"], r["episodes"], r["length_mean"], r["return_mean"],
                       r["reward_mean"]] for r in rows])
+    if a.run_summary:
+        rows = []
+        for entry in a.run_summary:
+            label, sep, path = entry.partition("=")
+            if not sep or not label:
+                fail(f"--run-summary entry {entry!r} is not LABEL=EVAL_CSV")
+            rows.append(run_summary(label, Path(path), a.entropy_after))
+        write_csv(out / a.run_summary_name, rows)
+        print_table(["run", "sampled: mean over evaluations", "best", "last", "greedy: mean", "best", "last",
+                     f"entropy after {a.entropy_after // 1000}k"], "lrrrrrrr",
+                    [[r["run"], r["sampled_mean"], f"{r['sampled_best']} ({r['sampled_best_step'] // 1000}k)",
+                      r["sampled_last"], r["greedy_mean"], f"{r['greedy_best']} ({r['greedy_best_step'] // 1000}k)",
+                      r["greedy_last"], f"{r['entropy_late']:.2f}" if r["entropy_late"] != "" else "-"] for r in rows])
     if a.returns:
         paper = paper_rows(ROOT / a.paper_csv)
         manifest_path = ROOT / "experts" / "atari" / "manifest.json"

@@ -118,6 +118,28 @@ def test_atari_entropy_target_table_rebuilds_from_the_committed_logs(tmp_path):
     assert (tmp_path / name).read_text() == (study / name).read_text()
 
 
+def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys):
+    import atari_results
+
+    study = ROOT / "results" / "atari" / "spaceinvaders_100k_entropy"
+    entries = [f"{flag}-seed{s}={study}/SpaceInvaders_{flag}_cnn16_ent043_small_100k_seed{s}_eval.csv"
+               for flag in ("meirl", "cnn-airl") for s in (1, 2, 3)]
+    name = "run_summary_soft_logit.csv"
+    atari_results.main(atari_results.Args(run_summary=entries, run_summary_name=name, out_dir=str(tmp_path)))
+    committed = ROOT / "results" / "atari" / "spaceinvaders_100k_policy_reward" / name
+    assert (tmp_path / name).read_text() == committed.read_text()
+    table = capsys.readouterr().out  # hand-checked against the eval.csv: ten evaluations, 10k-100k
+    assert "| meirl-seed1 | 226.1 | 275.0 (90k) | 242.5 | 320.6 | 482.5 (70k) | 362.0 | 1.16 |" in table
+    assert "| cnn-airl-seed3 | 253.3 | 278.0 (90k) | 254.5 | 221.7 | 385.0 (20k) | 359.0 | 0.60 |" in table
+    no_greedy = tmp_path / "x_eval.csv"
+    no_greedy.write_text("global_step,return_mean\n10000,5\n")
+    for bad in (f"a={no_greedy}", str(no_greedy), f"a={tmp_path / 'missing_eval.csv'}"):
+        with pytest.raises(SystemExit) as e:
+            atari_results.main(atari_results.Args(run_summary=[bad], out_dir=str(tmp_path / "bad")))
+        assert e.value.code == 2 and capsys.readouterr().err.startswith("error: ")
+    assert not (tmp_path / "bad" / "run_summary.csv").exists()
+
+
 def test_expert_table_has_the_paper_column_from_the_repository(capsys):
     import expert_table
 

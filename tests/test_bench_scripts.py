@@ -138,6 +138,10 @@ def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys)
             atari_results.main(atari_results.Args(run_summary=[bad], out_dir=str(tmp_path / "bad")))
         assert e.value.code == 2 and capsys.readouterr().err.startswith("error: ")
     assert not (tmp_path / "bad" / "run_summary.csv").exists()
+    runs = sorted(committed.parent.glob("*_seed*_eval.csv"))  # the --policy-reward f runs, as the README rebuilds them
+    entries = [f"{p.name[: -len('_eval.csv')].replace('_', '-', 1)}={p}" for p in runs]
+    atari_results.main(atari_results.Args(run_summary=entries, run_summary_name="run_summary_f.csv", out_dir=str(tmp_path)))
+    assert runs and (tmp_path / "run_summary_f.csv").read_text() == (committed.parent / "run_summary_f.csv").read_text()
 
 
 def test_expert_table_has_the_paper_column_from_the_repository(capsys):

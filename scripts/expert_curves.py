@@ -83,10 +83,11 @@ def plot(all_curves: dict, out: Path) -> None:
         if key in paper:
             reference_line(ax, paper[key][0], "paper's expert")
             reference_line(ax, 0.9 * paper[key][0], "0.9x the paper's", colour="tab:gray")
-        ax.set_title(f"{key[0]}, noise std {key[1]:g}")
+        ax.set_title(f"{key[0].split('-')[0]}, noise std {key[1]:g}")
         ax.set_xlabel("SAC steps (thousands)")
     axes[0].set_ylabel("return")
-    axes[0].legend(loc="lower right")
+    axes[-1].legend(loc="lower right")
+    fig.tight_layout()
     save(fig, out)
 
 

@@ -163,10 +163,9 @@ def median(values: list[float]) -> float:
 
 def progress_beside(eval_csv: Path) -> Path:
     """run_dir/eval.csv -> run_dir/progress.csv; a committed copy PREFIX_eval.csv -> PREFIX_progress.csv."""
-    stem = eval_csv.name[: -len("eval.csv")] if eval_csv.name.endswith("eval.csv") else None
-    if stem is None:
+    if not eval_csv.name.endswith("eval.csv"):
         fail(f"{eval_csv} is not an eval.csv")
-    return eval_csv.with_name(stem + "progress.csv")
+    return eval_csv.with_name(eval_csv.name[: -len("eval.csv")] + "progress.csv")
 
 
 def run_summary(label: str, eval_csv: Path, entropy_after: int) -> dict:

@@ -93,6 +93,7 @@ def read_log(path: Path) -> list[dict]:
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)  # only once there is something to write
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
@@ -185,14 +186,38 @@ def run_summary(label: str, eval_csv: Path, entropy_after: int) -> dict:
     return row
 
 
+def check_inputs(a: Args) -> None:
+    """Every named input exists before anything is written, so a mistyped path leaves --out-dir as it was."""
+    for d in map(Path, a.throughput):
+        if not (d / "summary.json").exists():
+            fail(f"{d} has no summary.json")
+    for d in map(Path, a.returns):
+        if not (d / "eval.csv").exists() or not (d / "args.json").exists():
+            fail(f"{d} has no eval.csv / args.json")
+    for entry in a.seed_table:
+        method, sep, path = entry.partition("=")
+        if not sep or not Path(path).exists():
+            fail(f"--seed-table entry {entry!r} is not METHOD=EXISTING_EVAL_CSV")
+    for entry in a.run_summary:
+        label, sep, path = entry.partition("=")
+        if not sep or not label:
+            fail(f"--run-summary entry {entry!r} is not LABEL=EVAL_CSV")
+        for log in (Path(path), progress_beside(Path(path))):
+            if not log.exists():
+                fail(f"{log} does not exist")
+    for log in map(Path, a.train_returns + a.disc_bce + a.kl_table + a.episode_table):
+        if not log.exists():
+            fail(f"{log} does not exist")
+    if (ROOT / a.out_dir).exists() and not (ROOT / a.out_dir).is_dir():
+        fail(f"--out-dir {a.out_dir} is a file")
+
+
 def main(a: Args) -> None:
+    check_inputs(a)
     out = ROOT / a.out_dir
-    out.mkdir(parents=True, exist_ok=True)
     if a.throughput:
         rows = []
         for d in map(Path, a.throughput):
-            if not (d / "summary.json").exists():
-                fail(f"{d} has no summary.json")
             s = json.loads((d / "summary.json").read_text())
             rows.append(dict(preset=s["preset"], method=s["method"], device=s["device"], threads=s["threads"],
                              learning_steps=s["learning_steps"], learning_updates=s["learning_updates"],
@@ -206,9 +231,7 @@ def main(a: Args) -> None:
         greedy: dict[str, list[float]] = {}  # last greedy evaluation, where the logs have one
         curves: dict[str, list[list[tuple[int, float]]]] = {}
         for entry in a.seed_table:
-            method, sep, path = entry.partition("=")
-            if not sep or not Path(path).exists():
-                fail(f"--seed-table entry {entry!r} is not METHOD=EXISTING_EVAL_CSV")
+            method, _, path = entry.partition("=")
             with open(path) as f:
                 evals = list(csv.DictReader(f))
             means = [(int(r["global_step"]), float(r["return_mean"])) for r in evals]
@@ -323,9 +346,7 @@ def main(a: Args) -> None:
     if a.run_summary:
         rows = []
         for entry in a.run_summary:
-            label, sep, path = entry.partition("=")
-            if not sep or not label:
-                fail(f"--run-summary entry {entry!r} is not LABEL=EVAL_CSV")
+            label, _, path = entry.partition("=")
             rows.append(run_summary(label, Path(path), a.entropy_after))
         write_csv(out / a.run_summary_name, rows)
         print_table(["run", "sampled: mean over evaluations", "best", "last", "greedy: mean", "best", "last",
@@ -345,8 +366,6 @@ def main(a: Args) -> None:
                              frames=m["frames"], mean=round(m["return_mean"], 1), std=round(m["return_std"], 1),
                              episodes=len(m["returns"]), paper_mean=p[0], paper_std=p[1], paper_frames=p[2]))
         for d in map(Path, a.returns):
-            if not (d / "eval.csv").exists() or not (d / "args.json").exists():
-                fail(f"{d} has no eval.csv / args.json")
             args = json.loads((d / "args.json").read_text())
             with open(d / "eval.csv") as f:
                 evals = list(csv.DictReader(f))

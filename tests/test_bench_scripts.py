@@ -133,11 +133,12 @@ def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys)
     assert "| cnn-airl-seed3 | 253.3 | 278.0 (90k) | 254.5 | 221.7 | 385.0 (20k) | 359.0 | 0.60 |" in table
     no_greedy = tmp_path / "x_eval.csv"
     no_greedy.write_text("global_step,return_mean\n10000,5\n")
+    (tmp_path / "x_progress.csv").write_text("global_step,entropy\n10000,1.0\n")
     for bad in (f"a={no_greedy}", str(no_greedy), f"a={tmp_path / 'missing_eval.csv'}"):
         with pytest.raises(SystemExit) as e:
             atari_results.main(atari_results.Args(run_summary=[bad], out_dir=str(tmp_path / "bad")))
         assert e.value.code == 2 and capsys.readouterr().err.startswith("error: ")
-    assert not (tmp_path / "bad" / "run_summary.csv").exists()
+    assert not (tmp_path / "bad").exists()
     runs = sorted(committed.parent.glob("*_seed*_eval.csv"))  # the --policy-reward f runs, as the README rebuilds them
     entries = [f"{p.name[: -len('_eval.csv')].replace('_', '-', 1)}={p}" for p in runs]
     atari_results.main(atari_results.Args(run_summary=entries, run_summary_name="run_summary_f.csv", out_dir=str(tmp_path)))

@@ -627,4 +627,4 @@ def test_results_collector_refuses_a_missing_log(tmp_path, capsys, flag):
     with pytest.raises(SystemExit) as e:
         atari_results.main(atari_results.Args(**{flag: [str(tmp_path / "nope.csv")]}, out_dir=str(tmp_path / "res")))
     assert e.value.code == 2 and capsys.readouterr().err == f"error: {tmp_path / 'nope.csv'} does not exist\n"
-    assert not (tmp_path / "res").exists() or not any((tmp_path / "res").iterdir())
+    assert not (tmp_path / "res").exists()

@@ -84,7 +84,7 @@ PRESETS = {
     "small": dict(cnn_multiplier=4, dense_units=128, recurrent_size=128, hidden_size=128,
                   stochastic_size=16, discrete_size=16, mlp_layers=2, batch_size=4,
                   sequence_length=16, total_timesteps=100_000, learning_starts=2_000, train_every=16,
-                  buffer_size=100_000, eval_every=10_000, eval_episodes=5, checkpoint_every=10_000),
+                  buffer_size=100_000, eval_every=10_000, eval_episodes=10, checkpoint_every=10_000),
     "tiny": dict(cnn_multiplier=2, dense_units=16, recurrent_size=16, hidden_size=16,
                  stochastic_size=4, discrete_size=4, mlp_layers=1, batch_size=2,
                  sequence_length=6, total_timesteps=48, learning_starts=16, train_every=8,

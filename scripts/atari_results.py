@@ -65,6 +65,8 @@ class Args:
     """LABEL=EVAL_CSV entries, one per run, summarised into --run-summary-name"""
     run_summary_name: str = "run_summary.csv"
     """file name of the --run-summary output inside --out-dir"""
+    best_at_games: int = 0
+    """with --run-summary, also the best sampled evaluation on this many games per evaluation (0: off)"""
     entropy_after: int = 90_000
     """--run-summary's entropy is the mean of the logged rows after this many agent steps"""
     game: str = "SpaceInvaders"
@@ -169,7 +171,18 @@ def progress_beside(eval_csv: Path) -> Path:
     return eval_csv.with_name(eval_csv.name[: -len("eval.csv")] + "progress.csv")
 
 
-def run_summary(label: str, eval_csv: Path, entropy_after: int) -> dict:
+def best_at_games(games: list[list[float]], n: int) -> float:
+    """The best evaluation of a run had each evaluation played n games. The max over evaluations of noisier
+    means is higher, so runs evaluated on different numbers of games compare only at the same n: each
+    evaluation's logged games are cut into consecutive blocks of n (each block is a real n-game
+    evaluation), the best over evaluations is taken per block, and the blocks' bests are averaged."""
+    blocks = min(len(g) for g in games) // n
+    if blocks == 0:
+        fail(f"an evaluation holds fewer than {n} games")
+    return sum(max(sum(g[b * n:(b + 1) * n]) / n for g in games) for b in range(blocks)) / blocks
+
+
+def run_summary(label: str, eval_csv: Path, entropy_after: int, best_at: int = 0) -> dict:
     """One run's sampled and greedy evaluations (mean over all, best with its step, last) and late entropy."""
     evals = read_log(eval_csv)
     if not evals or not evals[-1].get("greedy_return_mean"):
@@ -183,6 +196,10 @@ def run_summary(label: str, eval_csv: Path, entropy_after: int) -> dict:
         row.update({f"{kind}_mean": round(sum(x for x, _ in v) / len(v), 1), f"{kind}_best": round(best[0], 1),
                     f"{kind}_best_step": best[1], f"{kind}_last": round(v[-1][0], 1)})
     row["entropy_late"] = round(sum(late) / len(late), 2) if late else ""
+    if best_at:
+        row["games_per_evaluation"] = " ".join(sorted({str(len(r["returns"].split())) for r in evals}))
+        row[f"sampled_best_at_{best_at}_games"] = round(
+            best_at_games([[float(x) for x in r["returns"].split()] for r in evals], best_at), 1)
     return row
 
 
@@ -208,6 +225,8 @@ def check_inputs(a: Args) -> None:
     for log in map(Path, a.train_returns + a.disc_bce + a.kl_table + a.episode_table):
         if not log.exists():
             fail(f"{log} does not exist")
+    if a.best_at_games < 0:
+        fail(f"--best-at-games must be >= 0, got {a.best_at_games}")
     if (ROOT / a.out_dir).exists() and not (ROOT / a.out_dir).is_dir():
         fail(f"--out-dir {a.out_dir} is a file")
 
@@ -347,13 +366,17 @@ def main(a: Args) -> None:
         rows = []
         for entry in a.run_summary:
             label, _, path = entry.partition("=")
-            rows.append(run_summary(label, Path(path), a.entropy_after))
+            rows.append(run_summary(label, Path(path), a.entropy_after, a.best_at_games))
         write_csv(out / a.run_summary_name, rows)
+        at_n = f"sampled_best_at_{a.best_at_games}_games"
         print_table(["run", "sampled: mean over evaluations", "best", "last", "greedy: mean", "best", "last",
-                     f"entropy after {a.entropy_after // 1000}k"], "lrrrrrrr",
+                     f"entropy after {a.entropy_after // 1000}k"]
+                    + (["games per evaluation", f"sampled best at {a.best_at_games} games"] if a.best_at_games else []),
+                    "lrrrrrrr" + ("rr" if a.best_at_games else ""),
                     [[r["run"], r["sampled_mean"], f"{r['sampled_best']} ({r['sampled_best_step'] // 1000}k)",
                       r["sampled_last"], r["greedy_mean"], f"{r['greedy_best']} ({r['greedy_best_step'] // 1000}k)",
-                      r["greedy_last"], f"{r['entropy_late']:.2f}" if r["entropy_late"] != "" else "-"] for r in rows])
+                      r["greedy_last"], f"{r['entropy_late']:.2f}" if r["entropy_late"] != "" else "-"]
+                     + ([r["games_per_evaluation"], r[at_n]] if a.best_at_games else []) for r in rows])
     if a.returns:
         paper = paper_rows(ROOT / a.paper_csv)
         manifest_path = ROOT / "experts" / "atari" / "manifest.json"

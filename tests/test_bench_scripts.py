@@ -361,3 +361,19 @@ def test_step_breakdown_rejects_a_negative_profile_size(capsys):
 
     assert step_breakdown.main(["--torch-profile", "-1"]) == 2
     assert capsys.readouterr().err.startswith("error: --torch-profile")
+
+
+def test_best_at_games_cuts_each_evaluation_into_real_games_blocks(tmp_path, capsys):
+    import atari_results
+
+    games = [[100, 300, 0, 0], [200, 200, 100, 100]]  # two evaluations of four games
+    assert atari_results.best_at_games(games, 4) == 150  # the plain best: means 100 and 150
+    assert atari_results.best_at_games(games, 2) == 150  # blocks' bests 200 (either) and 100, averaged
+    assert atari_results.best_at_games(games, 1) == 175  # per game: 200, 300, 100, 100
+    assert atari_results.best_at_games(games, 3) == pytest.approx(500 / 3)  # one block: 133.3, 166.7
+    with pytest.raises(SystemExit) as e:
+        atari_results.best_at_games(games, 5)
+    assert e.value.code == 2 and capsys.readouterr().err.startswith("error: ")
+    with pytest.raises(SystemExit) as e:
+        atari_results.main(atari_results.Args(best_at_games=-1, out_dir=str(tmp_path / "bad")))
+    assert e.value.code == 2 and not (tmp_path / "bad").exists()

@@ -125,12 +125,13 @@ def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys)
     entries = [f"{flag}-seed{s}={study}/SpaceInvaders_{flag}_cnn16_ent043_small_100k_seed{s}_eval.csv"
                for flag in ("meirl", "cnn-airl") for s in (1, 2, 3)]
     name = "run_summary_soft_logit.csv"
-    atari_results.main(atari_results.Args(run_summary=entries, run_summary_name=name, out_dir=str(tmp_path)))
+    atari_results.main(atari_results.Args(run_summary=entries, run_summary_name=name, best_at_games=5,
+                                          out_dir=str(tmp_path)))
     committed = ROOT / "results" / "atari" / "spaceinvaders_100k_policy_reward" / name
     assert (tmp_path / name).read_text() == committed.read_text()
     table = capsys.readouterr().out  # hand-checked against the eval.csv: ten evaluations, 10k-100k
-    assert "| meirl-seed1 | 226.1 | 275.0 (90k) | 242.5 | 320.6 | 482.5 (70k) | 362.0 | 1.16 |" in table
-    assert "| cnn-airl-seed3 | 253.3 | 278.0 (90k) | 254.5 | 221.7 | 385.0 (20k) | 359.0 | 0.60 |" in table
+    assert "| meirl-seed1 | 226.1 | 275.0 (90k) | 242.5 | 320.6 | 482.5 (70k) | 362.0 | 1.16 | 10 | 318.0 |" in table
+    assert "| cnn-airl-seed3 | 253.3 | 278.0 (90k) | 254.5 | 221.7 | 385.0 (20k) | 359.0 | 0.60 | 10 | 331.5 |" in table
     no_greedy = tmp_path / "x_eval.csv"
     no_greedy.write_text("global_step,return_mean\n10000,5\n")
     (tmp_path / "x_progress.csv").write_text("global_step,entropy\n10000,1.0\n")
@@ -141,7 +142,8 @@ def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys)
     assert not (tmp_path / "bad").exists()
     runs = sorted(committed.parent.glob("*_seed*_eval.csv"))  # the --policy-reward f runs, as the README rebuilds them
     entries = [f"{p.name[: -len('_eval.csv')].replace('_', '-', 1)}={p}" for p in runs]
-    atari_results.main(atari_results.Args(run_summary=entries, run_summary_name="run_summary_f.csv", out_dir=str(tmp_path)))
+    atari_results.main(atari_results.Args(run_summary=entries, run_summary_name="run_summary_f.csv", best_at_games=5,
+                                          out_dir=str(tmp_path)))
     assert runs and (tmp_path / "run_summary_f.csv").read_text() == (committed.parent / "run_summary_f.csv").read_text()
 
 

@@ -197,9 +197,9 @@ def run_summary(label: str, eval_csv: Path, entropy_after: int, best_at: int = 0
                     f"{kind}_best_step": best[1], f"{kind}_last": round(v[-1][0], 1)})
     row["entropy_late"] = round(sum(late) / len(late), 2) if late else ""
     if best_at:
-        row["games_per_evaluation"] = " ".join(sorted({str(len(r["returns"].split())) for r in evals}))
-        row[f"sampled_best_at_{best_at}_games"] = round(
-            best_at_games([[float(x) for x in r["returns"].split()] for r in evals], best_at), 1)
+        games = [[float(x) for x in r["returns"].split()] for r in evals]
+        row["games_per_evaluation"] = " ".join(sorted({str(len(g)) for g in games}))
+        row[f"sampled_best_at_{best_at}_games"] = round(best_at_games(games, best_at), 1)
     return row
 
 
@@ -368,15 +368,14 @@ def main(a: Args) -> None:
             label, _, path = entry.partition("=")
             rows.append(run_summary(label, Path(path), a.entropy_after, a.best_at_games))
         write_csv(out / a.run_summary_name, rows)
-        at_n = f"sampled_best_at_{a.best_at_games}_games"
+        extra = ["games_per_evaluation", f"sampled_best_at_{a.best_at_games}_games"] if a.best_at_games else []
         print_table(["run", "sampled: mean over evaluations", "best", "last", "greedy: mean", "best", "last",
-                     f"entropy after {a.entropy_after // 1000}k"]
-                    + (["games per evaluation", f"sampled best at {a.best_at_games} games"] if a.best_at_games else []),
-                    "lrrrrrrr" + ("rr" if a.best_at_games else ""),
+                     f"entropy after {a.entropy_after // 1000}k"] + [c.replace("_", " ") for c in extra],
+                    "lrrrrrrr" + "r" * len(extra),
                     [[r["run"], r["sampled_mean"], f"{r['sampled_best']} ({r['sampled_best_step'] // 1000}k)",
                       r["sampled_last"], r["greedy_mean"], f"{r['greedy_best']} ({r['greedy_best_step'] // 1000}k)",
                       r["greedy_last"], f"{r['entropy_late']:.2f}" if r["entropy_late"] != "" else "-"]
-                     + ([r["games_per_evaluation"], r[at_n]] if a.best_at_games else []) for r in rows])
+                     + [r[c] for c in extra] for r in rows])
     if a.returns:
         paper = paper_rows(ROOT / a.paper_csv)
         manifest_path = ROOT / "experts" / "atari" / "manifest.json"

@@ -71,6 +71,7 @@ Method = Literal["meirl", "cnn-airl"]
 Preset = Literal["paper", "small", "tiny"]
 PolicyReward = Literal["soft-logit", "logit", "f"]
 DiscNegatives = Literal["policy-actions", "replay"]
+RewardNorm = Literal["none", "running"]
 
 # Sizes per preset. "paper" is the RSSM table (Supplementary, "RSSM hyper-parameters for Atari
 # experiments") with Dreamer-v2's Atari batch 16 x 50 and the Atari100k budget of 100k agent steps
@@ -180,6 +181,8 @@ class Args:
     """Monte-Carlo samples of z' ~ prior for E_RSSM[phi(z')]"""
     policy_reward: PolicyReward = "soft-logit"
     """policy reward: soft-logit (f at SAC temperature alpha + 1), logit (f - log pi per pair) or f"""
+    reward_norm: RewardNorm = "none"
+    """policy reward normalisation: none, or running (minus a running mean, over a running std; imitation's)"""
     disc_negatives: DiscNegatives = "policy-actions"
     """discriminator negatives: replay states with actions of the current pi, or the stored replay actions"""
     wm_updates: int = 1
@@ -195,7 +198,7 @@ class Args:
 # ---------------------------------------------------------------- small helpers
 # the choice fields; a value outside them reaches resolve() only from Python, tyro refuses it on the command line
 CHOICES = {"game": Game, "method": Method, "preset": Preset, "policy_reward": PolicyReward,
-           "disc_negatives": DiscNegatives}
+           "disc_negatives": DiscNegatives, "reward_norm": RewardNorm}
 
 
 def resolve(args: Args) -> Args:
@@ -690,6 +693,29 @@ def discriminator_loss(logit_expert, logit_policy):
             + F.binary_cross_entropy_with_logits(logit_policy, torch.zeros_like(logit_policy)))
 
 
+class RunningNorm(nn.Module):
+    """(x - mean) / sqrt(var + eps) with the mean and variance of every value seen so far, updated by
+    batch (Chan et al.'s parallel update); the default output normalisation of imitation's AIRL reward."""
+
+    def __init__(self, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(()))
+        self.register_buffer("var", torch.ones(()))
+        self.register_buffer("count", torch.zeros(()))
+
+    def update(self, x: torch.Tensor) -> None:
+        n, m, v = x.numel(), x.mean(), x.var(unbiased=False)
+        total = self.count + n
+        delta = m - self.mean
+        self.var.copy_((self.var * self.count + v * n + delta ** 2 * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / torch.sqrt(self.var + self.eps)
+
+
 class LatentShaping(nn.Module):
     """R_theta(s, a) (one output per action) and phi_theta(s) on latent features s = (h, z)."""
 
@@ -909,6 +935,9 @@ def main(args: Args) -> None:
     actor_opt = torch.optim.Adam(sac.actor_params(), lr=args.policy_lr)
     alpha_opt = torch.optim.Adam([sac.log_alpha], lr=args.q_lr)
     modules = dict(disc=disc, sac=sac, disc_opt=disc_opt, q_opt=q_opt, actor_opt=actor_opt, alpha_opt=alpha_opt)
+    reward_norm = RunningNorm().to(dev) if args.reward_norm == "running" else None
+    if reward_norm is not None:
+        modules.update(reward_norm=reward_norm)
     if wm is not None:
         modules.update(wm=wm, wm_opt=wm_opt)
     buffer = SequenceBuffer(args.buffer_size)
@@ -1013,7 +1042,11 @@ def main(args: Args) -> None:
         # policy reward from the updated discriminator
         with torch.no_grad():
             f_p = f_of(pol)
-            reward = airl_logit(f_p, logpi_p) if args.policy_reward == "logit" else f_p
+            raw_reward = airl_logit(f_p, logpi_p) if args.policy_reward == "logit" else f_p
+            reward = raw_reward
+            if reward_norm is not None:
+                reward_norm.update(raw_reward)
+                reward = reward_norm(raw_reward)
         q_loss, actor_loss, alpha_loss, entropy = sac_losses(sac, s, pol["a"], reward, s_next, pol["done"],
                                                              args.gamma, target_entropy,
                                                              1.0 if args.policy_reward == "soft-logit" else 0.0)
@@ -1028,7 +1061,7 @@ def main(args: Args) -> None:
         alpha_opt.step()
         sac.soft_update(args.tau)
         m.update(disc_loss=d_loss.item(), q_loss=q_loss.item(), actor_loss=actor_loss.item(),
-                 entropy=entropy.item(), alpha=sac.log_alpha.exp().item(), reward_mean=reward.mean().item())
+                 entropy=entropy.item(), alpha=sac.log_alpha.exp().item(), reward_mean=raw_reward.mean().item())
         return m
 
     # ---- main loop

@@ -164,3 +164,31 @@ def test_an_unwritable_run_dir_is_refused_before_any_work(tmp_path, capsys):
     err = one_line_error(capsys, base_argv(tmp_path) + ["--run-dir", str(blocker / "run")])
     assert "--run-dir" in err and "is a file" in err, err
     assert blocker.read_text() == "keep\n"
+
+
+def test_running_norm_matches_the_statistics_of_everything_seen():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(-5.0 + 3.0 * i, 1.0, size=n).astype(np.float32) for i, n in enumerate((7, 64, 1, 200))]
+    norm = ma.RunningNorm()
+    for b in batches:
+        norm.update(torch.as_tensor(b))
+    seen = np.concatenate(batches)
+    assert abs(norm.mean.item() - seen.mean()) < 1e-4 and abs(norm.var.item() - seen.var()) < 1e-3
+    x = torch.tensor([-5.0, 1.0])
+    expected = (x.numpy() - seen.mean()) / np.sqrt(seen.var() + 1e-5)
+    np.testing.assert_allclose(norm(x).numpy(), expected, rtol=1e-4)
+    # planted: pooling the batches' own variances misses the spread between their means
+    pooled = sum(b.var() * len(b) for b in batches) / len(seen)
+    assert abs(pooled - seen.var()) > 1.0
+
+
+def test_reward_norm_is_checkpointed_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24, reward_norm="running", policy_reward="f")) == 0
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["reward_norm"]["count"].item() > 0 and ck["args"]["reward_norm"] == "running"
+    assert ma.cli(base_argv(tmp_path, total_timesteps=48, reward_norm="running", policy_reward="f") + ["--resume"]) == 0
+    after = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert after["reward_norm"]["count"].item() > ck["reward_norm"]["count"].item()
+    # changing the normalisation on resume is refused: its state belongs to the run
+    assert ma.cli(base_argv(tmp_path, total_timesteps=56) + ["--resume"]) == 2

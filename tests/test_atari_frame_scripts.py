@@ -150,3 +150,33 @@ def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys)
     assert mass.cli(["--run-dir", str(run), "--out", str(tmp_path / "m2.csv"), "--release-every", "1"]) == 2
     assert mass.cli(["--run-dir", str(run), "--out", str(tmp_path / "m2.csv"), "--marginal-games", "2"]) == 2
     assert capsys.readouterr().err.count("\n") == 3 and not (tmp_path / "m2.csv").exists()
+
+
+def test_critic_loss_scale_against_hand_values_and_planted_mistakes(tmp_path, capsys):
+    critic = load_script("atari_critic_loss")
+    log = tmp_path / "run" / "progress.csv"
+    log.parent.mkdir()
+    # q_loss = reward^2 exactly: corr(log q, log |r|) = 1; the row at step 100 (before --after-step) and the
+    # row without a q_loss (an episode-only row) are left out
+    rows = ["global_step,q_loss,reward_mean", "100,999.0,-1.0", "300,1.0,-1.0", "400,4.0,-2.0", "500,16.0,-4.0",
+            "600,,"]
+    log.write_text("\n".join(rows) + "\n")
+    q, r = critic.scale_rows(log, after_step=200)
+    assert q.tolist() == [1.0, 4.0, 16.0] and r.tolist() == [1.0, 2.0, 4.0]
+    s = critic.summarise(q, r)
+    assert s["rows"] == 3 and s["q_loss_median"] == 4.0 and s["q_loss_max"] == 16.0
+    assert np.isclose(s["abs_reward_mean"], 7 / 3) and np.isclose(s["corr_log_q_log_reward"], 1.0)
+    out = tmp_path / "scale.csv"
+    assert critic.cli(["--progress", str(log), "--after-step", "200", "--out", str(out)]) == 0
+    assert out.read_text().splitlines()[1] == "run/progress.csv,3,4,16,2.33333,1"
+    # planted mistakes: an existing --out is kept, a CSV of another script and too few rows are refused
+    before = out.read_bytes()
+    other = tmp_path / "eval.csv"
+    other.write_text("global_step,episode_return\n100,5.0\n")
+    capsys.readouterr()
+    for argv in (["--progress", str(log), "--after-step", "200", "--out", str(out)],
+                 ["--progress", str(other)], ["--progress", str(log), "--after-step", "400"],
+                 ["--progress", str(tmp_path / "nope.csv")]):
+        assert critic.cli(argv) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert out.read_bytes() == before

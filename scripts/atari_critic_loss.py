@@ -23,6 +23,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+from atari_results import write_csv  # noqa: E402
 from runfiles import UsageError, run_cli  # noqa: E402
 
 COLUMNS = ("q_loss", "reward_mean")
@@ -81,12 +83,8 @@ def main(a: Args) -> int:
         print(f"{row['file'][-70:]:70s} q_loss median {row['q_loss_median']:7.1f} max {row['q_loss_max']:7.0f}"
               f"  mean |r| {row['abs_reward_mean']:6.2f}  corr {row['corr_log_q_log_reward']:5.2f}")
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with open(out, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows({k: (f"{v:.6g}" if isinstance(v, float) and math.isfinite(v) else v) for k, v in row.items()}
-                        for row in rows)
+        write_csv(out, [{k: (f"{v:.6g}" if isinstance(v, float) and math.isfinite(v) else v) for k, v in row.items()}
+                        for row in rows])
     return 0
 
 

@@ -17,8 +17,9 @@ and expert demos). Its filtered posterior state s_t = (h_t, z_t) is the state of
 
 i.e. the expectation over the next state is taken under the RSSM prior (the learned transition
 model), never the single observed next frame. D = exp(f) / (exp(f) + pi(a|s)) (paper Eq.
-"discriminator"), trained by cross-entropy (expert = 1, policy = 0); the policy reward is
-log D - log(1 - D) = f - log pi(a|s).
+"discriminator"), trained by cross-entropy (expert = 1, policy = 0); the paper's policy reward is
+log D - log(1 - D) = f - log pi(a|s). SAC adds the entropy -alpha log pi itself, so ME-IRL gives SAC
+f alone (--policy-reward f) and counts the entropy once; CNN-AIRL keeps f at temperature alpha + 1.
 
 Policy optimisation: discrete SAC (Christodoulou 2019, CleanRL `sac_atari.py`) on the detached
 latent features, with the expectation over actions taken exactly (categorical actor). Why: the
@@ -179,8 +180,8 @@ class Args:
     """SAC target entropy as a fraction of log|A| (CleanRL sac_atari: 0.89)"""
     num_prior_samples: int = 8
     """Monte-Carlo samples of z' ~ prior for E_RSSM[phi(z')]"""
-    policy_reward: PolicyReward = "soft-logit"
-    """policy reward: soft-logit (f at SAC temperature alpha + 1), logit (f - log pi per pair) or f"""
+    policy_reward: PolicyReward | None = None
+    """f, soft-logit (f at temperature alpha + 1) or logit (f - log pi); unset: f for meirl, soft-logit for cnn-airl"""
     reward_norm: RewardNorm = "none"
     """policy reward normalisation: none, or running (minus a running mean, over a running std; imitation's)"""
     disc_negatives: DiscNegatives = "policy-actions"
@@ -201,7 +202,14 @@ CHOICES = {"game": Game, "method": Method, "preset": Preset, "policy_reward": Po
            "disc_negatives": DiscNegatives, "reward_norm": RewardNorm}
 
 
+# each method's own policy reward: f counts SAC's entropy once, while CNN-AIRL's larger rewards saturate its
+# policy without soft-logit's fixed temperature of 1 (docs/meirl_atari.md, "Does the policy see the game?")
+DEFAULT_POLICY_REWARD = {"meirl": "f", "cnn-airl": "soft-logit"}
+
+
 def resolve(args: Args) -> Args:
+    if args.policy_reward is None:
+        args = dataclasses.replace(args, policy_reward=DEFAULT_POLICY_REWARD.get(args.method))
     for name, kind in CHOICES.items():
         if getattr(args, name) not in get_args(kind):
             raise UsageError(f"unknown --{name.replace('_', '-')} {getattr(args, name)!r}; "

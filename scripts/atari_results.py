@@ -66,7 +66,7 @@ class Args:
     run_summary_name: str = "run_summary.csv"
     """file name of the --run-summary output inside --out-dir"""
     best_at_games: int = 0
-    """with --run-summary, also the best sampled evaluation on this many games per evaluation (0: off)"""
+    """with --run-summary or --seed-table, also the best sampled evaluation at this many games per evaluation (0: off)"""
     entropy_after: int = 90_000
     """--run-summary's entropy is the mean of the logged rows after this many agent steps"""
     game: str = "SpaceInvaders"
@@ -248,6 +248,7 @@ def main(a: Args) -> None:
     if a.seed_table:
         runs: dict[str, list[tuple[float, float, int]]] = {}
         greedy: dict[str, list[float]] = {}  # last greedy evaluation, where the logs have one
+        bests: dict[str, list[float]] = {}  # best sampled evaluation at --best-at-games games
         curves: dict[str, list[list[tuple[int, float]]]] = {}
         for entry in a.seed_table:
             method, _, path = entry.partition("=")
@@ -259,6 +260,9 @@ def main(a: Args) -> None:
             if len(means) < 3:
                 fail(f"{path} holds fewer than 3 evaluations")
             runs.setdefault(method, []).append((means[-1][1], sum(m for _, m in means[-3:]) / 3, means[-1][0]))
+            if a.best_at_games:
+                games = [[float(x) for x in r["returns"].split()] for r in evals]
+                bests.setdefault(method, []).append(best_at_games(games, a.best_at_games))
             curves.setdefault(method, []).append(means)
         rows = []
         for method, rs in runs.items():
@@ -278,15 +282,22 @@ def main(a: Args) -> None:
                 g = greedy[method]
                 rows[-1].update(greedy_last_mean=ms(g)[0], greedy_last_std_over_runs=ms(g)[1],
                                 greedy_last_per_run=" ".join(f"{x:g}" for x in g))
+            if a.best_at_games:
+                b, n = bests[method], a.best_at_games
+                rows[-1].update({f"best_at_{n}_games_mean": ms(b)[0], f"best_at_{n}_games_std_over_runs": ms(b)[1],
+                                 f"best_at_{n}_games_per_run": " ".join(f"{x:.1f}" for x in b)})
         write_csv(out / a.seed_table_name, rows)
-        with_greedy = "greedy_last_mean" in rows[0]
+        with_greedy, n = "greedy_last_mean" in rows[0], a.best_at_games
         print_table(["method", "runs", "last evaluation (mean +- std over runs)", "mean of the last three",
-                     "per run (last)"] + (["greedy, last evaluation", "greedy per run"] if with_greedy else []),
-                    "lrrrl" + ("rl" if with_greedy else ""),
+                     "per run (last)"] + (["greedy, last evaluation", "greedy per run"] if with_greedy else [])
+                    + ([f"best at {n} games", "per run (best)"] if n else []),
+                    "lrrrl" + ("rl" if with_greedy else "") + ("rl" if n else ""),
                     [[r["method"], r["runs"], f"{r['last_mean']} +- {r['last_std_over_runs']}",
                       f"{r['last_three_mean']} +- {r['last_three_std_over_runs']}", r["last_per_run"]]
                      + ([f"{r['greedy_last_mean']} +- {r['greedy_last_std_over_runs']}", r["greedy_last_per_run"]]
-                        if with_greedy else []) for r in rows])
+                        if with_greedy else [])
+                     + ([f"{r[f'best_at_{n}_games_mean']} +- {r[f'best_at_{n}_games_std_over_runs']}",
+                         r[f"best_at_{n}_games_per_run"]] if n else []) for r in rows])
         plot_seed_curves(a, curves, out / (Path(a.seed_table_name).stem + ".png"))
     if a.train_returns:
         rows = []

@@ -112,6 +112,15 @@ def test_a_checkpoint_with_the_old_reward_flag_name_resumes(tmp_path, capsys):
                                                                              "num_expert_trajs": 3}
 
 
+def test_an_meirl_run_started_at_soft_logit_resumes_only_when_soft_logit_is_named(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert ma.cli(base_argv(tmp_path, total_timesteps=24, policy_reward="soft-logit")) == 0
+    before = (run / "checkpoint.pt").read_bytes()
+    assert "--policy-reward" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
+    assert (run / "checkpoint.pt").read_bytes() == before  # the refused resume changed nothing
+    assert ma.cli(base_argv(tmp_path, total_timesteps=32, policy_reward="soft-logit") + ["--resume"]) == 0
+
+
 def test_meaningless_numbers_are_refused(tmp_path, capsys):
     for flag, value in (("eval_episodes", 0), ("eval_max_steps", 0), ("num_prior_samples", 0), ("gamma", 1.5),
                         ("target_entropy_scale", -0.1), ("wm_lr", "nan"), ("free_nats", -1), ("seed", -1)):

@@ -346,6 +346,20 @@ def test_smoke_run(tmp_path, method):
     assert "tiny" in (tmp_path / "res" / "throughput.csv").read_text()
 
 
+@pytest.mark.parametrize("method, default", [("meirl", "f"), ("cnn-airl", "soft-logit")])
+def test_each_method_has_its_own_policy_reward_unless_one_is_named(tmp_path, method, default):
+    assert tiny_args(method=method).policy_reward == default
+    assert tiny_args(method=method, policy_reward="logit").policy_reward == "logit"
+    demos = write_demos(tmp_path / "demos")
+    run = tmp_path / "run"
+    assert ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(run), "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32"]) == 0
+    assert json.loads((run / "args.json").read_text())["policy_reward"] == default
+    assert ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(run), "--eval-max-steps", "10", "--total-timesteps", "48", "--eval-every", "32",
+                   "--resume"]) == 0  # a run at its default resumes at its default
+
+
 @pytest.mark.parametrize("flags", [["--policy-reward", "logit", "--disc-negatives", "replay"], ["--policy-reward", "f"]])
 def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     demos = write_demos(tmp_path / "demos")
@@ -595,6 +609,22 @@ def test_results_collector_seed_table(tmp_path):
     assert row[:7] == ["A", "2", "40", "300.0", "100.0", "233.3", "66.7"]
     with pytest.raises(SystemExit):
         atari_results.main(atari_results.Args(seed_table=[paths[0].partition("=")[2]], out_dir=str(tmp_path / "res")))
+
+
+def test_results_collector_seed_table_gives_the_best_evaluation_at_n_games(tmp_path):
+    paths = []
+    for i, evals in enumerate([["100 300 100 100", "200 200 0 0", "0 0 0 0"], ["50 50 50 50", "0 0 10 10", "0 0 0 0"]]):
+        p = tmp_path / f"b{i}.csv"
+        p.write_text("global_step,return_mean,returns\n" + "".join(
+            f"{(k + 1) * 10},{sum(map(float, g.split())) / 4},{g}\n" for k, g in enumerate(evals)))
+        paths.append(f"A={p}")
+    atari_results.main(atari_results.Args(seed_table=paths, best_at_games=2, out_dir=str(tmp_path / "res")))
+    row = next(csv.DictReader(open(tmp_path / "res" / "seed_table.csv")))
+    # run 0: blocks' bests 200 and 100 -> 150; run 1: 50 and 50 -> 50
+    assert row["best_at_2_games_per_run"] == "150.0 50.0"
+    assert (row["best_at_2_games_mean"], row["best_at_2_games_std_over_runs"]) == ("100.0", "50.0")
+    atari_results.main(atari_results.Args(seed_table=paths, out_dir=str(tmp_path / "res0")))
+    assert "best_at" not in (tmp_path / "res0" / "seed_table.csv").read_text()  # off by default
 
 
 def test_results_collector_seed_table_reports_greedy_evaluations_where_logged(tmp_path):

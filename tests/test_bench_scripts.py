@@ -147,6 +147,32 @@ def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys)
     assert runs and (tmp_path / "run_summary_f.csv").read_text() == (committed.parent / "run_summary_f.csv").read_text()
 
 
+def test_atari_per_method_default_tables_rebuild_and_match_the_readme(tmp_path):
+    import atari_results
+
+    atari = ROOT / "results" / "atari"
+    study = atari / "spaceinvaders_100k_per_method_default"
+    cnn_airl_123 = atari / "spaceinvaders_100k_entropy" / "SpaceInvaders_cnn-airl_cnn16_ent043_small_100k"
+    runs = []  # (method, seed, eval.csv), in the order of the folder's rebuild command
+    for s in range(1, 9):
+        if s <= 3:
+            runs += [("ME-IRL", s, atari / "spaceinvaders_100k_policy_reward" / f"meirl_seed{s}_eval.csv"),
+                     ("CNN-AIRL", s, Path(f"{cnn_airl_123}_seed{s}_eval.csv"))]
+        else:
+            folder = atari / "spaceinvaders_100k_held_out_seeds" if s <= 6 else study
+            runs += [("ME-IRL", s, folder / f"meirl_seed{s}_eval.csv"), ("CNN-AIRL", s, folder / f"cnn-airl_seed{s}_eval.csv")]
+    atari_results.main(atari_results.Args(run_summary=[f"{m}-seed{s}={p}" for m, s, p in runs], best_at_games=5,
+                                          seed_table=[f"{m}={p}" for m, _, p in runs], out_dir=str(tmp_path)))
+    for name in ("run_summary.csv", "seed_table.csv"):
+        assert (tmp_path / name).read_text() == (study / name).read_text(), name
+    table = {r["method"]: r for r in csv.DictReader(open(study / "seed_table.csv"))}
+    readme = (ROOT / "README.md").read_text()
+    for method, r in table.items():  # the README's Atari row of each method holds the table's figures
+        row = next(line for line in readme.splitlines() if line.startswith(f"| {method} (") and "| 1-8 |" in line)
+        for key in ("last", "greedy_last", "best_at_5_games"):
+            assert f"{r[key + '_mean']} +- {r[key + '_std_over_runs']}" in row, (method, key)
+
+
 def test_expert_table_has_the_paper_column_from_the_repository(capsys):
     import expert_table
 

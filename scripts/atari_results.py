@@ -182,6 +182,11 @@ def best_at_games(games: list[list[float]], n: int) -> float:
     return sum(max(sum(g[b * n:(b + 1) * n]) / n for g in games) for b in range(blocks)) / blocks
 
 
+def logged_games(evals: list[dict]) -> list[list[float]]:
+    """Each evaluation's games, as eval.csv's `returns` column logs them."""
+    return [[float(x) for x in r["returns"].split()] for r in evals]
+
+
 def run_summary(label: str, eval_csv: Path, entropy_after: int, best_at: int = 0) -> dict:
     """One run's sampled and greedy evaluations (mean over all, best with its step, last) and late entropy."""
     evals = read_log(eval_csv)
@@ -197,7 +202,7 @@ def run_summary(label: str, eval_csv: Path, entropy_after: int, best_at: int = 0
                     f"{kind}_best_step": best[1], f"{kind}_last": round(v[-1][0], 1)})
     row["entropy_late"] = round(sum(late) / len(late), 2) if late else ""
     if best_at:
-        games = [[float(x) for x in r["returns"].split()] for r in evals]
+        games = logged_games(evals)
         row["games_per_evaluation"] = " ".join(sorted({str(len(g)) for g in games}))
         row[f"sampled_best_at_{best_at}_games"] = round(best_at_games(games, best_at), 1)
     return row
@@ -261,8 +266,7 @@ def main(a: Args) -> None:
                 fail(f"{path} holds fewer than 3 evaluations")
             runs.setdefault(method, []).append((means[-1][1], sum(m for _, m in means[-3:]) / 3, means[-1][0]))
             if a.best_at_games:
-                games = [[float(x) for x in r["returns"].split()] for r in evals]
-                bests.setdefault(method, []).append(best_at_games(games, a.best_at_games))
+                bests.setdefault(method, []).append(best_at_games(logged_games(evals), a.best_at_games))
             curves.setdefault(method, []).append(means)
         rows = []
         for method, rs in runs.items():

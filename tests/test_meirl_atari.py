@@ -350,14 +350,12 @@ def test_smoke_run(tmp_path, method):
 def test_each_method_has_its_own_policy_reward_unless_one_is_named(tmp_path, method, default):
     assert tiny_args(method=method).policy_reward == default
     assert tiny_args(method=method, policy_reward="logit").policy_reward == "logit"
-    demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
-                   "--run-dir", str(run), "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32"]) == 0
+    argv = ["--preset", "tiny", "--method", method, "--demo-dir", str(write_demos(tmp_path / "demos")),
+            "--num-expert-trajs", "2", "--run-dir", str(run), "--eval-max-steps", "10", "--eval-every", "32"]
+    assert ma.cli(argv + ["--total-timesteps", "32"]) == 0
     assert json.loads((run / "args.json").read_text())["policy_reward"] == default
-    assert ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
-                   "--run-dir", str(run), "--eval-max-steps", "10", "--total-timesteps", "48", "--eval-every", "32",
-                   "--resume"]) == 0  # a run at its default resumes at its default
+    assert ma.cli(argv + ["--total-timesteps", "48", "--resume"]) == 0  # a run at its default resumes at its default
 
 
 @pytest.mark.parametrize("flags", [["--policy-reward", "logit", "--disc-negatives", "replay"], ["--policy-reward", "f"]])

@@ -549,6 +549,8 @@ def theorem23_records(instances, reward_hat_fn=explicit_feasible_reward, model_p
       thm2/expert_feasible_in_model  claim: pi^E optimal for Rhat^E in That (measured: violation)
       thm2/eps_assumption1           ||R^E - Rhat^E|| vs Theorem 2 with Assumption 1's eps_T
       thm2/eps_worst                 same with eps_T = max_{s,a} TV
+                                     (both test the proof's construction; the theorem's own
+                                     existential claim is `theorem2_as_stated_records`)
       thm3/stated_{eps}              ||V^{pi*}_{T,R^E} - V^{pihat*}_{That,Rhat^E}|| vs Theorem 3
       thm3/practical_gap_{eps}       ||V^{pi*}_{T,R^E} - V^{pitilde}_{T,R^E}||, pitilde optimal for
                                      Rhat^E in the true T (what is deployed after learning Rhat)
@@ -592,6 +594,75 @@ def theorem23_records(instances, reward_hat_fn=explicit_feasible_reward, model_p
             records.append(make_record(f"thm3/lemma_same_policy_{name}", inst.iid, lemma_gap,
                                        lemma_same_policy_bound(g, S, e, R_max), eps_T=e, atol=atol,
                                        **tag))
+    return records
+
+
+def theorem2_min_distance(P_hat, R_E, pi_E, gamma):
+    """Theorem 2's own quantity: min over Rhat in the model's feasible set of ||R^E - Rhat||_inf.
+
+    By the explicit-form Lemma under That, the set is {V - gamma That V - xi 1{pi^E = 0}: V free,
+    xi >= 0} (`explicit_feasible_reward`), so the minimum is a linear programme over (V, xi, t):
+    minimise t subject to -t <= R^E(s, a) - Rhat(s, a) <= t for every (s, a). Returns
+    (distance, Rhat, objective): Rhat is rebuilt from the solver's (V, xi) with xi clipped at 0, so
+    it lies in the feasible set exactly, and the distance is measured on it (an attained value);
+    objective is the solver's optimum t."""
+    from scipy.optimize import linprog
+
+    S, A = R_E.shape
+    off = (pi_E <= 0).ravel()
+    K = int(off.sum())
+    # Rhat (flattened over (s, a)) = M_V V + M_xi xi
+    M_V = (np.eye(S)[:, None, :] - gamma * P_hat).reshape(S * A, S)
+    M_xi = np.zeros((S * A, K))
+    M_xi[np.flatnonzero(off), np.arange(K)] = -1.0
+    M = np.hstack([M_V, M_xi])
+    ones = np.ones((S * A, 1))
+    r = R_E.ravel()
+    res = linprog(np.eye(S + K + 1)[-1],
+                  A_ub=np.vstack([np.hstack([M, -ones]), np.hstack([-M, -ones])]),
+                  b_ub=np.concatenate([r, -r]),
+                  bounds=[(None, None)] * S + [(0, None)] * (K + 1), method="highs")
+    if res.status != 0:
+        raise RuntimeError(f"Theorem 2 LP: {res.message}")
+    V = res.x[:S]
+    xi = np.zeros(S * A)
+    xi[off] = np.clip(res.x[S:S + K], 0.0, None)
+    R_hat = explicit_feasible_reward(P_hat, V, xi.reshape(S, A), pi_E, gamma)
+    return float(np.abs(R_E - R_hat).max()), R_hat, float(res.fun)
+
+
+def theorem2_as_stated_records(instances):
+    """thm2/as_stated, one per instance: Theorem 2 as the paper states it. It says that for R^E
+    there EXISTS a feasible Rhat^E under That within the bound; the thm2/eps_* records test only
+    the proof's construction (Rhat^E with the same V and xi), which is one such Rhat.
+      measured: the minimum over the model's feasible set (`theorem2_min_distance`);
+      bound:    Theorem 2 with Assumption 1's eps_T (the paper's definition), R_max = ||R^E||;
+    so VIOLATED means that no reward feasible under That is within the bound (the theorem fails),
+    and "holds" means that one is. extra: the construction's distance; eps_T worst case and its
+    bound (always met: minimum <= construction <= that bound); practical_gap_lp_rhat, the true-T
+    value loss ||V^{pi*}_{T,R^E} - V^{pitilde}_{T,R^E}|| of pitilde optimal in T for the LP's Rhat.
+    """
+    records = []
+    for inst in instances:
+        P, P_hat, pi_E, g = inst.P, inst.P_hat, inst.pi_E, inst.gamma
+        S = P.shape[0]
+        R_E = explicit_feasible_reward(P, inst.V, inst.xi, pi_E, g)
+        R_max = float(np.abs(R_E).max())
+        construction = float(np.abs(R_E - explicit_feasible_reward(P_hat, inst.V, inst.xi, pi_E,
+                                                                   g)).max())
+        distance, R_hat, _ = theorem2_min_distance(P_hat, R_E, pi_E, g)
+        e1 = eps_assumption1(P, P_hat, pi_E, inst.rho0, assumption_horizon(g))
+        ew = eps_worst(P, P_hat)
+        V_star = policy_evaluation(P, R_E, pi_E, g)
+        pi_tilde = optimal_policy(P, R_hat, g)
+        gap = float(np.abs(V_star - policy_evaluation(P, R_E, pi_tilde, g)).max())
+        records.append(make_record("thm2/as_stated", inst.iid, distance,
+                                   theorem2_bound(g, S, e1, R_max), eps_T=e1,
+                                   atol=1e-9 * max(1.0, float(np.abs(inst.V).max())),
+                                   family=inst.family, gamma=g, n_states=S,
+                                   construction=construction, eps_worst=ew,
+                                   bound_eps_worst=theorem2_bound(g, S, ew, R_max),
+                                   practical_gap_lp_rhat=gap))
     return records
 
 

@@ -66,10 +66,12 @@ def run_all(args: Args):
     records += checks.theorem1_records(checks.theorem1_instances(args.n_thm1, s))
     records += checks.theorem1_contrast_records(seed=s)
     records += checks.proposition1_records(checks.proposition1_instances(args.n_prop1, s), seed=s)
-    records += checks.theorem23_records(checks.feasible_instances(args.n_feasible, s))
+    feasible = checks.feasible_instances(args.n_feasible, s)
+    records += checks.theorem23_records(feasible)
+    records += checks.theorem2_as_stated_records(feasible)
     records += checks.search_violations(args.search_trials, s, args.search_refine)
-    sweep = checks.theorem23_records(checks.eps_sweep_instances(s))
-    sweep += checks.theorem23_records(checks.eps_sweep_instances(s, off_support_only=True))
+    sweeps = checks.eps_sweep_instances(s) + checks.eps_sweep_instances(s, off_support_only=True)
+    sweep = checks.theorem23_records(sweeps) + checks.theorem2_as_stated_records(sweeps)
     return records, sweep
 
 
@@ -98,6 +100,28 @@ def format_table(rows) -> str:
     for name, kind, n, ratio, verdict, _, measured, bound in rows:
         lines.append(f"{name:44s} {kind:8s} {n:9d} {ratio:12.4g}  {measured:10.3g} {bound:9.3g}  "
                      f"{verdict}")
+    return "\n".join(lines)
+
+
+def theorem2_table(records) -> str:
+    """Theorem 2 as stated against the proof's construction: the two failure counts (Assumption 1's
+    eps_T) and, for every instance where either fails, the LP minimum, the construction's distance
+    and the bound."""
+    stated = [r for r in records if r.check == "thm2/as_stated"]
+    construction = {r.instance: r for r in records if r.check == "thm2/eps_assumption1"}
+    n = len(stated)
+    n_fail = sum(r.verdict == "VIOLATED" for r in stated)
+    n_con = sum(construction[r.instance].verdict == "VIOLATED" for r in stated)
+    head = (f"  {'instance':44s} {'LP minimum':>11s} {'construction':>12s} {'bound':>10s}  "
+            f"theorem")
+    title = "Theorem 2, eps_T of Assumption 1: min over the model's feasible set of ||R^E - Rhat||"
+    lines = [title,
+             f"  the proof's construction fails (thm2/eps_assumption1): {n_con}/{n}",
+             f"  the theorem fails (thm2/as_stated, LP minimum > bound): {n_fail}/{n}", head]
+    for r in stated:
+        if r.verdict == "VIOLATED" or construction[r.instance].verdict == "VIOLATED":
+            lines.append(f"  {r.instance:44s} {r.measured:11.4g} {r.extra['construction']:12.4g} "
+                         f"{r.bound:10.4g}  {'fails' if r.verdict == 'VIOLATED' else 'holds'}")
     return "\n".join(lines)
 
 
@@ -137,7 +161,15 @@ def _plot_sweeps(plt, sweep, path):
                     and r.check[len(prefix):] in ("eps_assumption1", "eps_worst")]
             meas = [r for r in recs if r.check.endswith("eps_worst")]
             x = [r.eps_T for r in meas]
-            ax.loglog(x, [r.measured for r in meas], "ko-", label="measured")
+            ax.loglog(x, [r.measured for r in meas], "ko-",
+                      label="the proof's construction" if prefix == "thm2/" else "measured")
+            if prefix == "thm2/":
+                lp = [r for r in sweep if r.extra.get("family") == family
+                      and r.check == "thm2/as_stated"]
+                # a minimum of 0 (R^E feasible under That, to round-off) is left out of the log axis
+                ax.loglog([r.extra["eps_worst"] for r in lp],
+                          [r.measured if r.measured > 1e-9 else np.nan for r in lp], "g^-",
+                          label="min over the model's feasible set (LP)")
             for eps_name, style in (("eps_worst", "b--"), ("eps_assumption1", "r:")):
                 rs = [r for r in recs if r.check.endswith(eps_name)]
                 # a zero bound (eps_T = 0) has no place on a log axis: leave that point out
@@ -226,6 +258,7 @@ def main(args: Args) -> int:
     records, sweep = run_all(args)
     rows = summarise(records + sweep)
     print(format_table(rows))
+    print("\n" + theorem2_table(records + sweep))
     os.makedirs(args.out_dir, exist_ok=True)
     write_csv(os.path.join(args.out_dir, "records.csv"), records + sweep)
     write_plots(args.out_dir, records, sweep)

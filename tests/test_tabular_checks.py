@@ -1,5 +1,8 @@
 """Checks of the paper's theory: each passes where the theory holds and catches a planted bug."""
 
+import csv
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -197,6 +200,106 @@ def test_search_stays_within_worst_case_bounds():
     assert len(recs) == 3 and all(r.verdict == "holds" and 0 < r.ratio <= 1 for r in recs)
 
 
+# ----------------------------------------------------------------------------- Theorem 2 as stated
+
+def _hand_two_state(xi01, delta, gamma=0.9, v=(10.0, -10.0)):
+    """Two states, expert action 0 (stay) in both, rho0 uniform. Under T action 1 in state 0 moves
+    to state 1; under That it stays, and That moves the expert's own action in state 1 to state 0
+    with probability delta. Under That every action of state 0 stays, so the model's feasible set
+    asks Rhat(0, 1) <= Rhat(0, 0) there and nothing that binds elsewhere. The sup-norm distance of
+    R^E to that set is half the excess, max(0, R^E(0, 1) - R^E(0, 0)) / 2, which is
+    max(0, gamma (v0 - v1) - xi01) / 2.
+    The construction moves R^E(0, 1) by gamma (v0 - v1); eps_T of Assumption 1 is delta / 2."""
+    P = np.zeros((2, 2, 2))
+    P[0, 0, 0] = P[0, 1, 1] = P[1, 0, 1] = P[1, 1, 1] = 1.0
+    P_hat = P.copy()
+    P_hat[0, 1] = [1.0, 0.0]
+    P_hat[1, 0] = [delta, 1.0 - delta]
+    xi = np.zeros((2, 2))
+    xi[0, 1] = xi01
+    return checks.FeasibleInstance(f"hand(xi={xi01},delta={delta})", P, P_hat,
+                                   np.array([[1.0, 0.0], [1.0, 0.0]]), np.array(v), xi, gamma,
+                                   np.array([0.5, 0.5]), "hand")
+
+
+@pytest.mark.parametrize("xi01, delta, theorem", [
+    (0.0, 0.0, "VIOLATED"),  # min 9 > bound 0
+    (10.0, 0.01, "VIOLATED"),  # min 4 > bound 0.81
+    (10.0, 0.1, "holds"),  # min 4 <= bound 8.1 < construction 18
+    (25.0, 0.0, "holds"),  # R^E itself is feasible under That: min 0 = bound 0
+])
+def test_theorem2_lp_closed_form_two_state(xi01, delta, theorem):
+    inst = _hand_two_state(xi01, delta)
+    g, (v0, v1) = inst.gamma, inst.V
+    by = {r.check: r for r in checks.theorem23_records([inst])
+          + checks.theorem2_as_stated_records([inst])}
+    stated, construction = by["thm2/as_stated"], by["thm2/eps_assumption1"]
+    r_max = max((1 - g) * v0, abs(v0 - g * v1 - xi01), (1 - g) * abs(v1))
+    assert stated.eps_T == pytest.approx(delta / 2, abs=1e-15)
+    assert stated.bound == pytest.approx(g / (1 - g) * 2 * (delta / 2) * r_max, abs=1e-12)
+    assert stated.measured == pytest.approx(max(0.0, g * (v0 - v1) - xi01) / 2, abs=1e-9)
+    assert construction.measured == pytest.approx(g * (v0 - v1), abs=1e-12)
+    assert stated.extra["construction"] == construction.measured
+    assert construction.verdict == "VIOLATED" and stated.verdict == theorem
+    R_E = checks.explicit_feasible_reward(inst.P, inst.V, inst.xi, inst.pi_E, g)
+    dist, R_hat, objective = checks.theorem2_min_distance(inst.P_hat, R_E, inst.pi_E, g)
+    assert checks.feasibility_violation(inst.P_hat, R_hat, inst.pi_E, g) < 1e-9
+    assert dist == pytest.approx(objective, abs=1e-9)
+
+
+def test_theorem2_lp_against_independent_facts(feasible):
+    recs = checks.theorem2_as_stated_records(feasible)
+    construction = {r.instance: r for r in checks.theorem23_records(feasible)
+                    if r.check == "thm2/eps_assumption1"}
+    assert len(recs) == len(feasible) == len(construction)
+    for inst, r in zip(feasible, recs):
+        R_E = checks.explicit_feasible_reward(inst.P, inst.V, inst.xi, inst.pi_E, inst.gamma)
+        dist, R_hat, _ = checks.theorem2_min_distance(inst.P_hat, R_E, inst.pi_E, inst.gamma)
+        scale = max(1.0, float(np.abs(inst.V).max()))
+        assert checks.feasibility_violation(inst.P_hat, R_hat, inst.pi_E, inst.gamma) < 1e-9 * scale
+        assert dist == r.measured
+        # the construction and the zero reward are both in the model's feasible set
+        assert r.measured <= construction[r.instance].measured + 1e-9 * scale
+        assert r.measured <= np.abs(R_E).max() + 1e-9 * scale
+        assert r.extra["bound_eps_worst"] >= r.measured
+        if construction[r.instance].verdict == "holds":
+            assert r.verdict == "holds"
+        if r.bound == 0.0:
+            # a zero bound: the theorem holds iff R^E itself is feasible under That (Ng-Russell)
+            infeasible = checks.feasibility_violation(inst.P_hat, R_E, inst.pi_E, inst.gamma)
+            assert (r.verdict == "VIOLATED") == (infeasible > 1e-6 * scale), r.instance
+    fails = {r.extra["family"] for r in recs if r.verdict == "VIOLATED"}
+    assert fails == {"unvisited"}
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "tabular" / "theorems"
+
+
+def test_committed_theorem2_records_rebuild_and_readme_counts():
+    with open(RESULTS / "records.csv", newline="") as fh:
+        rows = [row for row in csv.DictReader(fh) if row["check"].startswith("thm2/")]
+    stated = [row for row in rows if row["check"] == "thm2/as_stated"]
+    construction = [row for row in rows if row["check"] == "thm2/eps_assumption1"]
+    assert [row["instance"] for row in stated] == [row["instance"] for row in construction]
+    instances = (checks.feasible_instances(30, 0) + checks.eps_sweep_instances(0)
+                 + checks.eps_sweep_instances(0, off_support_only=True))
+    fresh = {r.instance: r for r in checks.theorem2_as_stated_records(instances)}
+    assert set(fresh) == {row["instance"] for row in stated}
+    for row in stated:
+        r = fresh[row["instance"]]
+        assert row["verdict"] == r.verdict
+        assert float(row["measured"]) == pytest.approx(r.measured, rel=1e-6, abs=1e-9)
+        assert float(row["bound"]) == pytest.approx(r.bound, rel=1e-9, abs=1e-15)
+    fails = [row for row in stated if row["verdict"] == "VIOLATED"]
+    n_con = sum(row["verdict"] == "VIOLATED" for row in construction)
+    readme = (RESULTS.parents[2] / "README.md").read_text()
+    line = next(ln for ln in readme.splitlines() if ln.startswith("| Theorem 2 "))
+    assert f"fails on {len(fails)}/{len(stated)}" in line
+    assert f"construction fails on {n_con}/{len(construction)}" in line
+    for row in fails:
+        assert f"{float(row['measured']):.3g}" in line, row["instance"]
+
+
 # ----------------------------------------------------------------------------- verify CLI
 
 SMALL = dict(n_thm1=1, n_prop1=1, n_feasible=2, search_trials=3, search_refine=2)
@@ -207,6 +310,7 @@ def test_verify_writes_table_plots_and_is_deterministic(tmp_path, capsys):
     assert verify.main(verify.Args(out_dir=str(out1), **SMALL)) == 0
     table = capsys.readouterr().out
     assert "thm2/eps_assumption1" in table and "VIOLATED" in table and "worst ratio" in table
+    assert "thm2/as_stated" in table and "the theorem fails (thm2/as_stated" in table
     for name in ("records.csv", "thm23_eps_sweep.png", "thm23_ratio_vs_eps.png", "thm1_prop1.png"):
         assert (out1 / name).stat().st_size > 0
     # same seed, same records (plots are not redrawn: they are slow and carry no extra numbers)

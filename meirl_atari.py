@@ -1145,13 +1145,21 @@ def main(args: Args) -> None:
                    learning_sps_cpu=n_learn / max(time.process_time() - learn_cpu0 - eval_cpu, 1e-9) if n_learn else None,
                    threads=args.threads, device=args.device, preset=args.preset, method=args.method)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"done: {global_step} steps, learning-phase SPS {summary['learning_sps_wall']} (wall), "
-          f"{summary['learning_sps_cpu']} (per CPU second)")
+    print(done_line(summary))
     writer.close()
     eval_file.close()
     prog_file.close()
     env.close()
     eval_env.close()
+
+
+def done_line(summary: dict) -> str:
+    """The last line of a run: its steps and the learning-phase speed of summary.json, if timed."""
+    if not summary["learning_steps"]:
+        return f"done: {summary['global_step']} steps, no learning steps timed"
+    return (f"done: {summary['global_step']} steps, learning-phase SPS "
+            f"{summary['learning_sps_wall']:.3g} (wall), "
+            f"{summary['learning_sps_cpu']:.3g} (per CPU second)")
 
 
 def cli(argv: list[str] | None = None) -> int:

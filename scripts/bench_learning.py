@@ -91,6 +91,13 @@ def run_dir(b: Bench, env_id: str, method: str, seed: int, root: Path | None = N
     return (root or ROOT / b.runs_root) / env_id / method / f"seed{seed}"
 
 
+def in_repo(path: Path) -> str:
+    """A run folder as meirl_mujoco.py is given it (its working directory is the repository):
+    relative to the repository when inside it, so its args.json and run_info.json hold no machine
+    paths."""
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def read_eval(path: Path) -> list[dict]:
     if not path.is_file():
         return []
@@ -124,7 +131,7 @@ def train(b: Bench) -> None:
                        "--noise-std", str(b.noise_std), "--num-expert-trajs", str(b.num_expert_trajs),
                        "--total-timesteps", str(total), "--eval-episodes", str(b.eval_episodes),
                        "--checkpoint-every", "1000" if env_id != "Hopper-v4" else "10000",
-                       "--run-dir", str(d), *METHODS[method], *resume,
+                       "--run-dir", in_repo(d), *METHODS[method], *resume,
                        *(["--eval-every", str(b.eval_every)] if b.eval_every else [])]
                 print("run:", " ".join(cmd[1:]), flush=True)
                 r = subprocess.run(cmd, cwd=ROOT)

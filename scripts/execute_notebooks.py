@@ -9,6 +9,7 @@ thread, as tests/test_notebooks.py does, and writes it back only if every cell s
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
@@ -42,5 +43,13 @@ def main(names: list[str]) -> int:
     return 0
 
 
+def parse_args(argv: list[str] | None = None) -> list[str]:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("names", nargs="*", metavar="NOTEBOOK",
+                   help="file names inside notebooks/ (default: every notebook there)")
+    return p.parse_args(argv).names
+
+
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main(parse_args()))

@@ -10,6 +10,7 @@ that logit earns more by ending the episode. Also the range of returns, of exper
 
 from __future__ import annotations
 
+import argparse
 import csv
 import math
 import sys
@@ -45,5 +46,13 @@ def main(paths: list[str]) -> int:
     return 0
 
 
+def parse_args(argv: list[str] | None = None) -> list[str]:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="*", metavar="RUN_DIR",
+                   help="run folders, each holding an eval.csv")
+    return p.parse_args(argv).runs
+
+
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main(parse_args()))

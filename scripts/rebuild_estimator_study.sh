@@ -3,6 +3,12 @@
 # results/mujoco/idp_falling/ from their committed logs (no training). The tables of learning curves are
 # the studies listed in scripts/estimator_studies.py.
 set -euo pipefail
+case "${1:-}" in
+  -h|--help) echo "usage: bash scripts/rebuild_estimator_study.sh"; echo
+             sed -n '2,4s/^# //p' "$0"; exit 0 ;;
+  "") ;;
+  *) echo "error: rebuild_estimator_study.sh takes no arguments (see --help)" >&2; exit 2 ;;
+esac
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
 S=results/mujoco/hopper_estimators

@@ -6,6 +6,12 @@
 # Budgets are what two CPU cores shared with other jobs allowed (15-60 env steps/s per queue while
 # other jobs ran; about 80 on an idle core); the paper's experts train for 1M steps.
 set -u
+case "${1:-A}" in
+  -h|--help) echo "usage: bash scripts/train_experts.sh [A|B]"; echo
+             sed -n '2,7s/^# //p' "$0"; exit 0 ;;
+  A|B) ;;
+  *) echo "error: unknown queue '$1': give A or B (see --help)" >&2; exit 2 ;;
+esac
 cd "$(dirname "$0")/.."
 PY=${PY:-python}
 run() {  # env noise steps [extra args]

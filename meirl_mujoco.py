@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -175,9 +176,9 @@ class Args:
     resume: bool = False
     """continue from run_dir/checkpoint.pt"""
     threads: int = 1
-    """torch CPU threads"""
+    """torch CPU threads (0: every core)"""
     compile: bool = False
-    """compile the losses of the model, critic and actor steps with torch.compile (eager after a warning if it fails)"""
+    """compile the rollouts and the discriminator's inputs with torch.compile (eager after a warning if it fails)"""
     model_bf16: bool = False
     """bfloat16 autocast for the model's maximum-likelihood step (fast on CPUs with AMX; changes the numbers)"""
 
@@ -242,7 +243,7 @@ def validate(args: Args) -> None:
                 "disc_hidden", "num_next_state_samples", "ensemble_size", "num_elites", "model_hidden",
                 "holdout_every", "elite_every", "model_batch_size", "model_train_every", "horizon",
                 "rollout_batch_size", "rollout_every", "gen_buffer_size", "eval_every",
-                "eval_episodes", "log_every", "checkpoint_every", "threads")
+                "eval_episodes", "log_every", "checkpoint_every")
     for name in positive:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -265,6 +266,8 @@ def validate(args: Args) -> None:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.policy_reward == "soft-logit" and args.disc_form != "airl":
         raise UsageError("--policy-reward soft-logit folds -log pi into the temperature: it needs --disc-form airl")
+    if args.threads < 0:
+        raise UsageError(f"--threads must be >= 0 (0: every core), got {args.threads}")
     if args.grad_penalty < 0:
         raise UsageError(f"--grad-penalty must be >= 0, got {args.grad_penalty}")
 
@@ -341,6 +344,21 @@ def discriminator_logit(f, log_pi, form: str = "airl"):
 def disc_loss(logit_expert, logit_policy):
     """Eq. (disc_loss): -E_exp[log D] - E_pi[log(1 - D)], computed from logits."""
     return -F.logsigmoid(logit_expert).mean() - F.logsigmoid(-logit_policy).mean()
+
+
+def disc_loss_absorbing(logit_expert, logit_policy, logit_abs, done_expert, done_policy):
+    """Eq. (disc_loss) when each terminated transition also visits DAC's absorbing state with the same label:
+    the mean over each side's rows and its absorbing visits, written with counts so no shape depends on how
+    many rows terminated. done_*: 0/1 floats of the rows' terminations."""
+    n_e, n_p = done_expert.sum(), done_policy.sum()
+    expert = (F.logsigmoid(logit_expert).sum() + n_e * F.logsigmoid(logit_abs).sum()) / (len(logit_expert) + n_e)
+    policy = (F.logsigmoid(-logit_policy).sum() + n_p * F.logsigmoid(-logit_abs).sum()) / (len(logit_policy) + n_p)
+    return -expert - policy
+
+
+def masked_mean(x, mask):
+    """Mean of x over the rows where mask is true (nan where none is): a fixed-shape subset mean."""
+    return torch.where(mask.any(), (x * mask).sum() / mask.sum().clamp(min=1), torch.full_like(x.sum(), math.nan))
 
 
 def negative_samples(actor, mean, log_std, stored_actions, kind: str):
@@ -579,16 +597,15 @@ class GaussianEnsemble(nn.Module):
         members, g = self.elites, len(self.elites)
         if n < g:  # fewer rows than elites: n distinct random elites
             members, g = self.elites.index_select(0, torch.randperm(g)[:n]), n
-        perm = torch.randperm(n)
+        perm = torch.rand(n, device=obs.device).argsort()  # a uniformly random permutation
         per = -(-n // g)
         pad = g * per - n
         idx = torch.cat([perm, perm[:pad]]) if pad else perm
-        o, a = obs_k[idx].view(g, per, -1), act_k[idx].view(g, per, -1)
+        o, a = obs_k.index_select(0, idx).view(g, per, -1), act_k.index_select(0, idx).view(g, per, -1)
         mean, log_var = self(o, a, members)
         s2 = o + mean + (0.5 * log_var).exp() * torch.randn_like(mean) if noise else o + mean
-        s2 = s2.reshape(g * per, -1)[:n]
-        out = torch.empty_like(obs_k)
-        out[perm] = s2  # row j of s2 was computed for input row perm[j]
+        s2 = s2.reshape(g * per, -1)[:n] if pad else s2.reshape(n, -1)
+        out = torch.empty_like(obs_k).index_copy(0, perm, s2)  # row j of s2 was computed for input row perm[j]
         return out.view(k, b, -1)
 
 
@@ -720,6 +737,7 @@ def next_states_for_f(shaping, model, is_terminal, obs, act, real_next, real_ter
     return real_next[None], real_term.view(1, -1)
 
 
+@torch.compiler.disable  # a double backward (create_graph), which compiled graphs do not support
 def gradient_penalty(shaped: ShapedReward, obs, act, n_expert):
     """DAC-style (|grad_x g(x)| - 1)^2 on expert/policy interpolates, g = R - phi (the part of f that depends
     on (s, a) directly; the model term is left out to keep it cheap)."""
@@ -793,8 +811,9 @@ class Episode:
 
 @dataclasses.dataclass
 class Batch:
-    """One step's rows, [expert B | D_env B | D_gen n_gen] (no expert rows without a discriminator); SAC
-    trains on the first n_real D_env rows and the D_gen rows (sac_rows)."""
+    """One step's rows, [expert B | D_env B | D_gen G] with G = synthetic_rows(args), the same shapes at every
+    step (no expert rows without a discriminator); SAC trains on the B rows sac_rows: the first n_real D_env
+    rows and the first n_gen D_gen rows, so a growing synthetic share moves indices, never a shape."""
     obs: torch.Tensor
     actions: torch.Tensor
     next_obs: torch.Tensor
@@ -862,14 +881,10 @@ def refresh_model(model: GaussianEnsemble, rb: ReplayBuffer, args: Args) -> floa
     return float(err[model.elites].mean())
 
 
-def update_model(model: GaussianEnsemble, model_opt, model_loss, rb: ReplayBuffer, rng, args: Args):
-    """Step 1 (and the STARTING_STEP pre-training): one maximum-likelihood step of T_hat on D_env, every
-    member on its own bootstrapped batch (in bfloat16 matmuls with --model-bf16)."""
-    train_ids, _ = real_split(rb.size, args.holdout_every)
-    ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
-    o, a, o2, _, _ = rb.get(ids)
+def model_step(model: GaussianEnsemble, model_opt, o, a, o2, args: Args):
+    """One maximum-likelihood step of T_hat on [E, batch] transitions (bfloat16 matmuls with --model-bf16)."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.model_bf16):
-        loss = model_loss(o, a, o2)
+        loss = model.loss(o, a, o2)
     model_opt.zero_grad(set_to_none=True)
     loss.backward()
     nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm, foreach=True)
@@ -877,68 +892,90 @@ def update_model(model: GaussianEnsemble, model_opt, model_loss, rb: ReplayBuffe
     return loss.detach()
 
 
-@torch.no_grad()
-def synthetic_rollouts(actor: Actor, model: GaussianEnsemble, is_terminal, rb: ReplayBuffer, gen: ReplayBuffer,
-                       rng, num_rollouts: int, args: Args) -> None:
-    """Step 1 (cont.): H-step rollouts of pi in T_hat from D_env states into D_gen; a rollout stops at a
-    predicted termination, and a diverged prediction is dropped, never stored."""
-    s = rb.get(rng.integers(0, rb.size, num_rollouts))[0]
-    synthetic = []
-    for _ in range(args.horizon):
-        a = actor.sample(*actor(s))[0]
-        s2 = model.sample_next(s, a, noise=args.rollout_sampling == "sample")[0]
-        term = is_terminal(s2)
-        ok = torch.isfinite(s2).all(-1)
-        synthetic.append((s[ok], a[ok], s2[ok], term[ok]))
-        s = s2[~term]
-        if len(s) == 0:
-            break
-    o, a, o2, d = (torch.cat(x).numpy() for x in zip(*synthetic))
+def update_model(step_fn, model, model_opt, rb: ReplayBuffer, rng, args: Args):
+    """Step 1 (and the STARTING_STEP pre-training): one maximum-likelihood step of T_hat on D_env, every
+    member on its own bootstrapped batch."""
+    train_ids, _ = real_split(rb.size, args.holdout_every)
+    ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
+    o, a, o2, _, _ = rb.get(ids)
+    return step_fn(model, model_opt, o, a, o2, args)
+
+
+def rollout_steps(actor: Actor, model: GaussianEnsemble, is_terminal, s, horizon: int, noise: bool):
+    """Step 1 (cont.): H steps of pi in T_hat from the states s [N, obs]. Every row takes every step, so the
+    shapes never change: a row that terminated stays put and is no longer kept. Returns [H, N, *] states,
+    actions, next states, terminal flags and keep (alive before the step and a finite prediction)."""
+    with torch.no_grad():
+        alive = torch.ones(s.shape[0], dtype=torch.bool, device=s.device)
+        steps = []
+        for _ in range(horizon):
+            a = actor.sample(*actor(s))[0]
+            s2 = model.sample_next(s, a, noise=noise)[0]
+            term = is_terminal(s2)  # a non-finite prediction counts as terminal
+            steps.append((s, a, s2, term, alive & torch.isfinite(s2).all(-1)))
+            alive = alive & ~term
+            s = torch.where(alive.unsqueeze(-1), s2, s)
+        return [torch.stack(x) for x in zip(*steps)]
+
+
+def synthetic_rollouts(rollout, rb: ReplayBuffer, gen: ReplayBuffer, rng, num_rollouts: int) -> None:
+    """H-step rollouts from D_env states into D_gen; a rollout stops at a predicted termination, and a
+    diverged prediction is dropped, never stored."""
+    s, a, s2, term, keep = rollout(torch.from_numpy(rb.obs[rng.integers(0, rb.size, num_rollouts)]))
+    keep = keep.cpu().numpy()
+    o, a, o2, d = (x.cpu().numpy()[keep] for x in (s, a, s2, term))
     gen.add_batch(o, a, o2, np.zeros(len(o)), d)
+
+
+def synthetic_rows(args: Args) -> int:
+    """G: D_gen rows drawn at every step, the most SAC's batch ever uses (its final synthetic share)."""
+    return int(round(args.max_synthetic_ratio * args.batch_size)) if uses_model(args) and args.model_rollouts \
+        else 0
 
 
 def sample_batches(rb: ReplayBuffer, gen: ReplayBuffer, expert, rng, frac: float, args: Args) -> Batch:
     """Line 7's minibatches: B expert rows, B D_env rows (the discriminator's policy side and the real part of
-    SAC's batch) and n_gen D_gen rows, whose share grows linearly to --max-synthetic-ratio."""
-    B = args.batch_size
+    SAC's batch) and G D_gen rows, of which SAC uses the first n_gen: a share that grows linearly to
+    --max-synthetic-ratio."""
+    B, G = args.batch_size, synthetic_rows(args)
     n_gen = int(round(args.max_synthetic_ratio * frac * B)) if gen.size else 0
     n_real = B - n_gen
     env_o, env_a, env_o2, env_r, env_d = rb.get(rng.integers(0, rb.size, B))
-    gen_o, gen_a, gen_o2, _, gen_d = gen.get(gen.recent_indices(int(args.gen_buffer_size * frac), n_gen, rng))
+    gen_o, gen_a, gen_o2, _, gen_d = gen.get(gen.recent_indices(int(args.gen_buffer_size * frac), G, rng))
+    head = 0 if expert is None else B
+    sac_rows = torch.cat([torch.arange(head, head + n_real), torch.arange(head + B, head + B + n_gen)])
     if expert is None:
-        return Batch(torch.cat([env_o[:n_real], gen_o]), torch.cat([env_a[:n_real], gen_a]),
-                     torch.cat([env_o2[:n_real], gen_o2]), torch.cat([env_d[:n_real], gen_d]), env_r, 0,
-                     torch.arange(B))
+        return Batch(torch.cat([env_o, gen_o]), torch.cat([env_a, gen_a]), torch.cat([env_o2, gen_o2]),
+                     torch.cat([env_d, gen_d]), env_r, 0, sac_rows)
     e = torch.from_numpy(rng.integers(0, len(expert["obs"]), B))
     return Batch(torch.cat([expert["obs"][e], env_o, gen_o]), torch.cat([expert["actions"][e], env_a, gen_a]),
-                 torch.cat([expert["next_obs"][e], env_o2, gen_o2]), torch.cat([expert["terminated"][e], env_d, gen_d]),
-                 env_r, B, torch.cat([torch.arange(B, B + n_real), torch.arange(2 * B, 2 * B + n_gen)]))
+                 torch.cat([expert["next_obs"][e], env_o2, gen_o2]),
+                 torch.cat([expert["terminated"][e], env_d, gen_d]), env_r, B, sac_rows)
 
 
-@torch.no_grad()
-def discriminator_inputs(shaped: ShapedReward, actor: Actor, model, is_terminal, batch: Batch, mean, log_std,
-                         args: Args, resample_negatives: bool):
+def discriminator_inputs(shaped: ShapedReward, actor: Actor, model, is_terminal, obs, act, next_obs, term,
+                         sac_rows, B: int, args: Args, resample_negatives: bool):
     """Rows f is needed for this step, with log pi(a|s) and the E_T samples: the batch's rows, plus (policy-
     actions) the D_env states with actions drawn from the current pi appended as the policy side, since
     D = exp f / (exp f + pi) is optimal at f* = log rho_E / rho only if its negatives come from this pi.
     With --disc-synthetic the policy side is SAC's rows, so R and phi are trained on the D_gen states whose
     reward SAC bootstraps from. Returns (obs, actions, next samples, their terminal flags, terminated, log_pi,
-    disc_rows)."""
-    B = batch.n_expert
-    obs, act, term = batch.obs, batch.actions, batch.terminated
-    log_pi = actor.log_prob(mean, log_std, act)
-    neg = batch.sac_rows if args.disc_synthetic else torch.arange(B, 2 * B)
-    next_obs, disc_rows = batch.next_obs, torch.cat([torch.arange(B), neg])
-    if resample_negatives:
-        a_neg, log_pi_neg = negative_samples(actor, mean[neg], log_std[neg], act[neg], args.disc_negatives)
-        n = len(obs)
-        obs, act = torch.cat([obs, obs[neg]]), torch.cat([act, a_neg])
-        next_obs, term = torch.cat([next_obs, next_obs[neg]]), torch.cat([term, term[neg]])
-        log_pi = torch.cat([log_pi, log_pi_neg])
-        disc_rows = torch.cat([torch.arange(B), torch.arange(n, n + B)])
-    next_s, next_term = next_states_for_f(args.reward_shaping, model, is_terminal, obs, act, next_obs, term,
-                                          args.num_next_state_samples)
-    return obs, act, next_s, next_term, term, log_pi, disc_rows
+    disc_rows). B: the expert rows at the batch's head."""
+    with torch.no_grad():
+        mean, log_std = actor(obs)
+        log_pi = actor.log_prob(mean, log_std, act)
+        neg = sac_rows if args.disc_synthetic else torch.arange(B, 2 * B)
+        disc_rows = torch.cat([torch.arange(B), neg])
+        if resample_negatives:
+            a_neg, log_pi_neg = negative_samples(actor, mean[neg], log_std[neg], act[neg], args.disc_negatives)
+            n = len(obs)
+            obs, act = torch.cat([obs, obs[neg]]), torch.cat([act, a_neg])
+            next_obs, term = torch.cat([next_obs, next_obs[neg]]), torch.cat([term, term[neg]])
+            log_pi = torch.cat([log_pi, log_pi_neg])
+            disc_rows = torch.cat([torch.arange(B), torch.arange(n, n + B)])
+        next_s, next_term = next_states_for_f(args.reward_shaping, model, is_terminal, obs, act, next_obs, term,
+                                              args.num_next_state_samples)
+        return obs, act, next_s, next_term, term, log_pi, disc_rows
 
 
 def update_discriminator(shaped: ShapedReward, disc_opt, disc_params, inputs, use_absorbing: bool, args: Args):
@@ -949,11 +986,8 @@ def update_discriminator(shaped: ShapedReward, disc_opt, disc_params, inputs, us
     f = shaped(obs[rows], act[rows], next_s[:, rows], next_term[:, rows])
     logit = discriminator_logit(f, log_pi[rows], args.disc_form)
     if use_absorbing:
-        done = term[rows].squeeze(-1)
-        l_abs = shaped.absorbing.logit.expand(2 * B)[done]
-        is_exp = torch.arange(2 * B)[done] < B
-        loss = disc_loss(torch.cat([logit[:B].squeeze(-1), l_abs[is_exp]]),
-                         torch.cat([logit[B:].squeeze(-1), l_abs[~is_exp]]))
+        done = term[rows].squeeze(-1).float()
+        loss = disc_loss_absorbing(logit[:B], logit[B:], shaped.absorbing.logit, done[:B], done[B:])
     else:
         loss = disc_loss(logit[:B], logit[B:])
     if args.grad_penalty > 0:
@@ -986,24 +1020,31 @@ def actor_loss(qf1, qf2, obs, pi, log_pi, alpha):
 
 
 @dataclasses.dataclass
-class Kernels:
-    """The loss functions of the hot steps: eager, or compiled with --compile."""
-    model_loss: object
-    critic_loss: object
-    actor_loss: object
+class Steps:
+    """Algorithm 1's tensor work per step. With --compile the two no-grad steps whose small operators
+    dominate (the rollouts and the discriminator's inputs) run compiled; the update steps stay eager, since
+    compiled with their backward and optimiser step they measured no faster (docs/speed.md). Every shape
+    is the same at every step, so nothing recompiles."""
+    model: object
+    rollout: object
+    disc_inputs: object
+    discriminator: object
+    reward: object
+    sac: object
 
 
-def make_kernels(model: GaussianEnsemble, enabled: bool) -> Kernels:
-    return Kernels(MaybeCompiled(model.loss, enabled), MaybeCompiled(critic_loss, enabled),
-                   MaybeCompiled(actor_loss, enabled))
+def make_steps(enabled: bool) -> Steps:
+    if enabled:
+        import torch._inductor.config
+
+        torch._inductor.config.fallback_random = True  # eager's random streams: the same numbers as eager
+    return Steps(model_step, MaybeCompiled(rollout_steps, enabled), MaybeCompiled(discriminator_inputs, enabled),
+                 update_discriminator, learned_reward, update_sac)
 
 
-def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, extra_alpha: float, v_abs,
-               args: Args) -> dict:
-    """Step 3: one SAC step on the mixed D_env + D_gen rows; a terminated s' bootstraps from the absorbing value
-    (0 with --terminal-handling mask). mean, log_std: the actor's outputs on these rows, already computed."""
-    rows = batch.sac_rows
-    obs, act, next_obs, term = batch.obs[rows], batch.actions[rows], batch.next_obs[rows], batch.terminated[rows]
+def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, extra_alpha: float, v_abs, args: Args) -> dict:
+    """Step 3: one SAC step on the mixed D_env + D_gen rows (real marks the D_env ones); a terminated s'
+    bootstraps from the absorbing value (0 with --terminal-handling mask)."""
     alpha = sac.log_alpha.detach().exp() + extra_alpha
     with torch.no_grad():
         a2, log_pi2 = sac.actor.sample(*sac.actor(next_obs))
@@ -1012,13 +1053,13 @@ def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, 
                                  0.0 if args.entropy_bonus == "none" else alpha, entropy_ref)
         target = critic_target(reward, q_next, term, args.gamma, v_abs)
     q_params = sac.q_opt.param_groups[0]["params"]
-    q_loss = kernels.critic_loss(sac.qf1, sac.qf2, obs, act, target)
+    q_loss = critic_loss(sac.qf1, sac.qf2, obs, act, target)
     sac.q_opt.zero_grad(set_to_none=True)
     q_loss.backward()
     nn.utils.clip_grad_norm_(q_params, args.max_grad_norm, foreach=True)
     sac.q_opt.step()
-    pi, log_pi = sac.actor.sample(mean, log_std)
-    loss = kernels.actor_loss(sac.qf1, sac.qf2, obs, pi, log_pi, alpha)
+    pi, log_pi = sac.actor.sample(*sac.actor(obs))
+    loss = actor_loss(sac.qf1, sac.qf2, obs, pi, log_pi, alpha)
     sac.actor_opt.zero_grad(set_to_none=True)
     loss.backward()
     nn.utils.clip_grad_norm_(sac.actor.parameters(), args.max_grad_norm, foreach=True)
@@ -1028,12 +1069,12 @@ def update_sac(sac: SAC, kernels: Kernels, batch: Batch, reward, mean, log_std, 
         sac.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
         sac.alpha_opt.step()
-    n_real = int((rows < 2 * batch.n_expert).sum()) if batch.n_expert else len(rows)
     with torch.no_grad():
         torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()], q_params, args.tau)
         # entropy on real and on synthetic states (diagnostic: is the temperature driven by D_gen?)
-        return {"q_loss": q_loss.detach(), "entropy_real": -log_pi[:n_real].detach().mean(),
-                "entropy_gen": -log_pi[n_real:].detach().mean() if n_real < len(rows) else torch.tensor(float("nan"))}
+        neg_log_pi = -log_pi.detach().squeeze(-1)
+        return {"q_loss": q_loss.detach(), "entropy_real": masked_mean(neg_log_pi, real),
+                "entropy_gen": masked_mean(neg_log_pi, ~real)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1173,7 +1214,7 @@ def main(args: Args) -> dict:
     args = resolve_defaults(args)
     validate(args)
     run_dir, ckpt_path, ck = open_run(args)
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -1205,7 +1246,9 @@ def main(args: Args) -> dict:
         shaped.norm.set(expert["obs"])  # R and phi see states normalised by the expert data: fixed for the run
     model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites)
     model_opt = torch.optim.Adam(model.parameters(), lr=args.model_lr, fused=True)
-    kernels = make_kernels(model, args.compile)
+    steps = make_steps(args.compile)
+    rollout = functools.partial(steps.rollout, actor, model, is_terminal, horizon=args.horizon,
+                                noise=args.rollout_sampling == "sample")
 
     # ---- buffers: D_env (with a held-out split for the model), D_gen ----
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
@@ -1256,27 +1299,26 @@ def main(args: Args) -> dict:
                           or step % args.elite_every == 0):
             model_error = refresh_model(model, rb, args)
         if use_model and step % args.model_train_every == 0:
-            last["model_loss"] = update_model(model, model_opt, kernels.model_loss, rb, rng, args)
+            last["model_loss"] = update_model(steps.model, model, model_opt, rb, rng, args)
         if training:
             frac = linear_schedule(global_step, args.starting_step, ramp)
             if args.model_rollouts and use_model and global_step % args.rollout_every == 0:
-                synthetic_rollouts(actor, model, is_terminal, rb, gen, rng,
-                                   args.rollout_batch_size * args.rollout_every, args)
+                synthetic_rollouts(rollout, rb, gen, rng, args.rollout_batch_size * args.rollout_every)
             batch = sample_batches(rb, gen, expert, rng, frac, args)
-            # one actor forward for every state of the step: log pi of the stored actions (the discriminator's
-            # pi term) and the reparameterised actions of SAC's actor loss
-            mean, log_std = actor(batch.obs)
+            rows = batch.sac_rows
             if use_disc:
-                inputs = discriminator_inputs(shaped, actor, model, is_terminal, batch, mean, log_std, args,
-                                              resample_negatives)
-                last.update(update_discriminator(shaped, disc_opt, disc_params, inputs, use_absorbing, args))
-                reward = learned_reward(shaped, inputs, batch.sac_rows, args)
+                inputs = steps.disc_inputs(shaped, actor, model, is_terminal, batch.obs, batch.actions,
+                                           batch.next_obs, batch.terminated, rows, batch.n_expert, args,
+                                           resample_negatives)
+                last.update(steps.discriminator(shaped, disc_opt, disc_params, inputs, use_absorbing, args))
+                reward = steps.reward(shaped, inputs, rows, args)
             else:
                 reward = batch.env_reward
             v_abs = (absorbing_value(absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward), args.gamma)
                      if use_absorbing else torch.zeros(1))
-            last.update(update_sac(sac, kernels, batch, reward, mean[batch.sac_rows], log_std[batch.sac_rows], extra_alpha,
-                                   v_abs, args))
+            real = rows < batch.n_expert + args.batch_size
+            last.update(steps.sac(sac, batch.obs[rows], batch.actions[rows], batch.next_obs[rows],
+                                  batch.terminated[rows], real, reward, extra_alpha, v_abs, args))
         dt = time.perf_counter() - t_iter
         env_step_time += dt
         if training:

@@ -98,7 +98,7 @@ class Args:
     ship: bool = False
     """at the end, replace experts/<env>__std<s>.pt if the best actor beats it"""
     threads: int = 1
-    """torch CPU threads (1 lets two trainings share two cores)"""
+    """torch CPU threads (0: every core; 1 lets two trainings share two cores)"""
     compile: bool = False
     """compile the SAC losses with torch.compile"""
 
@@ -192,7 +192,7 @@ def validate(args: Args) -> None:
     if not np.isfinite(args.noise_std) or args.noise_std < 0:
         raise UsageError(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
     for name in ("total_timesteps", "batch_size", "eval_every", "checkpoint_every", "eval_episodes",
-                 "final_eval_episodes", "hidden", "policy_frequency", "buffer_size", "threads"):
+                 "final_eval_episodes", "hidden", "policy_frequency", "buffer_size"):
         if getattr(args, name) <= 0:
             raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
     rf.check_seed(args.seed)
@@ -211,6 +211,8 @@ def validate(args: Args) -> None:
     if args.resume and args.warm_start:
         raise UsageError("--resume continues this --run-dir, --warm-start starts a new one from warm.pt: pass one")
     cores = os.cpu_count() or 1
+    if args.threads < 0:
+        raise UsageError(f"--threads must be >= 0 (0: every core), got {args.threads}")
     if args.threads > cores:
         raise UsageError(f"--threads {args.threads} exceeds the {cores} CPU cores of this machine")
 
@@ -276,15 +278,15 @@ class MaybeCompiled:
         self.fn = fn
         self.compiled = torch.compile(fn, dynamic=False) if enabled else None
 
-    def __call__(self, *args):
+    def __call__(self, *args, **kwargs):
         if self.compiled is not None:
             try:
-                return self.compiled(*args)
+                return self.compiled(*args, **kwargs)
             except Exception as e:  # inductor needs a C++ compiler; any failure falls back
                 print(f"warning: torch.compile failed for {self.fn.__name__} ({type(e).__name__}); running eagerly",
                       file=sys.stderr)
                 self.compiled = None
-        return self.fn(*args)
+        return self.fn(*args, **kwargs)
 
 
 class SAC:
@@ -418,7 +420,7 @@ def main(args: Args) -> int:
     args_file = run_dir / "args.json"
     if not args_file.exists():  # the record of what the run was started with is never rewritten
         args_file.write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)

@@ -1,17 +1,19 @@
-"""Env steps per second of ME-IRL vs plain SAC (same networks, same batch), in one process, one run.
+"""Steady-state env steps per second of ME-IRL and of plain SAC, every variant in one process, one thread.
 
-    python scripts/bench_speed.py                       # Hopper-v4, 1,000 measured steps per variant
-    python scripts/bench_speed.py --env-id InvertedPendulum-v4 --steps 500
+    python scripts/bench_speed.py --baseline-commit HEAD~1          # Hopper-v4, the default variants
+    python scripts/bench_speed.py --variants "ME-IRL (paper settings)" "ME-IRL --compile" --steps 2000
 
-Each variant runs for --starting-step pre-training steps plus --steps training steps; only the training
-phase (after STARTING_STEP, where ME-IRL does all its work) is timed, evaluation and checkpoints excluded.
-Two plain-SAC baselines, both on the true reward:
-  * "plain SAC (sac_expert.py)": the experts' SAC, the baseline the issue names: CleanRL's settings
-    ([256, 256] actor and critics, batch 256, actor updated twice every second step);
-  * "plain SAC (meirl_mujoco --plain-sac)": meirl_mujoco's own SAC at the paper's sizes (actor [64, 64],
-    critics [128, 128], batch 128): exactly the SAC inside ME-IRL, so the ratio to it is ME-IRL's overhead.
-Demonstrations come from a randomly initialised actor (speed does not depend on their quality), so
-the benchmark needs no shipped expert. Writes results/mujoco/speed/bench_speed.{csv,md} (or --out).
+Each variant runs --starting-step pre-training steps, then --warmup-steps training steps (compilation
+included), then the --steps training steps of the window. Only the window is timed: from the wall-clock
+of its first env step to that of the step after its last, so evaluation, checkpoints and the warm-up stay
+outside it; the warm-up's own time is reported on its own line. Two plain-SAC baselines, on the true reward:
+  * "plain SAC (sac_expert.py)": the experts' SAC (CleanRL's sizes: [256, 256], batch 256, the actor
+    updated twice every second step);
+  * "plain SAC (meirl_mujoco --plain-sac)": meirl_mujoco's own SAC at the paper's sizes, exactly the SAC
+    inside ME-IRL, so the ratio to it is ME-IRL's overhead.
+`--baseline-commit` times meirl_mujoco.py (and sac_expert.py) as they were at that commit, from a
+temporary git worktree, in the same process. Demonstrations come from a randomly initialised actor
+(speed does not depend on their quality). Writes results/mujoco/speed/bench_speed.{csv,md} (or --out).
 """
 
 from __future__ import annotations
@@ -19,9 +21,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import platform
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,38 +39,49 @@ import mujoco_demos as md  # noqa: E402
 import sac_expert  # noqa: E402
 from runfiles import UsageError, check_seed  # noqa: E402
 
+MAKE_ENV = md.make_env
+
 EXPERT_SAC = "plain SAC (sac_expert.py)"
 SMALL_SAC = "plain SAC (meirl_mujoco --plain-sac)"
 BASELINE = "ME-IRL (paper settings) at --baseline-commit"
+EXPERT_BASELINE = "plain SAC (sac_expert.py) at --baseline-commit"
+# name -> (script, its flags); a script's baseline variant runs that script from --baseline-commit
 VARIANTS = {
-    EXPERT_SAC: None,
-    SMALL_SAC: {"plain_sac": True},
-    BASELINE: {},
-    "ME-IRL (paper settings)": {},
-    "ME-IRL --compile": {"compile": True},
-    "ME-IRL --model-bf16": {"model_bf16": True},
-    "ME-IRL --model-bf16 --rollout-every 10": {"model_bf16": True, "rollout_every": 10},
-    "ME-IRL --rollout-every 10": {"rollout_every": 10},
-    "ME-IRL --rollout-every 10 --model-train-every 4": {"rollout_every": 10, "model_train_every": 4},
-    "DAC (--reward-shaping none --no-model-rollouts --model-action-ratio 0)": {
-        "reward_shaping": "none", "model_rollouts": False, "model_action_ratio": 0.0},
+    EXPERT_BASELINE: ("sac_expert", {}),
+    EXPERT_SAC: ("sac_expert", {}),
+    "plain SAC (sac_expert.py --compile)": ("sac_expert", {"compile": True}),
+    SMALL_SAC: ("meirl_mujoco", {"plain_sac": True}),
+    "plain SAC (meirl_mujoco --plain-sac --compile)": ("meirl_mujoco", {"plain_sac": True, "compile": True}),
+    BASELINE: ("meirl_mujoco", {}),
+    "ME-IRL (paper settings)": ("meirl_mujoco", {}),
+    "ME-IRL --compile": ("meirl_mujoco", {"compile": True}),
+    "ME-IRL --model-bf16": ("meirl_mujoco", {"model_bf16": True}),
+    "ME-IRL --rollout-every 10": ("meirl_mujoco", {"rollout_every": 10}),
+    "ME-IRL --model-train-every 2": ("meirl_mujoco", {"model_train_every": 2}),
+    "DAC (--method dac)": ("meirl_mujoco", {"method": "dac"}),
+    "DAC (--method dac --compile)": ("meirl_mujoco", {"method": "dac", "compile": True}),
 }
+DEFAULT_VARIANTS = (EXPERT_BASELINE, EXPERT_SAC, "plain SAC (sac_expert.py --compile)", SMALL_SAC,
+                    "plain SAC (meirl_mujoco --plain-sac --compile)", BASELINE, "ME-IRL (paper settings)",
+                    "ME-IRL --compile")
 
 
 @dataclasses.dataclass
 class Bench:
     env_id: str = "Hopper-v4"
     """task to time"""
-    steps: int = 1000
-    """timed training steps per variant (after STARTING_STEP)"""
-    starting_step: int = 500
-    """untimed pre-training steps per variant (fills D_env, trains the model)"""
+    steps: int = 2000
+    """training steps in the timed window of each variant"""
+    warmup_steps: int = 1000
+    """training steps before the window (compilation included), timed on their own"""
+    starting_step: int = 300
+    """pre-training steps per variant (fills D_env, trains the model), not timed"""
     seed: int = 0
     """seed of every variant"""
-    variants: tuple[str, ...] = tuple(VARIANTS)
+    variants: tuple[str, ...] = DEFAULT_VARIANTS
     """which variants to run (names as in VARIANTS)"""
     baseline_commit: str | None = None
-    """git commit whose meirl_mujoco.py is timed as the baseline variant (checked out in a temporary worktree)"""
+    """git commit whose meirl_mujoco.py and sac_expert.py are the baseline variants (a temporary worktree)"""
     machine_note: str = "2-core machine"
     """free text about the machine's load, written under the table"""
     out: str = "results/mujoco/speed/bench_speed"
@@ -84,30 +99,73 @@ def random_actor_demos(env_id: str, folder: Path) -> Path:
     return md.collect_demos(env_id, 0.5, 10, 0, expert=folder / "actor.pt", out=folder / "demo.npz", progress=False)
 
 
-def baseline_module(commit: str, folder: Path):
-    """meirl_mujoco.py as it was at `commit`, imported under another name from a temporary git worktree."""
+def baseline_module(commit: str, folder: Path, script: str):
+    """`script`.py as it was at `commit`, imported under another name from a temporary git worktree."""
     import importlib.util
     import subprocess
 
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(folder), commit], check=True,
-                   capture_output=True)
-    spec = importlib.util.spec_from_file_location("meirl_mujoco_baseline", folder / "meirl_mujoco.py")
+    if not folder.exists():
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(folder), commit], check=True,
+                       capture_output=True)
+    spec = importlib.util.spec_from_file_location(f"{script}_baseline", folder / f"{script}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
 
+def clocked(make_env, stamps: list):
+    """make_env whose envs append the wall-clock of every step call to stamps (the env object is unchanged,
+    so checkpoints still see its own wrappers)."""
+    def make(*a, **kw):
+        env = make_env(*a, **kw)
+        step = env.step
+
+        def timed_step(action):
+            stamps.append(time.perf_counter())
+            return step(action)
+
+        env.step = timed_step
+        return env
+
+    return make
+
+
+def run_variant(name: str, module, b: Bench, demo: Path, run_dir: Path) -> dict:
+    """Run one variant to the end of its window; its warm-up and window rates from the env-step clock."""
+    script, flags = VARIANTS[name]
+    stamps: list[float] = []
+    total = b.starting_step + b.warmup_steps + b.steps
+    if script == "sac_expert":
+        module.md.make_env = clocked(MAKE_ENV, stamps)  # sac_expert builds its envs with md.make_env
+        known = {f.name for f in dataclasses.fields(module.Args)}
+        module.main(module.Args(**{k: v for k, v in dict(
+            env_id=b.env_id, seed=b.seed, total_timesteps=total, learning_starts=b.starting_step,
+            eval_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), ship=False, **flags).items()
+            if k in known}))
+    else:
+        module.make_noisy_env = clocked(MAKE_ENV, stamps)
+        module.main(module.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=total,
+                                starting_step=b.starting_step, eval_every=10**9, eval_episodes=1,
+                                log_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), **flags))
+    start, window = b.starting_step, b.starting_step + b.warmup_steps
+    stamps.append(time.perf_counter())  # the end of the last step
+    warm_s = stamps[window] - stamps[start]
+    return {"variant": name, "env_id": b.env_id, "warmup_steps": b.warmup_steps, "warmup_s": round(warm_s, 1),
+            "timed_steps": b.steps, "sps": round(b.steps / (stamps[total] - stamps[window]), 1)}
+
+
 def main(b: Bench) -> int:
     unknown = [v for v in b.variants if v not in VARIANTS]
-    if unknown or b.steps <= 0 or b.starting_step <= 0:
-        print(f"error: unknown variants {unknown} or non-positive --steps/--starting-step", file=sys.stderr)
-        return 2
-    out_path = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
-    existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md")) if p.exists()]
     try:
+        if unknown:
+            raise UsageError(f"unknown variants {unknown}; known: {list(VARIANTS)}")
+        if b.steps < 1 or b.starting_step < 1 or b.warmup_steps < 0:
+            raise UsageError("--steps and --starting-step must be positive, --warmup-steps >= 0")
         md.check_env_id(b.env_id)
         check_seed(b.seed)
+        out_path = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
+        existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md")) if p.exists()]
         if existing and not b.force:
             raise UsageError(f"{existing[0]} exists: pass --force to replace it or choose another --out")
     except UsageError as e:
@@ -118,54 +176,55 @@ def main(b: Bench) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         demo = random_actor_demos(b.env_id, tmp)
-        for i, name in enumerate(b.variants):
-            module = mm
-            if name == BASELINE:
-                if b.baseline_commit is None:
-                    continue
-                module = baseline_module(b.baseline_commit, tmp / "baseline")
-            if VARIANTS[name] is None:
-                se_args = sac_expert.Args(env_id=b.env_id, seed=b.seed, total_timesteps=b.starting_step + b.steps,
-                                          learning_starts=b.starting_step, eval_every=10**9, checkpoint_every=10**9,
-                                          run_dir=str(tmp / f"run{i}"), ship=False)
-                sac_expert.main(se_args)
-                t = json.loads((tmp / f"run{i}" / "timing.json").read_text())
-                rows.append({"variant": name, "env_id": b.env_id, "timed_steps": t["learning_steps"],
-                             "sps": round(t["learning_sps"], 1)})
-                print(f"{name}: {t['learning_sps']:.1f} env steps/s over {t['learning_steps']} training steps",
-                      flush=True)
-                continue
-            args = module.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=b.starting_step + b.steps,
-                           starting_step=b.starting_step, eval_every=10**9, eval_episodes=1, log_every=10**9,
-                           checkpoint_every=10**9, run_dir=str(tmp / f"run{i}"), **VARIANTS[name])
-            out = module.main(args)
-            rows.append({"variant": name, "env_id": b.env_id, "timed_steps": out["train_steps"],
-                         "sps": round(out["train_sps"], 1)})
-            print(f"{name}: {out['train_sps']:.1f} env steps/s over {out['train_steps']} training steps", flush=True)
-        if b.baseline_commit is not None:
-            import subprocess
+        try:
+            for i, name in enumerate(b.variants):
+                script = VARIANTS[name][0]
+                module = {"meirl_mujoco": mm, "sac_expert": sac_expert}[script]
+                if name in (BASELINE, EXPERT_BASELINE):
+                    if b.baseline_commit is None:
+                        continue
+                    module = baseline_module(b.baseline_commit, tmp / "baseline", script)
+                try:
+                    row = run_variant(name, module, b, demo, tmp / f"run{i}")
+                finally:
+                    md.make_env = MAKE_ENV
+                    if hasattr(module, "make_noisy_env"):
+                        module.make_noisy_env = MAKE_ENV
+                rows.append(row)
+                print(f"{name}: warm-up {row['warmup_steps']} steps in {row['warmup_s']} s; "
+                      f"{row['sps']} env steps/s over the {row['timed_steps']}-step window", flush=True)
+        finally:
+            if b.baseline_commit is not None and (tmp / "baseline").exists():
+                import subprocess
 
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp / "baseline")],
-                           capture_output=True)
-    for key, ref in (("cost_vs_expert_sac", EXPERT_SAC), ("cost_vs_small_sac", SMALL_SAC), ("speedup_vs_baseline", BASELINE)):
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp / "baseline")],
+                               capture_output=True)
+    for key, ref in (("cost_vs_expert_sac", EXPERT_SAC), ("cost_vs_small_sac", SMALL_SAC)):
         base = next((r["sps"] for r in rows if r["variant"] == ref), float("nan"))
         for r in rows:
-            r[key] = round((r["sps"] / base) if key == "speedup_vs_baseline" else (base / r["sps"]), 2) \
-                if r["sps"] else float("nan")
+            r[key] = round(base / r["sps"], 2)
+    for r in rows:
+        ref = EXPERT_BASELINE if VARIANTS[r["variant"]][0] == "sac_expert" else BASELINE
+        base = next((x["sps"] for x in rows if x["variant"] == ref), float("nan"))
+        r["speedup_vs_baseline"] = round(r["sps"] / base, 2)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with open(out_path.with_suffix(".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    machine = (f"{platform.machine()} CPU, torch {torch.__version__}, 1 torch thread, {b.machine_note}")
-    lines = [f"Speed on {b.env_id}: {b.steps} timed steps after {b.starting_step} pre-training steps, seed {b.seed}; "
-             f"{machine}.", "", "| variant | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC | speed vs baseline |",
-             "|---|---:|---:|---:|---:|"]
+    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() \
+        else platform.processor()
+    lines = [f"Steady-state speed on {b.env_id}, seed {b.seed}: {b.starting_step} pre-training steps, "
+             f"{b.warmup_steps} warm-up training steps (compilation included), then a {b.steps}-step timed "
+             f"window; {cpu} ({platform.machine()}, {os.cpu_count()} cores), torch {torch.__version__}, "
+             f"1 torch thread, {b.machine_note}.", ""]
     if b.baseline_commit is not None:
-        lines[0] += f" Baseline: meirl_mujoco.py at commit {b.baseline_commit[:12]}."
-    lines += [f"| {r['variant']} | {r['sps']} | {r['cost_vs_expert_sac']}x | {r['cost_vs_small_sac']}x | "
-              f"{r['speedup_vs_baseline']}x |"
-              for r in rows]
+        lines[0] += f" Baseline: meirl_mujoco.py and sac_expert.py at commit {b.baseline_commit}."
+    lines += ["| variant | warm-up s | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC "
+              "| speed vs its baseline |", "|---|---:|---:|---:|---:|---:|"]
+    lines += [f"| {r['variant']} | {r['warmup_s']} | {r['sps']} | {r['cost_vs_expert_sac']}x | "
+              f"{r['cost_vs_small_sac']}x | {r['speedup_vs_baseline']}x |" for r in rows]
     text = "\n".join(lines) + "\n"
     out_path.with_suffix(".md").write_text(text)
     print(text)

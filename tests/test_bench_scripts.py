@@ -13,16 +13,32 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import bench_speed  # noqa: E402
 
 
-def test_bench_speed_tiny_run_writes_both_ratios(tmp_path):
-    names = (bench_speed.EXPERT_SAC, bench_speed.SMALL_SAC, "ME-IRL (paper settings)")
-    rc = bench_speed.main(bench_speed.Bench(env_id="InvertedPendulum-v4", steps=30, starting_step=20,
-                                            variants=names, out=str(tmp_path / "speed")))
+def test_bench_speed_tiny_run_writes_both_ratios_and_times_the_baseline_commit(tmp_path):
+    names = (bench_speed.EXPERT_SAC, bench_speed.SMALL_SAC, "ME-IRL (paper settings)", bench_speed.BASELINE,
+             bench_speed.EXPERT_BASELINE)
+    rc = bench_speed.main(bench_speed.Bench(env_id="InvertedPendulum-v4", steps=30, warmup_steps=10,
+                                            starting_step=20, variants=names, baseline_commit="HEAD",
+                                            out=str(tmp_path / "speed")))
     assert rc == 0
     rows = list(csv.DictReader(open(tmp_path / "speed.csv")))
     assert [r["variant"] for r in rows] == list(names)
-    assert all(int(r["timed_steps"]) == 30 and float(r["sps"]) > 0 for r in rows)
+    assert all(int(r["timed_steps"]) == 30 and int(r["warmup_steps"]) == 10 for r in rows)
+    assert all(float(r["sps"]) > 0 and float(r["warmup_s"]) > 0 for r in rows)
     assert float(rows[0]["cost_vs_expert_sac"]) == 1.0 and float(rows[1]["cost_vs_small_sac"]) == 1.0
-    assert "vs --plain-sac SAC" in (tmp_path / "speed.md").read_text()
+    assert float(rows[3]["speedup_vs_baseline"]) == 1.0 and float(rows[4]["speedup_vs_baseline"]) == 1.0
+    text = (tmp_path / "speed.md").read_text()
+    assert "vs --plain-sac SAC" in text and "at commit HEAD" in text and "cores)" in text
+    assert bench_speed.md.make_env is bench_speed.MAKE_ENV  # the clock is taken off again
+
+
+def test_bench_speed_clock_stamps_every_step_and_keeps_the_env_checkpointable():
+    stamps = []
+    env = bench_speed.clocked(bench_speed.MAKE_ENV, stamps)("InvertedPendulum-v4", 0.5)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    assert len(stamps) == 5 and stamps == sorted(stamps)
+    assert "mujoco" in bench_speed.md.env_state(env)
 
 
 def test_bench_speed_rejects_unknown_variant(tmp_path, capsys):

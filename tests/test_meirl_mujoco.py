@@ -172,13 +172,12 @@ def test_disc_synthetic_puts_the_d_gen_rows_on_the_policy_side(negatives):
     obs = torch.cat([torch.zeros(B, obs_dim), torch.ones(B, obs_dim), 2 * torch.ones(n_gen, obs_dim)])
     act = torch.zeros(len(obs), act_dim)
     sac_rows = torch.cat([torch.arange(B, 2 * B - n_gen), torch.arange(2 * B, 2 * B + n_gen)])
-    batch = mm.Batch(obs, act, obs.clone(), torch.zeros(len(obs), 1, dtype=torch.bool), torch.zeros(B), B, sac_rows)
-    mean, log_std = actor(obs)
+    term = torch.zeros(len(obs), 1, dtype=torch.bool)
     sides = {}
     for flag in (False, True):
         args = mm.Args(env_id=ENV, reward_shaping="none", disc_synthetic=flag, disc_negatives=negatives)
-        o, _, _, _, _, _, rows = mm.discriminator_inputs(None, actor, None, None, batch, mean, log_std, args,
-                                                         negatives == "policy-actions")
+        o, _, _, _, _, _, rows = mm.discriminator_inputs(None, actor, None, None, obs, act, obs.clone(), term,
+                                                         sac_rows, B, args, negatives == "policy-actions")
         assert len(rows) == 2 * B and (o[rows[:B]] == 0).all()
         sides[flag] = o[rows[B:], 0].tolist()
     assert sides[False] == [1.0] * B
@@ -432,7 +431,7 @@ def bad_args_cases(demo, tmp_path):
         (dict(buffer_size=10**10, total_timesteps=10**11), "GiB"),
         (dict(method="dac", grad_penalty=1.0), "--method dac sets"),
         (dict(policy_reward="soft-logit"), "needs --disc-form airl"),
-        (dict(threads=0), "threads"),
+        (dict(threads=-1), "threads"),
         (dict(seed=-1), "--seed must be in"),
         (dict(demo_seed=2**31), "--demo-seed must be in"),
     ]

@@ -137,6 +137,38 @@ def test_reproduces_recorded_numbers(name, tmp_path):
     assert mismatches(record(name, tmp_path / "run"), expected) == []
 
 
+def test_compiled_run_agrees_with_eager_and_never_recompiles(tmp_path, capsys, monkeypatch):
+    """--compile reproduces the eager golden numbers to float rounding, and every compiled step keeps its
+    shapes: with error_on_recompile a second compilation of any step would fail it and fall back to eager
+    with a warning, which is refused here."""
+    import torch._dynamo
+
+    torch._dynamo.reset()
+    monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
+    expected = json.loads(GOLDEN.read_text())["defaults"]
+    got = record("defaults", tmp_path / "run", compile=True)
+    assert "torch.compile failed" not in capsys.readouterr().err
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > 0  # it did compile
+    assert mismatches(got, expected) == []
+
+
+def test_a_changing_shape_is_caught_as_a_recompilation(monkeypatch):
+    """Planted failure for the test above: rollouts from 8 and then 9 states recompile, and error_on_recompile
+    turns that into an error."""
+    import torch._dynamo
+
+    torch._dynamo.reset()
+    monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
+    torch.manual_seed(0)
+    model = mm.GaussianEnsemble(3, 4, 1, 8, 2)
+    actor = mm.Actor(4, 1, -np.ones(1, np.float32), np.ones(1, np.float32), 8)
+    rollout = torch.compile(mm.rollout_steps, dynamic=False)
+    is_terminal = mm.terminal_fn("InvertedPendulum-v4")
+    rollout(actor, model, is_terminal, torch.zeros(8, 4), 2, True)
+    with pytest.raises(Exception, match="[Rr]ecompil"):
+        rollout(actor, model, is_terminal, torch.zeros(9, 4), 2, True)
+
+
 def test_tolerance_sees_a_real_change(tmp_path):
     """Planted failure: a discount of 0.985 instead of 0.99 in the default run is caught."""
     expected = json.loads(GOLDEN.read_text())["defaults"]

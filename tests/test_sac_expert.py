@@ -302,7 +302,7 @@ def test_ship_after_a_warm_start_records_the_whole_chain(expert_copy, tmp_path):
 @pytest.mark.parametrize("change, message", [
     ({"gamma": float("nan")}, "--gamma"), ({"gamma": 1.5}, "--gamma"), ({"tau": 0.0}, "--tau"),
     ({"q_lr": -1.0}, "--q-lr"), ({"policy_lr": float("inf")}, "--policy-lr"), ({"alpha": -0.1}, "--alpha"),
-    ({"seed": -1}, "--seed"), ({"threads": 0}, "--threads"), ({"threads": 10_000}, "CPU cores"),
+    ({"seed": -1}, "--seed"), ({"threads": -1}, "--threads"), ({"threads": 10_000}, "CPU cores"),
     ({"learning_starts": -5}, "--learning-starts"), ({"noise_std": float("nan")}, "--noise-std"),
     ({"buffer_size": 10**12}, "GiB"), ({"hidden": 10**6}, "GiB"),
 ])

@@ -43,7 +43,7 @@ from mujoco_demos import make_env as make_noisy_env
 from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir, flag_names,
                       load_checkpoint, remove_stale_tmp, rng_states, run_cli, run_info, set_rng_states,
                       truncate_csv)
-from sac_expert import MaybeCompiled
+from gradient_steps import MaybeCompiled, configure_compiler, gradient_step, make_adam
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
@@ -737,7 +737,6 @@ def next_states_for_f(shaping, model, is_terminal, obs, act, real_next, real_ter
     return real_next[None], real_term.view(1, -1)
 
 
-@torch.compiler.disable  # a double backward (create_graph), which compiled graphs do not support
 def gradient_penalty(shaped: ShapedReward, obs, act, n_expert):
     """DAC-style (|grad_x g(x)| - 1)^2 on expert/policy interpolates, g = R - phi (the part of f that depends
     on (s, a) directly; the model term is left out to keep it cheap)."""
@@ -775,16 +774,16 @@ class SAC:
 
 
 def make_sac(args: Args, obs_dim, act_dim, low, high) -> SAC:
-    """SAC at the hyper-parameter table's sizes; fused Adam (one kernel per step, not a dozen per tensor)."""
+    """SAC at the hyper-parameter table's sizes."""
     actor = Actor(obs_dim, act_dim, low, high, args.policy_hidden)
     qf1, qf2 = SoftQNetwork(obs_dim, act_dim, args.critic_hidden), SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
     qf1_t, qf2_t = SoftQNetwork(obs_dim, act_dim, args.critic_hidden), SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
     qf1_t.load_state_dict(qf1.state_dict())
     qf2_t.load_state_dict(qf2.state_dict())
-    q_opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=args.q_lr, fused=True)
+    q_opt = make_adam([*qf1.parameters(), *qf2.parameters()], args.q_lr)
     log_alpha = torch.full((1,), math.log(args.alpha), requires_grad=True)
-    return SAC(actor, qf1, qf2, qf1_t, qf2_t, q_opt, torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True),
-               log_alpha, torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True), -float(act_dim))
+    return SAC(actor, qf1, qf2, qf1_t, qf2_t, q_opt, make_adam(actor.parameters(), args.policy_lr),
+               log_alpha, make_adam([log_alpha], args.alpha_lr), -float(act_dim))
 
 
 def make_disc_opt(args: Args, shaped: ShapedReward, use_absorbing: bool):
@@ -795,7 +794,7 @@ def make_disc_opt(args: Args, shaped: ShapedReward, use_absorbing: bool):
     groups = [{"params": shaped_params}]
     if use_absorbing:
         groups.append({"params": [shaped.absorbing.logit], "lr": args.absorbing_lr})
-    return torch.optim.Adam(groups, lr=args.disc_lr, fused=True), shaped_params + (
+    return make_adam(groups, args.disc_lr), shaped_params + (
         [shaped.absorbing.logit] if use_absorbing else [])
 
 
@@ -885,10 +884,7 @@ def model_step(model: GaussianEnsemble, model_opt, o, a, o2, args: Args):
     """One maximum-likelihood step of T_hat on [E, batch] transitions (bfloat16 matmuls with --model-bf16)."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.model_bf16):
         loss = model.loss(o, a, o2)
-    model_opt.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm, foreach=True)
-    model_opt.step()
+    gradient_step(model_opt, loss, args.max_grad_norm)
     return loss.detach()
 
 
@@ -992,21 +988,18 @@ def update_discriminator(shaped: ShapedReward, disc_opt, disc_params, inputs, us
         loss = disc_loss(logit[:B], logit[B:])
     if args.grad_penalty > 0:
         loss = loss + args.grad_penalty * gradient_penalty(shaped, obs[rows], act[rows], B)
-    disc_opt.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(disc_params, args.max_grad_norm, foreach=True)
-    disc_opt.step()
+    gradient_step(disc_opt, loss, args.max_grad_norm)
     logit = logit.detach()
     return {"disc_loss": loss.detach(), "expert_D": torch.sigmoid(logit[:B]).mean(),
             "policy_D": torch.sigmoid(logit[B:]).mean()}
 
 
-@torch.no_grad()
 def learned_reward(shaped: ShapedReward, inputs, sac_rows, args: Args):
     """Step 3's reward of SAC's rows from the updated discriminator (Section 4.1 and --policy-reward)."""
     obs, act, next_s, next_term, _, log_pi, _ = inputs
-    f = shaped(obs[sac_rows], act[sac_rows], next_s[:, sac_rows], next_term[:, sac_rows])
-    return sac_reward(f, log_pi[sac_rows], args)
+    with torch.no_grad():
+        f = shaped(obs[sac_rows], act[sac_rows], next_s[:, sac_rows], next_term[:, sac_rows])
+        return sac_reward(f, log_pi[sac_rows], args)
 
 
 def critic_loss(qf1, qf2, obs, act, target):
@@ -1021,10 +1014,9 @@ def actor_loss(qf1, qf2, obs, pi, log_pi, alpha):
 
 @dataclasses.dataclass
 class Steps:
-    """Algorithm 1's tensor work per step. With --compile the two no-grad steps whose small operators
-    dominate (the rollouts and the discriminator's inputs) run compiled; the update steps stay eager, since
-    compiled with their backward and optimiser step they measured no faster (docs/speed.md). Every shape
-    is the same at every step, so nothing recompiles."""
+    """Algorithm 1's tensor work per step, eager or, with --compile, each step compiled whole (forward,
+    gradients, clipping and Adam in one graph) except the model's, which is matmul-bound and measured no
+    faster compiled (docs/speed.md). Every shape is the same at every step, so nothing recompiles."""
     model: object
     rollout: object
     disc_inputs: object
@@ -1035,11 +1027,10 @@ class Steps:
 
 def make_steps(enabled: bool) -> Steps:
     if enabled:
-        import torch._inductor.config
-
-        torch._inductor.config.fallback_random = True  # eager's random streams: the same numbers as eager
-    return Steps(model_step, MaybeCompiled(rollout_steps, enabled), MaybeCompiled(discriminator_inputs, enabled),
-                 update_discriminator, learned_reward, update_sac)
+        configure_compiler()
+    return Steps(model_step, *(MaybeCompiled(fn, enabled) for fn in (rollout_steps, discriminator_inputs,
+                                                                     update_discriminator, learned_reward,
+                                                                     update_sac)))
 
 
 def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, extra_alpha: float, v_abs, args: Args) -> dict:
@@ -1052,25 +1043,17 @@ def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, extra_alpha: fl
         q_next = soft_next_value(torch.min(sac.qf1_t(next_obs, a2), sac.qf2_t(next_obs, a2)), log_pi2,
                                  0.0 if args.entropy_bonus == "none" else alpha, entropy_ref)
         target = critic_target(reward, q_next, term, args.gamma, v_abs)
-    q_params = sac.q_opt.param_groups[0]["params"]
     q_loss = critic_loss(sac.qf1, sac.qf2, obs, act, target)
-    sac.q_opt.zero_grad(set_to_none=True)
-    q_loss.backward()
-    nn.utils.clip_grad_norm_(q_params, args.max_grad_norm, foreach=True)
-    sac.q_opt.step()
+    gradient_step(sac.q_opt, q_loss, args.max_grad_norm)
     pi, log_pi = sac.actor.sample(*sac.actor(obs))
     loss = actor_loss(sac.qf1, sac.qf2, obs, pi, log_pi, alpha)
-    sac.actor_opt.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(sac.actor.parameters(), args.max_grad_norm, foreach=True)
-    sac.actor_opt.step()
+    gradient_step(sac.actor_opt, loss, args.max_grad_norm)
     if args.autotune:
         alpha_loss = -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean()
-        sac.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        sac.alpha_opt.step()
+        gradient_step(sac.alpha_opt, alpha_loss)
     with torch.no_grad():
-        torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()], q_params, args.tau)
+        torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()],
+                             [*sac.qf1.parameters(), *sac.qf2.parameters()], args.tau)
         # entropy on real and on synthetic states (diagnostic: is the temperature driven by D_gen?)
         neg_log_pi = -log_pi.detach().squeeze(-1)
         return {"q_loss": q_loss.detach(), "entropy_real": masked_mean(neg_log_pi, real),
@@ -1245,7 +1228,7 @@ def main(args: Args) -> dict:
     if expert is not None:
         shaped.norm.set(expert["obs"])  # R and phi see states normalised by the expert data: fixed for the run
     model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites)
-    model_opt = torch.optim.Adam(model.parameters(), lr=args.model_lr, fused=True)
+    model_opt = make_adam(model.parameters(), args.model_lr)
     steps = make_steps(args.compile)
     rollout = functools.partial(steps.rollout, actor, model, is_terminal, horizon=args.horizon,
                                 noise=args.rollout_sampling == "sample")

@@ -43,6 +43,7 @@ import torch.nn.functional as F
 
 import mujoco_demos as md
 import runfiles as rf
+from gradient_steps import MaybeCompiled, configure_compiler, gradient_step, make_adam
 from mujoco_demos import env_state, set_env_state
 from runfiles import UsageError, rng_states, run_cli, set_rng_states
 
@@ -271,24 +272,6 @@ def alpha_loss(actor, log_alpha, o, eps, target_entropy: float):
     return (-log_alpha.exp() * (logp + target_entropy)).mean()
 
 
-class MaybeCompiled:
-    """fn through torch.compile, or eagerly; a compilation failure prints one warning and goes eager."""
-
-    def __init__(self, fn, enabled: bool):
-        self.fn = fn
-        self.compiled = torch.compile(fn, dynamic=False) if enabled else None
-
-    def __call__(self, *args, **kwargs):
-        if self.compiled is not None:
-            try:
-                return self.compiled(*args, **kwargs)
-            except Exception as e:  # inductor needs a C++ compiler; any failure falls back
-                print(f"warning: torch.compile failed for {self.fn.__name__} ({type(e).__name__}); running eagerly",
-                      file=sys.stderr)
-                self.compiled = None
-        return self.fn(*args, **kwargs)
-
-
 class SAC:
     """Actor, twin critics with targets, optimisers and the entropy temperature."""
 
@@ -303,17 +286,16 @@ class SAC:
         self.q_params = list(self.qf1.parameters()) + list(self.qf2.parameters())
         self.q_target_params = list(self.qf1_t.parameters()) + list(self.qf2_t.parameters())
         self.actor_params = list(self.actor.parameters())
-        # fused Adam is faster but rounds differently: only compiled runs, which agree to float tolerance, use it
-        adam = dict(fused=True) if args.compile else {}
-        self.q_opt = torch.optim.Adam(self.q_params, lr=args.q_lr, **adam)
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=args.policy_lr, **adam)
+        # eagerly, torch's unfused Adam (the recorded numbers); compiled, adam_step, equal to float tolerance
+        self.q_opt = make_adam(self.q_params, args.q_lr, fused=False)
+        self.actor_opt = make_adam(self.actor_params, args.policy_lr, fused=False)
         self.target_entropy = -float(act_dim)
         self.log_alpha = torch.zeros(1, requires_grad=True)
-        self.a_opt = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+        self.a_opt = make_adam([self.log_alpha], args.q_lr, fused=False)
         self.fixed_alpha = torch.tensor(args.alpha, dtype=torch.float32)
-        self.critic_loss = MaybeCompiled(critic_loss, args.compile)
-        self.actor_loss = MaybeCompiled(actor_loss, args.compile)
-        self.alpha_loss = MaybeCompiled(alpha_loss, args.compile)
+        if args.compile:
+            configure_compiler()
+        self.step = MaybeCompiled(self.step_fn, args.compile)  # the whole update, one graph
 
     def modules(self) -> dict:
         return {"actor": self.actor, "qf1": self.qf1, "qf2": self.qf2, "qf1_t": self.qf1_t, "qf2_t": self.qf2_t,
@@ -339,25 +321,22 @@ class SAC:
 
     def update(self, batch, step: int) -> None:
         """One critic step; every policy_frequency steps, policy_frequency actor (and alpha) steps."""
-        a = self.args
-        o, act, r, o2, d = batch
-        q_loss = self.critic_loss(self.actor, self.qf1, self.qf2, self.qf1_t, self.qf2_t, o, act, r, o2, d,
-                                  self.noise(len(o)), self.alpha(), a.gamma)
-        self.q_opt.zero_grad()
-        q_loss.backward()
-        self.q_opt.step()
-        if step % a.policy_frequency == 0:
-            for _ in range(a.policy_frequency):
-                loss = self.actor_loss(self.actor, self.qf1, self.qf2, self.detached(self.qf1), self.detached(self.qf2),
-                                       o, self.noise(len(o)), self.alpha())
-                self.actor_opt.zero_grad()
-                loss.backward()
-                self.actor_opt.step()
-                if a.autotune:
-                    loss = self.alpha_loss(self.actor, self.log_alpha, o, self.noise(len(o)), self.target_entropy)
-                    self.a_opt.zero_grad()
-                    loss.backward()
-                    self.a_opt.step()
+        o = batch[0]
+        actor_steps = self.args.policy_frequency if step % self.args.policy_frequency == 0 else 0
+        noise = [self.noise(len(o)) for _ in range(1 + (2 if self.args.autotune else 1) * actor_steps)]
+        self.step(*batch, noise, self.alpha(), actor_steps)
+
+    def step_fn(self, o, act, r, o2, d, noise, alpha, actor_steps: int) -> None:
+        a, noise = self.args, iter(noise)
+        gradient_step(self.q_opt, critic_loss(self.actor, self.qf1, self.qf2, self.qf1_t, self.qf2_t, o, act, r,
+                                              o2, d, next(noise), alpha, a.gamma))
+        for _ in range(actor_steps):
+            gradient_step(self.actor_opt, actor_loss(self.actor, self.qf1, self.qf2, self.detached(self.qf1),
+                                                     self.detached(self.qf2), o, next(noise), alpha))
+            if a.autotune:
+                gradient_step(self.a_opt, alpha_loss(self.actor, self.log_alpha, o, next(noise),
+                                                     self.target_entropy))
+                alpha = self.log_alpha.detach().exp()
         with torch.no_grad():
             torch._foreach_mul_(self.q_target_params, 1 - a.tau)
             torch._foreach_add_(self.q_target_params, torch._foreach_mul(self.q_params, a.tau))

@@ -18,6 +18,7 @@ import torch
 
 import mujoco_demos as md
 import runfiles as rf
+import gradient_steps
 import sac_expert
 from conftest import ROOT
 from test_meirl_mujoco_golden import fingerprint, mismatches
@@ -86,6 +87,14 @@ def uninterrupted(tmp_path_factory):
 def test_eager_update_reproduces_the_golden_run(uninterrupted):
     expected = json.loads(GOLDEN.read_text())
     assert mismatches(summary(uninterrupted), expected) == []
+
+
+def test_compiled_update_agrees_with_the_golden_run(tmp_path, capsys):
+    """--compile runs the whole update as one compiled graph (adam_step for the optimiser): the same numbers
+    as the eager golden run to float tolerance, with no fallback to eager."""
+    sac_expert.main(golden_args(tmp_path / "run", compile=True))
+    assert "torch.compile failed" not in capsys.readouterr().err
+    assert mismatches(summary(tmp_path / "run"), json.loads(GOLDEN.read_text())) == []
 
 
 def test_golden_tolerance_sees_a_real_change(tmp_path):
@@ -342,7 +351,7 @@ def test_failed_compilation_warns_once_and_runs_eagerly(monkeypatch, capsys):
         return raise_
 
     monkeypatch.setattr(torch, "compile", broken_compile)
-    double = sac_expert.MaybeCompiled(lambda x: 2 * x, enabled=True)
+    double = gradient_steps.MaybeCompiled(lambda x: 2 * x, enabled=True)
     assert double(3) == 6 and double(4) == 8
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "running eagerly" in err

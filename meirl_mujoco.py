@@ -167,6 +167,8 @@ class Args:
     """steps between evaluations (default: 1,000 pendulums, 10,000 others, as in the paper)"""
     eval_episodes: int = 10
     """deterministic-policy episodes per evaluation"""
+    final_eval_episodes: int = 50
+    """episodes of the final policy at the end of the run, on seeds no periodic evaluation uses (0: none)"""
     log_every: int = 2000
     """steps between progress lines"""
     checkpoint_every: int = 10_000
@@ -177,10 +179,12 @@ class Args:
     """continue from run_dir/checkpoint.pt"""
     threads: int = 1
     """torch CPU threads (0: every core)"""
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """where the networks and batches live (auto: cuda when one is available)"""
     compile: bool = False
-    """compile the rollouts and the discriminator's inputs with torch.compile (eager after a warning if it fails)"""
+    """run the rollouts, discriminator and SAC steps through torch.compile (eager after a warning if it fails)"""
     model_bf16: bool = False
-    """bfloat16 autocast for the model's maximum-likelihood step (fast on CPUs with AMX; changes the numbers)"""
+    """bfloat16 autocast for the model's maximum-likelihood step (fast only with AMX; changes the numbers)"""
 
 
 # --method presets: the fields each one sets (a flag given with another value is refused)
@@ -244,6 +248,8 @@ def validate(args: Args) -> None:
                 "holdout_every", "elite_every", "model_batch_size", "model_train_every", "horizon",
                 "rollout_batch_size", "rollout_every", "gen_buffer_size", "eval_every",
                 "eval_episodes", "log_every", "checkpoint_every")
+    if args.final_eval_episodes < 0:
+        raise UsageError(f"--final-eval-episodes must be >= 0, got {args.final_eval_episodes}")
     for name in positive:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -266,10 +272,19 @@ def validate(args: Args) -> None:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.policy_reward == "soft-logit" and args.disc_form != "airl":
         raise UsageError("--policy-reward soft-logit folds -log pi into the temperature: it needs --disc-form airl")
+    run_device(args)
     if args.threads < 0:
         raise UsageError(f"--threads must be >= 0 (0: every core), got {args.threads}")
     if args.grad_penalty < 0:
         raise UsageError(f"--grad-penalty must be >= 0, got {args.grad_penalty}")
+
+
+def run_device(args: Args) -> torch.device:
+    """--device as a torch.device; cuda on a machine without one is a usage error."""
+    cuda = torch.cuda.is_available()
+    if args.device == "cuda" and not cuda:
+        raise UsageError("--device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and cuda) else "cpu")
 
 
 def check_memory(args: Args, obs_dim: int, act_dim: int) -> None:
@@ -596,7 +611,7 @@ class GaussianEnsemble(nn.Module):
         obs_k, act_k = (obs.repeat(k, 1), act.repeat(k, 1)) if k > 1 else (obs, act)
         members, g = self.elites, len(self.elites)
         if n < g:  # fewer rows than elites: n distinct random elites
-            members, g = self.elites.index_select(0, torch.randperm(g)[:n]), n
+            members, g = self.elites.index_select(0, torch.randperm(g, device=obs.device)[:n]), n
         perm = torch.rand(n, device=obs.device).argsort()  # a uniformly random permutation
         per = -(-n // g)
         pad = g * per - n
@@ -613,12 +628,13 @@ class GaussianEnsemble(nn.Module):
 # Buffers
 # ----------------------------------------------------------------------------------------------
 class ReplayBuffer:
-    """Flat numpy ring buffer of (s, a, s', r_env, terminated); truncation is not stored as done."""
+    """Flat numpy ring buffer of (s, a, s', r_env, terminated); truncation is not stored as done. Its
+    batches come as tensors on `device`."""
 
     KEYS = ("obs", "actions", "next_obs", "rewards", "terminated")
 
-    def __init__(self, capacity, obs_dim, act_dim):
-        self.capacity, self.pos, self.size = capacity, 0, 0
+    def __init__(self, capacity, obs_dim, act_dim, device="cpu"):
+        self.capacity, self.pos, self.size, self.device = capacity, 0, 0, torch.device(device)
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.actions = np.zeros((capacity, act_dim), np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
@@ -635,7 +651,7 @@ class ReplayBuffer:
         return idx
 
     def get(self, idx):
-        return [torch.from_numpy(getattr(self, k)[idx]) for k in self.KEYS]
+        return [torch.from_numpy(getattr(self, k)[idx]).to(self.device) for k in self.KEYS]
 
     def recent_indices(self, window, n, rng):
         """n indices among the `window` most recent items: D_gen's growing capacity (older items fall out)."""
@@ -674,7 +690,7 @@ def load_expert(args: Args, obs_dim: int, act_dim: int) -> dict:
 
 # fields that never change what a run computes; a longer --total-timesteps is allowed (the D_gen schedule
 # then stretches to the new budget); any other change is refused on --resume
-RESUME_IGNORES = ("resume", "log_every", "checkpoint_every", "run_dir")
+RESUME_IGNORES = ("resume", "log_every", "checkpoint_every", "run_dir", "final_eval_episodes")
 # what a run whose args.json predates a flag did: it is compared with this, not with today's default
 ABSENT_MEANS = {"entropy_bonus": "sac", "disc_synthetic": False}
 EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr", "R_corr", "model_error",
@@ -740,7 +756,7 @@ def next_states_for_f(shaping, model, is_terminal, obs, act, real_next, real_ter
 def gradient_penalty(shaped: ShapedReward, obs, act, n_expert):
     """DAC-style (|grad_x g(x)| - 1)^2 on expert/policy interpolates, g = R - phi (the part of f that depends
     on (s, a) directly; the model term is left out to keep it cheap)."""
-    eps = torch.rand(n_expert, 1)
+    eps = torch.rand(n_expert, 1, device=obs.device)
     x_r = shaped.reward_input(obs, act)
     x_r = (eps * x_r[:n_expert] + (1 - eps) * x_r[n_expert:]).requires_grad_(True)
     g = shaped.reward_net(x_r).sum()
@@ -773,15 +789,14 @@ class SAC:
     target_entropy: float
 
 
-def make_sac(args: Args, obs_dim, act_dim, low, high) -> SAC:
-    """SAC at the hyper-parameter table's sizes."""
-    actor = Actor(obs_dim, act_dim, low, high, args.policy_hidden)
-    qf1, qf2 = SoftQNetwork(obs_dim, act_dim, args.critic_hidden), SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
-    qf1_t, qf2_t = SoftQNetwork(obs_dim, act_dim, args.critic_hidden), SoftQNetwork(obs_dim, act_dim, args.critic_hidden)
+def make_sac(args: Args, obs_dim, act_dim, low, high, device="cpu") -> SAC:
+    """SAC at the hyper-parameter table's sizes, on device."""
+    actor = Actor(obs_dim, act_dim, low, high, args.policy_hidden).to(device)
+    qf1, qf2, qf1_t, qf2_t = (SoftQNetwork(obs_dim, act_dim, args.critic_hidden).to(device) for _ in range(4))
     qf1_t.load_state_dict(qf1.state_dict())
     qf2_t.load_state_dict(qf2.state_dict())
     q_opt = make_adam([*qf1.parameters(), *qf2.parameters()], args.q_lr)
-    log_alpha = torch.full((1,), math.log(args.alpha), requires_grad=True)
+    log_alpha = torch.full((1,), math.log(args.alpha), device=device, requires_grad=True)
     return SAC(actor, qf1, qf2, qf1_t, qf2_t, q_opt, make_adam(actor.parameters(), args.policy_lr),
                log_alpha, make_adam([log_alpha], args.alpha_lr), -float(act_dim))
 
@@ -826,6 +841,7 @@ class Batch:
 # Algorithm 1, one function per step
 # ----------------------------------------------------------------------------------------------
 EVAL_SEED_BASE = 10_000_000  # evaluation episodes: the same ones every time, never a demonstration's (seeds 0..N-1)
+FINAL_EVAL_SEED_BASE = 20_000_000  # the final policy's episodes: seeds no periodic evaluation uses
 
 
 def training_episode_seed(seed: int, episode: int) -> int:
@@ -839,8 +855,10 @@ def interact(env, actor: Actor, model, ep: Episode, rb: ReplayBuffer, rng, seed:
     """Lines 5-6: act with pi, store (s_t, a_t, s_{t+1}) in D_env. Section 4.2: with probability mix_ratio
     the next action is taken on the model-predicted state s_hat_{t+1} instead of the observed one."""
     with torch.no_grad():
-        actor_in = ep.predicted_obs if ep.predicted_obs is not None else torch.as_tensor(ep.obs, dtype=torch.float32)[None]
-        action = actor.sample(*actor(actor_in))[0][0].numpy()
+        device = actor.action_scale.device
+        actor_in = (ep.predicted_obs.to(device) if ep.predicted_obs is not None
+                    else torch.as_tensor(ep.obs, dtype=torch.float32, device=device)[None])
+        action = actor.sample(*actor(actor_in))[0][0].cpu().numpy()
     next_obs, reward, terminated, truncated, _ = env.step(action)
     # a truncated episode keeps its real final s' and bootstraps
     rb.add_batch(ep.obs[None], action[None], next_obs[None], [reward], [terminated])
@@ -852,8 +870,8 @@ def interact(env, actor: Actor, model, ep: Episode, rb: ReplayBuffer, rng, seed:
         ep.obs, _ = env.reset(seed=training_episode_seed(seed, ep.count))
         return
     if mix_ratio > 0 and rng.random() < mix_ratio:
-        ep.predicted_obs = model.sample_next(torch.as_tensor(ep.obs, dtype=torch.float32)[None],
-                                             torch.as_tensor(action)[None])[0]
+        ep.predicted_obs = model.sample_next(torch.as_tensor(ep.obs, dtype=torch.float32, device=device)[None],
+                                             torch.as_tensor(action, device=device)[None])[0]
     ep.obs = next_obs
 
 
@@ -882,7 +900,7 @@ def refresh_model(model: GaussianEnsemble, rb: ReplayBuffer, args: Args) -> floa
 
 def model_step(model: GaussianEnsemble, model_opt, o, a, o2, args: Args):
     """One maximum-likelihood step of T_hat on [E, batch] transitions (bfloat16 matmuls with --model-bf16)."""
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.model_bf16):
+    with torch.autocast(o.device.type, dtype=torch.bfloat16, enabled=args.model_bf16):
         loss = model.loss(o, a, o2)
     gradient_step(model_opt, loss, args.max_grad_norm)
     return loss.detach()
@@ -917,7 +935,7 @@ def rollout_steps(actor: Actor, model: GaussianEnsemble, is_terminal, s, horizon
 def synthetic_rollouts(rollout, rb: ReplayBuffer, gen: ReplayBuffer, rng, num_rollouts: int) -> None:
     """H-step rollouts from D_env states into D_gen; a rollout stops at a predicted termination, and a
     diverged prediction is dropped, never stored."""
-    s, a, s2, term, keep = rollout(torch.from_numpy(rb.obs[rng.integers(0, rb.size, num_rollouts)]))
+    s, a, s2, term, keep = rollout(torch.from_numpy(rb.obs[rng.integers(0, rb.size, num_rollouts)]).to(rb.device))
     keep = keep.cpu().numpy()
     o, a, o2, d = (x.cpu().numpy()[keep] for x in (s, a, s2, term))
     gen.add_batch(o, a, o2, np.zeros(len(o)), d)
@@ -939,11 +957,12 @@ def sample_batches(rb: ReplayBuffer, gen: ReplayBuffer, expert, rng, frac: float
     env_o, env_a, env_o2, env_r, env_d = rb.get(rng.integers(0, rb.size, B))
     gen_o, gen_a, gen_o2, _, gen_d = gen.get(gen.recent_indices(int(args.gen_buffer_size * frac), G, rng))
     head = 0 if expert is None else B
-    sac_rows = torch.cat([torch.arange(head, head + n_real), torch.arange(head + B, head + B + n_gen)])
+    sac_rows = torch.arange(head, head + B + n_gen, device=rb.device)
+    sac_rows = torch.cat([sac_rows[:n_real], sac_rows[B:]])  # the first n_real D_env rows, the first n_gen D_gen
     if expert is None:
         return Batch(torch.cat([env_o, gen_o]), torch.cat([env_a, gen_a]), torch.cat([env_o2, gen_o2]),
                      torch.cat([env_d, gen_d]), env_r, 0, sac_rows)
-    e = torch.from_numpy(rng.integers(0, len(expert["obs"]), B))
+    e = torch.from_numpy(rng.integers(0, len(expert["obs"]), B)).to(rb.device)
     return Batch(torch.cat([expert["obs"][e], env_o, gen_o]), torch.cat([expert["actions"][e], env_a, gen_a]),
                  torch.cat([expert["next_obs"][e], env_o2, gen_o2]),
                  torch.cat([expert["terminated"][e], env_d, gen_d]), env_r, B, sac_rows)
@@ -960,15 +979,15 @@ def discriminator_inputs(shaped: ShapedReward, actor: Actor, model, is_terminal,
     with torch.no_grad():
         mean, log_std = actor(obs)
         log_pi = actor.log_prob(mean, log_std, act)
-        neg = sac_rows if args.disc_synthetic else torch.arange(B, 2 * B)
-        disc_rows = torch.cat([torch.arange(B), neg])
+        neg = sac_rows if args.disc_synthetic else torch.arange(B, 2 * B, device=obs.device)
+        disc_rows = torch.cat([torch.arange(B, device=obs.device), neg])
         if resample_negatives:
             a_neg, log_pi_neg = negative_samples(actor, mean[neg], log_std[neg], act[neg], args.disc_negatives)
             n = len(obs)
             obs, act = torch.cat([obs, obs[neg]]), torch.cat([act, a_neg])
             next_obs, term = torch.cat([next_obs, next_obs[neg]]), torch.cat([term, term[neg]])
             log_pi = torch.cat([log_pi, log_pi_neg])
-            disc_rows = torch.cat([torch.arange(B), torch.arange(n, n + B)])
+            disc_rows = torch.cat([torch.arange(B, device=obs.device), torch.arange(n, n + B, device=obs.device)])
         next_s, next_term = next_states_for_f(args.reward_shaping, model, is_terminal, obs, act, next_obs, term,
                                               args.num_next_state_samples)
         return obs, act, next_s, next_term, term, log_pi, disc_rows
@@ -1063,18 +1082,19 @@ def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, extra_alpha: fl
 # ----------------------------------------------------------------------------------------------
 # Evaluation, logging, checkpoints
 # ----------------------------------------------------------------------------------------------
-def deterministic_episodes(env, actor: Actor, episodes: int) -> list[dict]:
+def deterministic_episodes(env, actor: Actor, episodes: int, seed_base: int = EVAL_SEED_BASE) -> list[dict]:
     """The deterministic policy on the true (noisy) env, on the evaluation's episode seeds (the same episodes every
     time): per episode, arrays obs, act, next_obs, term, rew, its return and x_distance, how far the root joint
     moved along x (qpos[0], which the locomotion tasks' observations leave out)."""
     out = []
     for i in range(episodes):
-        o, _ = env.reset(seed=EVAL_SEED_BASE + i)
+        o, _ = env.reset(seed=seed_base + i)
         x0 = float(env.unwrapped.data.qpos[0])
         ep, done, ret = {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}, False, 0.0
         while not done:
             with torch.no_grad():
-                a = actor.deterministic(actor(torch.as_tensor(o, dtype=torch.float32)[None])[0])[0].numpy()
+                x = torch.as_tensor(o, dtype=torch.float32, device=actor.action_scale.device)[None]
+                a = actor.deterministic(actor(x)[0])[0].cpu().numpy()
             o2, r, term, trunc, _ = env.step(a)
             for k, v in zip(ep, (o, a, o2, term, r)):
                 ep[k].append(v)
@@ -1093,15 +1113,33 @@ def evaluate(eval_env, actor: Actor, shaped: ShapedReward | None, model, is_term
     corr, r_corr = float("nan"), float("nan")
     if shaped is not None:
         traj = {k: np.concatenate([e[k] for e in episodes]) for k in ("obs", "act", "next_obs", "term", "rew")}
-        o, a, o2 = (torch.as_tensor(traj[k], dtype=torch.float32) for k in ("obs", "act", "next_obs"))
-        d = torch.as_tensor(traj["term"], dtype=torch.bool).view(-1, 1)
+        device = actor.action_scale.device
+        o, a, o2 = (torch.as_tensor(traj[k], dtype=torch.float32, device=device) for k in ("obs", "act", "next_obs"))
+        d = torch.as_tensor(traj["term"], dtype=torch.bool, device=device).view(-1, 1)
         with torch.no_grad():
             f = shaped(o, a, *next_states_for_f(args.reward_shaping, model, is_terminal, o, a, o2, d,
                                                 args.num_next_state_samples))
             learned = sac_reward(f, actor.log_prob(*actor(o), a), args)
-            corr = pearson(learned.squeeze(-1).numpy(), traj["rew"])
-            r_corr = pearson(shaped.R(o, a).squeeze(-1).numpy(), traj["rew"])
+            corr = pearson(learned.squeeze(-1).cpu().numpy(), traj["rew"])
+            r_corr = pearson(shaped.R(o, a).squeeze(-1).cpu().numpy(), traj["rew"])
     return rets, corr, r_corr
+
+
+def final_evaluation(eval_env, actor: Actor, run_dir: Path, args: Args) -> float:
+    """The final policy on --final-eval-episodes fresh episodes (seeds FINAL_EVAL_SEED_BASE + i), written to
+    final.json once per budget (a resumed finished run keeps it); its mean return, nan with 0 episodes."""
+    path = run_dir / "final.json"
+    if path.exists() and json.loads(path.read_text())["step"] == args.total_timesteps:
+        return json.loads(path.read_text())["return_mean"]
+    if args.final_eval_episodes == 0:
+        return float("nan")
+    rets = [e["return"] for e in deterministic_episodes(eval_env, actor, args.final_eval_episodes,
+                                                         FINAL_EVAL_SEED_BASE)]
+    out = {"step": args.total_timesteps, "episodes": len(rets), "seeds_from": FINAL_EVAL_SEED_BASE,
+           "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)),
+           "returns": [float(r) for r in rets]}
+    path.write_text(json.dumps(out, indent=1) + "\n")
+    return out["return_mean"]
 
 
 def eval_row(step, rets, corr, r_corr, best_return, model_error, last, absorbing_logit, alpha, ratio, sps,
@@ -1220,24 +1258,27 @@ def main(args: Args) -> dict:
     use_absorbing = use_disc and args.terminal_handling == "absorbing"
     resample_negatives = (use_disc and args.disc_negatives == "policy-actions"
                           and args.reward_shaping != "sampled-next-state")
-    sac = make_sac(args, obs_dim, act_dim, low, high)
+    device = run_device(args)
+    if expert is not None:
+        expert = {k: v.to(device) if torch.is_tensor(v) else v for k, v in expert.items()}
+    sac = make_sac(args, obs_dim, act_dim, low, high, device)
     actor = sac.actor
     shaped = ShapedReward(obs_dim, act_dim, args.disc_hidden, args.reward_shaping, args.gamma,
-                          actor.action_scale, actor.action_bias)
+                          actor.action_scale, actor.action_bias).to(device)
     disc_opt, disc_params = make_disc_opt(args, shaped, use_absorbing)
     if expert is not None:
         shaped.norm.set(expert["obs"])  # R and phi see states normalised by the expert data: fixed for the run
-    model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites)
+    model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites).to(device)
     model_opt = make_adam(model.parameters(), args.model_lr)
     steps = make_steps(args.compile)
     rollout = functools.partial(steps.rollout, actor, model, is_terminal, horizon=args.horizon,
                                 noise=args.rollout_sampling == "sample")
 
     # ---- buffers: D_env (with a held-out split for the model), D_gen ----
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     gen_total = args.horizon * args.rollout_batch_size * (args.total_timesteps - args.starting_step)
     gen = ReplayBuffer(max(1, min(args.gen_buffer_size, gen_total)) if use_model and args.model_rollouts else 1,
-                       obs_dim, act_dim)
+                       obs_dim, act_dim, device)
     ramp = max(1, args.total_timesteps - args.starting_step)
 
     modules = {"actor": actor, "qf1": sac.qf1, "qf2": sac.qf2, "qf1_t": sac.qf1_t, "qf2_t": sac.qf2_t,
@@ -1298,7 +1339,7 @@ def main(args: Args) -> dict:
             else:
                 reward = batch.env_reward
             v_abs = (absorbing_value(absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward), args.gamma)
-                     if use_absorbing else torch.zeros(1))
+                     if use_absorbing else torch.zeros(1, device=device))
             real = rows < batch.n_expert + args.batch_size
             last.update(steps.sac(sac, batch.obs[rows], batch.actions[rows], batch.next_obs[rows],
                                   batch.terminated[rows], real, reward, extra_alpha, v_abs, args))
@@ -1334,10 +1375,11 @@ def main(args: Args) -> dict:
                                          args), ckpt_path)
     eval_file.close()
     writer.close()
+    final = final_evaluation(eval_env, actor, run_dir, args)
     env.close()
     eval_env.close()
     steps_done = args.total_timesteps - t0_step
-    return {"run_dir": str(run_dir), "best_return": best_return, "steps": steps_done,
+    return {"run_dir": str(run_dir), "best_return": best_return, "final_return": final, "steps": steps_done,
             "sps": steps_done / max(env_step_time, 1e-9), "last_return": last["return"],
             "train_steps": train_steps, "train_sps": train_steps / max(train_time, 1e-9)}
 

@@ -20,7 +20,7 @@ Differences from cleanrl/sac_continuous_action.py that matter on gymnasium 1.x:
 - the best actor by periodic evaluation is kept; with --ship it is evaluated at the end on
   --final-eval-episodes fresh episodes and replaces the expert in experts/ only if it beats that
   expert on the same episodes.
-- --compile runs the SAC losses through torch.compile (eager if compilation fails).
+- --compile runs the whole SAC update as one torch.compile graph (eager if compilation fails).
 """
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ class Args:
     threads: int = 1
     """torch CPU threads (0: every core; 1 lets two trainings share two cores)"""
     compile: bool = False
-    """compile the SAC losses with torch.compile"""
+    """run the SAC update as one torch.compile graph"""
 
 
 # flags that never change what a run computes: a resume may change them freely

@@ -43,13 +43,16 @@ MAKE_ENV = md.make_env
 
 EXPERT_SAC = "plain SAC (sac_expert.py)"
 SMALL_SAC = "plain SAC (meirl_mujoco --plain-sac)"
-BASELINE = "ME-IRL (paper settings) at --baseline-commit"
-EXPERT_BASELINE = "plain SAC (sac_expert.py) at --baseline-commit"
+AT_BASELINE = " at --baseline-commit"
+BASELINE = "ME-IRL (paper settings)" + AT_BASELINE
+EXPERT_BASELINE = EXPERT_SAC + AT_BASELINE
+SMALL_BASELINE = SMALL_SAC + AT_BASELINE
 # name -> (script, its flags); a script's baseline variant runs that script from --baseline-commit
 VARIANTS = {
     EXPERT_BASELINE: ("sac_expert", {}),
     EXPERT_SAC: ("sac_expert", {}),
     "plain SAC (sac_expert.py --compile)": ("sac_expert", {"compile": True}),
+    SMALL_BASELINE: ("meirl_mujoco", {"plain_sac": True}),
     SMALL_SAC: ("meirl_mujoco", {"plain_sac": True}),
     "plain SAC (meirl_mujoco --plain-sac --compile)": ("meirl_mujoco", {"plain_sac": True, "compile": True}),
     BASELINE: ("meirl_mujoco", {}),
@@ -57,13 +60,13 @@ VARIANTS = {
     "ME-IRL --compile": ("meirl_mujoco", {"compile": True}),
     "ME-IRL --model-bf16": ("meirl_mujoco", {"model_bf16": True}),
     "ME-IRL --rollout-every 10": ("meirl_mujoco", {"rollout_every": 10}),
-    "ME-IRL --model-train-every 2": ("meirl_mujoco", {"model_train_every": 2}),
+    "ME-IRL --compile --model-train-every 2": ("meirl_mujoco", {"compile": True, "model_train_every": 2}),
     "DAC (--method dac)": ("meirl_mujoco", {"method": "dac"}),
     "DAC (--method dac --compile)": ("meirl_mujoco", {"method": "dac", "compile": True}),
 }
-DEFAULT_VARIANTS = (EXPERT_BASELINE, EXPERT_SAC, "plain SAC (sac_expert.py --compile)", SMALL_SAC,
-                    "plain SAC (meirl_mujoco --plain-sac --compile)", BASELINE, "ME-IRL (paper settings)",
-                    "ME-IRL --compile")
+DEFAULT_VARIANTS = (EXPERT_BASELINE, EXPERT_SAC, "plain SAC (sac_expert.py --compile)", SMALL_BASELINE,
+                    SMALL_SAC, "plain SAC (meirl_mujoco --plain-sac --compile)", BASELINE,
+                    "ME-IRL (paper settings)", "ME-IRL --compile")
 
 
 @dataclasses.dataclass
@@ -78,6 +81,8 @@ class Bench:
     """pre-training steps per variant (fills D_env, trains the model), not timed"""
     seed: int = 0
     """seed of every variant"""
+    device: str = "cpu"
+    """--device of the meirl_mujoco variants (sac_expert.py runs on the CPU)"""
     variants: tuple[str, ...] = DEFAULT_VARIANTS
     """which variants to run (names as in VARIANTS)"""
     baseline_commit: str | None = None
@@ -145,14 +150,24 @@ def run_variant(name: str, module, b: Bench, demo: Path, run_dir: Path) -> dict:
             if k in known}))
     else:
         module.make_noisy_env = clocked(MAKE_ENV, stamps)
+        known = {f.name for f in dataclasses.fields(module.Args)}
+        device = {"device": b.device} if "device" in known else {}
         module.main(module.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=total,
                                 starting_step=b.starting_step, eval_every=10**9, eval_episodes=1,
-                                log_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), **flags))
+                                log_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), **device,
+                                **flags))
     start, window = b.starting_step, b.starting_step + b.warmup_steps
     stamps.append(time.perf_counter())  # the end of the last step
     warm_s = stamps[window] - stamps[start]
     return {"variant": name, "env_id": b.env_id, "warmup_steps": b.warmup_steps, "warmup_s": round(warm_s, 1),
             "timed_steps": b.steps, "sps": round(b.steps / (stamps[total] - stamps[window]), 1)}
+
+
+def gpu_name(device: str) -> str:
+    """The device the meirl_mujoco variants ran on, in words."""
+    if device != "cpu" and torch.cuda.is_available():
+        return f"cuda ({torch.cuda.get_device_name(0)})"
+    return "the CPU"
 
 
 def main(b: Bench) -> int:
@@ -180,7 +195,7 @@ def main(b: Bench) -> int:
             for i, name in enumerate(b.variants):
                 script = VARIANTS[name][0]
                 module = {"meirl_mujoco": mm, "sac_expert": sac_expert}[script]
-                if name in (BASELINE, EXPERT_BASELINE):
+                if name.endswith(AT_BASELINE):
                     if b.baseline_commit is None:
                         continue
                     module = baseline_module(b.baseline_commit, tmp / "baseline", script)
@@ -204,7 +219,9 @@ def main(b: Bench) -> int:
         for r in rows:
             r[key] = round(base / r["sps"], 2)
     for r in rows:
-        ref = EXPERT_BASELINE if VARIANTS[r["variant"]][0] == "sac_expert" else BASELINE
+        script, flags = VARIANTS[r["variant"]]
+        ref = (EXPERT_BASELINE if script == "sac_expert" else SMALL_BASELINE if flags.get("plain_sac")
+               else BASELINE)
         base = next((x["sps"] for x in rows if x["variant"] == ref), float("nan"))
         r["speedup_vs_baseline"] = round(r["sps"] / base, 2)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -218,7 +235,7 @@ def main(b: Bench) -> int:
     lines = [f"Steady-state speed on {b.env_id}, seed {b.seed}: {b.starting_step} pre-training steps, "
              f"{b.warmup_steps} warm-up training steps (compilation included), then a {b.steps}-step timed "
              f"window; {cpu} ({platform.machine()}, {os.cpu_count()} cores), torch {torch.__version__}, "
-             f"1 torch thread, {b.machine_note}.", ""]
+             f"1 torch thread, meirl_mujoco on {gpu_name(b.device)}, {b.machine_note}.", ""]
     if b.baseline_commit is not None:
         lines[0] += f" Baseline: meirl_mujoco.py and sac_expert.py at commit {b.baseline_commit}."
     lines += ["| variant | warm-up s | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC "

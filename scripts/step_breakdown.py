@@ -51,6 +51,15 @@ def main(argv: list[str]) -> int:
         print("error: --torch-profile takes a number of operators >= 0", file=sys.stderr)
         return 2
     timed, calls = collections.Counter(), collections.Counter()
+    originals = {name: getattr(mm, name) for name in STEPS}
+    try:
+        return timed_run(argv, ns, timed, calls)
+    finally:
+        for name, fn in originals.items():  # the module as it was, for whoever imports it next
+            setattr(mm, name, fn)
+
+
+def timed_run(argv, ns, timed, calls) -> int:
     for name in STEPS:
         fn = getattr(mm, name)
 

@@ -381,6 +381,28 @@ def test_same_seed_same_networks_whether_or_not_demos_were_cached(tmp_path, monk
         torch.testing.assert_close(runs[0][k], runs[1][k], rtol=0, atol=0)
 
 
+def test_final_policy_is_evaluated_once_on_fresh_episodes(demo, tmp_path):
+    """final.json: the final policy on --final-eval-episodes episodes whose seeds no periodic evaluation uses;
+    a resumed finished run keeps it, a longer budget evaluates its own final policy."""
+    run = tmp_path / "run"
+    out = mm.main(tiny_args(demo, run, total_timesteps=40, final_eval_episodes=7))
+    final = json.loads((run / "final.json").read_text())
+    assert final["episodes"] == 7 and len(final["returns"]) == 7 and final["step"] == 40
+    assert final["seeds_from"] >= mm.EVAL_SEED_BASE + 10**6  # far from the periodic seeds
+    assert out["final_return"] == pytest.approx(np.mean(final["returns"]))
+    env = mm.make_env(mm.resolve_defaults(tiny_args(demo, run)))
+    actor = mm.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
+                     env.action_space.high, 16)
+    actor.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["actor"])
+    again = [e["return"] for e in mm.deterministic_episodes(env, actor, 7, mm.FINAL_EVAL_SEED_BASE)]
+    assert final["returns"] == pytest.approx(again)  # the checkpoint's policy on those seeds
+    text = (run / "final.json").read_text()
+    mm.main(tiny_args(demo, run, total_timesteps=40, final_eval_episodes=7, resume=True))
+    assert (run / "final.json").read_text() == text
+    mm.main(tiny_args(demo, run, total_timesteps=60, final_eval_episodes=7, resume=True))
+    assert json.loads((run / "final.json").read_text())["step"] == 60
+
+
 def test_resume_continues_where_it_stopped(demo, tmp_path):
     run = tmp_path / "run"
     mm.main(tiny_args(demo, run, total_timesteps=40))
@@ -432,6 +454,7 @@ def bad_args_cases(demo, tmp_path):
         (dict(method="dac", grad_penalty=1.0), "--method dac sets"),
         (dict(policy_reward="soft-logit"), "needs --disc-form airl"),
         (dict(threads=-1), "threads"),
+        *([(dict(device="cuda"), "no CUDA device")] if not torch.cuda.is_available() else []),
         (dict(seed=-1), "--seed must be in"),
         (dict(demo_seed=2**31), "--demo-seed must be in"),
     ]

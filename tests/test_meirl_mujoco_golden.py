@@ -152,6 +152,12 @@ def test_compiled_run_agrees_with_eager_and_never_recompiles(tmp_path, capsys, m
     assert mismatches(got, expected) == []
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="auto picks the GPU here")
+def test_device_auto_without_a_gpu_is_the_cpu_run(tmp_path):
+    expected = json.loads(GOLDEN.read_text())["defaults"]
+    assert mismatches(record("defaults", tmp_path / "run", device="auto"), expected) == []
+
+
 def test_a_changing_shape_is_caught_as_a_recompilation(monkeypatch):
     """Planted failure for the test above: rollouts from 8 and then 9 states recompile, and error_on_recompile
     turns that into an error."""

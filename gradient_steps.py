@@ -11,7 +11,7 @@ import torch
 
 
 class MaybeCompiled:
-    """fn through torch.compile, or eagerly; a compilation failure prints one warning and goes eager."""
+    """fn through torch.compile, or eagerly; a failed compilation prints one warning, goes eager."""
 
     def __init__(self, fn, enabled: bool):
         self.fn = fn
@@ -39,8 +39,8 @@ def configure_compiler() -> None:
 
 
 def make_adam(params, lr: float, fused: bool = True) -> torch.optim.Adam:
-    """torch.optim.Adam (params: tensors or param groups), by default fused (one kernel per step, not
-    a dozen per tensor), its state created up front so that adam_step can update it in a graph."""
+    """torch.optim.Adam (params: tensors or param groups), by default fused (one kernel per step,
+    not a dozen per tensor), its state made up front so that adam_step can update it in a graph."""
     opt = torch.optim.Adam(params, lr=lr, fused=fused)
     for p in (p for group in opt.param_groups for p in group["params"]):
         opt.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
@@ -55,8 +55,8 @@ def clip_grads(grads, max_norm: float):
 
 
 def adam_step(opt: torch.optim.Adam, grads) -> None:
-    """torch.optim.Adam's update (no weight decay, no amsgrad) of opt's parameters and state from the
-    given gradients, one parameter at a time, as a compiled graph traces it."""
+    """torch.optim.Adam's update (no weight decay, no amsgrad) of opt's parameters and state from
+    the given gradients, one parameter at a time, as a compiled graph traces it."""
     grads = iter(grads)
     with torch.no_grad():
         for group in opt.param_groups:

@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
-# The GPU check of meirl_mujoco.py: on a machine with a CUDA device (and a CUDA build of torch), the
-# golden tiny runs on the CPU, a short ME-IRL run on the GPU, then the steady-state benchmark of ME-IRL
-# eager and compiled on the GPU beside the CPU. Writes into ${OUT:-runs/gpu_check}.
+# The GPU check of meirl_mujoco.py, on a machine with a CUDA device and a CUDA build of torch:
+# the golden tiny runs on the CPU, a short ME-IRL run on the GPU, then the steady-state benchmark
+# of ME-IRL eager and compiled on the GPU. Writes into ${OUT:-runs/gpu_check}.
 #   bash scripts/gpu_check.sh            # about 10 min on one GPU
 set -euo pipefail
 case "${1:-}" in
   "") ;;
-  -h|--help) echo "usage: bash scripts/gpu_check.sh"; sed -n 2,4p "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+  -h|--help)
+    echo "usage: bash scripts/gpu_check.sh"
+    sed -n 2,4p "$0" | sed 's/^# \{0,1\}//'
+    exit 0 ;;
   *) echo "error: scripts/gpu_check.sh takes no arguments (got '$1')" >&2; exit 2 ;;
 esac
 cd "$(dirname "$0")/.."

@@ -23,8 +23,8 @@ def loss_of(params, k):
 
 @pytest.mark.parametrize("fused", [False, True])
 def test_adam_step_is_torch_adam(fused):
-    """Three steps of two param groups with their own learning rates: adam_step and clip_grads move the
-    parameters and the optimiser state as clip_grad_norm_ and torch.optim.Adam do."""
+    """Three steps of two param groups with their own learning rates: adam_step and clip_grads move
+    the parameters and the optimiser state as clip_grad_norm_ and torch.optim.Adam do."""
     ours, ours_groups = two_groups()
     ref, ref_groups = two_groups()
     opt = gs.make_adam(ours_groups, 1e-3, fused=fused)

@@ -619,7 +619,7 @@ class GaussianEnsemble(nn.Module):
         o, a = obs_k.index_select(0, idx).view(g, per, -1), act_k.index_select(0, idx).view(g, per, -1)
         mean, log_var = self(o, a, members)
         s2 = o + mean + (0.5 * log_var).exp() * torch.randn_like(mean) if noise else o + mean
-        s2 = s2.reshape(g * per, -1)[:n] if pad else s2.reshape(n, -1)
+        s2 = s2.reshape(g * per, -1)[:n]
         out = torch.empty_like(obs_k).index_copy(0, perm, s2)  # row j of s2 was computed for input row perm[j]
         return out.view(k, b, -1)
 
@@ -809,8 +809,7 @@ def make_disc_opt(args: Args, shaped: ShapedReward, use_absorbing: bool):
     groups = [{"params": shaped_params}]
     if use_absorbing:
         groups.append({"params": [shaped.absorbing.logit], "lr": args.absorbing_lr})
-    return make_adam(groups, args.disc_lr), shaped_params + (
-        [shaped.absorbing.logit] if use_absorbing else [])
+    return make_adam(groups, args.disc_lr)
 
 
 @dataclasses.dataclass
@@ -898,21 +897,16 @@ def refresh_model(model: GaussianEnsemble, rb: ReplayBuffer, args: Args) -> floa
     return float(err[model.elites].mean())
 
 
-def model_step(model: GaussianEnsemble, model_opt, o, a, o2, args: Args):
-    """One maximum-likelihood step of T_hat on [E, batch] transitions (bfloat16 matmuls with --model-bf16)."""
+def update_model(model: GaussianEnsemble, model_opt, rb: ReplayBuffer, rng, args: Args):
+    """Step 1 (and the STARTING_STEP pre-training): one maximum-likelihood step of T_hat on D_env, every
+    member on its own bootstrapped batch (in bfloat16 matmuls with --model-bf16)."""
+    train_ids, _ = real_split(rb.size, args.holdout_every)
+    ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
+    o, a, o2, _, _ = rb.get(ids)
     with torch.autocast(o.device.type, dtype=torch.bfloat16, enabled=args.model_bf16):
         loss = model.loss(o, a, o2)
     gradient_step(model_opt, loss, args.max_grad_norm)
     return loss.detach()
-
-
-def update_model(step_fn, model, model_opt, rb: ReplayBuffer, rng, args: Args):
-    """Step 1 (and the STARTING_STEP pre-training): one maximum-likelihood step of T_hat on D_env, every
-    member on its own bootstrapped batch."""
-    train_ids, _ = real_split(rb.size, args.holdout_every)
-    ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
-    o, a, o2, _, _ = rb.get(ids)
-    return step_fn(model, model_opt, o, a, o2, args)
 
 
 def rollout_steps(actor: Actor, model: GaussianEnsemble, is_terminal, s, horizon: int, noise: bool):
@@ -993,7 +987,7 @@ def discriminator_inputs(shaped: ShapedReward, actor: Actor, model, is_terminal,
         return obs, act, next_s, next_term, term, log_pi, disc_rows
 
 
-def update_discriminator(shaped: ShapedReward, disc_opt, disc_params, inputs, use_absorbing: bool, args: Args):
+def update_discriminator(shaped: ShapedReward, disc_opt, inputs, use_absorbing: bool, args: Args):
     """Step 2: one step on eq. (disc_loss), expert rows against the policy side; each terminated transition
     also visits the absorbing state, with the same label."""
     obs, act, next_s, next_term, term, log_pi, rows = inputs
@@ -1036,7 +1030,6 @@ class Steps:
     """Algorithm 1's tensor work per step, eager or, with --compile, each step compiled whole (forward,
     gradients, clipping and Adam in one graph) except the model's, which is matmul-bound and measured no
     faster compiled (docs/speed.md). Every shape is the same at every step, so nothing recompiles."""
-    model: object
     rollout: object
     disc_inputs: object
     discriminator: object
@@ -1047,9 +1040,8 @@ class Steps:
 def make_steps(enabled: bool) -> Steps:
     if enabled:
         configure_compiler()
-    return Steps(model_step, *(MaybeCompiled(fn, enabled) for fn in (rollout_steps, discriminator_inputs,
-                                                                     update_discriminator, learned_reward,
-                                                                     update_sac)))
+    return Steps(*(MaybeCompiled(fn, enabled) for fn in (rollout_steps, discriminator_inputs,
+                                                         update_discriminator, learned_reward, update_sac)))
 
 
 def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, extra_alpha: float, v_abs, args: Args) -> dict:
@@ -1129,8 +1121,9 @@ def final_evaluation(eval_env, actor: Actor, run_dir: Path, args: Args) -> float
     """The final policy on --final-eval-episodes fresh episodes (seeds FINAL_EVAL_SEED_BASE + i), written to
     final.json once per budget (a resumed finished run keeps it); its mean return, nan with 0 episodes."""
     path = run_dir / "final.json"
-    if path.exists() and json.loads(path.read_text())["step"] == args.total_timesteps:
-        return json.loads(path.read_text())["return_mean"]
+    done = json.loads(path.read_text()) if path.exists() else {}
+    if done.get("step") == args.total_timesteps:
+        return done["return_mean"]
     if args.final_eval_episodes == 0:
         return float("nan")
     rets = [e["return"] for e in deterministic_episodes(eval_env, actor, args.final_eval_episodes,
@@ -1265,7 +1258,7 @@ def main(args: Args) -> dict:
     actor = sac.actor
     shaped = ShapedReward(obs_dim, act_dim, args.disc_hidden, args.reward_shaping, args.gamma,
                           actor.action_scale, actor.action_bias).to(device)
-    disc_opt, disc_params = make_disc_opt(args, shaped, use_absorbing)
+    disc_opt = make_disc_opt(args, shaped, use_absorbing)
     if expert is not None:
         shaped.norm.set(expert["obs"])  # R and phi see states normalised by the expert data: fixed for the run
     model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, args.model_hidden, args.num_elites).to(device)
@@ -1323,7 +1316,7 @@ def main(args: Args) -> dict:
                           or step % args.elite_every == 0):
             model_error = refresh_model(model, rb, args)
         if use_model and step % args.model_train_every == 0:
-            last["model_loss"] = update_model(steps.model, model, model_opt, rb, rng, args)
+            last["model_loss"] = update_model(model, model_opt, rb, rng, args)
         if training:
             frac = linear_schedule(global_step, args.starting_step, ramp)
             if args.model_rollouts and use_model and global_step % args.rollout_every == 0:
@@ -1334,7 +1327,7 @@ def main(args: Args) -> dict:
                 inputs = steps.disc_inputs(shaped, actor, model, is_terminal, batch.obs, batch.actions,
                                            batch.next_obs, batch.terminated, rows, batch.n_expert, args,
                                            resample_negatives)
-                last.update(steps.discriminator(shaped, disc_opt, disc_params, inputs, use_absorbing, args))
+                last.update(steps.discriminator(shaped, disc_opt, inputs, use_absorbing, args))
                 reward = steps.reward(shaped, inputs, rows, args)
             else:
                 reward = batch.env_reward

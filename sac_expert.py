@@ -336,7 +336,7 @@ class SAC:
             if a.autotune:
                 gradient_step(self.a_opt, alpha_loss(self.actor, self.log_alpha, o, next(noise),
                                                      self.target_entropy))
-                alpha = self.log_alpha.detach().exp()
+                alpha = self.alpha()
         with torch.no_grad():
             torch._foreach_mul_(self.q_target_params, 1 - a.tau)
             torch._foreach_add_(self.q_target_params, torch._foreach_mul(self.q_params, a.tau))

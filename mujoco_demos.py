@@ -269,6 +269,75 @@ def shipped_expert(env_id: str, noise_std: float) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------
+# The tasks' termination rules, and evaluation episodes of any policy
+# ----------------------------------------------------------------------------------------------
+def terminal_fn(env_id: str):
+    """The v4 envs' termination rules written on observations (gymnasium source), so synthetic
+    transitions and E_T[phi(s')] know when a predicted s' is terminal (MBPO does the same)."""
+
+    def inverted_pendulum(o):
+        return ~torch.isfinite(o).all(-1) | (o[..., 1].abs() > 0.2)
+
+    def inverted_double_pendulum(o):
+        # tip height y = 0.6 cos(q1) + 0.6 cos(q1 + q2); obs holds sin q1, sin q2, cos q1, cos q2
+        s1, s2, c1, c2 = o[..., 1], o[..., 2], o[..., 3], o[..., 4]
+        return ~torch.isfinite(o).all(-1) | (0.6 * c1 + 0.6 * (c1 * c2 - s1 * s2) <= 1.0)
+
+    def hopper(o):
+        healthy = (o[..., 1:].abs() < 100).all(-1) & (o[..., 0] > 0.7) & (o[..., 1].abs() < 0.2)
+        return ~torch.isfinite(o).all(-1) | ~healthy
+
+    def walker(o):
+        healthy = (o[..., 0] > 0.8) & (o[..., 0] < 2.0) & (o[..., 1] > -1.0) & (o[..., 1] < 1.0)
+        return ~torch.isfinite(o).all(-1) | ~healthy
+
+    def never(o):
+        return ~torch.isfinite(o).all(-1)
+
+    return {"InvertedPendulum-v4": inverted_pendulum, "Hopper-v4": hopper, "Walker2d-v4": walker,
+            "InvertedDoublePendulum-v4": inverted_double_pendulum, "HalfCheetah-v4": never}[env_id]
+
+
+def policy_episodes(env, act, episodes: int, seed_base: int) -> list[dict]:
+    """Episodes of the policy act(obs) -> action on env, on seeds seed_base + i: per episode,
+    arrays obs, act, next_obs, term, rew, its return and x_distance, how far the root joint moved
+    along x (qpos[0], which the locomotion tasks' observations leave out)."""
+    out = []
+    for i in range(episodes):
+        o, _ = env.reset(seed=seed_base + i)
+        x0 = float(env.unwrapped.data.qpos[0])
+        ep, done, ret = {k: [] for k in ("obs", "act", "next_obs", "term", "rew")}, False, 0.0
+        while not done:
+            a = act(o)
+            o2, r, term, trunc, _ = env.step(a)
+            for k, v in zip(ep, (o, a, o2, term, r)):
+                ep[k].append(v)
+            ret += r
+            o, done = o2, term or trunc
+        out.append({**{k: np.asarray(v) for k, v in ep.items()}, "return": ret,
+                    "x_distance": float(env.unwrapped.data.qpos[0]) - x0})
+    return out
+
+
+def final_episodes(env, act, run_dir: Path, total_timesteps: int, episodes: int,
+                   seed_base: int) -> float:
+    """The final policy on `episodes` fresh episodes, written to run_dir/final.json once per budget
+    (a resumed finished run keeps it); their mean return, nan with 0 episodes."""
+    path = Path(run_dir) / "final.json"
+    done = json.loads(path.read_text()) if path.exists() else {}
+    if done.get("step") == total_timesteps:
+        return done["return_mean"]
+    if episodes == 0:
+        return float("nan")
+    rets = [e["return"] for e in policy_episodes(env, act, episodes, seed_base)]
+    out = {"step": total_timesteps, "episodes": len(rets), "seeds_from": seed_base,
+           "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)),
+           "returns": [float(r) for r in rets]}
+    path.write_text(json.dumps(out, indent=1) + "\n")
+    return out["return_mean"]
+
+
+# ----------------------------------------------------------------------------------------------
 # Rollouts, evaluation and collection
 # ----------------------------------------------------------------------------------------------
 def rollout(actor: Actor, env: gym.Env, seed: int) -> dict:

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import math
 import os
@@ -273,6 +274,88 @@ def check_resume_args(stored: dict, new: dict, may_grow=("total_timesteps",), ig
 
 def flag_names(fields) -> str:
     return ", ".join(f"--{f.replace('_', '-')}" for f in fields)
+
+
+def open_run(args, ignore=(), grow_note: str = "") -> tuple[Path, Path, dict | None]:
+    """The run folder of a dataclass `args` (run_dir, resume): refuse to overwrite a run, or load its
+    checkpoint for --resume with the arguments checked against the stored ones (fields in `ignore`
+    may differ). Returns (run_dir, checkpoint path, the checkpoint or None)."""
+    run_dir = check_writable_dir(args.run_dir)
+    ckpt_path = run_dir / "checkpoint.pt"
+    if not args.resume:
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it or "
+                             f"choose another --run-dir")
+        return run_dir, ckpt_path, None
+    if not run_dir.is_dir() or not any(run_dir.glob("checkpoint*.pt")):
+        raise UsageError(f"--resume given but {ckpt_path} does not exist")
+    remove_stale_tmp(run_dir)
+    ck = load_checkpoint(ckpt_path)
+    defaults = {f.name: f.default for f in dataclasses.fields(args)}
+    changed, note = check_resume_args(ck["args"], dataclasses.asdict(args), ignore=ignore,
+                                      defaults=defaults)
+    if changed:
+        raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was "
+                         f"written with; resume with the stored values or start a new --run-dir")
+    if note:
+        print(note + grow_note, file=sys.stderr)
+    return run_dir, ckpt_path, ck
+
+
+class EvalLog:
+    """A run's eval.csv (on resume, cut back to the checkpoint's step first) and its TensorBoard
+    scalars under run_dir/tb."""
+
+    def __init__(self, run_dir: Path, fields: list[str], start_step: int, resumed: bool):
+        from torch.utils.tensorboard import SummaryWriter
+
+        if resumed:
+            truncate_csv(run_dir / "eval.csv", start_step)
+        self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1 if resumed else None)
+        self.fields, self.file = fields, open(run_dir / "eval.csv", "a", newline="")
+        self.csv = csv.writer(self.file)
+        if self.file.tell() == 0:
+            self.csv.writerow(fields)
+
+    def write(self, row: dict) -> None:
+        """One evaluation row (floats to 6 significant digits), each value also as eval/<name>."""
+        self.csv.writerow([f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]
+                           for k in self.fields])
+        self.file.flush()
+        for k, v in row.items():
+            if k != "step":
+                self.writer.add_scalar(f"eval/{k}", v, row["step"])
+
+    def close(self) -> None:
+        self.file.close()
+        self.writer.close()
+
+
+class Timer:
+    """Seconds spent in the loop's steps, and in the learning phase alone (the ETA's rate)."""
+
+    def __init__(self, start_step: int):
+        self.start_step, self.total, self.train, self.train_steps = start_step, 0.0, 0.0, 0
+        self.wall0, self.t = time.time(), 0.0
+
+    def start(self):
+        self.t = time.perf_counter()
+
+    def stop(self, training: bool):
+        dt = time.perf_counter() - self.t
+        self.total += dt
+        if training:
+            self.train, self.train_steps = self.train + dt, self.train_steps + 1
+
+    def sps(self, step):
+        return (step - self.start_step) / max(self.total, 1e-9)
+
+    def train_sps(self):
+        return self.train_steps / self.train if self.train_steps else math.nan
+
+    def summary(self, step) -> dict:
+        return {"steps": step - self.start_step, "sps": self.sps(step),
+                "train_steps": self.train_steps, "train_sps": self.train_steps / max(self.train, 1e-9)}
 
 
 # ----------------------------------------------------------------------------------------------

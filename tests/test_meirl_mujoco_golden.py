@@ -28,7 +28,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-import meirl_mujoco as mm  # noqa: E402
+import variants.mujoco_variants as mm  # noqa: E402
 
 GOLDEN = ROOT / "tests" / "golden" / "meirl_mujoco.json"
 DEMO = ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz"

@@ -1,0 +1,1 @@
+"""The research engines beside the teaching files: baselines, presets and ablations."""

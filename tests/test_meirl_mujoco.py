@@ -1,4 +1,5 @@
-"""Tests of meirl_mujoco.py: the paper's maths against hand values, the ensemble, and tiny runs.
+"""Tests of meirl_mujoco.py and its engine variants/mujoco_variants.py: the paper's maths against
+hand values, the ensemble, and tiny runs (through the engine, which has the flags of tiny sizes).
 
 Tiny demonstrations come from a randomly initialised actor (no shipped expert needed); every run
 uses InvertedPendulum-v4 with budgets of a few dozen steps.
@@ -19,7 +20,9 @@ import torch
 
 import meirl_mujoco as mm
 import mujoco_demos as md
-from runfiles import atomic_save
+import mujoco_nets as nets
+import variants.mujoco_variants as vm
+from runfiles import Timer, UsageError, atomic_save
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = "InvertedPendulum-v4"
@@ -55,7 +58,16 @@ def tiny_args(demo_file, run_dir, **kw):
                 eval_every=20, eval_episodes=1, log_every=10**6, checkpoint_every=20, run_dir=str(run_dir),
                 model_action_ratio=0.5)
     base.update(kw)
-    return mm.Args(**base)
+    return vm.Args(**base)
+
+
+def teaching_args(demo_file, run_dir, **kw):
+    """A tiny run of meirl_mujoco.py with its own flags only (its networks at the paper's sizes)."""
+    base = dict(env_id=ENV, demo_path=str(demo_file), num_expert_trajs=2, total_timesteps=40,
+                starting_step=20, batch_size=16, ensemble_size=3, num_elites=2,
+                rollout_batch_size=4, eval_every=20, eval_episodes=1, checkpoint_every=20,
+                run_dir=str(run_dir), model_action_ratio=0.5)
+    return mm.Args(**base | kw)
 
 
 def read_eval(run_dir):
@@ -69,20 +81,20 @@ def test_shaping_term_and_logit_hand_values():
     assert mm.shaping_term(phi_s, next_phi, gamma).item() == pytest.approx(0.9 * 3 - 2)
     f = mm.shaped_reward(R, phi_s, next_phi, gamma)
     assert f.item() == pytest.approx(1.0 + 2.7 - 2.0)
-    logit = mm.discriminator_logit(f, log_pi)
+    logit = vm.discriminator_logit(f, log_pi)
     assert logit.item() == pytest.approx(1.7 + 0.5)
     # D = exp(f) / (exp(f) + pi) of eq. (equation::discriminator), directly
     D = math.exp(1.7) / (math.exp(1.7) + math.exp(-0.5))
     assert torch.sigmoid(logit).item() == pytest.approx(D)
     # the loss of eq. (disc_loss) from logits equals -log D - log(1 - D') computed by hand
-    loss = mm.disc_loss(logit.view(1), torch.tensor([0.3]))
+    loss = vm.disc_loss(logit.view(1), torch.tensor([0.3]))
     assert loss.item() == pytest.approx(-math.log(D) - math.log(1 - 1 / (1 + math.exp(-0.3))), rel=1e-6)
     # planted failure: a wrong gamma gives a different value, so the check above can fail
     assert mm.shaped_reward(R, phi_s, next_phi, 0.5).item() != pytest.approx(f.item())
 
 
 def test_disc_loss_stable_for_extreme_logits():
-    loss = mm.disc_loss(torch.tensor([-200.0]), torch.tensor([200.0]))
+    loss = vm.disc_loss(torch.tensor([-200.0]), torch.tensor([200.0]))
     assert torch.isfinite(loss) and loss.item() == pytest.approx(400.0)
 
 
@@ -113,9 +125,9 @@ def test_critic_target_terminal_vs_truncated():
 
 def test_soft_next_value_sac_and_target_centred():
     q, log_pi = torch.tensor([[10.0], [10.0]]), torch.tensor([[3.0], [1.0]])  # entropy estimates -3 and -1
-    sac = mm.soft_next_value(q, log_pi, 0.5, 0.0)
+    sac = vm.soft_next_value(q, log_pi, 0.5, 0.0)
     assert sac.squeeze(-1).tolist() == pytest.approx([8.5, 9.5])  # below zero entropy the bonus is negative
-    centred = mm.soft_next_value(q, log_pi, 0.5, -1.0)  # target entropy -|A| = -1
+    centred = vm.soft_next_value(q, log_pi, 0.5, -1.0)  # target entropy -|A| = -1
     assert centred.squeeze(-1).tolist() == pytest.approx([9.0, 10.0])  # at the target (log pi = 1) the bonus is 0
     # a survived step is worth alpha |A| more than under SAC, whatever the action: the actor's loss is unchanged
     assert (centred - sac).squeeze(-1).tolist() == pytest.approx([0.5, 0.5])
@@ -123,12 +135,12 @@ def test_soft_next_value_sac_and_target_centred():
 
 def test_policy_reward_equals_logit():
     f, log_pi = torch.randn(100, 1), torch.randn(100, 1)
-    logit = mm.discriminator_logit(f, log_pi)
+    logit = vm.discriminator_logit(f, log_pi)
     D = torch.exp(f) / (torch.exp(f) + torch.exp(log_pi))
     log_d_ratio = torch.log(D) - torch.log(1 - D)
-    assert torch.allclose(mm.policy_reward_from_logit(logit, f, "logit"), log_d_ratio, atol=1e-4)
+    assert torch.allclose(vm.policy_reward_from_logit(logit, f, "logit"), log_d_ratio, atol=1e-4)
     # planted failure: the alternative reward f is not the logit
-    assert not torch.allclose(mm.policy_reward_from_logit(logit, f, "f"), log_d_ratio, atol=1e-4)
+    assert not torch.allclose(vm.policy_reward_from_logit(logit, f, "f"), log_d_ratio, atol=1e-4)
 
 
 def test_soft_logit_is_the_logit_objective_at_one_more_temperature():
@@ -137,25 +149,25 @@ def test_soft_logit_is_the_logit_objective_at_one_more_temperature():
     pi = torch.as_tensor(rng.dirichlet(np.ones(5)))
     f = torch.as_tensor(rng.normal(size=5))
     alpha = 0.3
-    logit_form = (pi * (mm.policy_reward_from_logit(f - pi.log(), f, "logit") - alpha * pi.log())).sum()
+    logit_form = (pi * (vm.policy_reward_from_logit(f - pi.log(), f, "logit") - alpha * pi.log())).sum()
     for kind, equal in (("soft-logit", True), ("f", False)):
-        t = alpha + mm.extra_temperature(kind)
-        other = (pi * (mm.policy_reward_from_logit(f - pi.log(), f, kind) - t * pi.log())).sum()
+        t = alpha + vm.extra_temperature(kind)
+        other = (pi * (vm.policy_reward_from_logit(f - pi.log(), f, kind) - t * pi.log())).sum()
         assert torch.isclose(logit_form, other).item() == equal, kind
-    assert mm.extra_temperature("logit") == 0.0
+    assert vm.extra_temperature("logit") == 0.0
 
 
 def test_negative_samples_come_from_the_current_policy():
     torch.manual_seed(0)
-    actor = mm.Actor(3, 2, -2 * np.ones(2, np.float32), 2 * np.ones(2, np.float32), 16)
+    actor = nets.Actor(3, 2, -2 * np.ones(2, np.float32), 2 * np.ones(2, np.float32), 16)
     obs = torch.randn(4000, 3)
     mean, log_std = actor(obs)
     stored = torch.full((4000, 2), 1.9)  # an old policy's actions, far from this one's mode
     with torch.no_grad():
-        a, lp = mm.negative_samples(actor, mean, log_std, stored, "policy-actions")
+        a, lp = vm.negative_samples(actor, mean, log_std, stored, "policy-actions")
         assert not torch.equal(a, stored)
         torch.testing.assert_close(lp, actor.log_prob(mean, log_std, a), atol=2e-3, rtol=1e-4)
-        a_r, lp_r = mm.negative_samples(actor, mean, log_std, stored, "replay")
+        a_r, lp_r = vm.negative_samples(actor, mean, log_std, stored, "replay")
         assert torch.equal(a_r, stored)
         # the point of resampling: stale actions are far less likely under pi than pi's own
         assert lp_r.mean() < lp.mean() - 1.0
@@ -167,7 +179,7 @@ def test_disc_synthetic_puts_the_d_gen_rows_on_the_policy_side(negatives):
     (the first n_real D_env rows and the D_gen rows), so R and phi train where SAC takes its reward."""
     torch.manual_seed(0)
     B, n_gen, obs_dim, act_dim = 4, 2, 3, 1
-    actor = mm.Actor(obs_dim, act_dim, -np.ones(1, np.float32), np.ones(1, np.float32), 8)
+    actor = nets.Actor(obs_dim, act_dim, -np.ones(1, np.float32), np.ones(1, np.float32), 8)
     # expert rows hold 0, D_env rows 1, D_gen rows 2 in every coordinate
     obs = torch.cat([torch.zeros(B, obs_dim), torch.ones(B, obs_dim), 2 * torch.ones(n_gen, obs_dim)])
     act = torch.zeros(len(obs), act_dim)
@@ -175,8 +187,8 @@ def test_disc_synthetic_puts_the_d_gen_rows_on_the_policy_side(negatives):
     term = torch.zeros(len(obs), 1, dtype=torch.bool)
     sides = {}
     for flag in (False, True):
-        args = mm.Args(env_id=ENV, reward_shaping="none", disc_synthetic=flag, disc_negatives=negatives)
-        o, _, _, _, _, _, rows = mm.discriminator_inputs(None, actor, None, None, obs, act, obs.clone(), term,
+        args = vm.Args(env_id=ENV, reward_shaping="none", disc_synthetic=flag, disc_negatives=negatives)
+        o, _, _, _, _, _, rows = vm.discriminator_inputs(None, actor, None, None, obs, act, obs.clone(), term,
                                                          sac_rows, B, args, negatives == "policy-actions")
         assert len(rows) == 2 * B and (o[rows[:B]] == 0).all()
         sides[flag] = o[rows[B:], 0].tolist()
@@ -188,7 +200,7 @@ def test_normaliser_keeps_a_constant_coordinate_at_unit_scale():
     """A coordinate that never varies (InvertedDoublePendulum's constraint forces) is centred, not divided by a
     floor: an error of 0.01 there stays 0.01, where a 1e-3 floor made it 10 standard units."""
     data = torch.stack([torch.tensor([0.0, 2.0, 4.0, 6.0]), torch.zeros(4)], -1)
-    norm = mm.Normaliser(2)
+    norm = nets.Normaliser(2)
     norm.set(data)
     torch.testing.assert_close(norm.std, torch.tensor([float(data[:, 0].std()), 1.0]))
     torch.testing.assert_close(norm(torch.tensor([[3.0, 0.01]])), torch.tensor([[0.0, 0.01]]))
@@ -196,19 +208,19 @@ def test_normaliser_keeps_a_constant_coordinate_at_unit_scale():
 
 def test_expert_log_probs_finite_at_action_bounds():
     low, high = -np.ones(2, np.float32) * 3, np.ones(2, np.float32) * 3
-    actor = mm.Actor(4, 2, low, high, 8)
+    actor = nets.Actor(4, 2, low, high, 8)
     mean, log_std = actor(torch.randn(3, 4))
     bounds = torch.tensor([[3.0, -3.0], [-3.0, 3.0], [0.0, 3.0]])
     lp = actor.log_prob(mean, log_std, bounds)
     assert torch.isfinite(lp).all()
     # planted failure: without clipping before atanh the same actions give an infinite log-prob
     x = torch.atanh((bounds - actor.action_bias) / actor.action_scale)
-    assert not torch.isfinite(mm.squashed_gaussian_log_prob(x, mean, log_std, actor.action_scale)).all()
+    assert not torch.isfinite(nets.squashed_gaussian_log_prob(x, mean, log_std, actor.action_scale)).all()
 
 
 def test_squashed_log_prob_matches_change_of_variables():
     torch.manual_seed(0)
-    actor = mm.Actor(3, 1, np.array([-2.0], np.float32), np.array([2.0], np.float32), 8)
+    actor = nets.Actor(3, 1, np.array([-2.0], np.float32), np.array([2.0], np.float32), 8)
     mean, log_std = actor(torch.randn(4, 3))
     a, lp = actor.sample(mean, log_std)
     # log pi(a) = log N(x) - log |da/dx|, da/dx = scale (1 - tanh(x)^2)
@@ -232,7 +244,7 @@ def linear_gaussian_data(n, sigma, seed=0):
 def fit_ensemble(sigma, steps=400):
     torch.manual_seed(0)
     s, a, s2 = linear_gaussian_data(2000, sigma)
-    model = mm.GaussianEnsemble(3, 2, 1, 32, 2)
+    model = nets.GaussianEnsemble(3, 2, 1, 32, 2)
     model.input_norm.set(torch.cat([s, a], -1))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
@@ -264,9 +276,9 @@ def test_elites_are_lowest_heldout_error_and_sampling_uses_only_elites():
         model.weights[-1][1].add_(5.0)  # ruin member 1
     s, a, s2 = linear_gaussian_data(300, 0.3, seed=3)
     err = model.heldout_mse(s[None], a[None], s2[None])
-    elites = mm.select_elites(err, 2)
+    elites = nets.select_elites(err, 2)
     assert sorted(elites.tolist()) == [0, 2]
-    assert mm.select_elites(torch.tensor([3.0, 1.0, 2.0, 0.5]), 2).tolist() == [3, 1]
+    assert nets.select_elites(torch.tensor([3.0, 1.0, 2.0, 0.5]), 2).tolist() == [3, 1]
     model.elites.copy_(elites)
     samples = model.sample_next(s, a, num_samples=3)
     assert samples.shape == (3, 300, 2)
@@ -292,7 +304,7 @@ def test_elites_are_picked_at_forward_time_after_optimiser_steps():
     """No cached copy of the elites' weights: a prediction after an optimiser step or an elite change uses
     the current weights of the current elites."""
     torch.manual_seed(0)
-    model = mm.GaussianEnsemble(3, 2, 1, 8, 2)
+    model = nets.GaussianEnsemble(3, 2, 1, 8, 2)
     opt = torch.optim.Adam(model.parameters(), lr=0.5, fused=True)
     s, a, s2 = linear_gaussian_data(64, 0.3)
     x = (s[None].expand(2, -1, -1), a[None].expand(2, -1, -1))
@@ -310,7 +322,7 @@ def test_elites_are_picked_at_forward_time_after_optimiser_steps():
 def test_terminal_fn_matches_env():
     for env_id in ("InvertedDoublePendulum-v4", "Hopper-v4", "InvertedPendulum-v4"):
         env = md.make_env(env_id, 0.5)
-        fn = mm.terminal_fn(env_id)
+        fn = md.terminal_fn(env_id)
         rng = np.random.default_rng(0)
         o, _ = env.reset(seed=0)
         seen = 0
@@ -341,7 +353,7 @@ def test_smoke_every_flag_combination(demo, tmp_path, flags):
     if flags.get("noise_std") == 0.0:
         demo = make_demo(tmp_path, num_trajs=2, mutate=lambda d: d.update(meta=np.array(
             str(d["meta"]).replace('"noise_std": 0.5', '"noise_std": 0.0'))))
-    out = mm.main(tiny_args(demo, tmp_path / "run", **flags))
+    out = vm.main(tiny_args(demo, tmp_path / "run", **flags))
     rows = read_eval(tmp_path / "run")
     assert [int(r["step"]) for r in rows] == [20, 40]
     assert all(math.isfinite(float(r["return_mean"])) for r in rows)
@@ -353,16 +365,16 @@ def test_smoke_every_flag_combination(demo, tmp_path, flags):
 
 def test_same_seed_same_run(demo, tmp_path):
     for name in ("a", "b"):
-        mm.main(tiny_args(demo, tmp_path / name, total_timesteps=60, eval_every=20))
+        mm.main(teaching_args(demo, tmp_path / name, total_timesteps=60))
     keys = ("return_mean", "disc_loss", "model_error", "expert_D")
     a, b = read_eval(tmp_path / "a"), read_eval(tmp_path / "b")
     assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
-    mm.main(tiny_args(demo, tmp_path / "c", total_timesteps=60, eval_every=20, seed=1))
+    mm.main(teaching_args(demo, tmp_path / "c", total_timesteps=60, seed=1))
     assert [r["disc_loss"] for r in read_eval(tmp_path / "c")] != [r["disc_loss"] for r in a]  # planted
 
 
 def test_run_info_names_the_demonstrations_return_and_the_cpu(demo, tmp_path):
-    mm.main(tiny_args(demo, tmp_path / "run"))
+    mm.main(teaching_args(demo, tmp_path / "run"))
     info = json.loads((tmp_path / "run" / "run_info.json").read_text())
     with np.load(demo) as f:
         assert info["demo_return_mean"] == pytest.approx(float(np.mean(f["episode_returns"][:2])))
@@ -374,7 +386,7 @@ def test_same_seed_same_networks_whether_or_not_demos_were_cached(tmp_path, monk
     runs = []
     for name in ("miss", "hit"):
         args = tiny_args(None, tmp_path / name, demo_path=None, num_expert_trajs=1, total_timesteps=30)
-        mm.main(args)
+        vm.main(args)
         runs.append(torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)["actor"])
     assert len(list((tmp_path / "demos").glob("*.npz"))) == 1
     for k in runs[0]:
@@ -385,54 +397,55 @@ def test_final_policy_is_evaluated_once_on_fresh_episodes(demo, tmp_path):
     """final.json: the final policy on --final-eval-episodes episodes whose seeds no periodic evaluation uses;
     a resumed finished run keeps it, a longer budget evaluates its own final policy."""
     run = tmp_path / "run"
-    out = mm.main(tiny_args(demo, run, total_timesteps=40, final_eval_episodes=7))
+    out = vm.main(tiny_args(demo, run, total_timesteps=40, final_eval_episodes=7))
     final = json.loads((run / "final.json").read_text())
     assert final["episodes"] == 7 and len(final["returns"]) == 7 and final["step"] == 40
     assert final["seeds_from"] >= mm.EVAL_SEED_BASE + 10**6  # far from the periodic seeds
     assert out["final_return"] == pytest.approx(np.mean(final["returns"]))
-    env = mm.make_env(mm.resolve_defaults(tiny_args(demo, run)))
-    actor = mm.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
+    env = md.make_env(ENV, 0.5)
+    actor = nets.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
                      env.action_space.high, 16)
     actor.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["actor"])
-    again = [e["return"] for e in mm.deterministic_episodes(env, actor, 7, mm.FINAL_EVAL_SEED_BASE)]
+    played = md.policy_episodes(env, mm.greedy(actor), 7, mm.FINAL_EVAL_SEED_BASE)
+    again = [e["return"] for e in played]
     assert final["returns"] == pytest.approx(again)  # the checkpoint's policy on those seeds
     text = (run / "final.json").read_text()
-    mm.main(tiny_args(demo, run, total_timesteps=40, final_eval_episodes=7, resume=True))
+    vm.main(tiny_args(demo, run, total_timesteps=40, final_eval_episodes=7, resume=True))
     assert (run / "final.json").read_text() == text
-    mm.main(tiny_args(demo, run, total_timesteps=60, final_eval_episodes=7, resume=True))
+    vm.main(tiny_args(demo, run, total_timesteps=60, final_eval_episodes=7, resume=True))
     assert json.loads((run / "final.json").read_text())["step"] == 60
 
 
 def test_resume_continues_where_it_stopped(demo, tmp_path):
     run = tmp_path / "run"
-    mm.main(tiny_args(demo, run, total_timesteps=40))
+    vm.main(tiny_args(demo, run, total_timesteps=40))
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 40
     before = (run / "args.json").read_text()
     with pytest.raises(ValueError, match="already holds a run"):
-        mm.main(tiny_args(demo, run, total_timesteps=80))
+        vm.main(tiny_args(demo, run, total_timesteps=80))
     assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 40  # nothing overwritten
-    out = mm.main(tiny_args(demo, run, total_timesteps=80, resume=True))
+    out = vm.main(tiny_args(demo, run, total_timesteps=80, resume=True))
     assert out["steps"] == 40  # only the 40 new steps ran
     assert [int(r["step"]) for r in read_eval(run)] == [20, 40, 60, 80]
     ck2 = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck2["step"] == 80 and ck2["rb"]["size"] == 80
     assert (run / "args.json").read_text() == before
     with pytest.raises(ValueError, match="different --reward-shaping"):
-        mm.main(tiny_args(demo, run, total_timesteps=100, resume=True, reward_shaping="none"))
+        vm.main(tiny_args(demo, run, total_timesteps=100, resume=True, reward_shaping="none"))
 
 
 def test_resume_of_a_record_without_a_newer_flag_compares_with_what_it_did(demo, tmp_path):
     """A run recorded before --entropy-bonus existed ran SAC's bonus: resuming it with another value is refused."""
     run = tmp_path / "run"
-    mm.main(tiny_args(demo, run, total_timesteps=40))
+    vm.main(tiny_args(demo, run, total_timesteps=40))
     path = run / "checkpoint.pt"
     ck = torch.load(path, weights_only=False)
     del ck["args"]["entropy_bonus"]
     atomic_save(ck, path)
     with pytest.raises(ValueError, match="different --entropy-bonus"):
-        mm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="target-centred"))
-    assert mm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="sac"))["steps"] == 20
+        vm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="target-centred"))
+    assert vm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="sac"))["steps"] == 20
 
 
 # ---- bad input ----
@@ -444,7 +457,7 @@ def bad_args_cases(demo, tmp_path):
         (dict(demo_path=str(other)), "holds demonstrations for InvertedDoublePendulum-v4"),
         (dict(env_id="InvertedDoublePendulum-v4", demo_path=str(demo)), "holds demonstrations for"),
         (dict(demo_path=str(nan)), "NaN or inf"),
-        (dict(num_elites=5, ensemble_size=3), "cannot exceed"),
+        (dict(num_elites=5, ensemble_size=3), r"cannot exceed|--num-elites must be in \[1, 3\]"),
         (dict(noise_std=-0.1), "noise-std"),
         (dict(horizon=0), "horizon"),
         (dict(num_expert_trajs=5), "hold 2 trajectories"),
@@ -465,7 +478,7 @@ def test_unusable_run_dir_is_refused_before_anything_runs(demo, tmp_path):
     a_file.write_text("not a folder")
     for run_dir, msg in ((a_file, "is a file"), (a_file / "run", "lies under")):
         with pytest.raises(ValueError, match=msg):
-            mm.main(tiny_args(demo, run_dir))
+            vm.main(tiny_args(demo, run_dir))
     assert a_file.read_text() == "not a folder"
 
 
@@ -473,7 +486,7 @@ def test_bad_input_one_clear_error_and_nothing_written(demo, tmp_path):
     for i, (kw, msg) in enumerate(bad_args_cases(demo, tmp_path)):
         run = tmp_path / f"bad{i}"
         with pytest.raises(ValueError, match=msg) as e:
-            mm.main(tiny_args(demo, run, **kw))
+            vm.main(tiny_args(demo, run, **kw))
         assert "\n" not in str(e.value)
         assert not run.exists(), kw
 
@@ -482,66 +495,76 @@ def test_obs_shape_mismatch_is_rejected(demo, tmp_path):
     bad = make_demo(tmp_path, mutate=lambda d: d.update(observations=np.zeros((len(d["observations"]), 3), np.float32),
                                                        next_observations=np.zeros((len(d["observations"]), 3), np.float32)))
     with pytest.raises(ValueError, match="observation dim 3"):
-        mm.main(tiny_args(demo, tmp_path / "run", demo_path=str(bad)))
+        vm.main(tiny_args(demo, tmp_path / "run", demo_path=str(bad)))
 
 
-def test_cli_bad_input_exits_nonzero_with_one_line(tmp_path):
+@pytest.mark.parametrize("script", ["meirl_mujoco.py", "variants/mujoco_variants.py"])
+def test_cli_bad_input_exits_nonzero_with_one_line(tmp_path, script):
     with warnings.catch_warnings():
-        r = subprocess.run([sys.executable, str(ROOT / "meirl_mujoco.py"), "--env-id", "Nope-v0",
+        r = subprocess.run([sys.executable, str(ROOT / script), "--env-id", "Nope-v0",
                             "--run-dir", str(tmp_path / "r")], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2
     assert r.stderr.strip().startswith("error: unknown env id") and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
 
 
-def test_every_arg_has_a_docstring():
+@pytest.mark.parametrize("path, module", [("meirl_mujoco.py", mm),
+                                          ("variants/mujoco_variants.py", vm)])
+def test_every_arg_has_a_help_comment(path, module):
+    """Each field of Args has its help (tyro reads it) inline or in the comment line above it."""
     import ast
 
-    tree = ast.parse((ROOT / "meirl_mujoco.py").read_text())
+    text = (ROOT / path).read_text()
+    lines = text.splitlines()
+    tree = ast.parse(text)
     cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
-    body = cls.body
-    missing = [s.target.id for s, nxt in zip(body, body[1:] + [None]) if isinstance(s, ast.AnnAssign)
-               and not (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str))]
-    assert missing == []
-    assert len([s for s in body if isinstance(s, ast.AnnAssign)]) == len(dataclasses.fields(mm.Args))
+    fields = [s for s in cls.body if isinstance(s, ast.AnnAssign)]
+
+    def helped(s):
+        above = lines[s.lineno - 2].strip()
+        return "  # " in lines[s.lineno - 1] or (above.startswith("#") and "----" not in above)
+
+    assert [s.target.id for s in fields if not helped(s)] == []
+    parent = len(dataclasses.fields(mm.Args)) if module is vm else 0
+    assert len(fields) + parent == len(dataclasses.fields(module.Args))
 
 
 def test_buffer_state_survives_wrap_and_larger_capacity():
-    rb = mm.ReplayBuffer(5, 1, 1)
+    rb = nets.ReplayBuffer(5, 1, 1)
     for i in range(7):  # wraps: holds items 2..6
         rb.add_batch(np.array([[i]]), np.array([[0.0]]), np.array([[i + 1]]), [0.0], [False])
-    big = mm.ReplayBuffer(10, 1, 1)
+    big = nets.ReplayBuffer(10, 1, 1)
     big.load(rb.state())
     assert big.obs[:5, 0].tolist() == [2, 3, 4, 5, 6]
     newest = big.get(big.recent_indices(2, 50, np.random.default_rng(0)))[0]
     assert set(newest[:, 0].tolist()) == {5.0, 6.0}
     with pytest.raises(ValueError, match="more than the capacity"):
-        mm.ReplayBuffer(3, 1, 1).load(rb.state())
+        nets.ReplayBuffer(3, 1, 1).load(rb.state())
 
 
 # ---- discriminator forms, the GAIL reward and the --method presets ----
 def test_gail_form_and_reward_hand_values():
     f, log_pi = torch.tensor([0.3, -2.0]), torch.tensor([-1.0, -5.0])
-    assert torch.equal(mm.discriminator_logit(f, log_pi, "gail"), f)  # D = sigmoid(f): no policy term
-    assert torch.allclose(mm.discriminator_logit(f, log_pi, "airl"), f - log_pi)
+    assert torch.equal(vm.discriminator_logit(f, log_pi, "gail"), f)  # D = sigmoid(f): no policy term
+    assert torch.allclose(vm.discriminator_logit(f, log_pi, "airl"), f - log_pi)
     D = torch.sigmoid(f)
-    r = mm.policy_reward_from_logit(f, f, "gail")
+    r = vm.policy_reward_from_logit(f, f, "gail")
     assert torch.allclose(r, -torch.log(1 - D), atol=1e-6)  # GAIL's -log(1 - D)
     assert (r > 0).all()  # positive everywhere: surviving one more step always pays
-    assert torch.allclose(mm.absorbing_reward(torch.tensor([-21.0]), "gail"), torch.tensor([0.0]), atol=1e-8)
-    assert mm.absorbing_reward(torch.tensor([-21.0]), "logit").item() == -21.0  # planted: unbounded below
+    assert torch.allclose(vm.absorbing_reward(torch.tensor([-21.0]), "gail"), torch.tensor([0.0]), atol=1e-8)
+    assert vm.absorbing_reward(torch.tensor([-21.0]), "logit").item() == -21.0  # planted: unbounded below
 
 
 def test_method_presets_set_their_fields_and_refuse_clashes(tmp_path):
-    dac = mm.resolve_defaults(mm.Args(env_id=ENV, method="dac", run_dir=str(tmp_path / "r")))
+    dac = vm.resolve_defaults(vm.Args(env_id=ENV, method="dac", run_dir=str(tmp_path / "r")))
     assert (dac.disc_form, dac.reward_shaping, dac.model_rollouts, dac.grad_penalty, dac.disc_negatives,
             dac.policy_reward, dac.model_action_ratio) == ("gail", "none", False, 10.0, "replay", "logit", 0.0)
-    paper = mm.resolve_defaults(mm.Args(env_id=ENV, method="meirl-paper", run_dir=str(tmp_path / "r")))
+    paper = vm.resolve_defaults(vm.Args(env_id=ENV, method="meirl-paper", run_dir=str(tmp_path / "r")))
     assert (paper.disc_form, paper.policy_reward, paper.grad_penalty) == ("airl", "logit", 0.0)
-    with pytest.raises(mm.UsageError, match="--method dac sets --grad-penalty 10.0"):
-        mm.resolve_defaults(mm.Args(env_id=ENV, method="dac", grad_penalty=1.0))
-    with pytest.raises(mm.UsageError, match="soft-logit"):
-        mm.validate(mm.resolve_defaults(mm.Args(env_id=ENV, policy_reward="soft-logit")))
+    with pytest.raises(UsageError, match="--method dac sets --grad-penalty 10.0"):
+        vm.resolve_defaults(vm.Args(env_id=ENV, method="dac", grad_penalty=1.0))
+    with pytest.raises(UsageError, match="soft-logit"):
+        vm.validate(vm.resolve_defaults(vm.Args(env_id=ENV, policy_reward="soft-logit")))
 
 
 def test_synthetic_share_cap_is_per_task_and_a_given_value_stays(tmp_path):
@@ -550,21 +573,33 @@ def test_synthetic_share_cap_is_per_task_and_a_given_value_stays(tmp_path):
     assert share == {"InvertedPendulum-v4": 0.25, "InvertedDoublePendulum-v4": 0.5, "Hopper-v4": 0.5}
     given = mm.resolve_defaults(mm.Args(env_id="InvertedPendulum-v4", max_synthetic_ratio=0.5, run_dir=str(tmp_path)))
     assert given.max_synthetic_ratio == 0.5
-    with pytest.raises(mm.UsageError, match="--max-synthetic-ratio must be in"):
+    with pytest.raises(UsageError, match="--max-synthetic-ratio must be in"):
         mm.validate(mm.resolve_defaults(mm.Args(env_id="Hopper-v4", max_synthetic_ratio=1.5)))
+
+
+def progress(module, args, step, last, best, model_error, sps, learn_sps=None):
+    """module.progress_line with a state and a timer that have measured sps (learn_sps)."""
+    timer = Timer(0)
+    timer.total = step / sps
+    if learn_sps is not None:
+        timer.train_steps, timer.train = 1000, 1000 / learn_sps
+    state = mm.RunState(step, None, best, model_error, dict(last))
+    return module.progress_line(args, step, state, timer)
 
 
 def test_progress_line_names_the_phase_before_learning(tmp_path):
     last = {"return": float("nan"), "disc_loss": float("nan")}
     meirl = mm.resolve_defaults(mm.Args(env_id=ENV, run_dir=str(tmp_path / "r")))
-    dac = mm.resolve_defaults(mm.Args(env_id=ENV, method="dac", run_dir=str(tmp_path / "r")))
-    assert mm.uses_model(meirl) and not mm.uses_model(dac)
+    dac = vm.resolve_defaults(vm.Args(env_id=ENV, method="dac", run_dir=str(tmp_path / "r")))
+    assert vm.uses_model(vm.resolve_defaults(vm.Args(env_id=ENV))) and not vm.uses_model(dac)
     early = meirl.starting_step // 2
-    assert "pre-training the model" in mm.progress_line(meirl, early, last, -math.inf, 0.5, 100.0)
-    line = mm.progress_line(dac, early, last, -math.inf, float("nan"), 100.0)
+    assert "pre-training the model" in progress(mm, meirl, early, last, -math.inf, 0.5, 100.0)
+    line = progress(vm, dac, early, last, -math.inf, float("nan"), 100.0)
     assert "random actions before learning" in line and "model" not in line and "nan" not in line
-    assert "no evaluation yet" in mm.progress_line(dac, dac.starting_step + 1, last, -math.inf, math.nan, 100.0)
-    line = mm.progress_line(dac, dac.starting_step + 1, {"return": 1.0, "disc_loss": 0.5}, 1.0, math.nan, 100.0)
+    line = progress(vm, dac, dac.starting_step + 1, last, -math.inf, math.nan, 100.0)
+    assert "no evaluation yet" in line
+    line = progress(vm, dac, dac.starting_step + 1, {"return": 1.0, "disc_loss": 0.5}, 1.0, math.nan,
+                    100.0)
     assert "return 1.0 (best 1.0) disc_loss 0.500" in line and "nan" not in line
 
 
@@ -572,11 +607,14 @@ def test_progress_eta_counts_at_the_learning_rate(tmp_path):
     last = {"return": 1.0, "disc_loss": 0.5}
     args = mm.resolve_defaults(mm.Args(env_id=ENV, total_timesteps=70_000, starting_step=9_000,
                                        run_dir=str(tmp_path / "r")))
-    line = mm.progress_line(args, 4000, last, -math.inf, 0.5, 100.0)
-    assert line.endswith("SPS 100, learning starts in 1 min") and "ETA" not in line  # 5000 steps at 100/s
-    # 60k steps left: at the pre-training average of 100/s it would say 10 min; at the learning rate, 50 min
-    assert mm.progress_line(args, 10_000, last, 1.0, 0.5, 100.0, learn_sps=20.0).endswith("SPS 20 ETA 50 min")
-    assert mm.progress_line(args, 10_000, last, 1.0, 0.5, 100.0).endswith("SPS 100 ETA 10 min")
+    line = progress(mm, args, 4000, last, -math.inf, 0.5, 100.0)
+    # 5000 steps at 100/s
+    assert line.endswith("SPS 100, learning starts in 1 min") and "ETA" not in line
+    # 60k steps left: at the pre-training average of 100/s it would say 10 min; at the learning
+    # rate, 50 min
+    line = progress(mm, args, 10_000, last, 1.0, 0.5, 100.0, learn_sps=20.0)
+    assert line.endswith("SPS 20 ETA 50 min")
+    assert progress(mm, args, 10_000, last, 1.0, 0.5, 100.0).endswith("SPS 100 ETA 10 min")
 
 
 def test_training_episode_seeds_are_disjoint_from_demos_and_evaluation():
@@ -587,9 +625,9 @@ def test_training_episode_seeds_are_disjoint_from_demos_and_evaluation():
 
 
 def test_no_autotune_keeps_alpha_fixed(demo, tmp_path):
-    mm.main(tiny_args(demo, tmp_path / "fixed", autotune=False, alpha=0.2))
+    vm.main(tiny_args(demo, tmp_path / "fixed", autotune=False, alpha=0.2))
     ck = torch.load(tmp_path / "fixed" / "checkpoint.pt", weights_only=False)
     assert ck["log_alpha"].item() == pytest.approx(math.log(0.2), abs=1e-7)
-    mm.main(tiny_args(demo, tmp_path / "tuned", alpha=0.2))
+    vm.main(tiny_args(demo, tmp_path / "tuned", alpha=0.2))
     tuned = torch.load(tmp_path / "tuned" / "checkpoint.pt", weights_only=False)["log_alpha"].item()
     assert abs(tuned - math.log(0.2)) > 1e-6  # starts at --alpha, then tuned

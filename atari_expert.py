@@ -11,13 +11,13 @@ Nature-style CNN on 4 stacked 64x64 grayscale frames). It differs from the paper
 return is recorded honestly in experts/atari/manifest.json next to the paper's.
 
 Design notes:
-- the envs are meirl_atari.make_env's (`ALE/<Game>-v5` at frameskip 1, each action repeated 4
+- the envs are atari_env.make_env's (`ALE/<Game>-v5` at frameskip 1, each action repeated 4
   frames with the last two max-pooled, sticky actions 0.25), stepped by hand: one list of single
   envs, reset by hand after `terminated or truncated`, so gymnasium 1.x autoreset semantics never
   matter.
-- observations are preprocessed exactly as meirl_atari.py does (grayscale, area-resized to 64x64
-  uint8); the demonstrations store those single frames and the pipeline's name
-  (meirl_atari.OBS_PIPELINE), so the IRL agent sees what the expert saw (the expert additionally
+- observations are preprocessed exactly as the learners do (atari_env.preprocess: grayscale,
+  area-resized to 64x64 uint8); the demonstrations store those single frames and the pipeline's
+  name (atari_env.OBS_PIPELINE), so the IRL agent sees what the expert saw (the expert additionally
   stacks the last 4) and demonstrations from another pipeline are refused.
 - training rewards are sign-clipped (as in CleanRL); reported returns are the raw game scores.
 - --life-loss-done ends the return at each lost life in training (CleanRL's EpisodicLifeEnv, off by
@@ -132,10 +132,10 @@ class Args:
 
 
 # ---------------------------------------------------------------- env
-# the env and the frame preprocessing are meirl_atari.py's own, so the shipped demonstrations are
+# the env and the frames are atari_env.py's, the learners' own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from meirl_atari import Game, LEGACY_OBS_PIPELINE, OBS_PIPELINE, make_env, preprocess  # noqa: E402
+from atari_env import OBS_PIPELINE, Game, make_env, preprocess  # noqa: E402
 from runfiles import run_cli  # noqa: E402
 from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir,  # noqa: E402
                       flag_names, load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
@@ -314,7 +314,6 @@ def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agen
             entry["replaced_return_same_episodes"] = old_mean
         entry["replaces"] = {k: old[k] for k in ("agent_steps", "return_mean", "return_std", "command",
                                                  "observation_pipeline") if k in old}
-        entry["replaces"].setdefault("observation_pipeline", LEGACY_OBS_PIPELINE)
     write_trajectories(trajs, gdir, args.game, n_actions)
     torch.save(agent.state_dict(), gdir / "ppo_agent.pt")  # the policy that played them (about 1.4 MB)
     if run_progress is not None:

@@ -30,6 +30,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_atari as ma  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "variants"))
+import atari_variants as av  # noqa: E402
 from atari_frame_information import action_probs, load_run  # noqa: E402
 from runfiles import run_cli  # noqa: E402
 
@@ -148,7 +151,7 @@ def main(args: Args) -> int:
     fire = fires(meanings)
     episode_seed = lambda i: 4_000_000 + args.seed + i  # noqa: E731
     seeds = [episode_seed(i) for i in range(args.episodes)]
-    make = lambda: ma.Player(a.method, wm, sac, n_actions, a.frame_stack, "cpu")  # noqa: E731
+    make = lambda: av.player_for(a, wm, sac, n_actions, "cpu")  # noqa: E731
     sampled = [play(make(), env, s, args.max_steps, greedy=False) for s in seeds]
     greedy = [play(make(), env, s, args.max_steps, greedy=True) for s in seeds]
     greedy_actions = np.concatenate([p.actions for p in greedy])

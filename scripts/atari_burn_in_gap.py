@@ -83,8 +83,7 @@ def main(args: Args) -> int:
     if wm is None:
         raise ma.UsageError(f"{args.run_dir} is a {a.method} run; the burn-in gap needs --method meirl")
     demo_dir = ma.demo_dir_of(a.demo_dir, a.game)
-    trajs = ma.read_demos(ma.demo_files(demo_dir, a.num_expert_trajs), a.game, n_actions,
-                          ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
+    trajs = ma.read_demos(ma.demo_files(demo_dir, a.num_expert_trajs), a.game, n_actions)
     K = args.positions
     tv, hg, tv_floor, hg_floor = [], [], [], []
     for frames, actions, *_ in trajs:

@@ -32,6 +32,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_atari as ma  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "variants"))
+import atari_variants as av  # noqa: E402
 from runfiles import run_cli  # noqa: E402
 
 
@@ -60,23 +63,8 @@ def load_run(run_dir: Path):
     ck_path = run_dir / "checkpoint.pt"
     if not ck_path.exists():
         raise ma.UsageError(f"{ck_path} does not exist")
-    ck = ma.read_run_checkpoint(ck_path, "cpu")
-    fields = {f.name for f in dataclasses.fields(ma.Args)}
-    a = ma.resolve(ma.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
-    env = ma.make_env(a.game, 0)
-    n_actions = int(env.action_space.n)
-    env.close()
-    wm = None
-    if a.method == "meirl":
-        wm = ma.WorldModel(n_actions, a)
-        wm.load_state_dict(ck["wm"])
-        sac = ma.DiscreteSAC(wm.rssm.feature_dim, n_actions, a.dense_units, a.mlp_layers)
-    else:
-        enc_dim = ma.Encoder(a.cnn_multiplier, a.frame_stack).out_dim
-        sac = ma.DiscreteSAC(enc_dim, n_actions, a.dense_units, a.mlp_layers,
-                             make_encoder=lambda: ma.Encoder(a.cnn_multiplier, a.frame_stack))
-    sac.load_state_dict(ck["sac"])
-    return a, wm, sac.eval(), n_actions, ck
+    a, nets, n_actions, ck = av.load_run(run_dir)
+    return a, nets.wm, nets.sac.eval(), n_actions, ck
 
 
 def mean_frame_nll(frames: np.ndarray) -> float:
@@ -127,15 +115,18 @@ def action_probs(player: ma.Player, frame) -> torch.Tensor:
     return player.sac.policy(player.observe(frame))[0][0]
 
 
-class BlindPlayer(ma.Player):
-    """A Player that always receives the episode's first frame."""
+class BlindPlayer:
+    """A player that always receives the episode's first frame."""
+
+    def __init__(self, player):
+        self.player = player
 
     def reset(self, frame):
         self.first_frame = frame
-        super().reset(frame)
+        self.player.reset(frame)
 
     def act(self, frame, rng=None, greedy: bool = False) -> int:
-        return super().act(self.first_frame, rng, greedy)
+        return self.player.act(self.first_frame, rng, greedy)
 
 
 def main(args: Args) -> int:
@@ -151,8 +142,7 @@ def main(args: Args) -> int:
     rows = [dict(measure="run", value=a.method, detail=f"{a.game} seed {a.seed}, step {ck['global_step']}")]
     if wm is not None:
         demo_dir = ma.demo_dir_of(a.demo_dir, a.game)
-        demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs,
-                              ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
+        demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs)
         episodes = [np.load(p)["frames"] for p in sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs]]
         rec = reconstruction(wm, demos, a, n_actions, args.windows, rng)
         rows += [dict(measure="image_nll_world_model", value=rec["image_nll"], detail=f"{args.windows} windows"),
@@ -161,9 +151,10 @@ def main(args: Args) -> int:
                  dict(measure="kl_window_first_step", value=rec["kl_first"], detail="nats, h = 0"),
                  dict(measure="kl_window_later_steps", value=rec["kl_rest"], detail="nats")]
     env = ma.make_env(a.game, 0)
-    make = lambda cls: cls(a.method, wm, sac, n_actions, a.frame_stack, "cpu")  # noqa: E731
+    player = lambda: av.player_for(a, wm, sac, n_actions, "cpu")  # noqa: E731
+    make = lambda cls: player() if cls is None else cls(player())  # noqa: E731
     seeds = [3_000_000 + args.seed + i for i in range(args.episodes)]
-    played = [sight(make(ma.Player), make(ma.Player), env, s, args.max_steps) for s in seeds]
+    played = [sight(make(None), make(None), env, s, args.max_steps) for s in seeds]
     blind = [ma.evaluate(make(BlindPlayer), env, s, 1, args.max_steps)[0][0] for s in seeds]
     rows += [dict(measure="score_real_frames", value=float(np.mean([p[0] for p in played])),
                   detail=" ".join(f"{p[0]:g}" for p in played)),
@@ -171,7 +162,7 @@ def main(args: Args) -> int:
              dict(measure="tv_real_vs_first_frame", value=float(np.mean([p[1] for p in played])),
                   detail=" ".join(f"{p[1]:.4f}" for p in played))]
     if args.greedy:
-        for measure, cls in (("greedy_score_real_frames", ma.Player), ("greedy_score_first_frame_only", BlindPlayer)):
+        for measure, cls in (("greedy_score_real_frames", None), ("greedy_score_first_frame_only", BlindPlayer)):
             scores = [ma.evaluate(make(cls), env, s, 1, args.max_steps, greedy=True)[0][0] for s in seeds]
             rows.append(dict(measure=measure, value=float(np.mean(scores)), detail=" ".join(f"{x:g}" for x in scores)))
     env.close()

@@ -410,9 +410,10 @@ def main(a: Args) -> None:
                 fail(f"{d}/eval.csv holds no evaluation")
             last = evals[-1]
             env_id = f"ALE/{args['game']}-v5"
-            method = "Ours" if args["method"] == "meirl" else "CNN-AIRL"
+            name = args.get("method", "meirl")  # meirl_atari.py runs ME-IRL only; the engine names it
+            method = "Ours" if name == "meirl" else "CNN-AIRL"
             p = paper.get((env_id, method), (None, None, ""))
-            rows.append(dict(env_id=env_id, method=method, algorithm=f"{args['method']} preset {args['preset']}",
+            rows.append(dict(env_id=env_id, method=method, algorithm=f"{name} preset {args['preset']}",
                              frames=int(last["frames"]), mean=round(float(last["return_mean"]), 1),
                              std=round(float(last["return_std"]), 1), episodes=len(last["returns"].split()),
                              paper_mean=p[0], paper_std=p[1], paper_frames=p[2]))

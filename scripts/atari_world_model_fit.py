@@ -27,6 +27,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_atari as ma  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "variants"))
+import atari_variants as av  # noqa: E402
 from runfiles import run_cli  # noqa: E402
 
 
@@ -86,7 +89,7 @@ def main(args: Args) -> int:
         raise ma.UsageError(f"unknown --preset {args.preset!r}; choose one of {', '.join(ma.PRESETS)}")
     over = {k: v for k, v in dict(cnn_multiplier=args.cnn_multiplier, wm_lr=args.wm_lr, free_nats=args.free_nats,
                                   kl_scale=args.kl_scale).items() if v is not None}
-    a = ma.resolve(ma.Args(game=args.game, preset=args.preset, **over))
+    a = av.resolve(av.Args(game=args.game, preset=args.preset, **over))
     batch = args.batch_size or 2 * a.batch_size
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -111,7 +114,8 @@ def main(args: Args) -> int:
     t0 = time.time()
     for u in range(1, args.updates + 1):
         b = {k: torch.as_tensor(v) for k, v in train.sample_sequences(batch, a.sequence_length, rng).items()}
-        loss, _, _, _ = ma.world_model_loss(wm, b, n_actions, a)
+        loss, _, _, _ = ma.world_model_loss(wm, b, n_actions, kl_loss=lambda p, q: av.kl_balanced_loss(p, q, a.kl_balance, a.free_nats, a.free_nats_per_step,
+                                            a.free_nats_prior), kl_scale=a.kl_scale)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(wm.parameters(), a.wm_grad_clip)

@@ -20,8 +20,7 @@ The checkpoint is only read (checkpoints are not committed: a small-preset 100k 
 so rerun the run's training command first). Numbers are seeded (--seed) and reproducible on one machine.
 A run that used the shipped demonstrations is probed against whatever is shipped now: for runs made
 against an earlier expert, pass that expert's demonstrations with --demo-dir. The demonstrations must
-come through the run's observation pipeline (recorded in its checkpoint; runs without one used the
-last-frame pipeline, meirl_atari.LEGACY_OBS_PIPELINE).
+come through the run's observation pipeline (atari_env.OBS_PIPELINE).
 """
 
 from __future__ import annotations
@@ -39,6 +38,9 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_atari as ma  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "variants"))
+import atari_variants as av  # noqa: E402
 from runfiles import run_cli  # noqa: E402
 
 CHANCE = 2 * float(np.log(2))
@@ -75,7 +77,7 @@ def slice_buffer(buf, ranges):
     n = sum(hi - lo for lo, hi in ranges)
     out = ma.SequenceBuffer(max(n, 1))
     for lo, hi in ranges:
-        rows = buf._order(np.arange(lo, hi))
+        rows = buf.order(np.arange(lo, hi))
         for k, r in enumerate(rows):
             out.add(buf.obs[r], buf.prev_action[r], bool(buf.is_first[r]) or k == 0, bool(buf.is_terminal[r]))
     return out
@@ -96,8 +98,8 @@ def split_buffers(agent, expert, block=5000):
 
 
 def frame_transitions(buf, n, k, rng):
-    rows = buf.sample_transitions(n, rng)
-    return torch.as_tensor(buf.stacked(rows, k))
+    rows = av.sample_transitions(buf, n, rng)
+    return torch.as_tensor(av.stacked(buf, rows, k))
 
 
 def held_out_bce_frames(train_a, test_a, train_e, test_e, a, steps, lr, seed):
@@ -167,10 +169,10 @@ def main(args: Args) -> list[dict]:
     if list(args.extra_wm_updates) != sorted(args.extra_wm_updates) or min(args.extra_wm_updates) < 0:
         raise ma.UsageError("--extra-wm-updates must be ascending and >= 0")
     ck = ma.read_run_checkpoint(ck_path, "cpu")
-    if ck["args"]["method"] != "meirl":
+    if ck["args"].get("method", "meirl") != "meirl":
         raise ma.UsageError(f"{ck_path} is a {ck['args']['method']} run; the probe needs a meirl run's world model")
-    fields = {f.name for f in dataclasses.fields(ma.Args)}
-    a = ma.resolve(ma.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
+    fields = {f.name for f in dataclasses.fields(av.Args)}
+    a = av.resolve(av.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     demo_dir = Path(args.demo_dir or a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
@@ -178,7 +180,7 @@ def main(args: Args) -> list[dict]:
     n_actions = int(env.action_space.n)
     env.close()
     # the run's own observation pipeline: a run trained on last-frame observations is probed against such demos
-    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs, ck.get("obs_pipeline", ma.LEGACY_OBS_PIPELINE))
+    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs)
     buf = ma.SequenceBuffer(a.buffer_size)
     buf.load(ck["buffer"])
     wm = ma.WorldModel(n_actions, a)
@@ -193,7 +195,9 @@ def main(args: Args) -> list[dict]:
         while done < target:
             pb = tensors(buf.sample_sequences(a.batch_size, a.sequence_length, train_rng))
             eb = tensors(demos.sample_sequences(a.batch_size, a.sequence_length, train_rng))
-            _, mm, _, _ = ma.world_model_step(wm, opt, pb, eb, n_actions, a)
+            _, mm, _, _ = ma.world_model_step(wm, opt, pb, eb, n_actions, a.wm_grad_clip,
+                                              kl_loss=lambda p, q: av.kl_balanced_loss(p, q, a.kl_balance, a.free_nats, a.free_nats_per_step,
+                                                     a.free_nats_prior), kl_scale=a.kl_scale)
             m.append((mm["image_nll"], mm["kl"]))
             done += 1
             if done % 250 == 0 or done == target:

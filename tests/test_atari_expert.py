@@ -69,7 +69,8 @@ def test_an_expert_of_another_pipeline_is_replaced_and_recorded(tmp_path):
     out = tmp_path / "experts"
     (out / "SpaceInvaders-v5").mkdir(parents=True)
     torch.save(atari_expert.Agent(6).state_dict(), out / "SpaceInvaders-v5" / "ppo_agent.pt")
-    (out / "manifest.json").write_text(json.dumps({"SpaceInvaders": dict(agent_steps=5, return_mean=999.0)}))
+    other = dict(agent_steps=5, return_mean=999.0, observation_pipeline="ALE v5 frameskip 4, last frame only")
+    (out / "manifest.json").write_text(json.dumps({"SpaceInvaders": other}))
     entry = dict(return_mean=1.0, return_std=0.0, files="traj")
     assert atari_expert.ship(fake_trajs([1]), entry, args, 6, atari_expert.Agent(6), None)
     rep = json.loads((out / "manifest.json").read_text())["SpaceInvaders"]["replaces"]

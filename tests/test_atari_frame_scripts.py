@@ -3,7 +3,7 @@
 import numpy as np
 
 import meirl_atari as ma
-from test_meirl_atari import atari_results, load_script, write_demos
+from test_meirl_atari import atari_results, av, load_script, write_demos
 
 info = load_script("atari_frame_information")
 fit = load_script("atari_world_model_fit")
@@ -20,7 +20,7 @@ def test_mean_and_previous_frame_nll_against_hand_values():
 def test_frame_information_tells_a_policy_on_frames_from_a_blind_one(tmp_path, capsys):
     demos = write_demos(tmp_path / "demos")
     cnn = tmp_path / "cnn"
-    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+    assert av.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
                    "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
     meirl = tmp_path / "meirl"
     assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(meirl),
@@ -47,7 +47,7 @@ def test_frame_information_tells_a_policy_on_frames_from_a_blind_one(tmp_path, c
 def test_blind_player_gets_the_first_frame_only(monkeypatch):
     seen = []
     monkeypatch.setattr(ma.Player, "act", lambda self, frame, rng=None, greedy=False: seen.append(frame) or 0)
-    p = info.BlindPlayer("cnn-airl", None, None, 6, 1, "cpu")
+    p = info.BlindPlayer(av.FramePlayer(None, 6, 1, "cpu"))
     p.reset("first")
     p.act("second")
     p.act("third")
@@ -101,7 +101,7 @@ def test_burn_in_gap_measures_against_the_episode_filtering(tmp_path, capsys):
     assert float(rows[1].split(",")[2]) > 0  # a window's first state is not the episode's
     capsys.readouterr()
     assert gap.cli(["--run-dir", str(meirl), "--out", str(out)]) == 2  # never overwrites
-    assert ma.cli(common + ["--method", "cnn-airl", "--run-dir", str(cnn), "--total-timesteps", "24",
+    assert av.cli(common + ["--method", "cnn-airl", "--run-dir", str(cnn), "--total-timesteps", "24",
                             "--eval-every", "24"]) == 0
     assert gap.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "c.csv")]) == 2  # needs a world model
     assert capsys.readouterr().err.count("\n") == 2

@@ -5,12 +5,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import atari_env
 import meirl_atari as ma
 from test_meirl_atari import one_line_error, write_demos
 
 
 def test_observation_is_the_max_of_the_last_two_raw_frames():
-    env = ma.make_env("SpaceInvaders", 0)
+    env = atari_env.make_env("SpaceInvaders", 0)
     raw = gym.make("ALE/SpaceInvaders-v5", obs_type="grayscale", frameskip=1)
     assert env.unwrapped.ale.getFloat("repeat_action_probability") == pytest.approx(0.25)
     obs, _ = env.reset(seed=3)
@@ -57,7 +58,7 @@ class BlinkingEnv(gym.Env):
 
 
 def test_a_projectile_drawn_on_odd_frames_is_seen_on_every_step():
-    env = ma.MaxPoolFrameSkip(BlinkingEnv(), 4)
+    env = atari_env.MaxPoolFrameSkip(BlinkingEnv(), 4)
     env.reset()
     seen = [env.step(0)[0][100, 80] for _ in range(10)]
     assert seen == [255] * 10
@@ -72,14 +73,17 @@ def test_a_projectile_drawn_on_odd_frames_is_seen_on_every_step():
 
 def test_the_wrapper_refuses_an_env_that_already_skips_frames():
     with pytest.raises(ValueError):
-        ma.MaxPoolFrameSkip(gym.make("ALE/SpaceInvaders-v5"), 4)
+        atari_env.MaxPoolFrameSkip(gym.make("ALE/SpaceInvaders-v5"), 4)
 
 
 def test_demonstrations_of_another_pipeline_are_refused(tmp_path, capsys):
-    old = write_demos(tmp_path / "old", pipeline=None)  # files written before the pipeline was recorded
-    with pytest.raises(ma.UsageError, match="observation pipeline"):
-        ma.load_demos(old, "SpaceInvaders", 6, 2)
-    assert ma.load_demos(old, "SpaceInvaders", 6, 2, pipeline=ma.LEGACY_OBS_PIPELINE).size == 62
+    other = write_demos(tmp_path / "other", pipeline="ALE v5 frameskip 4, last frame only")
+    unnamed = write_demos(tmp_path / "unnamed", pipeline=None)
+    for d in (other, unnamed):
+        with pytest.raises(ma.UsageError, match="observation pipeline"):
+            ma.load_demos(d, "SpaceInvaders", 6, 2)
+    assert ma.load_demos(write_demos(tmp_path / "ours"), "SpaceInvaders", 6, 2).size == 62
+    old = other
     err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(old), "--num-expert-trajs", "2",
                                   "--run-dir", str(tmp_path / "run")])
     assert "observation pipeline" in err and not (tmp_path / "run").exists()

@@ -6,7 +6,7 @@ import re
 import pytest
 
 import meirl_atari as ma
-from test_meirl_atari import atari_expert, load_script
+from test_meirl_atari import atari_expert, av, load_script
 
 probe = load_script("probe_latent_disc")
 random_play = load_script("atari_random")
@@ -14,9 +14,11 @@ frame_information = load_script("atari_frame_information")
 world_model_fit = load_script("atari_world_model_fit")
 
 
-@pytest.mark.parametrize("module", [ma, atari_expert, probe, random_play, frame_information, world_model_fit], ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [ma, av, atari_expert, probe, random_play, frame_information, world_model_fit],
+                         ids=lambda m: m.__name__)
 def test_every_flag_has_one_short_line_of_help_without_history(module):
-    source = inspect.getsource(module.Args)
+    classes = [c for c in reversed(module.Args.__mro__) if "__dataclass_fields__" in vars(c)]
+    source = "".join(inspect.getsource(c) for c in classes)  # the engine's Args extends the learner's
     fields = [f.name for f in module.Args.__dataclass_fields__.values()]
     helps = re.findall(r'^    (\w+): [^\n]*\n    """(.*?)"""', source, flags=re.M | re.S)
     assert [name for name, _ in helps] == fields  # every field documented right below it

@@ -1,4 +1,4 @@
-"""meirl_atari.py: resume after a kill, stored arguments, damaged inputs, evaluation logs."""
+"""meirl_atari.py and its engine: resume after a kill, stored arguments, damaged inputs, evaluation logs."""
 
 import csv
 import json
@@ -7,8 +7,7 @@ import numpy as np
 import torch
 
 import meirl_atari as ma
-from runfiles import atomic_save
-from test_meirl_atari import one_line_error, write_demos
+from test_meirl_atari import av, one_line_error, write_demos
 
 
 def base_argv(tmp_path, **extra):
@@ -98,33 +97,23 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     assert not list(run.glob("*.tmp"))
 
 
-def test_a_checkpoint_with_the_old_reward_flag_name_resumes(tmp_path, capsys):
-    run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0
-    ck = torch.load(run / "checkpoint.pt", weights_only=False)
-    del ck["args"]["policy_reward"]
-    ck["args"]["reward_form"] = "log-d"  # stored under the old name and value of --policy-reward logit
-    atomic_save(ck, run / "checkpoint.pt")
-    assert "--policy-reward" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
-    assert ma.cli(base_argv(tmp_path, total_timesteps=32, policy_reward="logit") + ["--resume"]) == 0
-    assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 32
-    assert ma.stored_args({"reward_form": "soft-log-d", "num_demos": 3}) == {"policy_reward": "soft-logit",
-                                                                             "num_expert_trajs": 3}
-
-
 def test_an_meirl_run_started_at_soft_logit_resumes_only_when_soft_logit_is_named(tmp_path, capsys):
     run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_timesteps=24, policy_reward="soft-logit")) == 0
+    assert av.cli(base_argv(tmp_path, total_timesteps=24, policy_reward="soft-logit")) == 0
     before = (run / "checkpoint.pt").read_bytes()
-    assert "--policy-reward" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
+    assert "--policy-reward" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"],
+                                               av.cli)
     assert (run / "checkpoint.pt").read_bytes() == before  # the refused resume changed nothing
-    assert ma.cli(base_argv(tmp_path, total_timesteps=32, policy_reward="soft-logit") + ["--resume"]) == 0
+    assert av.cli(base_argv(tmp_path, total_timesteps=32, policy_reward="soft-logit") + ["--resume"]) == 0
 
 
 def test_meaningless_numbers_are_refused(tmp_path, capsys):
-    for flag, value in (("eval_episodes", 0), ("eval_max_steps", 0), ("num_prior_samples", 0), ("gamma", 1.5),
-                        ("target_entropy_scale", -0.1), ("wm_lr", "nan"), ("free_nats", -1), ("seed", -1)):
+    for flag, value in (("eval_episodes", 0), ("eval_max_steps", 0), ("seed", -1)):
         err = one_line_error(capsys, base_argv(tmp_path, **{flag: value}))
+        assert flag.replace("_", "-") in err, err
+    for flag, value in (("num_prior_samples", 0), ("gamma", 1.5), ("target_entropy_scale", -0.1), ("wm_lr", "nan"),
+                        ("free_nats", -1), ("seed", -1)):
+        err = one_line_error(capsys, base_argv(tmp_path, **{flag: value}), av.cli)
         assert flag.replace("_", "-") in err, err
     assert not (tmp_path / "run").exists()
 
@@ -149,7 +138,7 @@ def test_greedy_action_is_the_most_probable_one():
             p = torch.tensor([[0.1, 0.7, 0.2]])
             return p, p.log()
 
-    actor = ma.Player("cnn-airl", None, Policy(), 3, 2, "cpu")
+    actor = av.FramePlayer(Policy(), 3, 2, "cpu")
     actor.reset(np.zeros((64, 64), np.uint8))
     torch.manual_seed(0)
     assert {actor.act(np.zeros((64, 64), np.uint8), greedy=True) for _ in range(20)} == {1}
@@ -158,13 +147,14 @@ def test_greedy_action_is_the_most_probable_one():
 
 def test_burn_in_drops_the_warm_up_steps_and_runs(tmp_path, capsys):
     batch = {"obs": torch.arange(10).view(5, 2), "is_first": torch.zeros(5, 2, dtype=torch.bool)}
-    cut = ma.after_burn_in(batch, 2)
+    cut = av.after_burn_in(batch, 2)
     assert cut["obs"].tolist() == [[4, 5], [6, 7], [8, 9]] and cut["is_first"].shape == (3, 2)
-    assert ma.after_burn_in(batch, 0)["obs"] is not None and ma.after_burn_in(batch, 0)["obs"].shape == (5, 2)
+    assert av.after_burn_in(batch, 0)["obs"] is not None and av.after_burn_in(batch, 0)["obs"].shape == (5, 2)
     # burn-in 4 + window 6 fits the tiny preset's 16 learning-start steps; 11 does not
-    assert ma.cli(base_argv(tmp_path, total_timesteps=24, eval_every=24, burn_in=4)) == 0
+    assert av.cli(base_argv(tmp_path, total_timesteps=24, eval_every=24, burn_in=4)) == 0
     assert json.loads((tmp_path / "run" / "args.json").read_text())["burn_in"] == 4
-    assert "--burn-in" in one_line_error(capsys, base_argv(tmp_path, burn_in=11) + ["--run-dir", str(tmp_path / "r2")])
+    assert "--burn-in" in one_line_error(capsys, base_argv(tmp_path, burn_in=11) + ["--run-dir", str(tmp_path / "r2")],
+                                         av.cli)
 
 
 def test_an_unwritable_run_dir_is_refused_before_any_work(tmp_path, capsys):
@@ -178,7 +168,7 @@ def test_an_unwritable_run_dir_is_refused_before_any_work(tmp_path, capsys):
 def test_running_norm_matches_the_statistics_of_everything_seen():
     rng = np.random.default_rng(0)
     batches = [rng.normal(-5.0 + 3.0 * i, 1.0, size=n).astype(np.float32) for i, n in enumerate((7, 64, 1, 200))]
-    norm = ma.RunningNorm()
+    norm = av.RunningNorm()
     for b in batches:
         norm.update(torch.as_tensor(b))
     seen = np.concatenate(batches)
@@ -193,11 +183,11 @@ def test_running_norm_matches_the_statistics_of_everything_seen():
 
 def test_reward_norm_is_checkpointed_and_resumes(tmp_path):
     run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_timesteps=24, reward_norm="running", policy_reward="f")) == 0
+    assert av.cli(base_argv(tmp_path, total_timesteps=24, reward_norm="running", policy_reward="f")) == 0
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck["reward_norm"]["count"].item() > 0 and ck["args"]["reward_norm"] == "running"
-    assert ma.cli(base_argv(tmp_path, total_timesteps=48, reward_norm="running", policy_reward="f") + ["--resume"]) == 0
+    assert av.cli(base_argv(tmp_path, total_timesteps=48, reward_norm="running", policy_reward="f") + ["--resume"]) == 0
     after = torch.load(run / "checkpoint.pt", weights_only=False)
     assert after["reward_norm"]["count"].item() > ck["reward_norm"]["count"].item()
     # changing the normalisation on resume is refused: its state belongs to the run
-    assert ma.cli(base_argv(tmp_path, total_timesteps=56) + ["--resume"]) == 2
+    assert av.cli(base_argv(tmp_path, total_timesteps=56) + ["--resume"]) == 2

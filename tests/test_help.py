@@ -1,7 +1,7 @@
 """Every command's --help works: exit status 0 and a usage line naming the command.
 
-The commands are the files that run as a program: each *.py at the top level, in scripts/ and in
-tabular/ with a `__main__` block (a library such as scripts/plot_style.py has none), and each
+The commands are the files that run as a program: each *.py at the top level, in scripts/,
+variants/ and tabular/ with a `__main__` block (a library such as scripts/plot_style.py has none), and each
 scripts/*.sh. The Python ones run in this process, as `python FILE --help` or `python -m tabular.X
 --help` would run them (one import of torch for all); a shell script runs in bash.
 
@@ -23,7 +23,8 @@ MAIN_BLOCK = re.compile(r"""^if __name__ == ["']__main__["']:""", re.M)
 
 
 def commands() -> list[Path]:
-    py = [p for d in (ROOT, ROOT / "scripts", ROOT / "tabular") for p in sorted(d.glob("*.py"))
+    py = [p for d in (ROOT, ROOT / "scripts", ROOT / "variants", ROOT / "tabular")
+          for p in sorted(d.glob("*.py"))
           if MAIN_BLOCK.search(p.read_text())]
     return py + sorted((ROOT / "scripts").glob("*.sh"))
 
@@ -60,7 +61,7 @@ def test_the_commands_are_found():
     names = {p.relative_to(ROOT).as_posix() for p in commands()}
     assert {"meirl_mujoco.py", "meirl_atari.py", "sac_expert.py", "atari_expert.py",
             "mujoco_demos.py", "tabular/verify.py", "tabular/experiments.py",
-            "scripts/reproduce.py", "scripts/execute_notebooks.py",
+            "scripts/reproduce.py", "scripts/execute_notebooks.py", "variants/atari_variants.py",
             "scripts/train_experts.sh"} <= names
     assert "scripts/plot_style.py" not in names and "runfiles.py" not in names
 

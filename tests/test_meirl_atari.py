@@ -1,4 +1,5 @@
-"""meirl_atari.py (RSSM maths, shaping, data layout, smoke runs, bad input) and the PPO expert."""
+"""meirl_atari.py and its engine variants/atari_variants.py (RSSM maths, shaping, data layout, smoke
+runs, bad input) and the PPO expert."""
 
 import csv
 import importlib.util
@@ -14,6 +15,8 @@ import torch.nn.functional as F
 import meirl_atari as ma
 from conftest import ROOT
 
+sys.path.insert(0, str(ROOT / "variants"))
+import atari_variants as av  # noqa: E402
 
 
 def load_script(name):
@@ -29,7 +32,7 @@ atari_results = load_script("atari_results")
 
 
 def tiny_args(**kw):
-    return ma.resolve(ma.Args(preset="tiny", **kw))
+    return av.resolve(av.Args(preset="tiny", **kw))
 
 
 def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0, pipeline=ma.OBS_PIPELINE,
@@ -183,7 +186,7 @@ def test_free_nats_per_step_clip_each_step():
     prior = torch.tensor([[[-2.0, 1.0]], [[0.0, 0.0]]], requires_grad=True)
     kls = ma.categorical_kl(post, prior).detach()
     free = float(kls.mean()) + 0.1  # above the batch average, below the first step's KL
-    loss, mean = ma.kl_balanced_loss(post, prior, 0.8, free_nats=free, per_step=True)
+    loss, mean = av.kl_balanced_loss(post, prior, 0.8, free_nats=free, per_step=True)
     assert np.isclose(mean.item(), kls.mean().item())
     assert np.isclose(loss.item(), (kls[0].item() + free) / 2)  # step 0 kept, step 1 clipped to the free nats
     loss.backward()
@@ -191,7 +194,7 @@ def test_free_nats_per_step_clip_each_step():
     assert prior.grad[1].abs().sum() == 0 and post.grad[1].abs().sum() == 0  # the step under passes none
     # planted failure: clipping the batch average at the same free nats passes no gradient at all
     post.grad, prior.grad = None, None
-    ma.kl_balanced_loss(post, prior, 0.8, free_nats=free)[0].backward()
+    av.kl_balanced_loss(post, prior, 0.8, free_nats=free)[0].backward()
     assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0
 
 
@@ -199,7 +202,7 @@ def test_free_nats_on_the_posterior_only_leave_the_prior_its_gradient():
     post = torch.tensor([[[2.0, -1.0]], [[0.0, 0.0]]], requires_grad=True)
     prior = torch.tensor([[[-2.0, 1.0]], [[0.0, 0.0]]], requires_grad=True)
     kls = ma.categorical_kl(post, prior).detach()
-    loss, _ = ma.kl_balanced_loss(post, prior, 0.8, free_nats=10.0, clip_prior=False)
+    loss, _ = av.kl_balanced_loss(post, prior, 0.8, free_nats=10.0, clip_prior=False)
     assert np.isclose(loss.item(), 0.8 * kls.mean().item() + 0.2 * 10.0)  # the prior's term is not clipped
     loss.backward()
     assert prior.grad[0].abs().sum() > 0  # the prior learns under any free nats
@@ -211,9 +214,8 @@ def test_prior_gets_gradient_on_every_update():
     # KL scale 0.1) the prior's gradient is non-zero on every update
     def prior_norms(**kw):
         torch.manual_seed(0)
-        args = tiny_args(**kw)
-        wm = ma.WorldModel(6, args)
-        opt = torch.optim.Adam(wm.parameters(), lr=args.wm_lr, eps=1e-5)
+        wm = ma.WorldModel(6, tiny_args())
+        opt = torch.optim.Adam(wm.parameters(), lr=ma.WM_LR, eps=1e-5)
         rng = np.random.default_rng(0)
         buf = ma.SequenceBuffer(200)
         for t in range(200):
@@ -221,12 +223,13 @@ def test_prior_gets_gradient_on_every_update():
         norms = []
         for _ in range(8):
             b = {k: torch.as_tensor(v) for k, v in buf.sample_sequences(2, 6, rng).items()}
-            norms.append(ma.world_model_step(wm, opt, b, b, 6, args)[1]["prior_grad_norm"])
+            norms.append(ma.world_model_step(wm, opt, b, b, 6, **kw)[1]["prior_grad_norm"])
         return norms
 
     assert min(prior_norms()) > 0
     # planted failure: free nats 1.0 on the averaged KL (the paper table's setting) starves the prior here
-    assert min(prior_norms(free_nats=1.0, kl_scale=1.0)) == 0
+    table = lambda post, prior: ma.kl_balanced_loss(post, prior, 0.8, 1.0)  # noqa: E731
+    assert min(prior_norms(kl_loss=table, kl_scale=1.0)) == 0
 
 
 # ---------------------------------------------------------------- shaping and discriminator
@@ -248,7 +251,6 @@ def test_shaped_reward_and_discriminator_identities():
 
 def test_latent_f_uses_the_rssm_prior_expectation():
     rssm = make_rssm()
-    args = tiny_args(num_prior_samples=4000)
     shaping = ma.LatentShaping(rssm.feature_dim, 3, 8, 1)
     h, z = torch.randn(2, 8), ma.straight_through_sample(torch.randn(2, 4, 5)).flatten(1).detach()
     feat, a, done = torch.cat([h, z], -1), torch.tensor([0, 2]), torch.zeros(2)
@@ -256,15 +258,16 @@ def test_latent_f_uses_the_rssm_prior_expectation():
     assert nxt.shape == (5, 2, rssm.feature_dim)
     assert torch.allclose(nxt[0, :, :8], rssm.recurrent_step(h, z, F.one_hot(a, 3).float()))
     torch.manual_seed(0)
-    f = ma.latent_f(shaping, rssm, feat, h, z, a, done, args, 3)
+    p = dict(feat=feat, h=h, z=z, a=a, done=done)
+    f = ma.latent_f(shaping, rssm, p, 3, k=4000)
     # exact expectation for a potential linear in z: E[phi] = phi evaluated at the prior's mean
     lin = ma.LatentShaping(rssm.feature_dim, 3, 8, 0)
     torch.manual_seed(0)
-    f_lin = ma.latent_f(lin, rssm, feat, h, z, a, done, args, 3)
+    f_lin = ma.latent_f(lin, rssm, p, 3, k=4000)
     with torch.no_grad():
         h2 = rssm.recurrent_step(h, z, F.one_hot(a, 3).float())
         mean_feat = torch.cat([h2, rssm.prior_logits(h2).softmax(-1).flatten(1)], -1)
-        exact = (lin.R(feat).gather(-1, a[:, None]).squeeze(-1) + args.gamma * lin.phi(mean_feat).squeeze(-1)
+        exact = (lin.R(feat).gather(-1, a[:, None]).squeeze(-1) + ma.GAMMA * lin.phi(mean_feat).squeeze(-1)
                  - lin.phi(feat).squeeze(-1))
     assert torch.allclose(f_lin, exact, atol=0.02)
     assert f.shape == (2,)
@@ -277,11 +280,11 @@ def test_sequence_buffer_layout_stacks_and_transitions():
         buf.add(np.full((64, 64), t, np.uint8), t, t == 0, t == 3)
     for t in range(3):  # episode B: rows 4..6
         buf.add(np.full((64, 64), 10 + t, np.uint8), t, t == 0, False)
-    st = buf.stacked(np.array([1, 5]), 4)
+    st = av.stacked(buf, np.array([1, 5]), 4)
     assert st.shape == (2, 4, 64, 64)
     assert st[0, :, 0, 0].tolist() == [0, 0, 0, 1]  # repeats the episode's first frame
     assert st[1, :, 0, 0].tolist() == [10, 10, 10, 11]  # never reaches back into episode A
-    rows = buf.sample_transitions(200, np.random.default_rng(0))
+    rows = av.sample_transitions(buf, 200, np.random.default_rng(0))
     assert not buf.is_first[(rows + 1) % 10].any() and 3 not in rows
     seq = buf.sample_sequences(5, 4, np.random.default_rng(1))
     assert seq["obs"].shape == (4, 5, 64, 64) and seq["is_first"][0].all()
@@ -294,7 +297,7 @@ def test_sequence_buffer_wraps_around():
     seq = buf.sample_sequences(20, 5, np.random.default_rng(0))
     assert (seq["obs"][:, :, 0, 0].T == np.arange(3, 8)).all()  # oldest to newest, in order
     # the oldest stored row has no history left: stacks stop there instead of wrapping to the newest
-    assert buf.stacked(np.array([3]), 3)[0, :, 0, 0].tolist() == [3, 3, 3]
+    assert av.stacked(buf, np.array([3]), 3)[0, :, 0, 0].tolist() == [3, 3, 3]
 
 
 def test_load_demos_layout(tmp_path):
@@ -321,7 +324,7 @@ def test_paper_preset_sizes():
 def test_smoke_run(tmp_path, method):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    rc = ma.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
+    rc = av.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
                  "--run-dir", str(run), "--eval-max-steps", "30"])
     assert rc == 0
     rows = (run / "eval.csv").read_text().splitlines()
@@ -353,16 +356,16 @@ def test_each_method_has_its_own_policy_reward_unless_one_is_named(tmp_path, met
     run = tmp_path / "run"
     argv = ["--preset", "tiny", "--method", method, "--demo-dir", str(write_demos(tmp_path / "demos")),
             "--num-expert-trajs", "2", "--run-dir", str(run), "--eval-max-steps", "10", "--eval-every", "32"]
-    assert ma.cli(argv + ["--total-timesteps", "32"]) == 0
+    assert av.cli(argv + ["--total-timesteps", "32"]) == 0
     assert json.loads((run / "args.json").read_text())["policy_reward"] == default
-    assert ma.cli(argv + ["--total-timesteps", "48", "--resume"]) == 0  # a run at its default resumes at its default
+    assert av.cli(argv + ["--total-timesteps", "48", "--resume"]) == 0  # a run at its default resumes at its default
 
 
 @pytest.mark.parametrize("flags", [["--policy-reward", "logit", "--disc-negatives", "replay"], ["--policy-reward", "f"]])
 def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
+    assert av.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32", *flags]) == 0
     assert json.loads((run / "args.json").read_text())["policy_reward"] == flags[1]
 
@@ -382,7 +385,7 @@ def test_extra_world_model_and_discriminator_steps(tmp_path, wm_updates, disc_up
     # 48 tiny steps hold 5 updates (steps 16, 24, ..., 48); each takes --wm-updates Adam steps of the RSSM and --disc-updates of D
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
+    assert av.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
                    "--eval-max-steps", "5", "--wm-updates", str(wm_updates), "--disc-updates", str(disc_updates)]) == 0
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
 
@@ -418,8 +421,8 @@ def test_resume_continues(tmp_path):
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 40
     steps = [r.split(",")[0] for r in (run / "eval.csv").read_text().splitlines()[1:]]
     assert steps == ["24", "40"]
-    # resuming with another method or size is refused in one line
-    assert ma.cli(base + ["--total-timesteps", "56", "--method", "cnn-airl", "--resume"]) == 2
+    # resuming with another method (through the engine) is refused in one line
+    assert av.cli(base + ["--total-timesteps", "56", "--method", "cnn-airl", "--resume"]) == 2
 
 
 def test_eta_counts_from_the_first_update():
@@ -430,8 +433,8 @@ def test_eta_counts_from_the_first_update():
 
 
 # ---------------------------------------------------------------- bad input
-def one_line_error(capsys, argv):
-    rc = ma.cli(argv)
+def one_line_error(capsys, argv, cli=ma.cli):
+    rc = cli(argv)
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.startswith("error:") and "\n" not in err, err
     return err
@@ -441,12 +444,15 @@ def test_bad_input_one_line(tmp_path, capsys):
     good = write_demos(tmp_path / "si")
     for flag, value in (("--game", "Pong"), ("--method", "gail"), ("--disc-negatives", "old"),
                         ("--policy-reward", "log-d"), ("--preset", "huge")):
-        err = one_line_error(capsys, ["--preset", "tiny", flag, value])
+        err = one_line_error(capsys, ["--preset", "tiny", flag, value], av.cli)
         assert flag in err and value in err and "invalid choice" in err, err
+    assert "--method" in one_line_error(capsys, ["--method", "cnn-airl"])  # the engine's flag only
     assert "--no-such-flag" in one_line_error(capsys, ["--no-such-flag", "1"])
     with pytest.raises(ma.UsageError, match="unknown --game 'Pong'"):  # built from Python, past the parser
         ma.resolve(ma.Args(game="Pong"))
-    assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"])
+    with pytest.raises(ma.UsageError, match="unknown --method 'gail'"):
+        av.resolve(av.Args(method="gail"))
+    assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"], av.cli)
     bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
     err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-expert-trajs", "2",
                                   "--run-dir", str(tmp_path / "r1")])
@@ -471,8 +477,9 @@ def test_bad_input_one_line(tmp_path, capsys):
                                 "--eval-max-steps", "5"])
 
 
-def test_bad_game_exit_status_subprocess():
-    p = subprocess.run([sys.executable, "meirl_atari.py", "--game", "Pong"], cwd=ROOT, capture_output=True, text=True)
+@pytest.mark.parametrize("script", ["meirl_atari.py", "variants/atari_variants.py"])
+def test_bad_game_exit_status_subprocess(script):
+    p = subprocess.run([sys.executable, script, "--game", "Pong"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and "invalid choice: 'Pong'" in p.stderr, p.stderr
 
@@ -537,7 +544,7 @@ def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     assert probe.cli(["--run-dir", str(run), "--out", str(tmp_path / "p3.csv"), "--demo-dir", str(tmp_path / "none")]) == 2
     assert "no traj_" in capsys.readouterr().err  # --demo-dir overrides the run's demonstrations
     cnn = tmp_path / "cnn"
-    assert ma.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+    assert av.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
                    "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
     capsys.readouterr()
     assert probe.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "p2.csv")]) == 2

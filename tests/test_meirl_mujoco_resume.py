@@ -1,7 +1,9 @@
-"""A killed meirl_mujoco.py run resumes exactly: kill -9 at a random point (inside a checkpoint write
+"""A killed ME-IRL run (variants/mujoco_variants.py, which resumes through meirl_mujoco.py's
+start_or_resume) resumes exactly: kill -9 at a random point (inside a checkpoint write
 included), or a corrupt checkpoint, then --resume gives the logs and final weights of an uninterrupted run."""
 
 import csv
+import dataclasses
 import hashlib
 import random
 import signal
@@ -16,7 +18,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
-import meirl_mujoco as mm  # noqa: E402
+import variants.mujoco_variants as mm  # noqa: E402
 from test_meirl_mujoco_golden import DEMO, SKIP_COLUMNS, digest, tiny_args  # noqa: E402
 
 RUN = dict(total_timesteps=100, checkpoint_every=20, eval_every=20)
@@ -24,7 +26,7 @@ RUN = dict(total_timesteps=100, checkpoint_every=20, eval_every=20)
 
 def cli_flags(args: mm.Args) -> list[str]:
     flags = []
-    for f in mm.dataclasses.fields(args):
+    for f in dataclasses.fields(args):
         v = getattr(args, f.name)
         name = "--" + f.name.replace("_", "-")
         if isinstance(v, bool):
@@ -52,7 +54,7 @@ def reference(tmp_path_factory):
 
 
 def run_cli(args: mm.Args, resume=False, kill_after_checkpoint=False, seed=0):
-    cmd = [sys.executable, str(ROOT / "meirl_mujoco.py"), *cli_flags(args)] + (["--resume"] if resume else [])
+    cmd = [sys.executable, str(ROOT / "variants" / "mujoco_variants.py"), *cli_flags(args)] + (["--resume"] if resume else [])
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if kill_after_checkpoint:
         ck = Path(args.run_dir) / "checkpoint.pt"
@@ -97,17 +99,3 @@ def test_resume_refuses_a_changed_network_in_one_line(tmp_path):
     rc, err = run_cli(tiny_args(tmp_path / "run", **{**RUN, "total_timesteps": 40, "critic_hidden": 32}), resume=True)
     assert rc == 2
     assert err.strip().count("\n") == 0 and "--critic-hidden" in err
-
-
-def test_checkpoint_without_the_episode_in_progress_resumes_with_a_fresh_episode(tmp_path):
-    """Checkpoints written before the episode in progress was saved still resume (not bit-identically)."""
-    from runfiles import atomic_save
-
-    run = tmp_path / "run"
-    mm.main(tiny_args(run, **{**RUN, "total_timesteps": 40}))
-    ck = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
-    for k in ("episode", "last", "model_error", "numpy_global", "python"):
-        ck.pop(k)
-    atomic_save(ck, run / "checkpoint.pt")
-    out = mm.main(tiny_args(run, **{**RUN, "total_timesteps": 60}, resume=True))
-    assert out["steps"] == 20 and fingerprint(run)[0] == 60

@@ -36,6 +36,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
+from mujoco_nets import GaussianEnsemble  # noqa: E402
 from mujoco_demos import get_demonstrations, make_env  # noqa: E402
 from runfiles import UsageError, load_checkpoint, run_cli  # noqa: E402
 
@@ -47,7 +48,7 @@ FULL_STATE = {"InvertedPendulum-v4": None}  # observation = qpos, qvel
 @dataclasses.dataclass
 class Cli:
     run_dirs: tyro.conf.Positional[list[Path]] = dataclasses.field(default_factory=list)
-    """meirl_mujoco.py run folders holding checkpoint.pt"""
+    """meirl_mujoco.py (or variants/mujoco_variants.py) run folders holding checkpoint.pt"""
     demo_env_ids: tuple[str, ...] = ()
     """tasks whose demonstrations (10, noise std 0.5) to score instead: the floor alone"""
     rows: int = 300
@@ -95,7 +96,8 @@ def simulate_next(env, qpos, qvel, action, std: float, draws: int, rng) -> np.nd
 def elite_predictions(ck: dict, obs: np.ndarray, act: np.ndarray):
     """The elites' predicted mean of s' and variance of s' - s: [elites, rows, obs] each."""
     a = ck["args"]
-    model = mm.GaussianEnsemble(a["ensemble_size"], obs.shape[1], act.shape[1], a["model_hidden"], a["num_elites"])
+    hidden = a.get("model_hidden", mm.MODEL_HIDDEN)  # a flag of the engine only
+    model = GaussianEnsemble(a["ensemble_size"], obs.shape[1], act.shape[1], hidden, a["num_elites"])
     model.load_state_dict(ck["model"])
     elites = model.elites
     o = torch.as_tensor(obs, dtype=torch.float32)[None].expand(len(elites), -1, -1)
@@ -136,7 +138,7 @@ def run_row(run: Path, cli: Cli) -> dict:
     if a.get("noise_mode", "action") != "action":
         raise UsageError(f"{run}: only the action-noise mode is supported")
     rb = ck["rb"]
-    _, held = mm.real_split(rb["size"], a["holdout_every"])
+    _, held = mm.real_split(rb["size"], a.get("holdout_every", mm.HOLDOUT_EVERY))
     held = held[-mm.ELITE_SCORING_ROWS:]  # the rows refresh_model scores the elites on
     if len(held) == 0:
         raise UsageError(f"{run}: its D_env has no held-out rows yet")

@@ -71,13 +71,18 @@ def test_floor_stats_hand_values():
     assert stats == {"floor": 1.0, "observed_vs_sim_mean": 0.5}
 
 
-def test_a_tiny_run_gets_a_row(tmp_path, capsys):
+@pytest.mark.parametrize("script", ["meirl_mujoco", "mujoco_variants"])
+def test_a_tiny_run_gets_a_row(tmp_path, capsys, script):
     import meirl_mujoco as mm
-    from test_meirl_mujoco import make_demo, tiny_args
+    import variants.mujoco_variants as vm
+    from test_meirl_mujoco import make_demo, teaching_args, tiny_args
 
     demo = make_demo(tmp_path)
     run = tmp_path / "run"
-    mm.main(tiny_args(demo, run, total_timesteps=60, holdout_every=2))
+    if script == "meirl_mujoco":  # its args.json lacks the engine's --model-hidden, --holdout-every
+        mm.main(teaching_args(demo, run, total_timesteps=60))
+    else:
+        vm.main(tiny_args(demo, run, total_timesteps=60, holdout_every=2))
     assert mef.main(mef.Cli(run_dirs=[run], rows=5, draws=4)) == 0
     row = capsys.readouterr().out.splitlines()[-1].split("|")
     assert row[2].strip() == "60" and row[3].strip() == "5 (0)"

@@ -9,6 +9,8 @@ import sys
 
 import torch
 
+from runfiles import UsageError
+
 
 class MaybeCompiled:
     """fn through torch.compile, or eagerly; a failed compilation prints one warning, goes eager."""
@@ -83,3 +85,11 @@ def gradient_step(opt: torch.optim.Adam, loss, max_grad_norm: float | None = Non
     for p, g in zip(params, grads):
         p.grad = g
     opt.step()
+
+
+def run_device(args) -> torch.device:
+    """--device as a torch.device; cuda on a machine without one is a usage error."""
+    cuda = torch.cuda.is_available()
+    if args.device == "cuda" and not cuda:
+        raise UsageError("--device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and cuda) else "cpu")

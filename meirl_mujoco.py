@@ -37,14 +37,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from gradient_steps import MaybeCompiled, configure_compiler, gradient_step, make_adam
-from mujoco_demos import (check_env_id, env_state, final_episodes, get_demonstrations,
-                          policy_episodes, set_env_state, terminal_fn)
+from gradient_steps import MaybeCompiled, configure_compiler, gradient_step, make_adam, run_device
+from mujoco_demos import (check_env_id, env_state, final_episodes, load_expert, policy_episodes,
+                          set_env_state, terminal_fn, training_episode_seed)
 from mujoco_demos import make_env as make_noisy_env
 from mujoco_nets import (SAC, Actor, GaussianEnsemble, Normaliser, ReplayBuffer, actor_loss,
                          critic_loss, make_sac, mlp, select_elites)
-from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_seed, open_run, rng_states,
-                      run_cli, run_info, set_rng_states)
+from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_range,
+                      check_seed, open_run, rng_states, run_cli, run_info, set_rng_states)
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 
@@ -134,45 +134,22 @@ def resolve_defaults(args: Args, name: str = "transition-aware") -> Args:
 def validate(args: Args) -> None:
     """One clear line for every impossible argument, before anything is written."""
     check_env_id(args.env_id)
-    if not math.isfinite(args.noise_std) or args.noise_std < 0:
-        raise UsageError(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
-    positive = ("num_expert_trajs", "total_timesteps", "batch_size", "num_next_state_samples",
-                "ensemble_size", "num_elites", "horizon", "rollout_batch_size", "eval_every",
-                "eval_episodes", "checkpoint_every", "policy_lr", "q_lr", "disc_lr")
-    for name in positive:
-        if not getattr(args, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.final_eval_episodes < 0:
-        raise UsageError(f"--final-eval-episodes must be >= 0, got {args.final_eval_episodes}")
+    check_positive(args, ("num_expert_trajs", "total_timesteps", "batch_size", "eval_every",
+                          "num_next_state_samples", "ensemble_size", "num_elites", "horizon",
+                          "rollout_batch_size", "eval_episodes", "checkpoint_every", "policy_lr",
+                          "q_lr", "disc_lr"))
     check_seed(args.seed)
-    if not 0 <= args.starting_step < args.total_timesteps:
-        raise UsageError(f"--starting-step must be in [0, total-timesteps), got {args.starting_step}")
-    if args.num_elites > args.ensemble_size:
-        raise UsageError(f"--num-elites ({args.num_elites}) cannot exceed --ensemble-size "
-                         f"({args.ensemble_size})")
-    for name in ("max_synthetic_ratio", "model_action_ratio"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if not 0.0 < args.gamma <= 1.0:
-        raise UsageError(f"--gamma must be in (0, 1], got {args.gamma}")
-    if args.grad_penalty < 0:
-        raise UsageError(f"--grad-penalty must be >= 0, got {args.grad_penalty}")
-    if args.threads < 0:
-        raise UsageError(f"--threads must be >= 0 (0: every core), got {args.threads}")
+    check_range(args, "noise_std", 0.0, math.inf)
+    check_range(args, "starting_step", 0, args.total_timesteps - 1)
+    check_range(args, "num_elites", 1, args.ensemble_size)
+    check_range(args, "max_synthetic_ratio", 0.0, 1.0)
+    check_range(args, "model_action_ratio", 0.0, 1.0)
+    check_range(args, "gamma", 1e-9, 1.0)
+    for name in ("grad_penalty", "threads", "final_eval_episodes"):
+        check_range(args, name, 0, math.inf)
     run_device(args)
 
 
-def run_device(args: Args) -> torch.device:
-    """--device as a torch.device; cuda on a machine without one is a usage error."""
-    cuda = torch.cuda.is_available()
-    if args.device == "cuda" and not cuda:
-        raise UsageError("--device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and cuda) else "cpu")
-
-
-# ----------------------------------------------------------------------------------------------
-# Termination: what the model's synthetic next states mean for the episode
-# ----------------------------------------------------------------------------------------------
 # ----------------------------------------------------------------------------------------------
 # The paper's maths as small pure functions
 # ----------------------------------------------------------------------------------------------
@@ -325,22 +302,6 @@ def make_disc_opt(shaped: ShapedReward, lr: float, absorbing_lr: float | None = 
     return make_adam(groups, lr)
 
 
-def load_expert(env_id, noise_std, n, demo_path=None, noise_mode=NOISE_MODE, demo_seed=DEMO_SEED):
-    """D_exp: the first n episodes of the demonstrations, as tensors (and their start rows)."""
-    demos = get_demonstrations(env_id, noise_std, n, demo_seed, noise_mode, demo_path)
-    starts = demos["episode_starts"]
-    if len(starts) < n:
-        raise UsageError(f"demonstrations hold {len(starts)} trajectories, --num-expert-trajs asks "
-                         f"for {n}")
-    end = starts[n] if len(starts) > n else len(demos["observations"])
-    out = {k: torch.as_tensor(demos[key][:end], dtype=torch.float32) for k, key in
-           (("obs", "observations"), ("actions", "actions"), ("next_obs", "next_observations"))}
-    out["terminated"] = torch.as_tensor(demos["terminated"][:end], dtype=torch.bool).view(-1, 1)
-    out["episode_starts"] = np.asarray(starts[:n])
-    out["return_mean"] = float(np.mean(demos["episode_returns"][:n]))
-    return out
-
-
 @dataclasses.dataclass
 class Episode:
     """The training episode in progress."""
@@ -368,13 +329,6 @@ class Batch:
 # ----------------------------------------------------------------------------------------------
 # Algorithm 1, one function per step
 # ----------------------------------------------------------------------------------------------
-def training_episode_seed(seed: int, episode: int) -> int:
-    """Env seed of training episode `episode`: a 64-bit hash above 2**64, so that no run seed's
-    stream meets another's, the demonstrations' (0, 1, ...) or evaluation's (EVAL_SEED_BASE + i)."""
-    state = np.random.SeedSequence([seed, episode, 0x7EA1]).generate_state(1, np.uint64)[0]
-    return (1 << 64) + int(state)
-
-
 def interact(env, actor: Actor, model, ep: Episode, rb, rng, seed: int, mix_ratio: float) -> None:
     """Lines 5-6: act with pi, store (s_t, a_t, s_{t+1}) in D_env. Section 4.2: with probability
     mix_ratio the next action is taken on the model-predicted state instead of the observed one."""
@@ -536,66 +490,9 @@ def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, v_abs, gamma: f
                 "entropy_gen": masked_mean(neg_log_pi, ~real)}
 
 
-@dataclasses.dataclass
-class Steps:
-    """Algorithm 1's tensor work, eager or (--compile) each step compiled whole: forward,
-    gradients, clipping and Adam in one graph. The model's MLE step stays eager: it is
-    matmul-bound (docs/speed.md). No shape changes between steps, so nothing recompiles."""
-    rollout: object
-    disc_inputs: object
-    discriminator: object
-    reward: object
-    sac: object
-
-
-def make_steps(enabled: bool, fns=None) -> Steps:
-    if enabled:
-        configure_compiler()
-    fns = fns or (rollout_steps, discriminator_inputs, update_discriminator, learned_reward,
-                  update_sac)
-    return Steps(*(MaybeCompiled(fn, enabled) for fn in fns))
-
-
 # ----------------------------------------------------------------------------------------------
 # Main: setup, then Algorithm 1
 # ----------------------------------------------------------------------------------------------
-@dataclasses.dataclass
-class Learners:
-    """The networks and optimisers of one run, under the names its checkpoint stores them by."""
-    sac: SAC
-    shaped: ShapedReward
-    disc_opt: torch.optim.Optimizer
-    model: GaussianEnsemble
-    model_opt: torch.optim.Optimizer
-
-    def modules(self) -> dict:
-        s = self.sac
-        return {"actor": s.actor, "qf1": s.qf1, "qf2": s.qf2, "qf1_t": s.qf1_t, "qf2_t": s.qf2_t,
-                **self.shaped.parts(), "model": self.model, "q_opt": s.q_opt,
-                "actor_opt": s.actor_opt, "alpha_opt": s.alpha_opt, "disc_opt": self.disc_opt,
-                "model_opt": self.model_opt}
-
-
-def make_learners(args: Args, env, expert, device) -> Learners:
-    """SAC, the shaped reward (R and phi see states normalised by D_exp) and the ensemble T_hat."""
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
-    sac = make_sac(obs_dim, act_dim, low, high, (POLICY_HIDDEN, CRITIC_HIDDEN),
-                   (args.policy_lr, args.q_lr, ALPHA_LR), INITIAL_ALPHA, device)
-    shaped = ShapedReward(obs_dim, act_dim, DISC_HIDDEN, args.gamma, sac.actor.action_scale,
-                          sac.actor.action_bias).to(device)
-    disc_opt = make_disc_opt(shaped, args.disc_lr)
-    shaped.norm.set(expert["obs"])
-    model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, MODEL_HIDDEN, args.num_elites)
-    model = model.to(device)
-    return Learners(sac, shaped, disc_opt, model, make_adam(model.parameters(), MODEL_LR))
-
-
-def seeded(seed: int) -> None:
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
 def main(args: Args) -> dict:
     args = resolve_defaults(args)
     validate(args)
@@ -661,6 +558,63 @@ def main(args: Args) -> dict:
     eval_env.close()
     return {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
             **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
+
+
+@dataclasses.dataclass
+class Steps:
+    """Algorithm 1's tensor work, eager or (--compile) each step compiled whole: forward,
+    gradients, clipping and Adam in one graph. The model's MLE step stays eager: it is
+    matmul-bound (docs/speed.md). No shape changes between steps, so nothing recompiles."""
+    rollout: object
+    disc_inputs: object
+    discriminator: object
+    reward: object
+    sac: object
+
+
+def make_steps(enabled: bool, fns=None) -> Steps:
+    if enabled:
+        configure_compiler()
+    fns = fns or (rollout_steps, discriminator_inputs, update_discriminator, learned_reward,
+                  update_sac)
+    return Steps(*(MaybeCompiled(fn, enabled) for fn in fns))
+
+
+@dataclasses.dataclass
+class Learners:
+    """The networks and optimisers of one run, under the names its checkpoint stores them by."""
+    sac: SAC
+    shaped: ShapedReward
+    disc_opt: torch.optim.Optimizer
+    model: GaussianEnsemble
+    model_opt: torch.optim.Optimizer
+
+    def modules(self) -> dict:
+        s = self.sac
+        return {"actor": s.actor, "qf1": s.qf1, "qf2": s.qf2, "qf1_t": s.qf1_t, "qf2_t": s.qf2_t,
+                **self.shaped.parts(), "model": self.model, "q_opt": s.q_opt,
+                "actor_opt": s.actor_opt, "alpha_opt": s.alpha_opt, "disc_opt": self.disc_opt,
+                "model_opt": self.model_opt}
+
+
+def make_learners(args: Args, env, expert, device) -> Learners:
+    """SAC, the shaped reward (R and phi see states normalised by D_exp) and the ensemble T_hat."""
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    sac = make_sac(obs_dim, act_dim, low, high, (POLICY_HIDDEN, CRITIC_HIDDEN),
+                   (args.policy_lr, args.q_lr, ALPHA_LR), INITIAL_ALPHA, device)
+    shaped = ShapedReward(obs_dim, act_dim, DISC_HIDDEN, args.gamma, sac.actor.action_scale,
+                          sac.actor.action_bias).to(device)
+    disc_opt = make_disc_opt(shaped, args.disc_lr)
+    shaped.norm.set(expert["obs"])
+    model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, MODEL_HIDDEN, args.num_elites)
+    model = model.to(device)
+    return Learners(sac, shaped, disc_opt, model, make_adam(model.parameters(), MODEL_LR))
+
+
+def seeded(seed: int) -> None:
+    np.random.seed(seed)
+    torch.manual_seed(seed)
 
 
 @dataclasses.dataclass

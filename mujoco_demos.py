@@ -268,6 +268,22 @@ def shipped_expert(env_id: str, noise_std: float) -> Path:
     return path
 
 
+def load_expert(env_id, noise_std, n, demo_path=None, noise_mode="action", demo_seed=0):
+    """D_exp: the first n episodes of the demonstrations, as tensors (and their start rows)."""
+    demos = get_demonstrations(env_id, noise_std, n, demo_seed, noise_mode, demo_path)
+    starts = demos["episode_starts"]
+    if len(starts) < n:
+        raise UsageError(f"demonstrations hold {len(starts)} trajectories, --num-expert-trajs asks "
+                         f"for {n}")
+    end = starts[n] if len(starts) > n else len(demos["observations"])
+    out = {k: torch.as_tensor(demos[key][:end], dtype=torch.float32) for k, key in
+           (("obs", "observations"), ("actions", "actions"), ("next_obs", "next_observations"))}
+    out["terminated"] = torch.as_tensor(demos["terminated"][:end], dtype=torch.bool).view(-1, 1)
+    out["episode_starts"] = np.asarray(starts[:n])
+    out["return_mean"] = float(np.mean(demos["episode_returns"][:n]))
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # The tasks' termination rules, and evaluation episodes of any policy
 # ----------------------------------------------------------------------------------------------
@@ -296,6 +312,13 @@ def terminal_fn(env_id: str):
 
     return {"InvertedPendulum-v4": inverted_pendulum, "Hopper-v4": hopper, "Walker2d-v4": walker,
             "InvertedDoublePendulum-v4": inverted_double_pendulum, "HalfCheetah-v4": never}[env_id]
+
+
+def training_episode_seed(seed: int, episode: int) -> int:
+    """Env seed of training episode `episode`: a 64-bit hash above 2**64, so that no run seed's
+    stream meets another's, the demonstrations' (0, 1, ...) or evaluation's (EVAL_SEED_BASE + i)."""
+    state = np.random.SeedSequence([seed, episode, 0x7EA1]).generate_state(1, np.uint64)[0]
+    return (1 << 64) + int(state)
 
 
 def policy_episodes(env, act, episodes: int, seed_base: int) -> list[dict]:

@@ -221,6 +221,20 @@ def check_seed(seed: int, flag: str = "--seed") -> None:
         raise UsageError(f"{flag} must be in [0, 2^31), got {seed}")
 
 
+def check_positive(args, names) -> None:
+    """Each named field of args must be > 0."""
+    for name in names:
+        if not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+
+
+def check_range(args, name: str, low, high) -> None:
+    """The named field of args must be a number in [low, high]."""
+    value = getattr(args, name)
+    if not (low <= value <= high) or value != value:
+        raise UsageError(f"--{name.replace('_', '-')} must be in [{low}, {high}], got {value}")
+
+
 def check_writable_dir(path, flag: str = "--run-dir") -> Path:
     """Refuse an output dir that is a file, lies under a file, or cannot be written; creates nothing."""
     path = Path(path)

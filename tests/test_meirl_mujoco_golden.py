@@ -28,9 +28,12 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import meirl_mujoco as teaching  # noqa: E402
 import variants.mujoco_variants as mm  # noqa: E402
 
 GOLDEN = ROOT / "tests" / "golden" / "meirl_mujoco.json"
+# meirl_mujoco.py's own tiny run, with its own flags only (full network sizes)
+TEACHING = ROOT / "tests" / "golden" / "meirl_mujoco_teaching.json"
 DEMO = ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz"
 CONFIGS = {
     "defaults": {},
@@ -202,6 +205,62 @@ def test_digest_sees_a_one_ulp_change():
     digest(a, ha)
     digest(b, hb)
     assert ha.hexdigest() != hb.hexdigest()
+
+
+def record_teaching(module, run_dir) -> dict:
+    """The teaching golden run through `module` (meirl_mujoco or the engine), fingerprinted with
+    its final.json returns."""
+    torch.set_num_threads(1)
+    flags = json.loads(TEACHING.read_text())["flags"] | {"demo_path": str(DEMO)}
+    module.main(module.Args(**flags, run_dir=str(run_dir)))
+    ck = torch.load(Path(run_dir) / "checkpoint.pt", map_location="cpu", weights_only=False)
+    with open(Path(run_dir) / "eval.csv", newline="") as f:
+        rows = [{k: v for k, v in r.items() if k not in SKIP_COLUMNS} for r in csv.DictReader(f)]
+    final = json.loads((Path(run_dir) / "final.json").read_text())
+    return {"networks": fingerprint({k: ck[k] for k in NETS if k in ck}), "eval": rows,
+            "final": final["returns"]}
+
+
+@pytest.mark.parametrize("module", [teaching, mm], ids=["meirl_mujoco", "engine"])
+def test_teaching_file_and_engine_reproduce_the_teaching_run(module, tmp_path):
+    """meirl_mujoco.py reproduces its recorded tiny run, and the engine at ME-IRL's defaults
+    reproduces the same numbers (the parity of the two files)."""
+    expected = json.loads(TEACHING.read_text())["record"]
+    got = record_teaching(module, tmp_path / "run")
+    assert got["final"] == expected["final"]["returns"]
+    assert mismatches(got, expected) == []
+
+
+def test_teaching_parity_sees_a_variant(tmp_path):
+    """Planted failure: the engine with the shaping off is not the teaching run."""
+    expected = json.loads(TEACHING.read_text())["record"]
+    torch.set_num_threads(1)
+    flags = json.loads(TEACHING.read_text())["flags"] | {"demo_path": str(DEMO)}
+    mm.main(mm.Args(**flags, reward_shaping="none", run_dir=str(tmp_path / "run")))
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    got = {"networks": fingerprint({k: ck[k] for k in NETS if k in ck}), "eval": expected["eval"]}
+    assert mismatches(got, expected) != []
+
+
+def test_compiled_teaching_run_agrees_and_never_recompiles(tmp_path, capsys, monkeypatch):
+    """meirl_mujoco.py --compile reproduces its eager golden run to float rounding, each step one
+    graph that never recompiles."""
+    import torch._dynamo
+
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    monkeypatch.setattr(torch._dynamo.config, "error_on_recompile", True)
+    expected = json.loads(TEACHING.read_text())["record"]
+    flags = json.loads(TEACHING.read_text())["flags"] | {"demo_path": str(DEMO), "compile": True}
+    torch.set_num_threads(1)
+    teaching.main(teaching.Args(**flags, run_dir=str(tmp_path / "run")))
+    assert "torch.compile failed" not in capsys.readouterr().err
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > 0
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    with open(tmp_path / "run" / "eval.csv", newline="") as f:
+        rows = [{k: v for k, v in r.items() if k not in SKIP_COLUMNS} for r in csv.DictReader(f)]
+    got = {"networks": fingerprint({k: ck[k] for k in NETS if k in ck}), "eval": rows}
+    assert mismatches(got, expected) == []
 
 
 if __name__ == "__main__":

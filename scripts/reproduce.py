@@ -6,7 +6,8 @@
     python scripts/reproduce.py --table ablation_policy --address auto        # join a running Ray cluster
 
 The rows come from results/paper/results.csv (the model-capacity ablation, which the paper gives as a
-figure only, from CAPACITY below). Every (row, seed) is one run of meirl_mujoco.py, meirl_atari.py or
+figure only, from CAPACITY below). Every (row, seed) is one run of variants/mujoco_variants.py (the
+engine with meirl_mujoco.py's ME-IRL and its baselines and ablations as flags), meirl_atari.py or
 scripts/imitation_baselines.py (GAIL, AIRL) in its own process, launched by a Ray task holding one
 CPU. Rerunning the same command skips finished runs, resumes unfinished ones from their checkpoints,
 and reports failed ones with the last line of their log; the sweep goes on past a failure.
@@ -49,7 +50,8 @@ TABLES = ("stochastic_main", "deterministic_main", "atari", "ablation_noise_std"
 CAPACITY = dict(env_id="HalfCheetah-v4", num_expert_trajs=10, widths=(8, 16, 32, 64, 128, 256), env_steps=1_000_000)
 
 # ---- how each of the paper's methods is run ----
-DAC_FLAGS_OLD = ("--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0")
+DAC_AS_FLAGS = ("--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0")
+MUJOCO_TRAINER = "variants/mujoco_variants.py"  # every MuJoCo learner run; relative to ROOT
 MUJOCO_FLAGS = {"Ours": (), "mbirl_sac": ("--no-model-rollouts",)}  # DAC: dac_flags()
 IMITATION_ALGOS = {"GAIL": "gail", "AIRL": "airl"}
 ATARI_METHODS = {"Ours": "meirl", "CNN-AIRL": "cnn-airl"}
@@ -231,20 +233,20 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
                     flags = dac_flags if row.method == "DAC" else MUJOCO_FLAGS[row.label.split("__")[0]]
                     if row.model_hidden is not None:
                         flags = (*flags, "--model-hidden", str(row.model_hidden))
-                    argv = (python, "meirl_mujoco.py", *common, *flags, "--run-dir", in_repo(run_dir),
+                    argv = (python, MUJOCO_TRAINER, *common, *flags, "--run-dir", in_repo(run_dir),
                             *run_args)
             runs.append(Run(row, seed, steps, str(run_dir), argv, demo))
     return runs
 
 
 def dac_flags(python: str) -> tuple[str, ...]:
-    """meirl_mujoco's own DAC (--method dac) where it has one, else the DAC reading of its flags."""
+    """The engine's own DAC (--method dac) where it has one, else the DAC reading of its flags."""
     try:
-        out = subprocess.run([python, str(ROOT / "meirl_mujoco.py"), "--help"], capture_output=True, text=True,
+        out = subprocess.run([python, str(ROOT / MUJOCO_TRAINER), "--help"], capture_output=True, text=True,
                              timeout=120, env={**os.environ, "COLUMNS": "200"}).stdout
     except (OSError, subprocess.TimeoutExpired):
         out = ""
-    return ("--method", "dac") if "--method " in out or "--method {" in out else DAC_FLAGS_OLD
+    return ("--method", "dac") if "--method " in out or "--method {" in out else DAC_AS_FLAGS
 
 
 # ----------------------------------------------------------------------------------------------
@@ -766,7 +768,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
     p.add_argument("--engine", choices=("ray", "processes"), default="ray",
                    help="ray, or a local process pool (concurrent.futures)")
-    p.add_argument("--run-args", default="", help="extra flags for every meirl_mujoco.py run (quoted)")
+    p.add_argument("--run-args", default="", help="extra flags for every MuJoCo learner run (quoted)")
     p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"), help="meirl_atari --preset")
     p.add_argument("--atari-args", default="", help="extra flags for every meirl_atari.py run (quoted)")
     p.add_argument("--imitation-python", default=str(ROOT / ".venv-imitation" / "bin" / "python"),
@@ -801,7 +803,7 @@ def main(argv=None) -> int:
         if any(r.kind == "imitation" for r in rows) and not a.dry_run and not Path(a.imitation_python).is_file():
             raise UsageError(f"GAIL/AIRL rows need the imitation venv ({a.imitation_python} is missing): create it "
                              "as docs/reproduce.md says, or leave them out with --methods")
-        dac = dac_flags(sys.executable) if any(r.method == "DAC" for r in rows) else DAC_FLAGS_OLD
+        dac = dac_flags(sys.executable) if any(r.method == "DAC" for r in rows) else DAC_AS_FLAGS
         runs = expand(rows, a.seeds, a.budget_scale, out_root, sys.executable, a.imitation_python, dac,
                       tuple(shlex.split(a.run_args)), a.atari_preset, tuple(shlex.split(a.atari_args)))
     except (UsageError, OSError) as e:

@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import reproduce as rp  # noqa: E402
 
 PY, IPY = "py", "ipy"
-DAC = rp.DAC_FLAGS_OLD
+DAC = rp.DAC_AS_FLAGS
 
 
 def runs_for(table, tmp_path, scale=0.3, seeds=(0,), **select):
@@ -36,7 +36,8 @@ def test_stochastic_hopper_rows_become_the_right_commands(tmp_path):
     by = {r.row.method: r for r in runs}
     assert sorted(by) == ["AIRL", "DAC", "GAIL", "Ours"]
     common = ["--env-id", "Hopper-v4", "--noise-std", "0.5", "--seed", "0", "--num-expert-trajs", "10"]
-    assert by["Ours"].argv[:2] == (PY, "meirl_mujoco.py")  # relative: the trainers run in the repository
+    # relative: the trainers run in the repository
+    assert by["Ours"].argv[:2] == (PY, "variants/mujoco_variants.py")
     assert tail(by["Ours"], tmp_path) == [*common, "--total-timesteps", "300000",
                                          "--run-dir", "OUT/std0.5/Hopper-v4/n10/Ours/seed0"]
     assert tail(by["DAC"], tmp_path) == [*common, "--total-timesteps", "300000", "--reward-shaping", "none",
@@ -124,14 +125,14 @@ def test_extra_flags_go_to_their_own_trainer_only(tmp_path):
 
 
 def test_every_trainer_command_parses_under_its_trainers_own_arguments(tmp_path):
-    """The commands reproduce.py writes must be accepted by meirl_mujoco.py's and meirl_atari.py's parsers
+    """The commands reproduce.py writes must be accepted by the MuJoCo engine's and meirl_atari.py's parsers
     (a renamed trainer flag left in reproduce.py fails here, not an hour into a sweep)."""
     sys.path.insert(0, str(ROOT))
     import meirl_atari
-    import meirl_mujoco
+    import variants.mujoco_variants as vm
     from runfiles import UsageError, parse_cli
 
-    trainers = {"meirl_mujoco.py": meirl_mujoco.Args, "meirl_atari.py": meirl_atari.Args}
+    trainers = {"mujoco_variants.py": vm.Args, "meirl_atari.py": meirl_atari.Args}
     runs = runs_for("stochastic_main", tmp_path, envs=["Hopper-v4"], methods=["Ours", "DAC"], n=[10])
     runs += runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))
     checked = 0

@@ -123,12 +123,13 @@ def test_check_resume_args():
 
 
 def test_every_command_line_reports_a_parse_error_in_one_line(tmp_path):
-    """tyro's boxed parse errors become one line on stderr and exit code 2, on all six command lines."""
+    """tyro's boxed parse errors become one line on stderr and exit code 2, on every command line."""
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    cases = [["meirl_mujoco.py", "--seed", "abc"], ["meirl_atari.py", "--game", "Pong"],
+    cases = [["meirl_mujoco.py", "--seed", "abc"], ["variants/mujoco_variants.py", "--tau", "x"],
+             ["meirl_atari.py", "--game", "Pong"],
              ["sac_expert.py", "--gamma", "x"], ["atari_expert.py", "--game", "Pong"],
              ["mujoco_demos.py", "collect", "--num-trajs", "x"], ["-m", "tabular.verify", "--seed", "q"],
              ["-m", "tabular.experiments", "--no-such-flag"]]
@@ -137,3 +138,11 @@ def test_every_command_line_reports_a_parse_error_in_one_line(tmp_path):
         err = [ln for ln in r.stderr.splitlines() if ln.strip() and "Warning" not in ln and "warn(" not in ln]
         assert r.returncode == 2, (argv, r.stderr)
         assert len(err) == 1 and err[0].startswith("error: "), (argv, r.stderr)
+
+
+def test_timer_counts_steps_per_second_overall_and_in_the_learning_phase():
+    timer = rf.Timer(start_step=100)
+    assert timer.train_sps() != timer.train_sps()  # nan: no learning step timed yet
+    timer.total, timer.train, timer.train_steps = 4.0, 1.0, 50
+    assert timer.sps(500) == 100.0 and timer.train_sps() == 50.0
+    assert timer.summary(500) == {"steps": 400, "sps": 100.0, "train_steps": 50, "train_sps": 50.0}

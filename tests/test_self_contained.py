@@ -65,7 +65,8 @@ def outside_reads(text: str) -> list[str]:
 def test_the_scan_covers_the_code_scripts_and_notebooks():
     names = {p.relative_to(ROOT).as_posix() for p in code_files()}
     assert {"meirl_mujoco.py", "meirl_atari.py", "scripts/bench_learning.py", "notebooks/walkthrough.ipynb",
-            "scripts/train_experts.sh", ".ci/run"} <= names
+            "scripts/train_experts.sh", ".ci/run", "variants/mujoco_variants.py",
+            "mujoco_nets.py"} <= names
 
 
 @pytest.mark.parametrize("path", code_files(), ids=lambda p: p.relative_to(ROOT).as_posix())

@@ -93,3 +93,13 @@ def run_device(args) -> torch.device:
     if args.device == "cuda" and not cuda:
         raise UsageError("--device cuda but no CUDA device is available; use --device cpu or auto")
     return torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and cuda) else "cpu")
+
+
+def compiled_steps(enabled: bool, **fns):
+    """The named step functions, each run through torch.compile whole with --compile (forward,
+    gradients, clipping and Adam in one graph), else eagerly; a namespace of callables."""
+    import types
+
+    if enabled:
+        configure_compiler()
+    return types.SimpleNamespace(**{k: MaybeCompiled(fn, enabled) for k, fn in fns.items()})

@@ -1,7 +1,6 @@
 """Model-Enhanced IRL (ME-IRL) for continuous control, CleanRL-style, one file.
 
-Read it next to Algorithm 1 of the paper ("Enhancing Inverse Reinforcement Learning through
-Encoding Dynamic Information in Reward Shaping", appendix "Algorithmic Framework"):
+Read it next to Algorithm 1 of the paper (appendix "Algorithmic Framework"):
 
     python meirl_mujoco.py --env-id Hopper-v4            # ME-IRL on stochastic Hopper
     python meirl_mujoco.py --env-id Hopper-v4 --resume   # continue an interrupted run
@@ -14,9 +13,8 @@ Per environment step t (Algorithm 1):
                      expert rows against policy rows, cross-entropy with a gradient penalty;
              Step 3: one SAC step on a D_env + D_gen batch under the learned reward -log(1 - D).
 
-Baselines and ablations (DAC, the paper's literal estimator, plain SAC, other shaping forms...)
-live in variants/mujoco_variants.py, which imports this file. Decisions where the paper is silent:
-docs/meirl_mujoco.md.
+Baselines and ablations live in variants/mujoco_variants.py, which imports this file; decisions
+where the paper is silent are in docs/meirl_mujoco.md.
 """
 
 from __future__ import annotations
@@ -37,14 +35,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from gradient_steps import MaybeCompiled, configure_compiler, gradient_step, make_adam, run_device
+from gradient_steps import compiled_steps, gradient_step, make_adam, run_device
 from mujoco_demos import (check_env_id, env_state, final_episodes, load_expert, policy_episodes,
                           set_env_state, terminal_fn, training_episode_seed)
 from mujoco_demos import make_env as make_noisy_env
 from mujoco_nets import (SAC, Actor, GaussianEnsemble, Normaliser, ReplayBuffer, actor_loss,
-                         critic_loss, make_sac, mlp, select_elites)
+                         critic_loss, make_sac, mlp, real_split, refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_range,
-                      check_seed, open_run, rng_states, run_cli, run_info, set_rng_states)
+                      check_seed, open_run, restore_state, run_cli, run_info, save_state)
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 
@@ -55,49 +53,37 @@ class Args:
 
     # ---- task and data ----
     env_id: str = "Hopper-v4"  # one of the five MuJoCo v4 tasks
-    # std of the agent-unknown Gaussian noise added to every action (0 = deterministic env)
-    noise_std: float = 0.5
+    noise_std: float = 0.5  # std of the agent-unknown Gaussian noise on every action (0: none)
     num_expert_trajs: int = 10  # number of expert trajectories in D_exp
-    # demonstration .npz to use (default: rollouts of the shipped expert, cached in demos/)
-    demo_path: str | None = None
+    demo_path: str | None = None  # demonstrations .npz (default: the shipped expert's, in demos/)
     seed: int = 0  # seed of torch, numpy and the env (the paper uses 0, 5, 10)
-    # environment steps N (default: the paper's 100k for the pendulums, 1M otherwise)
-    total_timesteps: int | None = None
-    # STARTING_STEP: model-only pre-training steps (default: 1,000 pendulums, 10,000 others)
-    starting_step: int | None = None
+    total_timesteps: int | None = None  # env steps N (default: 100k pendulums, 1M others)
+    starting_step: int | None = None  # STARTING_STEP (default: 1,000 pendulums, 10,000 others)
     # ---- SAC and discriminator ----
     gamma: float = 0.99  # discount factor
     batch_size: int = 128  # minibatch size of SAC and of each side of the discriminator
     policy_lr: float = 3e-4  # actor learning rate
     q_lr: float = 3e-4  # critic learning rate
     disc_lr: float = 3e-4  # learning rate of R and phi
-    # coefficient of the gradient penalty on expert/policy interpolates (paper: 0)
-    grad_penalty: float = 10.0
-    # K: E_T[phi(s')] is the mean of phi over K model samples s' per (s, a)
-    num_next_state_samples: int = 1
+    grad_penalty: float = 10.0  # gradient penalty on expert/policy interpolates (paper: 0)
+    num_next_state_samples: int = 1  # K: E_T[phi(s')] averages phi over K model samples
     # ---- transition model and synthetic data ----
     ensemble_size: int = 7  # members of the Gaussian ensemble
     num_elites: int = 5  # members used for prediction: the lowest held-out error
     horizon: int = 4  # H: length of synthetic model rollouts
     rollout_batch_size: int = 32  # model rollouts started from D_env states per step
-    # final share of D_gen rows in SAC batches (default 0.25 InvertedPendulum, else 0.5)
-    max_synthetic_ratio: float | None = None
-    # Section 4.2: share of env steps whose action comes from the model-predicted state
-    model_action_ratio: float = 0.1
+    max_synthetic_ratio: float | None = None  # final D_gen share (0.25 InvertedPendulum, else 0.5)
+    model_action_ratio: float = 0.1  # Section 4.2: share of actions taken on predicted states
     # ---- evaluation, checkpoints, machine ----
-    # steps between evaluations (default: 1,000 pendulums, 10,000 others, as in the paper)
-    eval_every: int | None = None
+    eval_every: int | None = None  # steps between evaluations (1,000 pendulums, 10,000 others)
     eval_episodes: int = 10  # deterministic-policy episodes per evaluation
-    # episodes of the final policy, on seeds no periodic evaluation uses (0: none)
-    final_eval_episodes: int = 50
+    final_eval_episodes: int = 50  # the final policy's episodes, on fresh seeds (0: none)
     checkpoint_every: int = 10_000  # steps between full checkpoints (also written at the end)
-    # output folder (default: runs/meirl/<env>__transition-aware__std<s>__n<N>__seed<seed>)
-    run_dir: str | None = None
+    run_dir: str | None = None  # output folder (default: runs/meirl/<env>__...__seed<seed>)
     resume: bool = False  # continue from run_dir/checkpoint.pt
     threads: int = 1  # torch CPU threads (0: every core)
-    # where the networks and batches live (auto: cuda when one is available)
-    device: Literal["auto", "cpu", "cuda"] = "cpu"
-    compile: bool = False  # run the rollout, discriminator and SAC steps through torch.compile
+    device: Literal["auto", "cpu", "cuda"] = "cpu"  # where networks live (auto: cuda if any)
+    compile: bool = False  # each rollout, discriminator and SAC step as one compiled graph
 
 
 # The rest of the hyper-parameter table (variants/mujoco_variants.py makes each one a flag)
@@ -108,7 +94,6 @@ MODEL_HIDDEN, MODEL_LR, MODEL_BATCH_SIZE, HOLDOUT_EVERY, ELITE_EVERY = 256, 3e-4
 BUFFER_SIZE, GEN_BUFFER_SIZE, LOG_EVERY = 1_000_000, 1_000_000, 2000
 EVAL_SEED_BASE = 10_000_000  # evaluation episodes: never a demonstration's (seeds 0..N-1)
 FINAL_EVAL_SEED_BASE = 20_000_000  # the final policy's episodes: no periodic evaluation uses them
-ELITE_SCORING_ROWS = 5000  # the newest held-out transitions the elites are scored on
 RESUME_IGNORES = ("resume", "checkpoint_every", "run_dir", "final_eval_episodes", "log_every")
 
 
@@ -169,9 +154,8 @@ def expected_next_potential(phi_next, terminal):
 
 
 def disc_loss_absorbing(logit_expert, logit_policy, logit_abs, done_expert, done_policy):
-    """Eq. (disc_loss), -E_exp[log D] - E_pi[log(1 - D)] from logits, where each terminated row also
-    visits DAC's absorbing state with its label; written with counts, so no shape depends on how
-    many rows terminated. done_*: 0/1 floats of the rows' terminations."""
+    """Eq. (disc_loss), -E_exp[log D] - E_pi[log(1 - D)] from logits; each terminated row (done_*
+    is 1) also visits DAC's absorbing state, counted so that no shape depends on how many did."""
     n_e, n_p = done_expert.sum(), done_policy.sum()
     expert = F.logsigmoid(logit_expert).sum() + n_e * F.logsigmoid(logit_abs).sum()
     policy = F.logsigmoid(-logit_policy).sum() + n_p * F.logsigmoid(-logit_abs).sum()
@@ -179,8 +163,8 @@ def disc_loss_absorbing(logit_expert, logit_policy, logit_abs, done_expert, done
 
 
 def gail_reward(logit):
-    """Step 3's reward -log(1 - D) = softplus(logit) with D = sigmoid(f): positive, so it favours
-    survival over a fall (docs/meirl_mujoco.md compares it with the paper's log D - log(1 - D))."""
+    """Step 3's reward -log(1 - D) = softplus(logit), D = sigmoid(f): positive, so it favours
+    survival (docs/meirl_mujoco.md compares it with the paper's log D - log(1 - D))."""
     return F.softplus(logit)
 
 
@@ -190,8 +174,7 @@ def absorbing_value(r_abs, gamma):
 
 
 def critic_target(reward, q_next, terminal, gamma, terminal_value):
-    """r + gamma V(s'): V(s') = soft Q of the next action, or the absorbing value at a termination;
-    truncated transitions are not terminal, so they bootstrap."""
+    """r + gamma V(s'), V = the absorbing value at a termination (a truncation bootstraps)."""
     return reward + gamma * torch.where(terminal, terminal_value, q_next)
 
 
@@ -314,9 +297,8 @@ class Episode:
 
 @dataclasses.dataclass
 class Batch:
-    """One step's rows [expert B | D_env B | D_gen G], the same shapes at every step; SAC trains
-    on the B rows sac_rows (the first n_real D_env rows and the first n_gen D_gen rows), so a
-    growing synthetic share moves indices, never a shape."""
+    """One step's rows [expert B | D_env B | D_gen G]; SAC's B rows sac_rows are indices into
+    them, so a growing synthetic share never changes a shape."""
     obs: torch.Tensor
     actions: torch.Tensor
     next_obs: torch.Tensor
@@ -330,8 +312,8 @@ class Batch:
 # Algorithm 1, one function per step
 # ----------------------------------------------------------------------------------------------
 def interact(env, actor: Actor, model, ep: Episode, rb, rng, seed: int, mix_ratio: float) -> None:
-    """Lines 5-6: act with pi, store (s_t, a_t, s_{t+1}) in D_env. Section 4.2: with probability
-    mix_ratio the next action is taken on the model-predicted state instead of the observed one."""
+    """Lines 5-6: act with pi, store (s_t, a_t, s_{t+1}) in D_env; Section 4.2: with probability
+    mix_ratio the next action is taken on the model-predicted state."""
     device = actor.action_scale.device
     with torch.no_grad():
         actor_in = (ep.predicted_obs.to(device) if ep.predicted_obs is not None
@@ -352,29 +334,8 @@ def interact(env, actor: Actor, model, ep: Episode, rb, rng, seed: int, mix_rati
     ep.obs = next_obs
 
 
-def real_split(n, holdout_every=HOLDOUT_EVERY):
-    """Indices 0..n-1 of D_env split into model-training and held-out rows (fixed by position)."""
-    ids = np.arange(n)
-    held = ids % holdout_every == holdout_every - 1
-    return ids[~held], ids[held]
-
-
-def refresh_model(model: GaussianEnsemble, rb, num_elites, holdout_every=HOLDOUT_EVERY) -> float:
-    """Refresh T_hat's input normaliser from D_env and pick the elites by held-out error."""
-    train_ids, held_ids = real_split(rb.size, holdout_every)
-    o, a, _, _, _ = rb.get(train_ids)
-    model.input_norm.set(torch.cat([o, a], -1))
-    if len(held_ids) == 0:
-        return float("nan")
-    o, a, o2, _, _ = rb.get(held_ids[-ELITE_SCORING_ROWS:])
-    err = model.heldout_mse(o[None], a[None], o2[None])
-    model.elites.copy_(select_elites(err, num_elites))
-    return float(err[model.elites].mean())
-
-
 def update_model(model: GaussianEnsemble, model_opt, rb, rng):
-    """Step 1 (and the STARTING_STEP pre-training): one maximum-likelihood step of T_hat on D_env,
-    every member on its own bootstrapped batch."""
+    """Step 1 (and lines 7-8): one MLE step of T_hat on D_env, a bootstrapped batch per member."""
     train_ids, _ = real_split(rb.size)
     ids = train_ids[rng.integers(0, len(train_ids), (len(model.weights[0]), MODEL_BATCH_SIZE))]
     o, a, o2, _, _ = rb.get(ids)
@@ -384,9 +345,9 @@ def update_model(model: GaussianEnsemble, model_opt, rb, rng):
 
 
 def rollout_steps(actor: Actor, model: GaussianEnsemble, is_terminal, s, horizon: int, noise=True):
-    """Step 1 (cont.): H steps of pi in T_hat from the states s [N, obs]. Every row takes every
-    step, so no shape changes: a terminated row stays put and is no longer kept. Returns [H, N, *]
-    states, actions, next states, terminal flags and keep (alive and a finite prediction)."""
+    """Line 12: H steps of pi in T_hat from the states s [N, obs], every row at every step (a fixed
+    shape): a terminated row stays put, no longer kept. Returns [H, N, *] s, a, s', terminal and
+    keep (alive, and a finite prediction)."""
     with torch.no_grad():
         alive = torch.ones(s.shape[0], dtype=torch.bool, device=s.device)
         steps = []
@@ -410,9 +371,8 @@ def synthetic_rollouts(rollout, rb, gen, rng, num_rollouts: int) -> None:
 
 
 def sample_batches(rb, gen, expert, rng, frac: float, G: int, args: Args, gen_size=GEN_BUFFER_SIZE):
-    """Line 7's minibatches: B expert rows, B D_env rows (the discriminator's policy side and the
-    real part of SAC's batch) and G D_gen rows, of which SAC uses the first n_gen: a share that
-    grows linearly to --max-synthetic-ratio. No expert rows when expert is None."""
+    """Lines 13-17: B expert rows (none if expert is None), B D_env rows and G D_gen rows, of which
+    SAC uses the first n_gen, a share growing linearly to --max-synthetic-ratio."""
     B = args.batch_size
     n_gen = int(round(args.max_synthetic_ratio * frac * B)) if gen.size else 0
     env_o, env_a, env_o2, env_r, env_d = rb.get(rng.integers(0, rb.size, B))
@@ -428,10 +388,9 @@ def sample_batches(rb, gen, expert, rng, frac: float, G: int, args: Args, gen_si
 
 
 def discriminator_inputs(actor: Actor, model, is_terminal, batch: Batch, num_samples: int):
-    """Step 2's rows: the B expert rows against the B D_env states with actions of the current pi
-    (the negatives D's optimum f* = log rho_E / rho assumes), appended to the batch, and for every
-    row E_T's samples of s'. Returns (obs, actions, next samples, their terminal flags,
-    terminated, disc_rows)."""
+    """Step 2's rows: B expert rows against B D_env states with actions of the current pi (the
+    negatives D's optimum assumes), and E_T's samples of s' for every row of the batch.
+    Returns (obs, actions, next samples, their terminal flags, terminated, disc_rows)."""
     B = batch.n_expert
     with torch.no_grad():
         neg = torch.arange(B, 2 * B, device=batch.obs.device)
@@ -440,7 +399,7 @@ def discriminator_inputs(actor: Actor, model, is_terminal, batch: Batch, num_sam
         act = torch.cat([batch.actions, a_neg])
         term = torch.cat([batch.terminated, batch.terminated[neg]])
         n = len(batch.obs)
-        rows = torch.cat([torch.arange(B, device=obs.device), torch.arange(n, n + B, device=obs.device)])
+        rows = torch.cat([torch.arange(B), torch.arange(n, n + B)]).to(obs.device)
         next_s, next_term = model_next_states(model, is_terminal, obs, act, num_samples)
         return obs, act, next_s, next_term, term, rows
 
@@ -480,7 +439,8 @@ def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, v_abs, gamma: f
     q_loss = critic_loss(sac.qf1, sac.qf2, obs, act, target)
     gradient_step(sac.q_opt, q_loss, MAX_GRAD_NORM)
     pi, log_pi = sac.actor.sample(*sac.actor(obs))
-    gradient_step(sac.actor_opt, actor_loss(sac.qf1, sac.qf2, obs, pi, log_pi, alpha), MAX_GRAD_NORM)
+    loss = actor_loss(sac.qf1, sac.qf2, obs, pi, log_pi, alpha)
+    gradient_step(sac.actor_opt, loss, MAX_GRAD_NORM)
     gradient_step(sac.alpha_opt, -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean())
     with torch.no_grad():
         torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()],
@@ -507,8 +467,11 @@ def main(args: Args) -> dict:
     expert = {k: v.to(device) if torch.is_tensor(v) else v for k, v in expert.items()}
     seeded(args.seed)  # collecting uncached demonstrations draws from the global RNGs
     net = make_learners(args, env, expert, device)
-    actor, shaped, model, is_terminal = net.sac.actor, net.shaped, net.model, terminal_fn(args.env_id)
-    steps = make_steps(args.compile)
+    actor, shaped, model = net.sac.actor, net.shaped, net.model
+    is_terminal = terminal_fn(args.env_id)
+    steps = compiled_steps(args.compile, rollout=rollout_steps, disc_inputs=discriminator_inputs,
+                           discriminator=update_discriminator, reward=learned_reward,
+                           sac=update_sac)
     rollout = functools.partial(steps.rollout, actor, model, is_terminal, horizon=args.horizon)
     rb = ReplayBuffer(min(BUFFER_SIZE, args.total_timesteps), obs_dim, act_dim, device)
     G = int(round(args.max_synthetic_ratio * args.batch_size))  # D_gen rows drawn at every step
@@ -534,7 +497,8 @@ def main(args: Args) -> dict:
             frac = linear_schedule(global_step, args.starting_step, ramp)
             synthetic_rollouts(rollout, rb, gen, rng, args.rollout_batch_size)  # Step 1: D_gen
             batch = sample_batches(rb, gen, expert, rng, frac, G, args)  # line 7
-            inputs = steps.disc_inputs(actor, model, is_terminal, batch, args.num_next_state_samples)
+            K = args.num_next_state_samples
+            inputs = steps.disc_inputs(actor, model, is_terminal, batch, K)
             state.last.update(steps.discriminator(shaped, net.disc_opt, inputs, args.grad_penalty))
             reward = steps.reward(shaped, inputs, batch.sac_rows)  # Step 2's f, for Step 3
             v_abs = absorbing_value(gail_reward(shaped.absorbing.logit.detach()), args.gamma)
@@ -553,31 +517,12 @@ def main(args: Args) -> dict:
         if step % args.checkpoint_every == 0 or step == args.total_timesteps:
             atomic_save(checkpoint_state(net, rb, gen, env, state, step, rng, args), ckpt_path)
     log.close()
-    final = final_evaluation(eval_env, actor, run_dir, args)
+    final = final_episodes(eval_env, actor.act, run_dir, args.total_timesteps,
+                           args.final_eval_episodes, FINAL_EVAL_SEED_BASE)  # fresh episodes
     env.close()
     eval_env.close()
     return {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
             **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
-
-
-@dataclasses.dataclass
-class Steps:
-    """Algorithm 1's tensor work, eager or (--compile) each step compiled whole: forward,
-    gradients, clipping and Adam in one graph. The model's MLE step stays eager: it is
-    matmul-bound (docs/speed.md). No shape changes between steps, so nothing recompiles."""
-    rollout: object
-    disc_inputs: object
-    discriminator: object
-    reward: object
-    sac: object
-
-
-def make_steps(enabled: bool, fns=None) -> Steps:
-    if enabled:
-        configure_compiler()
-    fns = fns or (rollout_steps, discriminator_inputs, update_discriminator, learned_reward,
-                  update_sac)
-    return Steps(*(MaybeCompiled(fn, enabled) for fn in fns))
 
 
 @dataclasses.dataclass
@@ -638,14 +583,11 @@ def start_or_resume(ck, args: Args, net: Learners, rb, gen, env, rng, run_dir, d
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
         info = json.dumps(run_info(demo_return), indent=2)
         (run_dir / "run_info.json").write_text(info + "\n")
-        return RunState(0, Episode(env.reset(seed=training_episode_seed(args.seed, 0))[0]), last=last)
-    for k, m in net.modules().items():
-        m.load_state_dict(ck[k])
+        obs, _ = env.reset(seed=training_episode_seed(args.seed, 0))
+        return RunState(0, Episode(obs), last=last)
+    restore_state(ck, net.modules(), {"rb": rb, "gen": gen}, rng)
     with torch.no_grad():
         net.sac.log_alpha.copy_(ck["log_alpha"])
-    rb.load(ck["rb"])
-    gen.load(ck["gen"])
-    set_rng_states(rng, ck)
     saved = dict(ck["episode"])
     set_env_state(env, saved.pop("env"))
     print(f"resumed {run_dir / 'checkpoint.pt'} at step {ck['step']}", flush=True)
@@ -655,12 +597,10 @@ def start_or_resume(ck, args: Args, net: Learners, rb, gen, env, rng, run_dir, d
 
 def checkpoint_state(net: Learners, rb, gen, env, state: RunState, step, rng, args) -> dict:
     """Everything start_or_resume needs to continue exactly as if the run had not stopped."""
-    return {**{k: m.state_dict() for k, m in net.modules().items()},
-            "log_alpha": net.sac.log_alpha.detach().clone(), "rb": rb.state(), "gen": gen.state(),
-            "step": step, "episodes": state.ep.count, "best_return": state.best_return,
-            "episode": {**dataclasses.asdict(state.ep), "env": env_state(env)},
-            "model_error": state.model_error, "last": dict(state.last), **rng_states(rng),
-            "args": dataclasses.asdict(args)}
+    episode = {**dataclasses.asdict(state.ep), "env": env_state(env)}
+    return save_state(net.modules(), {"rb": rb, "gen": gen}, rng, args, step=step,
+                      log_alpha=net.sac.log_alpha.detach().clone(), best_return=state.best_return,
+                      episode=episode, model_error=state.model_error, last=dict(state.last))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -671,20 +611,11 @@ EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "reward_corr"
                "synthetic_ratio", "entropy_real", "entropy_gen", "sps", "wall_s"]
 
 
-def greedy(actor: Actor):
-    """The deterministic policy as a function of one numpy observation."""
-    def act(o):
-        with torch.no_grad():
-            x = torch.as_tensor(o, dtype=torch.float32, device=actor.action_scale.device)[None]
-            return actor.deterministic(actor(x)[0])[0].cpu().numpy()
-    return act
-
-
 def reward_correlations(episodes, actor: Actor, shaped: ShapedReward, model, is_terminal, k):
     """Pearson correlation of the learned SAC reward, and of R alone, with the true reward."""
     traj = {key: np.concatenate([e[key] for e in episodes]) for key in ("obs", "act", "rew")}
     device = actor.action_scale.device
-    o, a = (torch.as_tensor(traj[key], dtype=torch.float32, device=device) for key in ("obs", "act"))
+    o, a = (torch.as_tensor(traj[k], dtype=torch.float32, device=device) for k in ("obs", "act"))
     with torch.no_grad():
         learned = gail_reward(shaped(o, a, *model_next_states(model, is_terminal, o, a, k)))
         return (pearson(learned.squeeze(-1).cpu().numpy(), traj["rew"]),
@@ -695,7 +626,7 @@ def evaluation_row(eval_env, net: Learners, is_terminal, state: RunState, step, 
                    args: Args) -> dict:
     """The deterministic policy on the true (noisy) env, the same episodes every time, and the
     learned-vs-true reward correlation on them; the latest losses beside it."""
-    episodes = policy_episodes(eval_env, greedy(net.sac.actor), args.eval_episodes, EVAL_SEED_BASE)
+    episodes = policy_episodes(eval_env, net.sac.actor.act, args.eval_episodes, EVAL_SEED_BASE)
     rets = np.asarray([e["return"] for e in episodes])
     corr, r_corr = reward_correlations(episodes, net.sac.actor, net.shaped, net.model, is_terminal,
                                        args.num_next_state_samples)
@@ -709,13 +640,6 @@ def evaluation_row(eval_env, net: Learners, is_terminal, state: RunState, step, 
             "absorbing_logit": float(net.shaped.absorbing.logit.detach()),
             "alpha": float(net.sac.log_alpha.detach().exp()), "synthetic_ratio": ratio,
             "sps": timer.sps(step), "wall_s": time.time() - timer.wall0}
-
-
-def final_evaluation(eval_env, actor: Actor, run_dir: Path, args: Args) -> float:
-    """The final policy on --final-eval-episodes fresh episodes (seeds FINAL_EVAL_SEED_BASE + i),
-    written to final.json once per budget; its mean return (nan with 0 episodes)."""
-    return final_episodes(eval_env, greedy(actor), run_dir, args.total_timesteps,
-                          args.final_eval_episodes, FINAL_EVAL_SEED_BASE)
 
 
 def progress_line(args: Args, step: int, state: RunState, timer: Timer) -> str:

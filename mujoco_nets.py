@@ -89,6 +89,12 @@ class Actor(nn.Module):
     def deterministic(self, mean):
         return torch.tanh(mean) * self.action_scale + self.action_bias
 
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic action for one numpy observation (evaluation episodes)."""
+        x = torch.as_tensor(obs, dtype=torch.float32, device=self.action_scale.device)[None]
+        return self.deterministic(self(x)[0])[0].cpu().numpy()
+
 
 class SoftQNetwork(nn.Module):
     """Critic, [128, 128] ReLU."""
@@ -192,6 +198,29 @@ class GaussianEnsemble(nn.Module):
         s2 = s2.reshape(g * per, -1)[:n]
         out = torch.empty_like(obs_k).index_copy(0, perm, s2)  # row j of s2 is input row perm[j]
         return out.view(k, b, -1)
+
+
+ELITE_SCORING_ROWS = 5000  # the newest held-out transitions the elites are scored on
+
+
+def real_split(n, holdout_every=10):
+    """Indices 0..n-1 of D_env split into model-training and held-out rows (fixed by position)."""
+    ids = np.arange(n)
+    held = ids % holdout_every == holdout_every - 1
+    return ids[~held], ids[held]
+
+
+def refresh_model(model: GaussianEnsemble, rb, num_elites, holdout_every=10) -> float:
+    """Refresh T_hat's input normaliser from D_env and pick the elites by held-out error."""
+    train_ids, held_ids = real_split(rb.size, holdout_every)
+    o, a, _, _, _ = rb.get(train_ids)
+    model.input_norm.set(torch.cat([o, a], -1))
+    if len(held_ids) == 0:
+        return float("nan")
+    o, a, o2, _, _ = rb.get(held_ids[-ELITE_SCORING_ROWS:])
+    err = model.heldout_mse(o[None], a[None], o2[None])
+    model.elites.copy_(select_elites(err, num_elites))
+    return float(err[model.elites].mean())
 
 
 # ----------------------------------------------------------------------------------------------

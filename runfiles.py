@@ -182,6 +182,23 @@ def set_rng_states(rng, ck: dict) -> None:
         random.setstate(ck["python"])
 
 
+def save_state(modules: dict, buffers: dict, rng, args, **extra) -> dict:
+    """A checkpoint's contents: each module's state_dict and each buffer's state under its name,
+    the `extra` entries, every RNG and the run's arguments."""
+    return {**{k: m.state_dict() for k, m in modules.items()},
+            **{k: b.state() for k, b in buffers.items()}, **extra, **rng_states(rng),
+            "args": dataclasses.asdict(args)}
+
+
+def restore_state(ck: dict, modules: dict, buffers: dict, rng) -> None:
+    """Load what save_state stored into the same modules, buffers and RNGs."""
+    for k, m in modules.items():
+        m.load_state_dict(ck[k])
+    for k, b in buffers.items():
+        b.load(ck[k])
+    set_rng_states(rng, ck)
+
+
 # ----------------------------------------------------------------------------------------------
 # Logs
 # ----------------------------------------------------------------------------------------------

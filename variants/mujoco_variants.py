@@ -26,10 +26,10 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import meirl_mujoco as mm  # noqa: E402
-from gradient_steps import gradient_step, make_adam  # noqa: E402
+from gradient_steps import compiled_steps, gradient_step, make_adam  # noqa: E402
 from mujoco_demos import make_env as make_noisy_env  # noqa: E402
-from mujoco_demos import policy_episodes, terminal_fn  # noqa: E402
-from mujoco_nets import GaussianEnsemble, ReplayBuffer, make_sac, mlp  # noqa: E402
+from mujoco_demos import final_episodes, policy_episodes, terminal_fn  # noqa: E402
+from mujoco_nets import GaussianEnsemble, ReplayBuffer, make_sac, real_split, refresh_model  # noqa: E402
 from runfiles import EvalLog, Timer, UsageError, atomic_save, check_seed, open_run, run_cli  # noqa: E402
 
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
@@ -278,7 +278,7 @@ def gradient_penalty(shaped: VariantReward, obs, act, n_expert):
 # ----------------------------------------------------------------------------------------------
 def update_model(model: GaussianEnsemble, model_opt, rb, rng, args: Args):
     """Step 1: one maximum-likelihood step of T_hat (in bfloat16 matmuls with --model-bf16)."""
-    train_ids, _ = mm.real_split(rb.size, args.holdout_every)
+    train_ids, _ = real_split(rb.size, args.holdout_every)
     ids = train_ids[rng.integers(0, len(train_ids), (args.ensemble_size, args.model_batch_size))]
     o, a, o2, _, _ = rb.get(ids)
     with torch.autocast(o.device.type, dtype=torch.bfloat16, enabled=args.model_bf16):
@@ -364,10 +364,6 @@ def update_sac(sac, obs, act, next_obs, term, real, reward, extra_alpha: float, 
                 "entropy_gen": mm.masked_mean(neg_log_pi, ~real)}
 
 
-def make_steps(enabled: bool) -> mm.Steps:
-    return mm.make_steps(enabled, (mm.rollout_steps, discriminator_inputs, update_discriminator,
-                                   learned_reward, update_sac))
-
 
 # ----------------------------------------------------------------------------------------------
 # Evaluation and progress
@@ -375,7 +371,7 @@ def make_steps(enabled: bool) -> mm.Steps:
 def evaluate(eval_env, actor, shaped, model, is_terminal, args: Args):
     """The deterministic policy on the true (noisy) env, the same episodes every time; with a
     discriminator, the correlation of the SAC reward, and of R alone, with the true reward."""
-    episodes = policy_episodes(eval_env, mm.greedy(actor), args.eval_episodes, mm.EVAL_SEED_BASE)
+    episodes = policy_episodes(eval_env, actor.act, args.eval_episodes, mm.EVAL_SEED_BASE)
     rets = np.asarray([e["return"] for e in episodes])
     if shaped is None:
         return rets, float("nan"), float("nan")
@@ -479,7 +475,8 @@ def main(args: Args) -> dict:
     train(args, env, eval_env, net, expert, rb, gen, rng, state, log, timer, ckpt_path,
           (use_disc, use_model, use_absorbing))
     log.close()
-    final = mm.final_evaluation(eval_env, net.sac.actor, run_dir, args)
+    final = final_episodes(eval_env, net.sac.actor.act, run_dir, args.total_timesteps,
+                           args.final_eval_episodes, mm.FINAL_EVAL_SEED_BASE)
     env.close()
     eval_env.close()
     return {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
@@ -491,7 +488,8 @@ def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, time
     """Algorithm 1 as in meirl_mujoco.main, with each variant's switch where it acts."""
     use_disc, use_model, use_absorbing = uses
     actor, shaped, model, is_terminal = net.sac.actor, net.shaped, net.model, terminal_fn(args.env_id)
-    steps = make_steps(args.compile)
+    steps = compiled_steps(args.compile, rollout=mm.rollout_steps, disc_inputs=discriminator_inputs,
+                           discriminator=update_discriminator, reward=learned_reward, sac=update_sac)
     rollout = functools.partial(steps.rollout, actor, model, is_terminal, horizon=args.horizon,
                                 noise=args.rollout_sampling == "sample")
     resample_negatives = (use_disc and args.disc_negatives == "policy-actions"
@@ -507,7 +505,7 @@ def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, time
         step = global_step + 1
         if use_model and (step in (args.starting_step, min(args.model_batch_size, args.starting_step))
                           or step % args.elite_every == 0):
-            state.model_error = mm.refresh_model(model, rb, args.num_elites, args.holdout_every)
+            state.model_error = refresh_model(model, rb, args.num_elites, args.holdout_every)
         if use_model and step % args.model_train_every == 0:
             state.last["model_loss"] = update_model(model, net.model_opt, rb, rng, args)
         if training:

@@ -42,7 +42,8 @@ from mujoco_demos import make_env as make_noisy_env
 from mujoco_nets import (SAC, Actor, GaussianEnsemble, Normaliser, ReplayBuffer, actor_loss,
                          critic_loss, make_sac, mlp, real_split, refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_range,
-                      check_seed, open_run, restore_state, run_cli, run_info, save_state)
+                      check_seed, lock_run_dir, open_run, restore_state, run_cli, run_info,
+                      save_state)
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 
@@ -580,6 +581,7 @@ def start_or_resume(ck, args: Args, net: Learners, rb, gen, env, rng, run_dir, d
                              "entropy_real", "entropy_gen")} | {"return": float("nan")}
     if ck is None:
         run_dir.mkdir(parents=True, exist_ok=True)
+        lock_run_dir(run_dir)
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
         info = json.dumps(run_info(demo_return), indent=2)
         (run_dir / "run_info.json").write_text(info + "\n")

@@ -182,6 +182,24 @@ def set_rng_states(rng, ck: dict) -> None:
         random.setstate(ck["python"])
 
 
+_LOCKS: dict = {}
+
+
+def lock_run_dir(run_dir: Path) -> None:
+    """Hold an exclusive lock on run_dir/run.lock for the life of this process, so a second run
+    into the same folder stops with one line instead of interleaving its rows with this one's."""
+    import fcntl
+
+    f = open(Path(run_dir) / "run.lock", "a")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise UsageError(f"another process is writing {run_dir}; wait for it or choose another "
+                         f"--run-dir") from None
+    _LOCKS[str(Path(run_dir).resolve())] = f
+
+
 def save_state(modules: dict, buffers: dict, rng, args, **extra) -> dict:
     """A checkpoint's contents: each module's state_dict and each buffer's state under its name,
     the `extra` entries, every RNG and the run's arguments."""
@@ -239,17 +257,19 @@ def check_seed(seed: int, flag: str = "--seed") -> None:
 
 
 def check_positive(args, names) -> None:
-    """Each named field of args must be > 0."""
+    """Each named field of args must be a finite number > 0."""
     for name in names:
-        if not getattr(args, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+        value = getattr(args, name)
+        if not (value > 0 and math.isfinite(value)):
+            raise UsageError(f"--{name.replace('_', '-')} must be a finite number > 0, got {value}")
 
 
 def check_range(args, name: str, low, high) -> None:
-    """The named field of args must be a number in [low, high]."""
+    """The named field of args must be a finite number in [low, high]."""
     value = getattr(args, name)
-    if not (low <= value <= high) or value != value:
-        raise UsageError(f"--{name.replace('_', '-')} must be in [{low}, {high}], got {value}")
+    if not (low <= value <= high and math.isfinite(value)):
+        raise UsageError(f"--{name.replace('_', '-')} must be a finite number in [{low}, {high}], "
+                         f"got {value}")
 
 
 def check_writable_dir(path, flag: str = "--run-dir") -> Path:
@@ -320,6 +340,7 @@ def open_run(args, ignore=(), grow_note: str = "") -> tuple[Path, Path, dict | N
         return run_dir, ckpt_path, None
     if not run_dir.is_dir() or not any(run_dir.glob("checkpoint*.pt")):
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
+    lock_run_dir(run_dir)
     remove_stale_tmp(run_dir)
     ck = load_checkpoint(ckpt_path)
     defaults = {f.name: f.default for f in dataclasses.fields(args)}
@@ -432,6 +453,10 @@ def run_cli(main, cls, argv: list[str] | None = None) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted: the run continues from its last checkpoint with the same command and "
+              "--resume", file=sys.stderr)
+        return 130
     return result if isinstance(result, int) else 0
 
 
@@ -455,5 +480,6 @@ def run_info(demo_return: float | None) -> dict:
     return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git_commit": commit,
             "uncommitted_changes": changed if commit else None,
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "host": __import__("socket").gethostname(),
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "demo_return_mean": None if demo_return is None else float(demo_return)}

@@ -30,7 +30,8 @@ from gradient_steps import compiled_steps, gradient_step, make_adam  # noqa: E40
 from mujoco_demos import make_env as make_noisy_env  # noqa: E402
 from mujoco_demos import final_episodes, policy_episodes, terminal_fn  # noqa: E402
 from mujoco_nets import GaussianEnsemble, ReplayBuffer, make_sac, real_split, refresh_model  # noqa: E402
-from runfiles import EvalLog, Timer, UsageError, atomic_save, check_seed, open_run, run_cli  # noqa: E402
+from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_seed,  # noqa: E402
+                      open_run, run_cli)
 
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
 
@@ -139,9 +140,7 @@ def validate(args: Args) -> None:
                 "holdout_every", "elite_every", "model_batch_size", "model_train_every",
                 "rollout_every", "gen_buffer_size", "log_every", "tau", "alpha_lr", "alpha",
                 "absorbing_lr", "model_lr", "max_grad_norm")
-    for name in positive:
-        if not getattr(args, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    check_positive(args, positive)
     check_seed(args.demo_seed, "--demo-seed")
     if args.holdout_every < 2:
         raise UsageError(f"--holdout-every must be >= 2 (1 would hold out every transition), "

@@ -1,0 +1,76 @@
+"""Mistakes and faults around a run: non-finite numbers refused in one line, Ctrl-C answered in
+one line with how to continue, a second process kept out of a run folder, the host recorded."""
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import runfiles as rf  # noqa: E402
+
+
+@dataclasses.dataclass
+class A:
+    lr: float = 1.0
+    share: float = 0.5
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 0.0, -1.0])
+def test_check_positive_refuses_non_finite_and_non_positive(value):
+    with pytest.raises(rf.UsageError, match="--lr must be a finite number > 0"):
+        rf.check_positive(A(lr=value), ["lr"])
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 1.5, -0.1])
+def test_check_range_refuses_outside_and_non_finite(value):
+    with pytest.raises(rf.UsageError, match=r"--share must be a finite number in \[0.0, 1.0\]"):
+        rf.check_range(A(share=value), "share", 0.0, 1.0)
+
+
+def test_check_range_accepts_its_bounds():
+    rf.check_range(A(share=0.0), "share", 0.0, 1.0)
+    rf.check_range(A(share=1.0), "share", 0.0, 1.0)
+    rf.check_positive(A(lr=1e-12), ["lr"])
+
+
+def test_ctrl_c_is_one_line_and_exit_130(capsys):
+    def main(args):
+        raise KeyboardInterrupt
+
+    assert rf.run_cli(main, A, []) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resume" in err[0]
+
+
+def test_a_second_process_cannot_write_a_locked_run_dir(tmp_path):
+    rf.lock_run_dir(tmp_path)
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import runfiles as rf\n"
+            f"try:\n    rf.lock_run_dir({str(tmp_path)!r})\nexcept rf.UsageError as e:\n"
+            f"    print(e); sys.exit(2)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 2 and "another process is writing" in out.stdout
+
+
+def test_an_unlocked_run_dir_can_be_locked_by_another_process(tmp_path):
+    """Planted contrast for the test above: without a holder the lock is granted."""
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import runfiles as rf\n"
+            f"rf.lock_run_dir({str(tmp_path)!r})\n")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_run_info_names_the_host():
+    import socket
+
+    assert rf.run_info(None)["host"] == socket.gethostname()
+
+
+def test_meirl_mujoco_refuses_a_nan_gradient_penalty_in_one_line():
+    out = subprocess.run([sys.executable, str(ROOT / "meirl_mujoco.py"), "--env-id",
+                          "InvertedPendulum-v4", "--grad-penalty", "nan"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "--grad-penalty" in out.stderr

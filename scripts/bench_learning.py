@@ -5,7 +5,8 @@
         --envs InvertedPendulum-v4 InvertedDoublePendulum-v4 > runs/bench_learning.log 2>&1 &
     python scripts/bench_learning.py --aggregate-only        # only rebuild table and plots
 
-Runs go one after another (two CPU cores), each `python meirl_mujoco.py` in its own process under
+Runs go one after another (two CPU cores), each in its own process (`python meirl_mujoco.py` where a
+method's flags are all that file's, else `python variants/mujoco_variants.py`, the engine) under
 --runs-root/<env>/<method>/seed<k>/; rerunning the command resumes unfinished runs from their
 checkpoints and skips finished ones, so it can be stopped and restarted at any time. A task whose
 shipped expert is missing is skipped with a message. Methods:
@@ -32,6 +33,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
+import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402
 
 PAPER_CSV = ROOT / "results" / "paper" / "results.csv"
@@ -91,8 +93,16 @@ def run_dir(b: Bench, env_id: str, method: str, seed: int, root: Path | None = N
     return (root or ROOT / b.runs_root) / env_id / method / f"seed{seed}"
 
 
+def trainer(method: str) -> str:
+    """The file that runs a method: meirl_mujoco.py where its flags are all that file's, else the
+    engine variants/mujoco_variants.py (whose Args extends meirl_mujoco's)."""
+    own = {"--" + f.name.replace("_", "-") for f in dataclasses.fields(mm.Args)}
+    flags = {f for f in METHODS[method] if f.startswith("--")}
+    return "meirl_mujoco.py" if flags <= own else "variants/mujoco_variants.py"
+
+
 def in_repo(path: Path) -> str:
-    """A run folder as meirl_mujoco.py is given it (its working directory is the repository):
+    """A run folder as the trainer is given it (its working directory is the repository):
     relative to the repository when inside it, so its args.json and run_info.json hold no machine
     paths."""
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
@@ -127,7 +137,7 @@ def train(b: Bench) -> None:
                 if not resume and d.exists():
                     print(f"skip {d}: exists without a checkpoint (remove it to rerun)", flush=True)
                     continue
-                cmd = [sys.executable, str(ROOT / "meirl_mujoco.py"), "--env-id", env_id, "--seed", str(seed),
+                cmd = [sys.executable, str(ROOT / trainer(method)), "--env-id", env_id, "--seed", str(seed),
                        "--noise-std", str(b.noise_std), "--num-expert-trajs", str(b.num_expert_trajs),
                        "--total-timesteps", str(total), "--eval-episodes", str(b.eval_episodes),
                        "--checkpoint-every", "1000" if env_id != "Hopper-v4" else "10000",

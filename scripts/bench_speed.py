@@ -11,8 +11,10 @@ outside it; the warm-up's own time is reported on its own line. Two plain-SAC ba
     updated twice every second step);
   * "plain SAC (meirl_mujoco --plain-sac)": meirl_mujoco's own SAC at the paper's sizes, exactly the SAC
     inside ME-IRL, so the ratio to it is ME-IRL's overhead.
-`--baseline-commit` times meirl_mujoco.py (and sac_expert.py) as they were at that commit, from a
-temporary git worktree, in the same process. Demonstrations come from a randomly initialised actor
+The ME-IRL, DAC and small-SAC variants run variants/mujoco_variants.py (meirl_mujoco.py's loop with
+the variant flags). `--baseline-commit` times that engine (where the commit has one, else the
+commit's meirl_mujoco.py, which held those flags) and sac_expert.py as they were at that commit,
+from a temporary git worktree, in the same process, each with the commit's own project modules. Demonstrations come from a randomly initialised actor
 (speed does not depend on their quality). Writes results/mujoco/speed/bench_speed.{csv,md} (or --out).
 """
 
@@ -34,9 +36,9 @@ import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402
 import sac_expert  # noqa: E402
+import variants.mujoco_variants as vm  # noqa: E402
 from runfiles import UsageError, check_seed  # noqa: E402
 
 MAKE_ENV = md.make_env
@@ -47,22 +49,23 @@ AT_BASELINE = " at --baseline-commit"
 BASELINE = "ME-IRL (paper settings)" + AT_BASELINE
 EXPERT_BASELINE = EXPERT_SAC + AT_BASELINE
 SMALL_BASELINE = SMALL_SAC + AT_BASELINE
-# name -> (script, its flags); a script's baseline variant runs that script from --baseline-commit
+# name -> (script, its flags); a script's baseline variant runs that script from --baseline-commit;
+# "engine" is the file with main, Args and the variant flags (see engine_file)
 VARIANTS = {
     EXPERT_BASELINE: ("sac_expert", {}),
     EXPERT_SAC: ("sac_expert", {}),
     "plain SAC (sac_expert.py --compile)": ("sac_expert", {"compile": True}),
-    SMALL_BASELINE: ("meirl_mujoco", {"plain_sac": True}),
-    SMALL_SAC: ("meirl_mujoco", {"plain_sac": True}),
-    "plain SAC (meirl_mujoco --plain-sac --compile)": ("meirl_mujoco", {"plain_sac": True, "compile": True}),
-    BASELINE: ("meirl_mujoco", {}),
-    "ME-IRL (paper settings)": ("meirl_mujoco", {}),
-    "ME-IRL --compile": ("meirl_mujoco", {"compile": True}),
-    "ME-IRL --model-bf16": ("meirl_mujoco", {"model_bf16": True}),
-    "ME-IRL --rollout-every 10": ("meirl_mujoco", {"rollout_every": 10}),
-    "ME-IRL --compile --model-train-every 2": ("meirl_mujoco", {"compile": True, "model_train_every": 2}),
-    "DAC (--method dac)": ("meirl_mujoco", {"method": "dac"}),
-    "DAC (--method dac --compile)": ("meirl_mujoco", {"method": "dac", "compile": True}),
+    SMALL_BASELINE: ("engine", {"plain_sac": True}),
+    SMALL_SAC: ("engine", {"plain_sac": True}),
+    "plain SAC (meirl_mujoco --plain-sac --compile)": ("engine", {"plain_sac": True, "compile": True}),
+    BASELINE: ("engine", {}),
+    "ME-IRL (paper settings)": ("engine", {}),
+    "ME-IRL --compile": ("engine", {"compile": True}),
+    "ME-IRL --model-bf16": ("engine", {"model_bf16": True}),
+    "ME-IRL --rollout-every 10": ("engine", {"rollout_every": 10}),
+    "ME-IRL --compile --model-train-every 2": ("engine", {"compile": True, "model_train_every": 2}),
+    "DAC (--method dac)": ("engine", {"method": "dac"}),
+    "DAC (--method dac --compile)": ("engine", {"method": "dac", "compile": True}),
 }
 DEFAULT_VARIANTS = (EXPERT_BASELINE, EXPERT_SAC, "plain SAC (sac_expert.py --compile)", SMALL_BASELINE,
                     SMALL_SAC, "plain SAC (meirl_mujoco --plain-sac --compile)", BASELINE,
@@ -82,11 +85,11 @@ class Bench:
     seed: int = 0
     """seed of every variant"""
     device: str = "cpu"
-    """--device of the meirl_mujoco variants (sac_expert.py runs on the CPU)"""
+    """--device of the ME-IRL, DAC and small-SAC variants (sac_expert.py runs on the CPU)"""
     variants: tuple[str, ...] = DEFAULT_VARIANTS
     """which variants to run (names as in VARIANTS)"""
     baseline_commit: str | None = None
-    """git commit whose meirl_mujoco.py and sac_expert.py are the baseline variants (a temporary worktree)"""
+    """git commit whose MuJoCo engine and sac_expert.py are the baseline variants (a temporary worktree)"""
     machine_note: str = "2-core machine"
     """free text about the machine's load, written under the table"""
     out: str = "results/mujoco/speed/bench_speed"
@@ -104,18 +107,38 @@ def random_actor_demos(env_id: str, folder: Path) -> Path:
     return md.collect_demos(env_id, 0.5, 10, 0, expert=folder / "actor.pt", out=folder / "demo.npz", progress=False)
 
 
+def engine_file(folder: Path) -> Path:
+    """The file of a checkout that provides main and Args with the variant flags: the engine
+    variants/mujoco_variants.py where it exists, else meirl_mujoco.py (which held them all)."""
+    engine = folder / "variants" / "mujoco_variants.py"
+    return engine if engine.is_file() else folder / "meirl_mujoco.py"
+
+
 def baseline_module(commit: str, folder: Path, script: str):
-    """`script`.py as it was at `commit`, imported under another name from a temporary git worktree."""
+    """`script` as it was at `commit`, imported under another name from a temporary git worktree,
+    with the worktree's own top-level modules (meirl_mujoco, mujoco_nets, runfiles...) behind its
+    imports; this process's modules of those names are put back afterwards."""
     import importlib.util
     import subprocess
 
     if not folder.exists():
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(folder), commit], check=True,
                        capture_output=True)
-    spec = importlib.util.spec_from_file_location(f"{script}_baseline", folder / f"{script}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
+    path = engine_file(folder) if script == "engine" else folder / f"{script}.py"
+    local = [p.stem for p in folder.glob("*.py")]
+    saved = {name: sys.modules.pop(name) for name in local if name in sys.modules}
+    sys.path.insert(0, str(folder))
+    try:
+        spec = importlib.util.spec_from_file_location(f"{path.stem}_baseline", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses look their module up there
+        spec.loader.exec_module(module)
+    finally:
+        # the engine puts its checkout's root on sys.path itself
+        sys.path[:] = [p for p in sys.path if p not in (str(folder), str(folder.resolve()))]
+        for name in local:
+            sys.modules.pop(name, None)  # the commit's copy lives on in the baseline's references
+        sys.modules.update(saved)
     return module
 
 
@@ -149,7 +172,7 @@ def run_variant(name: str, module, b: Bench, demo: Path, run_dir: Path) -> dict:
             eval_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), ship=False, **flags).items()
             if k in known}))
     else:
-        module.make_noisy_env = clocked(MAKE_ENV, stamps)
+        module.make_noisy_env = clocked(module.make_noisy_env, stamps)  # the commit's own env
         known = {f.name for f in dataclasses.fields(module.Args)}
         device = {"device": b.device} if "device" in known else {}
         module.main(module.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=total,
@@ -164,7 +187,7 @@ def run_variant(name: str, module, b: Bench, demo: Path, run_dir: Path) -> dict:
 
 
 def gpu_name(device: str) -> str:
-    """The device the meirl_mujoco variants ran on, in words."""
+    """The device the ME-IRL, DAC and small-SAC variants ran on, in words."""
     if device != "cpu" and torch.cuda.is_available():
         return f"cuda ({torch.cuda.get_device_name(0)})"
     return "the CPU"
@@ -194,7 +217,7 @@ def main(b: Bench) -> int:
         try:
             for i, name in enumerate(b.variants):
                 script = VARIANTS[name][0]
-                module = {"meirl_mujoco": mm, "sac_expert": sac_expert}[script]
+                module = {"engine": vm, "sac_expert": sac_expert}[script]
                 if name.endswith(AT_BASELINE):
                     if b.baseline_commit is None:
                         continue
@@ -235,9 +258,9 @@ def main(b: Bench) -> int:
     lines = [f"Steady-state speed on {b.env_id}, seed {b.seed}: {b.starting_step} pre-training steps, "
              f"{b.warmup_steps} warm-up training steps (compilation included), then a {b.steps}-step timed "
              f"window; {cpu} ({platform.machine()}, {os.cpu_count()} cores), torch {torch.__version__}, "
-             f"1 torch thread, meirl_mujoco on {gpu_name(b.device)}, {b.machine_note}.", ""]
+             f"1 torch thread, the ME-IRL learner on {gpu_name(b.device)}, {b.machine_note}.", ""]
     if b.baseline_commit is not None:
-        lines[0] += f" Baseline: meirl_mujoco.py and sac_expert.py at commit {b.baseline_commit}."
+        lines[0] += f" Baseline: the MuJoCo engine and sac_expert.py at commit {b.baseline_commit}."
     lines += ["| variant | warm-up s | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC "
               "| speed vs its baseline |", "|---|---:|---:|---:|---:|---:|"]
     lines += [f"| {r['variant']} | {r['warmup_s']} | {r['sps']} | {r['cost_vs_expert_sac']}x | "

@@ -29,13 +29,17 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
+import mujoco_demos as md  # noqa: E402
+import variants.mujoco_variants as vm  # noqa: E402
+from mujoco_nets import make_sac  # noqa: E402
 from runfiles import UsageError, atomic_save, load_checkpoint, run_cli  # noqa: E402
 
 
 @dataclasses.dataclass
 class Cli:
     run_dir: tyro.conf.Positional[Path]
-    """a meirl_mujoco.py run folder holding args.json and checkpoint.pt (or the nets.pt --extract wrote)"""
+    """a run folder of meirl_mujoco.py or variants/mujoco_variants.py holding args.json and
+    checkpoint.pt (or the nets.pt --extract wrote)"""
     episodes: int = 10
     """episodes of the run's policy to score (seeds from the evaluation's base)"""
     extract: Path | None = None
@@ -49,7 +53,7 @@ def learned_rewards(shaped, actor, args, obs, act, next_obs, term):
     """The run's SAC reward of each transition (the observed s' stands in for E_T)."""
     with torch.no_grad():
         f = shaped(obs, act, next_obs[None], term.view(1, -1))
-        return mm.sac_reward(f, actor.log_prob(*actor(obs), act), args).squeeze(-1).numpy()
+        return vm.sac_reward(f, actor.log_prob(*actor(obs), act), args).squeeze(-1).numpy()
 
 
 def summarise(name, episodes, r_abs, gamma):
@@ -78,28 +82,33 @@ def critic_line(qf1, expert, starts, low, high) -> str:
 def main(cli: Cli) -> int:
     ckpt = next((p for p in (cli.run_dir / "checkpoint.pt", cli.run_dir / "nets.pt") if p.is_file()), None)
     if not (cli.run_dir / "args.json").is_file() or ckpt is None:
-        raise UsageError(f"{cli.run_dir} holds no args.json and checkpoint.pt (or nets.pt) of a meirl_mujoco.py run")
+        raise UsageError(f"{cli.run_dir} holds no args.json and checkpoint.pt (or nets.pt) of an "
+                         f"ME-IRL run")
     if cli.extract is not None and cli.extract.exists():
         raise UsageError(f"{cli.extract} exists; choose a new file for --extract")
-    args = mm.stored_args(cli.run_dir)
+    args = vm.stored_args(cli.run_dir)  # the engine's Args: a teaching-file run at its defaults
     ck = load_checkpoint(ckpt) if ckpt.name == "checkpoint.pt" else torch.load(ckpt, weights_only=True)
     if cli.extract is not None:
         atomic_save({k: ck[k] for k in NETS}, cli.extract, checkpoint=False)
-    env = mm.make_env(args)
+    env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
-    sac = mm.make_sac(args, obs_dim, act_dim, low, high)  # the run's network sizes, as it built them
+    # the run's network sizes, as it built them
+    sac = make_sac(obs_dim, act_dim, low, high, (args.policy_hidden, args.critic_hidden),
+                   (args.policy_lr, args.q_lr, args.alpha_lr), args.alpha, "cpu")
     actor, qf1 = sac.actor, sac.qf1
     actor.load_state_dict(ck["actor"])
     qf1.load_state_dict(ck["qf1"])
-    shaped = mm.ShapedReward(obs_dim, act_dim, args.disc_hidden, args.reward_shaping, args.gamma,
-                             actor.action_scale, actor.action_bias)
+    shaped = vm.VariantReward(obs_dim, act_dim, args.disc_hidden, args.reward_shaping, args.gamma,
+                              actor.action_scale, actor.action_bias)
     for name, module in shaped.parts().items():
         module.load_state_dict(ck[name])
     absorbing = args.terminal_handling == "absorbing"
-    r_abs = float(mm.absorbing_reward(shaped.absorbing.logit.detach(), args.policy_reward)) if absorbing else 0.0
+    logit = shaped.absorbing.logit.detach()
+    r_abs = float(vm.absorbing_reward(logit, args.policy_reward)) if absorbing else 0.0
 
-    expert = mm.load_expert(args, obs_dim, act_dim)
+    expert = mm.load_expert(args.env_id, args.noise_std, args.num_expert_trajs, args.demo_path,
+                            args.noise_mode, args.demo_seed)
     term_exp = expert["terminated"].view(-1).numpy()
     starts = expert["episode_starts"]
     ends = np.r_[starts[1:] - 1, len(term_exp) - 1]
@@ -108,7 +117,7 @@ def main(cli: Cli) -> int:
     exp_eps = [(r_exp[s:e + 1], bool(term_exp[e])) for s, e in zip(starts, ends)]
 
     pol_eps = []
-    for ep in mm.deterministic_episodes(env, actor, cli.episodes):
+    for ep in md.policy_episodes(env, actor.act, cli.episodes, mm.EVAL_SEED_BASE):
         cols = [torch.as_tensor(ep[k], dtype=torch.float32) for k in ("obs", "act", "next_obs")]
         term = torch.as_tensor(ep["term"], dtype=torch.bool)
         pol_eps.append((learned_rewards(shaped, actor, args, *cols, term), bool(ep["term"][-1])))

@@ -36,7 +36,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
-from mujoco_nets import GaussianEnsemble  # noqa: E402
+from mujoco_nets import ELITE_SCORING_ROWS, GaussianEnsemble, real_split  # noqa: E402
 from mujoco_demos import get_demonstrations, make_env  # noqa: E402
 from runfiles import UsageError, load_checkpoint, run_cli  # noqa: E402
 
@@ -138,8 +138,8 @@ def run_row(run: Path, cli: Cli) -> dict:
     if a.get("noise_mode", "action") != "action":
         raise UsageError(f"{run}: only the action-noise mode is supported")
     rb = ck["rb"]
-    _, held = mm.real_split(rb["size"], a.get("holdout_every", mm.HOLDOUT_EVERY))
-    held = held[-mm.ELITE_SCORING_ROWS:]  # the rows refresh_model scores the elites on
+    _, held = real_split(rb["size"], a.get("holdout_every", mm.HOLDOUT_EVERY))
+    held = held[-ELITE_SCORING_ROWS:]  # the rows refresh_model scores the elites on
     if len(held) == 0:
         raise UsageError(f"{run}: its D_env has no held-out rows yet")
     rng = np.random.default_rng(cli.seed)

@@ -27,6 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import meirl_mujoco as mm  # noqa: E402
+import mujoco_demos as md  # noqa: E402
+import variants.mujoco_variants as vm  # noqa: E402
+from mujoco_nets import Actor  # noqa: E402
 from runfiles import UsageError, atomic_save, load_checkpoint, run_cli  # noqa: E402
 
 
@@ -35,7 +38,8 @@ class Cli:
     """Return, episode length and x distance of trained meirl_mujoco.py policies on their evaluation episodes."""
 
     runs: tyro.conf.Positional[tuple[Path, ...]]
-    """meirl_mujoco.py run folders, each holding args.json and checkpoint.pt (or the actor.pt --extract wrote)"""
+    """run folders of meirl_mujoco.py or variants/mujoco_variants.py, each holding args.json and
+    checkpoint.pt (or the actor.pt --extract wrote)"""
     episodes: int = 10
     """evaluation episodes per run (seeds from the evaluation's base, as in eval.csv)"""
     extract: Path | None = None
@@ -48,16 +52,16 @@ def actor_file(run: Path) -> Path | None:
 
 def gait(run: Path, episodes: int, extract: Path | None = None) -> dict:
     """Mean return, length and x distance of the run's final deterministic policy on its evaluation episodes."""
-    args = mm.stored_args(run)
-    env = mm.make_env(args)
+    args = vm.stored_args(run)  # the engine's Args: a teaching-file run at its defaults
+    env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor = mm.Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high, args.policy_hidden)
+    actor = Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high, args.policy_hidden)
     path = actor_file(run)
     ck = load_checkpoint(path) if path.name == "checkpoint.pt" else torch.load(path, weights_only=True)
     if extract is not None:
         atomic_save({"step": ck["step"], "actor": ck["actor"]}, extract, checkpoint=False)
     actor.load_state_dict(ck["actor"])
-    played = mm.deterministic_episodes(env, actor, episodes)
+    played = md.policy_episodes(env, actor.act, episodes, mm.EVAL_SEED_BASE)
     env.close()
     return {"run": run.as_posix(), "step": int(ck["step"]), "episodes": episodes,
             "return": float(np.mean([e["return"] for e in played])),
@@ -75,7 +79,7 @@ def table(rows: list[dict]) -> str:
 def main(cli: Cli) -> int:
     missing = [str(r) for r in cli.runs if not (r / "args.json").is_file() or actor_file(r) is None]
     if missing:
-        raise UsageError("no args.json and checkpoint.pt (or actor.pt) of a meirl_mujoco.py run in: "
+        raise UsageError("no args.json and checkpoint.pt (or actor.pt) of an ME-IRL run in: "
                          f"{', '.join(missing)}")
     if cli.episodes < 1:
         raise UsageError(f"--episodes must be positive, got {cli.episodes}")

@@ -62,7 +62,7 @@ def test_the_commands_are_found():
     assert {"meirl_mujoco.py", "meirl_atari.py", "sac_expert.py", "atari_expert.py",
             "mujoco_demos.py", "tabular/verify.py", "tabular/experiments.py",
             "scripts/reproduce.py", "scripts/execute_notebooks.py", "variants/atari_variants.py",
-            "scripts/train_experts.sh"} <= names
+            "variants/mujoco_variants.py", "scripts/train_experts.sh"} <= names
     assert "scripts/plot_style.py" not in names and "runfiles.py" not in names
 
 

@@ -406,7 +406,7 @@ def test_final_policy_is_evaluated_once_on_fresh_episodes(demo, tmp_path):
     actor = nets.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
                      env.action_space.high, 16)
     actor.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["actor"])
-    played = md.policy_episodes(env, mm.greedy(actor), 7, mm.FINAL_EVAL_SEED_BASE)
+    played = md.policy_episodes(env, actor.act, 7, mm.FINAL_EVAL_SEED_BASE)
     again = [e["return"] for e in played]
     assert final["returns"] == pytest.approx(again)  # the checkpoint's policy on those seeds
     text = (run / "final.json").read_text()

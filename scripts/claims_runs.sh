@@ -2,6 +2,9 @@
 # Runs one lane of the shaping ablation (results/claims/README.md): bash scripts/claims_runs.sh TASK LANE
 # A finished run (final.json) is skipped; an interrupted one (checkpoint.pt) continues with --resume.
 set -euo pipefail
+if [[ ${1:-} == -h || ${1:-} == --help ]]; then
+  echo "usage: claims_runs.sh TASK LANE (TASK: idp or hopper; LANE: 0 or 1)"; exit 0
+fi
 task=${1:?task: idp or hopper}; lane=${2:?lane: 0 or 1}
 case $task in
   idp) env_id=InvertedDoublePendulum-v4; steps=100000 ;;
@@ -17,8 +20,12 @@ for item in $queue; do
   variant=${item%%:*}; seed=${item##*:}
   dir=results/claims/runs/$task/${variant}_seed$seed
   [[ -f $dir/final.json ]] && continue
-  extra=(); [[ $variant == no-shaping ]] && extra=(--reward-shaping none)
+  # the defaults run the teaching file; --reward-shaping is a flag of the engine
+  trainer=meirl_mujoco.py; extra=()
+  if [[ $variant == no-shaping ]]; then
+    trainer=variants/mujoco_variants.py; extra=(--reward-shaping none)
+  fi
   resume=(); [[ -f $dir/checkpoint.pt ]] && resume=(--resume)
-  python meirl_mujoco.py --env-id "$env_id" --seed "$seed" --total-timesteps "$steps" --compile \
+  python "$trainer" --env-id "$env_id" --seed "$seed" --total-timesteps "$steps" --compile \
     --run-dir "$dir" "${extra[@]}" "${resume[@]}"
 done

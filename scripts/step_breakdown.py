@@ -1,11 +1,12 @@
 """Where one ME-IRL environment step spends its time: wall-clock per call of each of Algorithm 1's step
-functions in meirl_mujoco.py, over a short Hopper-v4 run at the paper's settings (1 torch thread).
+functions, over a short Hopper-v4 run of variants/mujoco_variants.py (meirl_mujoco.py's loop with the
+variant flags) at the paper's settings (1 torch thread).
 
     python scripts/step_breakdown.py                      # 300 pre-training + 500 training steps
     python scripts/step_breakdown.py --model-bf16 --rollout-every 10
     python scripts/step_breakdown.py --torch-profile 15  # and torch.profiler's 15 most costly operators
 
-`--torch-profile N` is the script's own flag; every other flag is a meirl_mujoco.py flag. Demonstrations
+`--torch-profile N` is the script's own flag; every other flag is a variants/mujoco_variants.py flag. Demonstrations
 come from a randomly initialised actor (speed does not depend on their quality).
 """
 
@@ -27,6 +28,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 import bench_speed  # noqa: E402
 import meirl_mujoco as mm  # noqa: E402
+import variants.mujoco_variants as vm  # noqa: E402
+from runfiles import UsageError  # noqa: E402
 
 STEPS = ("interact", "update_model", "refresh_model", "synthetic_rollouts", "sample_batches", "discriminator_inputs",
          "update_discriminator", "learned_reward", "update_sac")
@@ -43,6 +46,12 @@ def operator_table(prof: torch.profiler.profile, top: int) -> list[str]:
     return rows
 
 
+def home(name: str):
+    """The module the engine looks a step function up in when it calls it: its own globals (its
+    steps, and what it imports by name), else meirl_mujoco's (the calls written mm.<name>)."""
+    return vm if name in vars(vm) else mm
+
+
 def main(argv: list[str]) -> int:
     own = argparse.ArgumentParser(add_help=False)
     own.add_argument("--torch-profile", type=int, default=0, metavar="N")
@@ -51,17 +60,19 @@ def main(argv: list[str]) -> int:
         print("error: --torch-profile takes a number of operators >= 0", file=sys.stderr)
         return 2
     timed, calls = collections.Counter(), collections.Counter()
-    originals = {name: getattr(mm, name) for name in STEPS}
+    originals = {name: getattr(home(name), name) for name in STEPS}
+    homes = {name: home(name) for name in STEPS}
     try:
         return timed_run(argv, ns, timed, calls)
     finally:
-        for name, fn in originals.items():  # the module as it was, for whoever imports it next
-            setattr(mm, name, fn)
+        for name, fn in originals.items():  # the modules as they were, for whoever imports them next
+            setattr(homes[name], name, fn)
 
 
 def timed_run(argv, ns, timed, calls) -> int:
     for name in STEPS:
-        fn = getattr(mm, name)
+        module = home(name)
+        fn = getattr(module, name)
 
         def wrapper(*a, _fn=fn, _name=name, **kw):
             t = time.perf_counter()
@@ -70,20 +81,20 @@ def timed_run(argv, ns, timed, calls) -> int:
             calls[_name] += 1
             return out
 
-        setattr(mm, name, wrapper)  # main() looks its step functions up in the module at call time
+        setattr(module, name, wrapper)  # main() looks its step functions up at call time
     with tempfile.TemporaryDirectory() as tmp:
         demo = bench_speed.random_actor_demos("Hopper-v4", Path(tmp))
-        defaults = mm.Args(env_id="Hopper-v4", demo_path=str(demo), total_timesteps=800, starting_step=300,
+        defaults = vm.Args(env_id="Hopper-v4", demo_path=str(demo), total_timesteps=800, starting_step=300,
                            eval_every=10**9, eval_episodes=1, log_every=10**9, checkpoint_every=10**9,
                            run_dir=str(Path(tmp) / "run"))
         try:
-            args = tyro.cli(mm.Args, args=argv, default=defaults)
+            args = tyro.cli(vm.Args, args=argv, default=defaults)
             torch.set_num_threads(1)
             profiler = (torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) if ns.torch_profile
                         else contextlib.nullcontext())
             with profiler as prof:
-                out = mm.main(args)
-        except mm.UsageError as e:
+                out = vm.main(args)
+        except UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
     per_step = 1e3 / out["train_sps"]

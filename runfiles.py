@@ -190,6 +190,9 @@ def lock_run_dir(run_dir: Path) -> None:
     into the same folder stops with one line instead of interleaving its rows with this one's."""
     import fcntl
 
+    key = str(Path(run_dir).resolve())
+    if key in _LOCKS:  # this process holds it already (a run resumed in the same process)
+        return
     f = open(Path(run_dir) / "run.lock", "a")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -197,7 +200,7 @@ def lock_run_dir(run_dir: Path) -> None:
         f.close()
         raise UsageError(f"another process is writing {run_dir}; wait for it or choose another "
                          f"--run-dir") from None
-    _LOCKS[str(Path(run_dir).resolve())] = f
+    _LOCKS[key] = f
 
 
 def save_state(modules: dict, buffers: dict, rng, args, **extra) -> dict:
@@ -381,6 +384,26 @@ class EvalLog:
     def close(self) -> None:
         self.file.close()
         self.writer.close()
+
+
+class CsvLog:
+    """An append-mode CSV log with a header row: on resume cut back to the checkpoint's step first;
+    each row a dict, written as given (a field it lacks left empty) and flushed."""
+
+    def __init__(self, path: Path, fields: list[str], start_step: int, resumed: bool):
+        if resumed:
+            truncate_csv(path, start_step)
+        self.fields, self.file = fields, open(path, "a", newline="")
+        self.csv = csv.writer(self.file)
+        if self.file.tell() == 0:
+            self.csv.writerow(fields)
+
+    def write(self, row: dict) -> None:
+        self.csv.writerow([row.get(k, "") for k in self.fields])
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
 
 
 class Timer:

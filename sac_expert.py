@@ -376,8 +376,21 @@ def load_resume(args: Args, ckpt_path: Path, how: str = "--resume") -> dict:
     return ck
 
 
-def main(args: Args) -> int:
-    validate(args)
+@dataclasses.dataclass
+class Progress:
+    """What the loop carries from step to step, and what a checkpoint restores besides weights."""
+    obs: np.ndarray
+    update_from: int  # the first step that updates: after the buffer holds learning_starts rows
+    commands: list  # what trained the networks, a warm start's sources first
+    step: int = 0
+    episodes: int = 0
+    best_return: float = -np.inf
+    ep_ret: float = 0.0
+
+
+def check_run_dir(args: Args) -> tuple[Path, Path]:
+    """The run folder and its checkpoint path, refused before anything is computed when a fresh
+    run would overwrite a checkpoint, a resume has none, or the warm start is missing."""
     run_dir = rf.check_writable_dir(Path(args.run_dir) if args.run_dir else default_run_dir(args))
     if args.ship:
         rf.check_writable_dir(md.EXPERT_DIR, "experts dir")
@@ -389,13 +402,79 @@ def main(args: Args) -> int:
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
     if args.warm_start and not Path(args.warm_start).is_file():
         raise UsageError(f"--warm-start {args.warm_start} is not a file")
+    return run_dir, ckpt_path
+
+
+def start(args: Args, sac, rb, env, rng, run_dir: Path, ck, warm) -> Progress:
+    """A fresh run's first episode, a warm start's networks (its buffer refilled by the policy), or
+    a resumed run's whole state, the episode in progress included."""
+    env.action_space.seed(args.seed)
+    obs, _ = env.reset(seed=args.seed)
+    p = Progress(obs, args.learning_starts, [command_line(args, with_run_dir=True)])
+    if warm is not None:
+        load_networks(sac, warm)
+        p.step, p.episodes, p.best_return = warm["step"], warm["episodes"], warm["best_return"]
+        p.update_from, p.commands = p.step + args.learning_starts, warm["commands"] + p.commands
+        source_best = Path(args.warm_start).parent / "best_actor.pt"
+        if source_best.exists() and not (run_dir / "best_actor.pt").exists():
+            shutil.copy2(source_best, run_dir / "best_actor.pt")  # --ship compares the whole chain
+        env.action_space.seed(args.seed + p.episodes)
+        p.obs, _ = env.reset(seed=args.seed + p.episodes)
+        print(f"warm start from {args.warm_start} at step {p.step}: refilling the buffer for "
+              f"{args.learning_starts} policy steps")
+    if ck is not None:
+        for stale in rf.remove_stale_tmp(run_dir):
+            print(f"removed {stale.name}, left by an interrupted write")
+        load_networks(sac, ck)
+        rb.load(ck["buffer"])
+        p.step, p.episodes, p.best_return = ck["step"], ck["episodes"], ck["best_return"]
+        p.update_from, p.commands = ck["update_from"], ck["commands"]
+        set_rng_states(rng, ck)
+        p.obs, p.ep_ret = ck["episode"]["obs"], ck["episode"]["return"]
+        set_env_state(env, ck["episode"]["env"])
+        rf.truncate_csv(run_dir / "progress.csv", p.step)
+        print(f"resumed {run_dir / 'checkpoint.pt'} at step {p.step}")
+    return p
+
+
+def save_checkpoint(args: Args, sac, rb, env, rng, p: Progress, step: int, run_dir: Path) -> None:
+    """checkpoint.pt (everything --resume needs) and warm.pt (the networks, for --warm-start)."""
+    weights = {**{k: m.state_dict() for k, m in sac.modules().items()},
+               "log_alpha": sac.log_alpha.detach().clone(), "step": step, "episodes": p.episodes,
+               "best_return": p.best_return, "commands": p.commands, "args": dataclasses.asdict(args)}
+    rf.atomic_save({**weights, "buffer": rb.state(), "update_from": p.update_from,
+                    "episode": {"obs": p.obs.copy(), "return": p.ep_ret, "env": env_state(env)},
+                    **rng_states(rng)}, run_dir / "checkpoint.pt")
+    rf.atomic_save(weights, run_dir / "warm.pt")
+
+
+def periodic_evaluation(args: Args, sac, p: Progress, step: int, run_dir: Path, log, sps) -> None:
+    """The deterministic policy on fresh episodes; the best actor so far kept as best_actor.pt."""
+    rets = md.evaluate_actor(sac.actor, args.env_id, args.noise_std, args.eval_episodes,
+                             seed=PERIODIC_EVAL_SEED + step, noise_mode=args.noise_mode)
+    if rets.mean() > p.best_return:
+        p.best_return = float(rets.mean())
+        md.save_actor(sac.actor, run_dir / "best_actor.pt",
+                      {"step": step, "eval10": p.best_return, "env_id": args.env_id,
+                       "noise_std": args.noise_std})
+    alpha = sac.alpha_value()
+    log.writerow([step, "eval", rets.mean(), rets.std(), alpha, f"{sps:.1f}"])
+    eta = (args.total_timesteps - step) / max(sps, 1e-9)
+    print(f"{args.env_id} std {args.noise_std:g} step {step}/{args.total_timesteps}: eval "
+          f"{rets.mean():.1f} +- {rets.std():.1f} (best {p.best_return:.1f}) alpha {alpha:.3f} "
+          f"SPS {sps:.0f} ETA {eta / 60:.0f} min", flush=True)
+
+
+def main(args: Args) -> int:
+    validate(args)
+    run_dir, ckpt_path = check_run_dir(args)
     env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     check_memory(args, obs_dim, act_dim)
     ck = load_resume(args, ckpt_path) if args.resume else None
     warm = load_resume(args, Path(args.warm_start), "--warm-start") if args.warm_start else None
-
     run_dir.mkdir(parents=True, exist_ok=True)
+    rf.lock_run_dir(run_dir)
     args_file = run_dir / "args.json"
     if not args_file.exists():  # the record of what the run was started with is never rewritten
         args_file.write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
@@ -406,104 +485,48 @@ def main(args: Args) -> int:
     rng = np.random.default_rng(args.seed)
     sac = SAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim)
-    nets = sac.modules()
-    start_step, episodes, best_return = 0, 0, -np.inf
-    update_from = args.learning_starts  # the first step that updates: after the buffer holds this many
-    commands = [command_line(args, with_run_dir=True)]  # what trained the networks, a warm start's sources first
-    env.action_space.seed(args.seed)
-    obs, _ = env.reset(seed=args.seed)
-    ep_ret = 0.0
-    if warm is not None:
-        load_networks(sac, warm)
-        start_step, episodes, best_return = warm["step"], warm["episodes"], warm["best_return"]
-        update_from = start_step + args.learning_starts
-        commands = warm["commands"] + commands
-        source_best = Path(args.warm_start).parent / "best_actor.pt"
-        if source_best.exists() and not (run_dir / "best_actor.pt").exists():
-            shutil.copy2(source_best, run_dir / "best_actor.pt")  # --ship compares the best of the whole chain
-        env.action_space.seed(args.seed + episodes)
-        obs, _ = env.reset(seed=args.seed + episodes)
-        print(f"warm start from {args.warm_start} at step {start_step}: refilling the buffer for "
-              f"{args.learning_starts} policy steps")
-    if ck is not None:
-        for stale in rf.remove_stale_tmp(run_dir):
-            print(f"removed {stale.name}, left by an interrupted write")
-        load_networks(sac, ck)
-        rb.load(ck["buffer"])
-        start_step, episodes, best_return = ck["step"], ck["episodes"], ck["best_return"]
-        update_from, commands = ck.get("update_from", args.learning_starts), ck.get("commands", commands)
-        set_rng_states(rng, ck)
-        if "episode" in ck:
-            obs, ep_ret = ck["episode"]["obs"], ck["episode"]["return"]
-            set_env_state(env, ck["episode"]["env"])
-        else:  # a checkpoint without the episode in progress starts a fresh one
-            env.action_space.seed(args.seed + episodes)
-            obs, _ = env.reset(seed=args.seed + episodes)
-        rf.truncate_csv(run_dir / "progress.csv", start_step)
-        print(f"resumed {ckpt_path} at step {start_step}")
-
-    def checkpoint(step):
-        weights = {**{k: m.state_dict() for k, m in nets.items()}, "log_alpha": sac.log_alpha.detach().clone(),
-                   "step": step, "episodes": episodes, "best_return": best_return, "commands": commands,
-                   "args": dataclasses.asdict(args)}
-        rf.atomic_save({**weights, "buffer": rb.state(), "update_from": update_from,
-                        "episode": {"obs": obs.copy(), "return": ep_ret, "env": env_state(env)},
-                        **rng_states(rng)}, ckpt_path)
-        rf.atomic_save(weights, run_dir / "warm.pt")
-
+    p = start(args, sac, rb, env, rng, run_dir, ck, warm)
     log_file = open(run_dir / "progress.csv", "a", newline="")
     log = csv.writer(log_file)
     if log_file.tell() == 0:
         log.writerow(["step", "kind", "return_mean", "return_std", "alpha", "sps"])
-    t0, t0_step = time.time(), start_step
-    learn_time, learn_steps = 0.0, 0  # env steps of the learning phase and their time, for scripts/bench_speed.py
-    for global_step in range(start_step, args.total_timesteps):
+    t0, t0_step = time.time(), p.step
+    learn_time, learn_steps = 0.0, 0  # the learning phase's steps and time (bench_speed.py)
+    for global_step in range(p.step, args.total_timesteps):
         t_iter = time.perf_counter()
         # ---- act: uniform random warm-up (a warm start's policy acts from its first step), then a
         # sample from the squashed Gaussian ----
-        action = env.action_space.sample() if global_step < args.learning_starts else sac.act(obs)
+        action = env.action_space.sample() if global_step < args.learning_starts else sac.act(p.obs)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # a truncated episode's next_obs is its real final observation: bootstrap from it
-        rb.add(obs, action, reward, next_obs, float(terminated))
-        ep_ret += reward
+        rb.add(p.obs, action, reward, next_obs, float(terminated))
+        p.ep_ret += reward
         if terminated or truncated:
-            episodes += 1
-            log.writerow([global_step + 1, "train", ep_ret, 0.0, sac.alpha_value(), ""])
-            obs, _ = env.reset(seed=args.seed + episodes)
-            ep_ret = 0.0
+            p.episodes += 1
+            log.writerow([global_step + 1, "train", p.ep_ret, 0.0, sac.alpha_value(), ""])
+            p.obs, _ = env.reset(seed=args.seed + p.episodes)
+            p.ep_ret = 0.0
         else:
-            obs = next_obs
+            p.obs = next_obs
         # ---- learn ----
-        if global_step >= update_from:
+        if global_step >= p.update_from:
             sac.update(rb.sample(args.batch_size, rng), global_step)
             learn_time, learn_steps = learn_time + time.perf_counter() - t_iter, learn_steps + 1
-
         step = global_step + 1
         if step % args.eval_every == 0:
-            rets = md.evaluate_actor(sac.actor, args.env_id, args.noise_std, args.eval_episodes,
-                                     seed=PERIODIC_EVAL_SEED + step, noise_mode=args.noise_mode)
-            sps = (step - t0_step) / (time.time() - t0)
-            if rets.mean() > best_return:
-                best_return = float(rets.mean())
-                md.save_actor(sac.actor, run_dir / "best_actor.pt", {"step": step, "eval10": best_return,
-                                                                  "env_id": args.env_id, "noise_std": args.noise_std})
-            alpha = sac.alpha_value()
-            log.writerow([step, "eval", rets.mean(), rets.std(), alpha, f"{sps:.1f}"])
+            periodic_evaluation(args, sac, p, step, run_dir, log, (step - t0_step) / (time.time() - t0))
             log_file.flush()
-            eta = (args.total_timesteps - step) / max(sps, 1e-9)
-            print(f"{args.env_id} std {args.noise_std:g} step {step}/{args.total_timesteps}: eval {rets.mean():.1f}"
-                  f" +- {rets.std():.1f} (best {best_return:.1f}) alpha {alpha:.3f} SPS {sps:.0f}"
-                  f" ETA {eta / 60:.0f} min", flush=True)
         if step % args.checkpoint_every == 0:
             log_file.flush()
-            checkpoint(step)
+            save_checkpoint(args, sac, rb, env, rng, p, step, run_dir)
     log_file.close()
-    final_step = max(start_step, args.total_timesteps)
-    checkpoint(final_step)
-    (run_dir / "timing.json").write_text(json.dumps({"learning_steps": learn_steps, "learning_seconds": learn_time,
-                                                     "learning_sps": learn_steps / max(learn_time, 1e-9)}) + "\n")
+    final_step = max(p.step, args.total_timesteps)
+    save_checkpoint(args, sac, rb, env, rng, p, final_step, run_dir)
+    timing = {"learning_steps": learn_steps, "learning_seconds": learn_time,
+              "learning_sps": learn_steps / max(learn_time, 1e-9)}
+    (run_dir / "timing.json").write_text(json.dumps(timing) + "\n")
     if args.ship:
-        ship(args, run_dir, final_step, commands[:-1])
+        ship(args, run_dir, final_step, p.commands[:-1])
     return 0
 
 

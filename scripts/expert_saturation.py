@@ -23,6 +23,8 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
+import mujoco_demos as md  # noqa: E402
+from mujoco_nets import make_sac  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -37,12 +39,13 @@ class Cli:
 
 def saturation(env_id: str, seed: int, num_expert_trajs: int) -> dict:
     args = mm.resolve_defaults(mm.Args(env_id=env_id, seed=seed, num_expert_trajs=num_expert_trajs))
-    env = mm.make_env(args)
+    env = md.make_env(args.env_id, args.noise_std)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    expert = mm.load_expert(args, obs_dim, act_dim)
+    expert = mm.load_expert(args.env_id, args.noise_std, args.num_expert_trajs, args.demo_path)
     torch.manual_seed(seed)  # the same initialisation as the run: the actor is the first network built
-    sac = mm.make_sac(args, obs_dim, act_dim, env.action_space.low.astype(np.float32),
-                      env.action_space.high.astype(np.float32))
+    sac = make_sac(obs_dim, act_dim, env.action_space.low.astype(np.float32),
+                   env.action_space.high.astype(np.float32), (mm.POLICY_HIDDEN, mm.CRITIC_HIDDEN),
+                   (args.policy_lr, args.q_lr, mm.ALPHA_LR), mm.INITIAL_ALPHA, "cpu")
     with torch.no_grad():
         log_pi = sac.actor.log_prob(*sac.actor(expert["obs"]), expert["actions"]).squeeze(-1)
         d_airl = torch.sigmoid(-log_pi)  # f = 0
@@ -54,7 +57,7 @@ def saturation(env_id: str, seed: int, num_expert_trajs: int) -> dict:
 def main(cli: Cli) -> int:
     try:
         rows = [saturation(cli.env_id, s, cli.num_expert_trajs) for s in cli.seeds]
-    except mm.DemoError as e:
+    except md.DemoError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"{cli.env_id}, {cli.num_expert_trajs} demonstrations, fresh actor, f = 0")

@@ -536,12 +536,17 @@ def ship(args: Args, run_dir: Path, step: int, sources: list[str] = ()) -> bool:
     best = run_dir / "best_actor.pt"
     if not best.exists():
         raise UsageError(f"no evaluated actor in {run_dir}: train past --eval-every first")
+    name = md.expert_filename(args.env_id, args.noise_std)
+    kind = md.read_manifest().get(name, {}).get("noise_mode", args.noise_mode)
+    if (md.EXPERT_DIR / name).exists() and kind != args.noise_mode:
+        raise UsageError(f"experts/{name} is a --noise-mode {kind} expert, and the runs that read it "
+                         f"imitate that kind; a --noise-mode {args.noise_mode} expert is not shipped "
+                         f"over it (experts/ is unchanged)")
     actor, meta = md.load_actor(best)
     episodes = args.final_eval_episodes
     protocol = f"{episodes} episodes, seeds {FINAL_EVAL_SEED}..{FINAL_EVAL_SEED + episodes - 1}"
     rets = md.evaluate_actor(actor, args.env_id, args.noise_std, episodes, seed=FINAL_EVAL_SEED,
                              noise_mode=args.noise_mode)
-    name = md.expert_filename(args.env_id, args.noise_std)
     shipped = md.EXPERT_DIR / name
     if shipped.exists():
         old, _ = md.load_actor(shipped)

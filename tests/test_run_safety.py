@@ -74,3 +74,32 @@ def test_meirl_mujoco_refuses_a_nan_gradient_penalty_in_one_line():
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "--grad-penalty" in out.stderr
+
+
+def test_ship_refuses_to_replace_an_expert_of_another_noise_mode(tmp_path, monkeypatch):
+    """A shipped action-noise expert is not replaced by a state-noise one: one line, exit 2 via
+    UsageError, and experts/ keeps its bytes (the file name does not say the noise mode)."""
+    import json
+
+    import numpy as np
+
+    import mujoco_demos as md
+    import sac_expert as se
+
+    experts = tmp_path / "experts"
+    experts.mkdir()
+    monkeypatch.setattr(md, "EXPERT_DIR", experts)
+    monkeypatch.setattr(md, "MANIFEST", experts / "manifest.json")
+    actor = md.Actor(4, 1, -np.ones(1, np.float32), np.ones(1, np.float32), 8)
+    name = md.expert_filename("InvertedPendulum-v4", 0.5)
+    md.save_actor(actor, experts / name, {"noise_mode": "action"})
+    md.update_manifest(name, {"noise_mode": "action"})
+    run = tmp_path / "run"
+    run.mkdir()
+    md.save_actor(actor, run / "best_actor.pt", {"step": 1})
+    before = {p.name: p.read_bytes() for p in experts.iterdir()}
+    args = se.Args(env_id="InvertedPendulum-v4", noise_std=0.5, noise_mode="state", ship=True)
+    with pytest.raises(rf.UsageError, match="--noise-mode action expert"):
+        se.ship(args, run, 1)
+    assert {p.name: p.read_bytes() for p in experts.iterdir()} == before
+    assert json.loads((experts / "manifest.json").read_text())[name]["noise_mode"] == "action"

@@ -31,6 +31,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import atari_nets as an  # noqa: E402
 import meirl_atari as ma  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "variants"))
@@ -142,7 +143,7 @@ def main(args: Args) -> int:
     rows = [dict(measure="run", value=a.method, detail=f"{a.game} seed {a.seed}, step {ck['global_step']}")]
     if wm is not None:
         demo_dir = ma.demo_dir_of(a.demo_dir, a.game)
-        demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs)
+        demos = an.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs)
         episodes = [np.load(p)["frames"] for p in sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs]]
         rec = reconstruction(wm, demos, a, n_actions, args.windows, rng)
         rows += [dict(measure="image_nll_world_model", value=rec["image_nll"], detail=f"{args.windows} windows"),

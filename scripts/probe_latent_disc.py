@@ -37,6 +37,7 @@ import torch.nn.functional as F
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import atari_nets as an  # noqa: E402
 import meirl_atari as ma  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "variants"))
@@ -180,7 +181,7 @@ def main(args: Args) -> list[dict]:
     n_actions = int(env.action_space.n)
     env.close()
     # the run's own observation pipeline: a run trained on last-frame observations is probed against such demos
-    demos = ma.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs)
+    demos = an.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs)
     buf = ma.SequenceBuffer(a.buffer_size)
     buf.load(ck["buffer"])
     wm = ma.WorldModel(n_actions, a)

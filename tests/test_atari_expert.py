@@ -12,6 +12,7 @@ import pytest
 import torch
 from gymnasium.wrappers import TimeLimit
 
+import atari_nets as an
 import meirl_atari as ma
 from runfiles import UsageError
 from test_meirl_atari import atari_expert
@@ -36,7 +37,7 @@ def test_nothing_is_shipped_without_ship(tmp_path):
     atari_expert.main(tiny(tmp_path))
     assert not (tmp_path / "experts").exists()
     kept = tmp_path / "run" / "trajectories"
-    assert len(list(kept.glob("traj_*.npz"))) == 2 and ma.load_demos(kept, "SpaceInvaders", 6, 2).size > 2
+    assert len(list(kept.glob("traj_*.npz"))) == 2 and an.load_demos(kept, "SpaceInvaders", 6, 2).size > 2
     assert json.loads((kept / "entry.json").read_text())["num_trajectories"] == 2
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import atari_env
+import atari_nets as an
 import meirl_atari as ma
 from test_meirl_atari import one_line_error, write_demos
 
@@ -81,8 +82,8 @@ def test_demonstrations_of_another_pipeline_are_refused(tmp_path, capsys):
     unnamed = write_demos(tmp_path / "unnamed", pipeline=None)
     for d in (other, unnamed):
         with pytest.raises(ma.UsageError, match="observation pipeline"):
-            ma.load_demos(d, "SpaceInvaders", 6, 2)
-    assert ma.load_demos(write_demos(tmp_path / "ours"), "SpaceInvaders", 6, 2).size == 62
+            an.load_demos(d, "SpaceInvaders", 6, 2)
+    assert an.load_demos(write_demos(tmp_path / "ours"), "SpaceInvaders", 6, 2).size == 62
     old = other
     err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(old), "--num-expert-trajs", "2",
                                   "--run-dir", str(tmp_path / "run")])

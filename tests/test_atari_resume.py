@@ -53,7 +53,7 @@ def test_resume_refuses_changed_arguments_and_keeps_the_original_record(tmp_path
     assert (run / "checkpoint.pt").read_bytes() == before and (run / "args.json").read_text() == record
     # a longer budget is allowed, said, recorded beside args.json, which keeps the original
     assert ma.cli(base_argv(tmp_path, total_timesteps=32) + ["--resume"]) == 0
-    assert "budget extended from 24 to 32" in capsys.readouterr().out
+    assert "--total-timesteps 24 -> 32" in capsys.readouterr().err
     assert (run / "args.json").read_text() == record
     assert json.loads((run / "resumes.jsonl").read_text().splitlines()[-1])["total_timesteps"] == 32
 
@@ -72,6 +72,7 @@ def test_damaged_checkpoint_and_demonstrations_give_one_line(tmp_path, capsys):
     assert "digest" in one_line_error(capsys, base_argv(tmp_path, total_timesteps=32) + ["--resume"])
     ck.write_bytes(good)
     assert ma.cli(base_argv(tmp_path, total_timesteps=32) + ["--resume"]) == 0
+    capsys.readouterr()  # its note on stderr: the run is extended to 32 steps
     # a truncated demonstration file
     demo = tmp_path / "demos" / "traj_01.npz"
     demo.write_bytes(demo.read_bytes()[:500])

@@ -12,6 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+import atari_nets as an
 import meirl_atari as ma
 from conftest import ROOT
 
@@ -72,11 +73,11 @@ def has_grad_through(sample_fn):
 
 def test_straight_through_sample_is_one_hot_with_gradient():
     torch.manual_seed(0)
-    s = ma.straight_through_sample(torch.randn(7, 32, 32))
+    s = an.straight_through_sample(torch.randn(7, 32, 32))
     assert s.shape == (7, 32, 32)
     assert torch.allclose(s.sum(-1), torch.ones(7, 32))
     assert torch.allclose(s, s.round(), atol=1e-6)  # forward value one-hot (up to p - sg(p) rounding)
-    assert has_grad_through(ma.straight_through_sample)
+    assert has_grad_through(an.straight_through_sample)
     # planted failure: a plain one-hot sample has no gradient, and the check says so
     hard = lambda lg: F.one_hot(torch.distributions.Categorical(logits=lg).sample(), lg.shape[-1]).float()
     assert not has_grad_through(hard)
@@ -106,7 +107,7 @@ def test_rssm_shapes_and_gradients_flow_through_latents():
 
 
 def test_layernorm_gru_update_bias():
-    cell = ma.LayerNormGRUCell(3, 4)
+    cell = an.LayerNormGRUCell(3, 4)
     assert cell.update_bias == -1.0
     # with all pre-activations zero the update gate is sigmoid(-1): h' = 0.269 cand + 0.731 h
     torch.nn.init.zeros_(cell.linear.weight)
@@ -252,7 +253,7 @@ def test_shaped_reward_and_discriminator_identities():
 def test_latent_f_uses_the_rssm_prior_expectation():
     rssm = make_rssm()
     shaping = ma.LatentShaping(rssm.feature_dim, 3, 8, 1)
-    h, z = torch.randn(2, 8), ma.straight_through_sample(torch.randn(2, 4, 5)).flatten(1).detach()
+    h, z = torch.randn(2, 8), an.straight_through_sample(torch.randn(2, 4, 5)).flatten(1).detach()
     feat, a, done = torch.cat([h, z], -1), torch.tensor([0, 2]), torch.zeros(2)
     nxt = ma.prior_next_features(rssm, h, z, F.one_hot(a, 3).float(), 5)
     assert nxt.shape == (5, 2, rssm.feature_dim)
@@ -302,7 +303,7 @@ def test_sequence_buffer_wraps_around():
 
 def test_load_demos_layout(tmp_path):
     d = write_demos(tmp_path / "d", T=5, n=2)
-    buf = ma.load_demos(d, "SpaceInvaders", 6, 2)
+    buf = an.load_demos(d, "SpaceInvaders", 6, 2)
     assert buf.size == 12
     assert buf.is_first.nonzero()[0].tolist() == [0, 6]
     assert buf.is_terminal.nonzero()[0].tolist() == [5]  # only trajectory 0 ends by termination
@@ -467,7 +468,7 @@ def test_bad_input_one_line(tmp_path, capsys):
     used = tmp_path / "used"
     used.mkdir()
     (used / "eval.csv").write_text("keep\n")
-    assert "not empty" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
+    assert "already holds a run" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
                                                   "--run-dir", str(used)])
     assert (used / "eval.csv").read_text() == "keep\n"
     # planted failure: a good command passes the same helper's rc check only when it really fails
@@ -505,7 +506,7 @@ def test_expert_script_trains_ships_and_demos_load(tmp_path):
     assert man["paper_expert_return"] == [445.5, 129.0]
     weights = torch.load(out / "SpaceInvaders-v5" / "ppo_agent.pt")
     assert weights["actor.weight"].shape == (6, 256)
-    buf = ma.load_demos(out / "SpaceInvaders-v5", "SpaceInvaders", 6, 2)
+    buf = an.load_demos(out / "SpaceInvaders-v5", "SpaceInvaders", 6, 2)
     assert buf.size == sum(man["trajectory_lengths"]) + 2
     # shipped trajectories are not overwritten by a second run
     with pytest.raises(ma.UsageError, match="pass --resume"):
@@ -552,7 +553,7 @@ def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
 
 
 def test_probe_trajectory_split_holds_out_whole_demonstrations(tmp_path):
-    demos = ma.load_demos(write_demos(tmp_path / "d", n=5, T=20), "SpaceInvaders", 6, 5)
+    demos = an.load_demos(write_demos(tmp_path / "d", n=5, T=20), "SpaceInvaders", 6, 5)
     agent = ma.SequenceBuffer(30_000)
     for t in range(26_000):
         agent.add(np.full((64, 64), t % 251, np.uint8), t % 6, t % 1000 == 0, False)
@@ -594,7 +595,7 @@ def test_random_baseline_script_is_seeded_and_refuses_bad_input(tmp_path, capsys
 def test_shipped_atari_expert_matches_its_manifest(game, n_actions):
     entry = json.loads((ROOT / "experts" / "atari" / "manifest.json").read_text())[game]
     gdir = ROOT / "experts" / "atari" / f"{game}-v5"
-    buf = ma.load_demos(gdir, game, n_actions, entry["num_trajectories"])
+    buf = an.load_demos(gdir, game, n_actions, entry["num_trajectories"])
     assert buf.size == sum(entry["trajectory_lengths"]) + entry["num_trajectories"]
     returns = [float(np.load(gdir / f"traj_{i:02d}.npz")["rewards"].sum()) for i in range(entry["num_trajectories"])]
     assert returns == entry["returns"] and np.isclose(np.mean(returns), entry["return_mean"])

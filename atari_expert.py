@@ -2,7 +2,8 @@
 
     python atari_expert.py --game SpaceInvaders --cpu-budget-s 1200
     python atari_expert.py --game SpaceInvaders --cpu-budget-s 1800 --resume --ship
-    python atari_expert.py --game SpaceInvaders --record-only experts/atari/SpaceInvaders-v5/ppo_agent.pt --ship
+    python atari_expert.py --game SpaceInvaders --ship \\
+        --record-only experts/atari/SpaceInvaders-v5/ppo_agent.pt
 
 The paper's expert is Dreamer-v2 trained for 400k frames (Supplementary "Atari Experiment
 Details"). Dreamer-v2 at the paper's sizes does not train on two shared CPU cores in the time this
@@ -104,15 +105,15 @@ class Args:
     frame_stack: int = 4
     """frames stacked as the policy input"""
     life_loss_done: bool = False
-    """in training only, a lost life ends the return (CleanRL's EpisodicLifeEnv); the game itself goes on"""
+    """in training only, a lost life ends the return (CleanRL's EpisodicLifeEnv), not the game"""
     checkpoint_every: int = 20
     """full checkpoint every this many updates"""
     eval_every: int = 0
-    """every this many updates, play --eval-episodes validation games and keep the best policy (0: never)"""
+    """every this many updates, play --eval-episodes validation games; keep the best (0: never)"""
     eval_episodes: int = 3
     """validation games per periodic evaluation"""
     evaluate_policy: Literal["last", "best"] = "last"
-    """policy that plays the final episodes: the last one, or the best of the periodic evaluations"""
+    """policy that plays the final episodes: the last, or the best of the periodic evaluations"""
     num_trajectories: int = 10
     """episodes played at the end: evaluation and shipped demonstrations"""
     max_trajectory_steps: int = 10_000
@@ -137,8 +138,9 @@ class Args:
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from atari_env import OBS_PIPELINE, Game, make_env, preprocess  # noqa: E402
 from runfiles import run_cli  # noqa: E402
-from runfiles import (UsageError, atomic_save, check_resume_args, check_seed, check_writable_dir,  # noqa: E402
-                      flag_names, load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
+from runfiles import (UsageError, atomic_save, check_resume_args, check_seed,  # noqa: E402
+                      check_writable_dir, flag_names, load_checkpoint, previous_path,
+                      remove_stale_tmp, truncate_csv)
 
 
 # ---------------------------------------------------------------- network
@@ -190,8 +192,8 @@ class StackedEnv:
 
 
 def training_done(term: bool, trunc: bool, life_lost: bool, life_loss_done: bool) -> float:
-    """1.0 where GAE stops bootstrapping: game over, the step cap (rare: a truncation is treated as a
-    termination here), and with --life-loss-done a lost life, while the game itself goes on."""
+    """1.0 where GAE stops bootstrapping: game over, the step cap (rare: a truncation is treated
+    as a termination here), and with --life-loss-done a lost life, while the game itself goes on."""
     return float(term or trunc or (life_loss_done and life_lost))
 
 
@@ -200,8 +202,10 @@ def learning_rate_at(update: int, num_updates: int, lr0: float) -> float:
     return lr0 * (1.0 - (update - 1.0) / num_updates)
 
 
-# fields a resumed run may change: they do not touch the training (a longer --total-timesteps may differ too)
-RESUME_IGNORES = ("resume", "threads", "cpu_budget_s", "ship", "out_dir", "record_only", "run_dir", "evaluate_policy")
+# fields a resumed run may change: they do not touch the training (a longer --total-timesteps may
+# differ too)
+RESUME_IGNORES = ("resume", "threads", "cpu_budget_s", "ship", "out_dir", "record_only", "run_dir",
+                  "evaluate_policy")
 VALIDATION_SEED = 2_000_000  # periodic evaluations play seeds seed + this + i
 WINDOW = 20  # training games in the moving mean of the progress line
 
@@ -219,22 +223,26 @@ def load_agent(path: Path, n_actions: int, frame_stack: int) -> Agent:
     try:
         agent.load_state_dict(torch.load(path, weights_only=True))
     except Exception as e:
-        raise UsageError(f"{path} holds no {n_actions}-action policy for {frame_stack} stacked frames ({type(e).__name__})") from None
+        raise UsageError(f"{path} holds no {n_actions}-action policy for {frame_stack} stacked "
+                         f"frames ({type(e).__name__})") from None
     return agent
 
 
 # ---------------------------------------------------------------- demonstrations
-def play_trajectories(agent: Agent, args: Args, first_seed: int | None = None, n: int | None = None) -> list[dict]:
+def play_trajectories(agent: Agent, args: Args, first_seed: int | None = None,
+                      n: int | None = None) -> list[dict]:
     """Stochastic policy on `n` episodes of seeds first_seed + i (default: the final evaluation's,
     seed + 1e6 + i, --num-trajectories of them), one dict per episode. torch's RNG is seeded from
-    first_seed inside a fork, so two policies see the same draws and the caller's RNG is untouched."""
+    first_seed inside a fork, so two policies see the same draws and the caller's RNG is
+    untouched."""
     first_seed = args.seed + 1_000_000 if first_seed is None else first_seed
     trajs = []
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(first_seed)
         for i in range(args.num_trajectories if n is None else n):
             trajs.append(play_episode(agent, args, first_seed + i))
-            print(f"trajectory {i}: return {trajs[-1]['ret']:.1f}, {len(trajs[-1]['actions'])} steps", flush=True)
+            print(f"trajectory {i}: return {trajs[-1]['ret']:.1f}, "
+                  f"{len(trajs[-1]['actions'])} steps", flush=True)
     return trajs
 
 
@@ -262,10 +270,11 @@ def write_trajectories(trajs: list[dict], gdir: Path, game: str, n_actions: int)
     for i, t in enumerate(trajs):
         tmp = gdir / f"traj_{i:02d}.tmp.npz"
         np.savez_compressed(tmp, frames=t["frames"], actions=t["actions"], rewards=t["rewards"],
-                            terminated=t["terminated"], game=np.str_(game), n_actions=np.int64(n_actions),
-                            obs_pipeline=np.str_(OBS_PIPELINE))
+                            terminated=t["terminated"], game=np.str_(game),
+                            n_actions=np.int64(n_actions), obs_pipeline=np.str_(OBS_PIPELINE))
         os.replace(tmp, gdir / f"traj_{i:02d}.npz")
-    for stale in sorted(gdir.glob("traj_*.npz"))[len(trajs):]:  # a longer earlier set must not mix in
+    # a longer earlier set must not mix in
+    for stale in sorted(gdir.glob("traj_*.npz"))[len(trajs):]:
         stale.unlink()
 
 
@@ -277,7 +286,8 @@ def manifest_entry(trajs, args: Args, steps: int, cpu_s: float, cmd: str, num_up
         "agent_steps": steps,
         "frames": steps * 4,
         "train_cpu_seconds": round(cpu_s, 1),
-        "learning_rate_schedule": f"linear from {args.learning_rate:g} to 0 over {num_updates} updates",
+        "learning_rate_schedule":
+            f"linear from {args.learning_rate:g} to 0 over {num_updates} updates",
         "seed": args.seed,
         "num_trajectories": len(trajs),
         "evaluation_seeds": [args.seed + 1_000_000 + i for i in range(len(trajs))],
@@ -296,8 +306,10 @@ def manifest_entry(trajs, args: Args, steps: int, cpu_s: float, cmd: str, num_up
     }
 
 
-def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agent, run_progress: Path | None) -> bool:
-    """Replace the shipped expert if this one beats it on the same episodes; returns whether it did."""
+def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agent,
+         run_progress: Path | None) -> bool:
+    """Replace the shipped expert if this one beats it on the same episodes; returns whether it
+    did."""
     out = ROOT / args.out_dir  # an absolute out_dir replaces ROOT
     gdir = out / f"{args.game}-v5"
     manifest_path = out / "manifest.json"
@@ -305,17 +317,19 @@ def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agen
     old = manifest.get(args.game)
     if old is not None and (gdir / "ppo_agent.pt").exists():
         if old.get("observation_pipeline") == OBS_PIPELINE:
-            shipped = play_trajectories(load_agent(gdir / "ppo_agent.pt", n_actions, args.frame_stack), args)
+            old_agent = load_agent(gdir / "ppo_agent.pt", n_actions, args.frame_stack)
+            shipped = play_trajectories(old_agent, args)
             old_mean = float(np.mean([t["ret"] for t in shipped]))
             if entry["return_mean"] <= old_mean:
-                print(f"not shipped: {entry['return_mean']:.1f} does not beat the shipped expert's {old_mean:.1f} "
-                      f"on the same {len(trajs)} episodes")
+                print(f"not shipped: {entry['return_mean']:.1f} does not beat the shipped "
+                      f"expert's {old_mean:.1f} on the same {len(trajs)} episodes")
                 return False
             entry["replaced_return_same_episodes"] = old_mean
-        entry["replaces"] = {k: old[k] for k in ("agent_steps", "return_mean", "return_std", "command",
-                                                 "observation_pipeline") if k in old}
+        entry["replaces"] = {k: old[k] for k in ("agent_steps", "return_mean", "return_std",
+                                                 "command", "observation_pipeline") if k in old}
     write_trajectories(trajs, gdir, args.game, n_actions)
-    torch.save(agent.state_dict(), gdir / "ppo_agent.pt")  # the policy that played them (about 1.4 MB)
+    # the policy that played them (about 1.4 MB)
+    torch.save(agent.state_dict(), gdir / "ppo_agent.pt")
     if run_progress is not None:
         shutil.copyfile(run_progress, gdir / "train_progress.csv")
     if (gdir / "train_progress.csv").exists():
@@ -324,7 +338,8 @@ def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agen
     tmp = manifest_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, manifest_path)
-    print(f"shipped {len(trajs)} trajectories to {gdir}: return {entry['return_mean']:.1f} +- {entry['return_std']:.1f}")
+    print(f"shipped {len(trajs)} trajectories to {gdir}: return {entry['return_mean']:.1f} +- "
+          f"{entry['return_std']:.1f}")
     return True
 
 
@@ -334,23 +349,28 @@ def training_of_shipped_weights(weights: Path, args: Args) -> dict:
     out = ROOT / args.out_dir
     shipped = out / f"{args.game}-v5" / "ppo_agent.pt"
     manifest_path = out / "manifest.json"
-    unknown = dict(agent_steps=None, frames=None, train_cpu_seconds=None, learning_rate_schedule=None)
-    if not (shipped.exists() and manifest_path.exists()) or shipped.read_bytes() != weights.read_bytes():
+    unknown = dict(agent_steps=None, frames=None, train_cpu_seconds=None,
+                   learning_rate_schedule=None)
+    if (not (shipped.exists() and manifest_path.exists())
+            or shipped.read_bytes() != weights.read_bytes()):
         return unknown
     old = json.loads(manifest_path.read_text()).get(args.game, {})
     keep = ("agent_steps", "frames", "train_cpu_seconds", "learning_rate_schedule", "seed")
-    return dict(unknown, **{k: old[k] for k in keep if k in old}, training_command=old.get("training_command",
-                                                                                          old.get("command")))
+    return dict(unknown, **{k: old[k] for k in keep if k in old},
+                training_command=old.get("training_command", old.get("command")))
 
 
 # ---------------------------------------------------------------- main
 def main(args: Args) -> None:
     if args.game not in PAPER_EXPERT_RETURN:
-        raise UsageError(f"unknown game {args.game!r}; choose one of {', '.join(PAPER_EXPERT_RETURN)}")
-    if min(args.num_envs, args.num_steps, args.num_trajectories, args.max_trajectory_steps, args.total_timesteps,
-           args.update_epochs, args.num_minibatches, args.checkpoint_every, args.frame_stack, args.threads) < 1:
-        raise UsageError("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, --total-timesteps, "
-                         "--update-epochs, --num-minibatches, --checkpoint-every, --frame-stack and --threads must be >= 1")
+        raise UsageError(f"unknown game {args.game!r}; "
+                         f"choose one of {', '.join(PAPER_EXPERT_RETURN)}")
+    if min(args.num_envs, args.num_steps, args.num_trajectories, args.max_trajectory_steps,
+           args.total_timesteps, args.update_epochs, args.num_minibatches, args.checkpoint_every,
+           args.frame_stack, args.threads) < 1:
+        raise UsageError("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, "
+                         "--total-timesteps, --update-epochs, --num-minibatches, "
+                         "--checkpoint-every, --frame-stack and --threads must be >= 1")
     check_seed(args.seed)
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0 and args.cpu_budget_s > 0):
         raise UsageError("--learning-rate and --cpu-budget-s must be positive")
@@ -359,9 +379,11 @@ def main(args: Args) -> None:
     if args.eval_every < 0 or args.eval_episodes < 1:
         raise UsageError("--eval-every must be >= 0 and --eval-episodes >= 1")
     if args.evaluate_policy == "best" and (args.eval_every == 0 or args.record_only is not None):
-        raise UsageError("--evaluate-policy best needs the periodic evaluations of --eval-every N (and no --record-only)")
+        raise UsageError("--evaluate-policy best needs the periodic evaluations of --eval-every N "
+                         "(and no --record-only)")
     torch.set_num_threads(args.threads)
-    run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / f"{args.game}__seed{args.seed}"))
+    name = f"{args.game}__seed{args.seed}"
+    run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / name))
     ckpt_path = run_dir / "checkpoint.pt"
     cmd = "python atari_expert.py " + " ".join(sys.argv[1:])
     if args.record_only is not None:
@@ -374,26 +396,29 @@ def main(args: Args) -> None:
         trajs = play_trajectories(agent, args)
         write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
         entry = manifest_entry(trajs, args, 0, 0.0, cmd, 0)
-        entry.update(training_of_shipped_weights(Path(args.record_only), args), recorded_with=str(args.record_only))
+        entry.update(training_of_shipped_weights(Path(args.record_only), args),
+                     recorded_with=str(args.record_only))
         finish(trajs, entry, args, n_actions, agent, run_dir)
         return
     has_checkpoint = ckpt_path.exists() or previous_path(ckpt_path).exists()
     if args.resume and not has_checkpoint:
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
     if not args.resume and has_checkpoint:
-        raise UsageError(f"{ckpt_path} exists; pass --resume to continue it or choose another --run-dir")
+        raise UsageError(f"{ckpt_path} exists; pass --resume to continue it or choose another "
+                         "--run-dir")
     ck = None
     if args.resume:
         remove_stale_tmp(run_dir)
         ck = read_run_checkpoint(ckpt_path)
         if ck.get("obs_pipeline") != OBS_PIPELINE:
-            raise UsageError(f"{ckpt_path} was trained through another observation pipeline; start a new --run-dir")
+            raise UsageError(f"{ckpt_path} was trained through another observation pipeline; "
+                             "start a new --run-dir")
         defaults = {f.name: f.default for f in dataclasses.fields(Args)}
-        changed, _ = check_resume_args(ck.get("args", {}), dataclasses.asdict(args), ignore=RESUME_IGNORES,
-                                       defaults=defaults)
+        changed, _ = check_resume_args(ck.get("args", {}), dataclasses.asdict(args),
+                                       ignore=RESUME_IGNORES, defaults=defaults)
         if changed:
-            raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was written with; "
-                             "only a longer budget may differ")
+            raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was "
+                             "written with; only a longer budget may differ")
     run_dir.mkdir(parents=True, exist_ok=True)
     if ck is None:
         (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
@@ -409,9 +434,11 @@ def main(args: Args) -> None:
     minibatch = max(1, batch_size // args.num_minibatches)
     num_updates = max(1, args.total_timesteps // batch_size)
     global_step, update, cpu_used = 0, 0, 0.0
-    commands = [cmd]  # the start and each resume, in order: the expert's training command in the manifest
+    # the start and each resume, in order: the expert's training command in the manifest
+    commands = [cmd]
     recent: list[float] = []
-    best = dict(return_mean=float("-inf"), global_step=None, agent=None)  # the best periodic evaluation so far
+    # the best periodic evaluation so far
+    best = dict(return_mean=float("-inf"), global_step=None, agent=None)
     if ck is not None:
         agent.load_state_dict(ck["agent"])
         optimizer.load_state_dict(ck["optimizer"])
@@ -425,8 +452,9 @@ def main(args: Args) -> None:
         best = ck.get("best", best)
         commands = ck.get("commands", ["(the first command was not recorded)"]) + commands
         if args.total_timesteps != ck["args"]["total_timesteps"]:
-            print(f"resume: budget extended from {ck['args']['total_timesteps']} to {args.total_timesteps} agent steps; "
-                  f"the learning rate now decays to 0 at update {num_updates}")
+            print(f"resume: budget extended from {ck['args']['total_timesteps']} to "
+                  f"{args.total_timesteps} agent steps; the learning rate now decays to 0 at "
+                  f"update {num_updates}")
         truncate_csv(run_dir / "progress.csv", global_step)
         truncate_csv(run_dir / "evaluations.csv", global_step)
         print(f"resumed at step {global_step} (update {update}, {cpu_used:.0f} CPU s used)")
@@ -439,14 +467,16 @@ def main(args: Args) -> None:
         writer.writerow(["global_step", "cpu_s", "episode_return", "episode_length"])
 
     def checkpoint(cpu_now: float) -> None:
-        atomic_save(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), global_step=global_step,
-                         update=update, cpu_used=cpu_now, py_rng=random.getstate(), np_rng=np.random.get_state(),
+        atomic_save(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(),
+                         global_step=global_step, update=update, cpu_used=cpu_now,
+                         py_rng=random.getstate(), np_rng=np.random.get_state(),
                          torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in envs),
-                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=recent, best=best,
-                         commands=commands), ckpt_path)
+                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=recent,
+                         best=best, commands=commands), ckpt_path)
 
     # rollout storage
-    obs_buf = torch.zeros((args.num_steps, args.num_envs, args.frame_stack, 64, 64), dtype=torch.uint8)
+    obs_buf = torch.zeros((args.num_steps, args.num_envs, args.frame_stack, 64, 64),
+                          dtype=torch.uint8)
     act_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long)
     logp_buf = torch.zeros((args.num_steps, args.num_envs))
     rew_buf = torch.zeros((args.num_steps, args.num_envs))
@@ -473,7 +503,8 @@ def main(args: Args) -> None:
                 o, r, term, trunc = e.step(int(action[i]))
                 rew_buf[step, i] = float(np.sign(r))
                 if term or trunc:
-                    writer.writerow([global_step, round(time.process_time() - cpu_start, 1), e.ret, len(e.actions)])
+                    writer.writerow([global_step, round(time.process_time() - cpu_start, 1), e.ret,
+                                     len(e.actions)])
                     recent = (recent + [e.ret])[-WINDOW:]
                     o = e.reset()
                 dones.append(training_done(term, trunc, e.life_lost, args.life_loss_done))
@@ -492,7 +523,8 @@ def main(args: Args) -> None:
                 adv[t] = last
             ret = adv + val_buf
         b_obs = obs_buf.reshape(-1, args.frame_stack, 64, 64)
-        b_act, b_logp, b_adv, b_ret = act_buf.reshape(-1), logp_buf.reshape(-1), adv.reshape(-1), ret.reshape(-1)
+        b_act, b_logp = act_buf.reshape(-1), logp_buf.reshape(-1)
+        b_adv, b_ret = adv.reshape(-1), ret.reshape(-1)
         # ---- PPO update
         for _ in range(args.update_epochs):
             perm = torch.randperm(batch_size)
@@ -503,7 +535,8 @@ def main(args: Args) -> None:
                 ratio = (dist.log_prob(b_act[idx]) - b_logp[idx]).exp()
                 a = b_adv[idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)
-                pg = torch.max(-a * ratio, -a * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+                clipped = ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
+                pg = torch.max(-a * ratio, -a * clipped).mean()
                 vloss = 0.5 * ((v - b_ret[idx]) ** 2).mean()
                 loss = pg + args.vf_coef * vloss - args.ent_coef * dist.entropy().mean()
                 optimizer.zero_grad()
@@ -515,14 +548,16 @@ def main(args: Args) -> None:
         sps = (global_step - step0) / max(time.time() - t0, 1e-9)
         mean_ret = np.mean(recent) if recent else float("nan")
         if args.eval_every and update % args.eval_every == 0:
-            best = periodic_evaluation(agent, args, run_dir / "evaluations.csv", global_step, cpu_now, best)
-        # the run stops at whichever comes first: the step budget or the CPU budget, here at the CPU seconds per
-        # wall second this process has used since it started or resumed
+            best = periodic_evaluation(agent, args, run_dir / "evaluations.csv", global_step,
+                                       cpu_now, best)
+        # the run stops at whichever comes first: the step budget or the CPU budget, here at the
+        # CPU seconds per wall second this process has used since it started or resumed
         cpu_per_s = (time.process_time() - cpu_start_run) / max(time.time() - t0, 1e-9)
         eta = min((args.total_timesteps - global_step) / max(sps, 1e-9),
                   (args.cpu_budget_s - cpu_now) / max(cpu_per_s, 1e-9))
-        print(f"step {global_step}/{args.total_timesteps} upd {update} cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s "
-              f"SPS {sps:.0f} ETA {max(eta, 0) / 60:.0f} min return(last{WINDOW}) {mean_ret:.1f}", flush=True)
+        print(f"step {global_step}/{args.total_timesteps} upd {update} "
+              f"cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s SPS {sps:.0f} "
+              f"ETA {max(eta, 0) / 60:.0f} min return(last{WINDOW}) {mean_ret:.1f}", flush=True)
         if update % args.checkpoint_every == 0:
             checkpoint(cpu_now)
     cpu_total = time.process_time() - cpu_start
@@ -534,11 +569,14 @@ def main(args: Args) -> None:
     print(f"training stopped at {global_step} agent steps, {cpu_total:.0f} CPU s")
     played = dict(policy="last", global_step=global_step)
     if args.evaluate_policy == "best" and best["agent"] is None:
-        print("warning: no periodic evaluation was played; the last policy plays the episodes", file=sys.stderr)
+        print("warning: no periodic evaluation was played; the last policy plays the episodes",
+              file=sys.stderr)
     elif args.evaluate_policy == "best":
         agent.load_state_dict(best["agent"])
-        played = dict(policy="best", global_step=best["global_step"], validation_return=best["return_mean"])
-        print(f"evaluating the policy of the best periodic evaluation: {best['return_mean']:.1f} at step {best['global_step']}")
+        played = dict(policy="best", global_step=best["global_step"],
+                      validation_return=best["return_mean"])
+        print(f"evaluating the policy of the best periodic evaluation: "
+              f"{best['return_mean']:.1f} at step {best['global_step']}")
     trajs = play_trajectories(agent, args)
     write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
     entry = manifest_entry(trajs, args, global_step, cpu_total, cmd, num_updates)
@@ -547,10 +585,12 @@ def main(args: Args) -> None:
     finish(trajs, entry, args, n_actions, agent, run_dir)
 
 
-def periodic_evaluation(agent: Agent, args: Args, path: Path, global_step: int, cpu_s: float, best: dict) -> dict:
+def periodic_evaluation(agent: Agent, args: Args, path: Path, global_step: int, cpu_s: float,
+                        best: dict) -> dict:
     """Play the validation games, log them to `path`, and return `best` updated with this policy if
     it scores higher."""
-    rets = [t["ret"] for t in play_trajectories(agent, args, args.seed + VALIDATION_SEED, args.eval_episodes)]
+    played = play_trajectories(agent, args, args.seed + VALIDATION_SEED, args.eval_episodes)
+    rets = [t["ret"] for t in played]
     mean = float(np.mean(rets))
     new = not path.exists()
     with open(path, "a", newline="") as fh:
@@ -569,11 +609,12 @@ def periodic_evaluation(agent: Agent, args: Args, path: Path, global_step: int, 
 def finish(trajs, entry: dict, args: Args, n_actions: int, agent: Agent, run_dir: Path) -> None:
     """Record the evaluation beside the run's trajectories; ship when asked."""
     (run_dir / "trajectories" / "entry.json").write_text(json.dumps(entry, indent=2) + "\n")
-    print(f"evaluation: {entry['return_mean']:.1f} +- {entry['return_std']:.1f} over {len(trajs)} episodes "
-          f"(trajectories in {run_dir / 'trajectories'})")
+    print(f"evaluation: {entry['return_mean']:.1f} +- {entry['return_std']:.1f} over {len(trajs)} "
+          f"episodes (trajectories in {run_dir / 'trajectories'})")
     if args.ship:
         progress = run_dir / "progress.csv"
-        ship(trajs, entry, args, n_actions, agent, progress if args.record_only is None and progress.exists() else None)
+        ship(trajs, entry, args, n_actions, agent,
+             progress if args.record_only is None and progress.exists() else None)
     else:
         print("not shipped (pass --ship to replace the shipped expert if this one beats it)")
 

@@ -457,7 +457,7 @@ def bad_args_cases(demo, tmp_path):
         (dict(demo_path=str(other)), "holds demonstrations for InvertedDoublePendulum-v4"),
         (dict(env_id="InvertedDoublePendulum-v4", demo_path=str(demo)), "holds demonstrations for"),
         (dict(demo_path=str(nan)), "NaN or inf"),
-        (dict(num_elites=5, ensemble_size=3), r"cannot exceed|--num-elites must be in \[1, 3\]"),
+        (dict(num_elites=5, ensemble_size=3), r"--num-elites must be .*in \[1, 3\]"),
         (dict(noise_std=-0.1), "noise-std"),
         (dict(horizon=0), "horizon"),
         (dict(num_expert_trajs=5), "hold 2 trajectories"),
@@ -573,7 +573,7 @@ def test_synthetic_share_cap_is_per_task_and_a_given_value_stays(tmp_path):
     assert share == {"InvertedPendulum-v4": 0.25, "InvertedDoublePendulum-v4": 0.5, "Hopper-v4": 0.5}
     given = mm.resolve_defaults(mm.Args(env_id="InvertedPendulum-v4", max_synthetic_ratio=0.5, run_dir=str(tmp_path)))
     assert given.max_synthetic_ratio == 0.5
-    with pytest.raises(UsageError, match="--max-synthetic-ratio must be in"):
+    with pytest.raises(UsageError, match="--max-synthetic-ratio must be .*in"):
         mm.validate(mm.resolve_defaults(mm.Args(env_id="Hopper-v4", max_synthetic_ratio=1.5)))
 
 

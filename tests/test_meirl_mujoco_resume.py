@@ -95,7 +95,7 @@ def test_corrupt_checkpoint_falls_back_to_the_previous_one(reference, tmp_path, 
 
 def test_resume_refuses_a_changed_network_in_one_line(tmp_path):
     args = tiny_args(tmp_path / "run", **{**RUN, "total_timesteps": 40})
-    mm.main(args)
+    assert run_cli(args)[0] == 0  # in its own process: this one would hold the folder's lock
     rc, err = run_cli(tiny_args(tmp_path / "run", **{**RUN, "total_timesteps": 40, "critic_hidden": 32}), resume=True)
     assert rc == 2
     assert err.strip().count("\n") == 0 and "--critic-hidden" in err

@@ -1,7 +1,7 @@
 """Execute the notebooks in place so that they are committed with their outputs and plots.
 
-    python scripts/execute_notebooks.py                    # both notebooks, about a minute
-    python scripts/execute_notebooks.py theorems.ipynb
+    python scripts/execute_notebooks.py                    # every notebook, about 1.5 minutes
+    python scripts/execute_notebooks.py algorithm1.ipynb
 
 Runs each notebook top to bottom in a fresh `python3` kernel with cwd = notebooks/ and one BLAS
 thread, as tests/test_notebooks.py does, and writes it back only if every cell succeeded.

@@ -27,11 +27,12 @@ from nbclient.exceptions import CellExecutionError
 ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 CELL_TIMEOUT_S = 900  # hang guard only: wall time on a loaded machine can be many times CPU time
-TOTAL_CPU_BUDGET_S = 180  # both notebooks together: under 3 minutes on two cores
+TOTAL_CPU_BUDGET_S = 180  # the three notebooks together: under 3 minutes on two cores
+ALGORITHM1_CPU_BUDGET_S = 60  # algorithm1.ipynb alone: under a minute on one core
 # appended to the executed copy only: the kernel reports its own CPU time (all threads)
 CPU_PROBE = "import resource\n_ru = resource.getrusage(resource.RUSAGE_SELF)\nprint(f'KERNEL_CPU_S {_ru.ru_utime + _ru.ru_stime:.3f}')"
 # minimum number of inline figures each notebook must draw
-MIN_FIGURES = {"walkthrough.ipynb": 3, "theorems.ipynb": 4}
+MIN_FIGURES = {"walkthrough.ipynb": 3, "theorems.ipynb": 4, "algorithm1.ipynb": 6}
 # every result of the paper the theorems notebook checks must end in a printed, computed conclusion
 THEOREMS = ("Theorem 1", "Proposition 1", "Theorem 2", "Theorem 3")
 MAX_BYTES = 3_000_000  # executed, with figures: small enough to render when browsed
@@ -168,7 +169,21 @@ def test_walkthrough_shows_the_equilibrium_and_the_mujoco_section():
     assert "log:" in text or "no MuJoCo CSV log found" in text
 
 
-def test_both_notebooks_within_budget():
+def test_algorithm1_shows_each_step_of_one_pass_and_the_later_passes():
+    nb, _, cpu = executed("algorithm1.ipynb")
+    text = printed_text(nb)
+    for line in ("after 500 steps:", "pass 1 (t = 500)", "batch rows:", "pass 1, ", "cross-entropy",
+                 "pass 1: SAC reward", "passes 2-400 done", "after 400 passes", "deterministic policy"):
+        assert line in text, f"algorithm1.ipynb no longer prints {line!r}"
+    # the notebook calls the teaching file's steps, not copies of them
+    source = "".join(c.source for c in nb.cells if c.cell_type == "code")
+    for step in ("interact", "update_model", "synthetic_rollouts", "sample_batches", "discriminator_inputs",
+                 "update_discriminator", "learned_reward", "update_sac"):
+        assert f"mm.{step}(" in source and f"def {step}(" not in source
+    assert cpu < ALGORITHM1_CPU_BUDGET_S, f"algorithm1.ipynb used {cpu:.0f} s CPU, budget {ALGORITHM1_CPU_BUDGET_S} s"
+
+
+def test_notebooks_within_budget():
     runs = [executed(name) for name in sorted(MIN_FIGURES)]
     cpu, wall = sum(r[2] for r in runs), sum(r[1] for r in runs)
     assert cpu < TOTAL_CPU_BUDGET_S, f"notebooks used {cpu:.0f} s CPU ({wall:.0f} s wall), budget {TOTAL_CPU_BUDGET_S} s"

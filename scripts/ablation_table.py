@@ -2,9 +2,9 @@
 
     python scripts/ablation_table.py            # reads results/mujoco/estimator_ablation/*.csv, prints markdown
 
-Each CSV is the eval.csv of one `python variants/mujoco_variants.py --env-id InvertedPendulum-v4 --seed 0
---reward-shaping none --no-model-rollouts --model-action-ratio 0 ...` run with the flags listed in RUNS
-(copied from runs/ablate/).
+Each CSV is the eval.csv of one `python variants/mujoco_variants.py --env-id InvertedPendulum-v4
+--seed 0 --reward-shaping none --no-model-rollouts --model-action-ratio 0 ...` run with the flags
+listed in RUNS (copied from runs/ablate/).
 """
 
 from __future__ import annotations

@@ -137,7 +137,8 @@ def train(b: Bench) -> None:
                 if not resume and d.exists():
                     print(f"skip {d}: exists without a checkpoint (remove it to rerun)", flush=True)
                     continue
-                cmd = [sys.executable, str(ROOT / trainer(method)), "--env-id", env_id, "--seed", str(seed),
+                cmd = [sys.executable, str(ROOT / trainer(method)), "--env-id", env_id,
+                       "--seed", str(seed),
                        "--noise-std", str(b.noise_std), "--num-expert-trajs", str(b.num_expert_trajs),
                        "--total-timesteps", str(total), "--eval-episodes", str(b.eval_episodes),
                        "--checkpoint-every", "1000" if env_id != "Hopper-v4" else "10000",

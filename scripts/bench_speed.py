@@ -14,8 +14,9 @@ outside it; the warm-up's own time is reported on its own line. Two plain-SAC ba
 The ME-IRL, DAC and small-SAC variants run variants/mujoco_variants.py (meirl_mujoco.py's loop with
 the variant flags). `--baseline-commit` times that engine (where the commit has one, else the
 commit's meirl_mujoco.py, which held those flags) and sac_expert.py as they were at that commit,
-from a temporary git worktree, in the same process, each with the commit's own project modules. Demonstrations come from a randomly initialised actor
-(speed does not depend on their quality). Writes results/mujoco/speed/bench_speed.{csv,md} (or --out).
+from a temporary git worktree, in the same process, each with the commit's own project modules.
+Demonstrations come from a randomly initialised actor (speed does not depend on their quality).
+Writes results/mujoco/speed/bench_speed.{csv,md} (or --out).
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ VARIANTS = {
     "plain SAC (sac_expert.py --compile)": ("sac_expert", {"compile": True}),
     SMALL_BASELINE: ("engine", {"plain_sac": True}),
     SMALL_SAC: ("engine", {"plain_sac": True}),
-    "plain SAC (meirl_mujoco --plain-sac --compile)": ("engine", {"plain_sac": True, "compile": True}),
+    "plain SAC (meirl_mujoco --plain-sac --compile)": ("engine", {"plain_sac": True,
+                                                                   "compile": True}),
     BASELINE: ("engine", {}),
     "ME-IRL (paper settings)": ("engine", {}),
     "ME-IRL --compile": ("engine", {"compile": True}),
@@ -89,7 +91,7 @@ class Bench:
     variants: tuple[str, ...] = DEFAULT_VARIANTS
     """which variants to run (names as in VARIANTS)"""
     baseline_commit: str | None = None
-    """git commit whose MuJoCo engine and sac_expert.py are the baseline variants (a temporary worktree)"""
+    """git commit whose MuJoCo engine and sac_expert.py are the baseline variants (a worktree)"""
     machine_note: str = "2-core machine"
     """free text about the machine's load, written under the table"""
     out: str = "results/mujoco/speed/bench_speed"

@@ -3,9 +3,9 @@
     python scripts/component_table.py           # reads results/mujoco/components/*.csv, prints markdown
 
 Which of ME-IRL's three uses of the model makes it worse than DAC on the stochastic pendulums? Each CSV
-is the eval.csv of one `python variants/mujoco_variants.py --env-id <env> --seed 0 --noise-std 0.5` run with the flags
-in RUNS (copied from runs/ablation/ and runs/probe/; the bench_learning.py method names are given where a
-run came from `scripts/bench_learning.py --methods ...`).
+is the eval.csv of one `python variants/mujoco_variants.py --env-id <env> --seed 0 --noise-std 0.5`
+run with the flags in RUNS (copied from runs/ablation/ and runs/probe/; the bench_learning.py
+method names are given where a run came from `scripts/bench_learning.py --methods ...`).
 """
 
 from __future__ import annotations

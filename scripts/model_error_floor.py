@@ -97,7 +97,8 @@ def elite_predictions(ck: dict, obs: np.ndarray, act: np.ndarray):
     """The elites' predicted mean of s' and variance of s' - s: [elites, rows, obs] each."""
     a = ck["args"]
     hidden = a.get("model_hidden", mm.MODEL_HIDDEN)  # a flag of the engine only
-    model = GaussianEnsemble(a["ensemble_size"], obs.shape[1], act.shape[1], hidden, a["num_elites"])
+    model = GaussianEnsemble(a["ensemble_size"], obs.shape[1], act.shape[1], hidden,
+                             a["num_elites"])
     model.load_state_dict(ck["model"])
     elites = model.elites
     o = torch.as_tensor(obs, dtype=torch.float32)[None].expand(len(elites), -1, -1)

@@ -242,8 +242,8 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
 def dac_flags(python: str) -> tuple[str, ...]:
     """The engine's own DAC (--method dac) where it has one, else the DAC reading of its flags."""
     try:
-        out = subprocess.run([python, str(ROOT / MUJOCO_TRAINER), "--help"], capture_output=True, text=True,
-                             timeout=120, env={**os.environ, "COLUMNS": "200"}).stdout
+        out = subprocess.run([python, str(ROOT / MUJOCO_TRAINER), "--help"], capture_output=True,
+                             text=True, timeout=120, env={**os.environ, "COLUMNS": "200"}).stdout
     except (OSError, subprocess.TimeoutExpired):
         out = ""
     return ("--method", "dac") if "--method " in out or "--method {" in out else DAC_AS_FLAGS
@@ -768,7 +768,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
     p.add_argument("--engine", choices=("ray", "processes"), default="ray",
                    help="ray, or a local process pool (concurrent.futures)")
-    p.add_argument("--run-args", default="", help="extra flags for every MuJoCo learner run (quoted)")
+    p.add_argument("--run-args", default="",
+                   help="extra flags for every MuJoCo learner run (quoted)")
     p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"), help="meirl_atari --preset")
     p.add_argument("--atari-args", default="", help="extra flags for every meirl_atari.py run (quoted)")
     p.add_argument("--imitation-python", default=str(ROOT / ".venv-imitation" / "bin" / "python"),

@@ -1,13 +1,14 @@
 """Where one ME-IRL environment step spends its time: wall-clock per call of each of Algorithm 1's step
-functions, over a short Hopper-v4 run of variants/mujoco_variants.py (meirl_mujoco.py's loop with the
-variant flags) at the paper's settings (1 torch thread).
+functions, over a short Hopper-v4 run of variants/mujoco_variants.py (meirl_mujoco.py's loop with
+the variant flags) at the paper's settings (1 torch thread).
 
     python scripts/step_breakdown.py                      # 300 pre-training + 500 training steps
     python scripts/step_breakdown.py --model-bf16 --rollout-every 10
     python scripts/step_breakdown.py --torch-profile 15  # and torch.profiler's 15 most costly operators
 
-`--torch-profile N` is the script's own flag; every other flag is a variants/mujoco_variants.py flag. Demonstrations
-come from a randomly initialised actor (speed does not depend on their quality).
+`--torch-profile N` is the script's own flag; every other flag is a variants/mujoco_variants.py
+flag. Demonstrations come from a randomly initialised actor (speed does not depend on their
+quality).
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def main(argv: list[str]) -> int:
     try:
         return timed_run(argv, ns, timed, calls)
     finally:
-        for name, fn in originals.items():  # the modules as they were, for whoever imports them next
+        for name, fn in originals.items():  # the modules as they were, for whoever imports next
             setattr(homes[name], name, fn)
 
 
@@ -84,7 +85,8 @@ def timed_run(argv, ns, timed, calls) -> int:
         setattr(module, name, wrapper)  # main() looks its step functions up at call time
     with tempfile.TemporaryDirectory() as tmp:
         demo = bench_speed.random_actor_demos("Hopper-v4", Path(tmp))
-        defaults = vm.Args(env_id="Hopper-v4", demo_path=str(demo), total_timesteps=800, starting_step=300,
+        defaults = vm.Args(env_id="Hopper-v4", demo_path=str(demo), total_timesteps=800,
+                           starting_step=300,
                            eval_every=10**9, eval_episodes=1, log_every=10**9, checkpoint_every=10**9,
                            run_dir=str(Path(tmp) / "run"))
         try:

@@ -4,10 +4,10 @@
 
 For each run folder (a meirl_mujoco.py or variants/mujoco_variants.py run with checkpoint.pt),
 prints one row: the share of the synthetic next states stored in D_gen that leave the box of the
-real ones in D_env (each coordinate's [min, max], widened by --margin of its width on both
-sides), the coordinates that leave it most often, and the largest |s| of each buffer. A model whose rollouts compound their errors shows up as a
-share near 1 and synthetic states far larger than any real one; synthetic states outside the data
-carry a reward and a critic value that nothing trained on.
+real ones in D_env (each coordinate's [min, max], widened by --margin of its width on both sides),
+the coordinates that leave it most often, and the largest |s| of each buffer. A model whose rollouts
+compound their errors shows up as a share near 1 and synthetic states far larger than any real one;
+synthetic states outside the data carry a reward and a critic value that nothing trained on.
 """
 
 from __future__ import annotations

@@ -85,6 +85,6 @@ def test_demonstrations_of_another_pipeline_are_refused(tmp_path, capsys):
             an.load_demos(d, "SpaceInvaders", 6, 2)
     assert an.load_demos(write_demos(tmp_path / "ours"), "SpaceInvaders", 6, 2).size == 62
     old = other
-    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(old), "--num-expert-trajs", "2",
-                                  "--run-dir", str(tmp_path / "run")])
+    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(old),
+                                  "--num-expert-trajs", "2", "--run-dir", str(tmp_path / "run")])
     assert "observation pipeline" in err and not (tmp_path / "run").exists()

@@ -382,14 +382,6 @@ def read_run_checkpoint(path: Path, device) -> dict:
     return ck
 
 
-def upgraded(ck: dict) -> dict:
-    """A checkpoint written before runfiles.save_state, with its RNG states under today's keys."""
-    if "py_rng" not in ck:
-        return ck
-    return dict(ck, np_rng=ck["rng"].bit_generator.state, numpy_global=ck["np_rng"],
-                python=ck["py_rng"])
-
-
 def eta_text(step: int, total: int, learn_step0, learn_t0, now: float | None = None) -> str:
     """The time left at the wall-clock rate since the first update; none before it."""
     if learn_step0 is None or step <= learn_step0:
@@ -453,7 +445,7 @@ class Run:
         self.modules, self.make_player = modules, make_player
         if resumed:
             try:
-                restore_state(upgraded(ck), modules, dict(buffer=self.buffer), self.rng)
+                restore_state(ck, modules, dict(buffer=self.buffer), self.rng)
             except (KeyError, RuntimeError, ValueError, TypeError) as e:
                 raise UsageError(f"{self.ckpt_path} does not fit this run "
                                  f"({type(e).__name__}); start a new --run-dir") from None

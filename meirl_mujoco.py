@@ -587,6 +587,7 @@ def start_or_resume(ck, args: Args, net: Learners, rb, gen, env, rng, run_dir, d
         (run_dir / "run_info.json").write_text(info + "\n")
         obs, _ = env.reset(seed=training_episode_seed(args.seed, 0))
         return RunState(0, Episode(obs), last=last)
+    env.reset(seed=training_episode_seed(args.seed, 0))  # gymnasium steps only after a reset
     restore_state(ck, net.modules(), {"rb": rb, "gen": gen}, rng)
     with torch.no_grad():
         net.sac.log_alpha.copy_(ck["log_alpha"])

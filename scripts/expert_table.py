@@ -1,8 +1,8 @@
 """Markdown tables of the shipped experts (experts/manifest.json, experts/atari/manifest.json) next to the
 paper's Expert column.
 
-    python scripts/expert_table.py                  # prints the tables that README.md shows
-    python scripts/expert_table.py --write README.md  # rewrites the README's block between its markers
+    python scripts/expert_table.py                  # prints the tables results/README.md shows
+    python scripts/expert_table.py --write results/README.md  # rewrites its block between markers
 
 The paper's stochastic expert returns differ with the number of demonstrations (they are the
 returns of the sampled trajectories); the table shows the 10-trajectory row for std 0.5 and the

@@ -7,7 +7,7 @@
 
 The rows come from results/paper/results.csv (the model-capacity ablation, which the paper gives as a
 figure only, from CAPACITY below). Every (row, seed) is one run of variants/mujoco_variants.py (the
-engine with meirl_mujoco.py's ME-IRL and its baselines and ablations as flags), meirl_atari.py or
+engine with meirl_mujoco.py's ME-IRL and its baselines and ablations as flags), variants/atari_variants.py or
 scripts/imitation_baselines.py (GAIL, AIRL) in its own process, launched by a Ray task holding one
 CPU. Rerunning the same command skips finished runs, resumes unfinished ones from their checkpoints,
 and reports failed ones with the last line of their log; the sweep goes on past a failure.
@@ -210,7 +210,8 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
             seen.add(str(run_dir))
             demo = None
             if row.kind == "atari":
-                argv = (python, "meirl_atari.py", "--game", short_env(row.env_id).removesuffix("-v5"),
+                argv = (python, "variants/atari_variants.py", "--game",
+                        short_env(row.env_id).removesuffix("-v5"),
                         "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed", str(seed),
                         "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps),
                         "--run-dir", in_repo(run_dir), *atari_args)
@@ -771,7 +772,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--run-args", default="",
                    help="extra flags for every MuJoCo learner run (quoted)")
     p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"), help="meirl_atari --preset")
-    p.add_argument("--atari-args", default="", help="extra flags for every meirl_atari.py run (quoted)")
+    p.add_argument("--atari-args", default="",
+                   help="extra flags for every variants/atari_variants.py run (quoted)")
     p.add_argument("--imitation-python", default=str(ROOT / ".venv-imitation" / "bin" / "python"),
                    help="python of the imitation venv (GAIL, AIRL)")
     p.add_argument("--progress-every", type=float, default=60.0, help="seconds between progress lines")

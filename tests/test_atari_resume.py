@@ -98,22 +98,6 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     assert not list(run.glob("*.tmp"))
 
 
-def test_a_checkpoint_of_the_older_format_resumes(tmp_path):
-    """Checkpoints written before runfiles.save_state kept the RNGs under py_rng, np_rng (numpy's
-    global state) and rng (the Generator itself); they resume as today's do."""
-    from runfiles import atomic_save
-
-    run = tmp_path / "run"
-    assert ma.cli(base_argv(tmp_path, total_timesteps=24)) == 0
-    ck = torch.load(run / "checkpoint.pt", weights_only=False)
-    rng = np.random.default_rng()
-    rng.bit_generator.state = ck.pop("np_rng")
-    old = dict(ck, rng=rng, np_rng=ck.pop("numpy_global"), py_rng=ck.pop("python"))
-    atomic_save(old, run / "checkpoint.pt")
-    assert ma.cli(base_argv(tmp_path, total_timesteps=32) + ["--resume"]) == 0
-    assert steps_of(run / "eval.csv") == [16, 24, 32]
-
-
 def test_an_meirl_run_started_at_soft_logit_resumes_only_when_soft_logit_is_named(tmp_path, capsys):
     run = tmp_path / "run"
     assert av.cli(base_argv(tmp_path, total_timesteps=24, policy_reward="soft-logit")) == 0

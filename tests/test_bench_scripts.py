@@ -182,8 +182,8 @@ def test_atari_per_method_default_tables_rebuild_and_match_the_readme(tmp_path):
     for name in ("run_summary.csv", "seed_table.csv"):
         assert (tmp_path / name).read_text() == (study / name).read_text(), name
     table = {r["method"]: r for r in csv.DictReader(open(study / "seed_table.csv"))}
-    readme = (ROOT / "README.md").read_text()
-    for method, r in table.items():  # the README's Atari row of each method holds the table's figures
+    readme = (ROOT / "results" / "README.md").read_text()
+    for method, r in table.items():  # results/README.md's Atari row of each method holds the table's figures
         row = next(line for line in readme.splitlines() if line.startswith(f"| {method} (") and "| 1-8 |" in line)
         for key in ("last", "greedy_last", "best_at_5_games"):
             assert f"{r[key + '_mean']} +- {r[key + '_std_over_runs']}" in row, (method, key)
@@ -204,9 +204,9 @@ def test_expert_table_has_the_paper_column_from_the_repository(capsys):
 def test_readme_expert_table_is_the_scripts_output(tmp_path):
     import expert_table
 
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "results" / "README.md").read_text()
     block = readme.split(expert_table.BEGIN)[1].split(expert_table.END)[0]
-    assert block == "\n" + expert_table.tables()  # rebuild: python scripts/expert_table.py --write README.md
+    assert block == "\n" + expert_table.tables()  # rebuild: python scripts/expert_table.py --write results/README.md
     doc = tmp_path / "doc.md"
     doc.write_text(f"intro\n{expert_table.BEGIN}\nstale\n{expert_table.END}\nafter\n")
     expert_table.main(["--write", str(doc)])

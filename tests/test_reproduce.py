@@ -125,14 +125,15 @@ def test_extra_flags_go_to_their_own_trainer_only(tmp_path):
 
 
 def test_every_trainer_command_parses_under_its_trainers_own_arguments(tmp_path):
-    """The commands reproduce.py writes must be accepted by the MuJoCo engine's and meirl_atari.py's parsers
+    """The commands reproduce.py writes must be accepted by the MuJoCo and Atari engines' parsers
     (a renamed trainer flag left in reproduce.py fails here, not an hour into a sweep)."""
     sys.path.insert(0, str(ROOT))
     import meirl_atari
+    import variants.atari_variants as va
     import variants.mujoco_variants as vm
     from runfiles import UsageError, parse_cli
 
-    trainers = {"mujoco_variants.py": vm.Args, "meirl_atari.py": meirl_atari.Args}
+    trainers = {"mujoco_variants.py": vm.Args, "atari_variants.py": va.Args}
     runs = runs_for("stochastic_main", tmp_path, envs=["Hopper-v4"], methods=["Ours", "DAC"], n=[10])
     runs += runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))
     checked = 0

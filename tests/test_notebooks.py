@@ -82,6 +82,8 @@ def stale_cells(committed, fresh) -> list:
         old, new = cell_text(c), cell_text(f)
         if NUMBER.sub("#", old) != NUMBER.sub("#", new):
             stale.append(f"cell {i}: printed text differs: {old[:80]!r} vs {new[:80]!r}")
+        elif "cpu-dependent" in c.metadata.get("tags", []):
+            continue  # hundreds of float32 training steps: their numbers differ between CPUs
         elif bad := differing_numbers(old, new):
             stale.append(f"cell {i}: numbers differ (committed, fresh): {bad[:5]}")
     return stale
@@ -215,6 +217,19 @@ def test_planted_stale_outputs_are_flagged():
     held = notebook("thm1 claim 18 0.0007815 holds\n", "ratio 0.0007815\n", "thm1 claim 18 0.45 holds\n")
     assert [s[:6] for s in stale_cells(held, notebook("thm1 claim 18 0.0007653 holds\n", "ratio 0.0007653\n",
                                                       "thm1 claim 18 0.40 holds\n"))] == ["cell 1", "cell 2"]
+
+
+def test_a_cpu_dependent_cell_is_held_to_its_text_not_its_numbers():
+    """Planted contrast: a tagged cell may print other numbers, not other words; untagged, it may
+    not print other numbers either."""
+    def nb(text, tags):
+        cell = nbformat.v4.new_code_cell("x", outputs=[nbformat.v4.new_output(
+            "stream", name="stdout", text=text)], metadata={"tags": tags})
+        return nbformat.v4.new_notebook(cells=[cell])
+
+    assert stale_cells(nb("return 19.0\n", ["cpu-dependent"]), nb("return 23.0\n", [])) == []
+    assert stale_cells(nb("return 19.0\n", ["cpu-dependent"]), nb("score 23.0\n", [])) != []
+    assert stale_cells(nb("return 19.0\n", []), nb("return 23.0\n", [])) != []
 
 
 def test_planted_unexecuted_cell_is_flagged():

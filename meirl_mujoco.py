@@ -1,6 +1,4 @@
-"""Model-Enhanced IRL (ME-IRL) for continuous control, CleanRL-style, one file.
-
-Read it next to Algorithm 1 of the paper (appendix "Algorithmic Framework"):
+"""Model-Enhanced IRL (ME-IRL) for continuous control, CleanRL-style; read it beside Algorithm 1:
 
     python meirl_mujoco.py --env-id Hopper-v4            # ME-IRL on stochastic Hopper
     python meirl_mujoco.py --env-id Hopper-v4 --resume   # continue an interrupted run
@@ -101,14 +99,9 @@ RESUME_IGNORES = ("resume", "checkpoint_every", "run_dir", "final_eval_episodes"
 def resolve_defaults(args: Args, name: str = "transition-aware") -> Args:
     """Fill the paper's per-task defaults (Implementation Details, hyper-parameter table)."""
     check_env_id(args.env_id)
-    small = args.env_id in PENDULUMS
-    fill = {}
-    if args.total_timesteps is None:
-        fill["total_timesteps"] = 100_000 if small else 1_000_000
-    if args.starting_step is None:
-        fill["starting_step"] = 1_000 if small else 10_000
-    if args.eval_every is None:
-        fill["eval_every"] = 1_000 if small else 10_000
+    per_task = (100_000, 1_000, 1_000) if args.env_id in PENDULUMS else (1_000_000, 10_000, 10_000)
+    fill = {k: v for k, v in zip(("total_timesteps", "starting_step", "eval_every"), per_task)
+            if getattr(args, k) is None}
     if args.max_synthetic_ratio is None:  # docs/mujoco_learning.md, hypothesis 16
         fill["max_synthetic_ratio"] = 0.25 if args.env_id == "InvertedPendulum-v4" else 0.5
     if args.run_dir is None:
@@ -253,30 +246,20 @@ def model_next_states(model, is_terminal, obs, act, num_samples):
     return torch.nan_to_num(s2, nan=0.0, posinf=0.0, neginf=0.0), term
 
 
-def interpolates(x, eps, n_expert):
-    """eps x_expert + (1 - eps) x_policy, the rows the gradient penalty is taken at."""
-    return (eps * x[:n_expert] + (1 - eps) * x[n_expert:]).requires_grad_(True)
-
-
-def unit_norm_penalty(grads):
-    """(|grad| - 1)^2 over the concatenated input gradients, averaged over rows."""
-    return ((torch.cat(grads, -1).norm(dim=-1) - 1.0) ** 2).mean()
-
-
 def gradient_penalty(shaped: ShapedReward, obs, act, n_expert):
     """DAC-style (|grad_x g(x)| - 1)^2 on expert/policy interpolates, g = R - phi (the part of f
     that depends on (s, a) directly; the model term is left out to keep it cheap)."""
     eps = torch.rand(n_expert, 1, device=obs.device)
-    x_r = interpolates(shaped.reward_input(obs, act), eps, n_expert)
+    x_r = shaped.reward_input(obs, act)
+    x_r = (eps * x_r[:n_expert] + (1 - eps) * x_r[n_expert:]).requires_grad_(True)
     g = shaped.reward_net(x_r).sum()
-    x_p = interpolates(shaped.norm(obs), eps, n_expert)
+    x_p = shaped.norm(obs)
+    x_p = (eps * x_p[:n_expert] + (1 - eps) * x_p[n_expert:]).requires_grad_(True)
     g = g - shaped.potential_net(x_p).sum()
-    return unit_norm_penalty(torch.autograd.grad(g, [x_r, x_p], create_graph=True))
+    grads = torch.autograd.grad(g, [x_r, x_p], create_graph=True)
+    return ((torch.cat(grads, -1).norm(dim=-1) - 1.0) ** 2).mean()
 
 
-# ----------------------------------------------------------------------------------------------
-# The learners' state
-# ----------------------------------------------------------------------------------------------
 def make_disc_opt(shaped: ShapedReward, lr: float, absorbing_lr: float | None = ABSORBING_LR):
     """Adam over R and phi, and the absorbing logit in its own group: one scalar, which Adam moves
     by about its learning rate per step, so its rate is raised without touching R and phi."""

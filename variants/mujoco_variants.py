@@ -267,9 +267,10 @@ def gradient_penalty(shaped: VariantReward, obs, act, n_expert):
     if shaped.use_phi:
         return mm.gradient_penalty(shaped, obs, act, n_expert)
     eps = torch.rand(n_expert, 1, device=obs.device)
-    x_r = mm.interpolates(shaped.reward_input(obs, act), eps, n_expert)
-    g = shaped.reward_net(x_r).sum()
-    return mm.unit_norm_penalty(torch.autograd.grad(g, [x_r], create_graph=True))
+    x_r = shaped.reward_input(obs, act)
+    x_r = (eps * x_r[:n_expert] + (1 - eps) * x_r[n_expert:]).requires_grad_(True)
+    (grad,) = torch.autograd.grad(shaped.reward_net(x_r).sum(), [x_r], create_graph=True)
+    return ((grad.norm(dim=-1) - 1.0) ** 2).mean()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -456,6 +456,18 @@ REQUIRED = {"observations": 2, "actions": 2, "next_observations": 2, "rewards": 
             "truncated": 1, "episode_starts": 1, "episode_returns": 1}
 
 
+def check_episodes_of(name: str, data: dict, meta, n: int) -> None:
+    """The episode structure a demonstration file claims: starts that begin at row 0 and rise
+    within the file, finite returns (one per episode), and a metadata record that is a dict."""
+    if not isinstance(meta, dict):
+        raise DemoError(f"{name}: its meta record is a {type(meta).__name__}, not a dict")
+    starts, returns = data["episode_starts"], data["episode_returns"]
+    if len(starts) == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= n:
+        raise DemoError(f"{name}: episode_starts must rise from 0 within its {n} rows")
+    if len(returns) != len(starts) or not np.all(np.isfinite(returns)):
+        raise DemoError(f"{name}: episode_returns must be one finite number per episode")
+
+
 def load_demos(path, env_id: str | None = None, noise_std: float | None = None,
                obs_dim: int | None = None, act_dim: int | None = None) -> dict:
     """Load a demonstration file and check it against what the caller expects; one-line DemoError."""
@@ -485,6 +497,7 @@ def load_demos(path, env_id: str | None = None, noise_std: float | None = None,
             raise DemoError(f"{path.name}: {k} has dtype {data[k].dtype}, expected float")
         if not np.all(np.isfinite(data[k])):
             raise DemoError(f"{path.name}: {k} contains NaN or inf")
+    check_episodes_of(path.name, data, meta, n)
     if env_id is not None and meta.get("env_id") != env_id:
         raise DemoError(f"{path.name} holds demonstrations for {meta.get('env_id')}, not {env_id}")
     if noise_std is not None and not np.isclose(meta.get("noise_std", -1), noise_std):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import errno
 import hashlib
 import math
 import os
@@ -480,6 +481,12 @@ def run_cli(main, cls, argv: list[str] | None = None) -> int:
         print("interrupted: the run continues from its last checkpoint with the same command and "
               "--resume", file=sys.stderr)
         return 130
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        print(f"error: the disk is full ({e.filename or 'writing the run'}); free space, then the "
+              f"same command with --resume continues from the last checkpoint", file=sys.stderr)
+        return 1
     return result if isinstance(result, int) else 0
 
 

@@ -426,6 +426,8 @@ def check_run_dir(args: Args) -> tuple[Path, Path]:
     has_ckpt = ckpt_path.exists() or rf.previous_path(ckpt_path).exists()
     if has_ckpt and not args.resume:
         raise UsageError(f"{ckpt_path} exists: pass --resume to continue it or choose another --run-dir")
+    if not args.resume and run_dir.is_dir() and any(run_dir.iterdir()):
+        raise UsageError(f"{run_dir} already holds another run's files; choose another --run-dir")
     if args.resume and not has_ckpt:
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
     if args.warm_start and not Path(args.warm_start).is_file():

@@ -103,3 +103,75 @@ def test_ship_refuses_to_replace_an_expert_of_another_noise_mode(tmp_path, monke
         se.ship(args, run, 1)
     assert {p.name: p.read_bytes() for p in experts.iterdir()} == before
     assert json.loads((experts / "manifest.json").read_text())[name]["noise_mode"] == "action"
+
+
+def test_a_full_disk_is_one_line_with_how_to_continue(capsys):
+    import errno
+
+    def main(args):
+        raise OSError(errno.ENOSPC, "No space left on device", "checkpoint.pt")
+
+    assert rf.run_cli(main, A, []) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "disk is full" in err[0] and "--resume" in err[0]
+
+
+def test_other_os_errors_are_not_called_a_full_disk():
+    """Planted contrast: a permission error still raises."""
+    def main(args):
+        raise PermissionError(13, "denied")
+
+    with pytest.raises(PermissionError):
+        rf.run_cli(main, A, [])
+
+
+def test_sac_expert_refuses_a_folder_that_holds_another_runs_files(tmp_path):
+    import sac_expert as se
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "args.json").write_text("{}\n")
+    (run / "progress.csv").write_text("step\n")
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    with pytest.raises(rf.UsageError, match="already holds another run"):
+        se.main(se.Args(env_id="InvertedPendulum-v4", run_dir=str(run)))
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
+def planted_demo(tmp_path, **change):
+    import numpy as np
+
+    src = ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz"
+    with np.load(src, allow_pickle=False) as f:
+        data = {k: f[k] for k in f.files}
+    data.update(change)
+    path = tmp_path / "lie.npz"
+    np.savez(path, **data)
+    return path
+
+
+@pytest.mark.parametrize("lie, match", [
+    ("nan_return", "episode_returns must be one finite number"),
+    ("bad_starts", "episode_starts must rise from 0"),
+    ("meta_list", "meta record is a list"),
+])
+def test_demonstrations_that_lie_are_refused_in_one_line(tmp_path, lie, match):
+    import numpy as np
+
+    import mujoco_demos as md
+
+    with np.load(ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz") as f:
+        returns, starts = f["episode_returns"].copy(), f["episode_starts"].copy()
+    change = {"nan_return": {"episode_returns": np.where(np.arange(len(returns)) == 0, np.nan,
+                                                         returns)},
+              "bad_starts": {"episode_starts": starts[::-1].copy()},
+              "meta_list": {"meta": np.array("[1, 2]")}}[lie]
+    with pytest.raises(md.DemoError, match=match):
+        md.load_demos(planted_demo(tmp_path, **change))
+
+
+def test_the_honest_demonstrations_load():
+    """Planted contrast for the lies above: the unchanged file loads."""
+    import mujoco_demos as md
+
+    md.load_demos(ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz")

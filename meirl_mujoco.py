@@ -40,8 +40,8 @@ from mujoco_demos import make_env as make_noisy_env
 from mujoco_nets import (SAC, Actor, GaussianEnsemble, Normaliser, ReplayBuffer, actor_loss,
                          critic_loss, make_sac, mlp, real_split, refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_range,
-                      check_seed, lock_run_dir, open_run, restore_state, run_cli, run_info,
-                      save_state)
+                      check_seed, done_line, hours_minutes, lock_run_dir, open_run, restore_state,
+                      run_cli, run_info, save_state)
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 
@@ -442,14 +442,16 @@ def main(args: Args) -> dict:
     validate(args)
     run_dir, ckpt_path, ck = open_run(args, RESUME_IGNORES)
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
-    seeded(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     env, eval_env = (make_noisy_env(args.env_id, args.noise_std, NOISE_MODE) for _ in range(2))
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     device = run_device(args)
     expert = load_expert(args.env_id, args.noise_std, args.num_expert_trajs, args.demo_path)
     expert = {k: v.to(device) if torch.is_tensor(v) else v for k, v in expert.items()}
-    seeded(args.seed)  # collecting uncached demonstrations draws from the global RNGs
+    np.random.seed(args.seed)  # collecting uncached demonstrations draws from the global RNGs
+    torch.manual_seed(args.seed)
     net = make_learners(args, env, expert, device)
     actor, shaped, model = net.sac.actor, net.shaped, net.model
     is_terminal = terminal_fn(args.env_id)
@@ -505,8 +507,11 @@ def main(args: Args) -> dict:
                            args.final_eval_episodes, FINAL_EVAL_SEED_BASE)  # fresh episodes
     env.close()
     eval_env.close()
-    return {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
-            **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
+    out = {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
+           **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
+    print(done_line(out, -(-args.total_timesteps // args.eval_every), args.final_eval_episodes,
+                    time.time() - timer.wall0))
+    return out
 
 
 @dataclasses.dataclass
@@ -539,11 +544,6 @@ def make_learners(args: Args, env, expert, device) -> Learners:
     model = GaussianEnsemble(args.ensemble_size, obs_dim, act_dim, MODEL_HIDDEN, args.num_elites)
     model = model.to(device)
     return Learners(sac, shaped, disc_opt, model, make_adam(model.parameters(), MODEL_LR))
-
-
-def seeded(seed: int) -> None:
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 @dataclasses.dataclass
@@ -634,15 +634,15 @@ def progress_line(args: Args, step: int, state: RunState, timer: Timer) -> str:
     head = f"{args.env_id} {Path(args.run_dir).name} step {step}/{args.total_timesteps}:"
     sps, err = timer.sps(step), f"model_err {state.model_error:.4f}"
     if step <= args.starting_step:
-        left = (args.starting_step - step) / max(sps, 1e-9) / 60
+        left = hours_minutes((args.starting_step - step) / max(sps, 1e-9))
         return (f"{head} pre-training the model (STARTING_STEP {args.starting_step}) {err} "
-                f"SPS {sps:.0f}, learning starts in {left:.0f} min")
+                f"SPS {sps:.0f}, learning starts in {left}")
     body = (f"return {state.last['return']:.1f} (best {state.best_return:.1f})"
             if math.isfinite(state.best_return) else "no evaluation yet")
     rate = timer.train_sps() if math.isfinite(timer.train_sps()) else sps
-    eta = (args.total_timesteps - step) / max(rate, 1e-9) / 60
+    eta = hours_minutes((args.total_timesteps - step) / max(rate, 1e-9))
     return (f"{head} {body} disc_loss {float(state.last['disc_loss']):.3f} {err} SPS {rate:.0f} "
-            f"ETA {eta:.0f} min")
+            f"ETA {eta}")
 
 
 if __name__ == "__main__":

@@ -204,6 +204,20 @@ def lock_run_dir(run_dir: Path) -> None:
     _LOCKS[key] = f
 
 
+def hours_minutes(seconds: float) -> str:
+    """A duration as h:mm (rounded to the minute)."""
+    minutes = int(round(max(seconds, 0.0) / 60))
+    return f"{minutes // 60}:{minutes % 60:02d}"
+
+
+def done_line(result: dict, n_evals: int, final_episodes: int, wall_s: float) -> str:
+    """The last line of a training run: best (with its N), final, wall-clock and where it is."""
+    final = (f"final {result['final_return']:.1f} on {final_episodes} fresh episodes"
+             if final_episodes else "no final evaluation")
+    return (f"done: best {result['best_return']:.1f} (max over {n_evals} evaluations), {final}, "
+            f"{hours_minutes(wall_s)} of wall-clock; results in {result['run_dir']}")
+
+
 def save_state(modules: dict, buffers: dict, rng, args, **extra) -> dict:
     """A checkpoint's contents: each module's state_dict and each buffer's state under its name,
     the `extra` entries, every RNG and the run's arguments."""

@@ -609,12 +609,12 @@ def test_progress_eta_counts_at_the_learning_rate(tmp_path):
                                        run_dir=str(tmp_path / "r")))
     line = progress(mm, args, 4000, last, -math.inf, 0.5, 100.0)
     # 5000 steps at 100/s
-    assert line.endswith("SPS 100, learning starts in 1 min") and "ETA" not in line
+    assert line.endswith("SPS 100, learning starts in 0:01") and "ETA" not in line
     # 60k steps left: at the pre-training average of 100/s it would say 10 min; at the learning
     # rate, 50 min
     line = progress(mm, args, 10_000, last, 1.0, 0.5, 100.0, learn_sps=20.0)
-    assert line.endswith("SPS 20 ETA 50 min")
-    assert progress(mm, args, 10_000, last, 1.0, 0.5, 100.0).endswith("SPS 100 ETA 10 min")
+    assert line.endswith("SPS 20 ETA 0:50")
+    assert progress(mm, args, 10_000, last, 1.0, 0.5, 100.0).endswith("SPS 100 ETA 0:10")
 
 
 def test_training_episode_seeds_are_disjoint_from_demos_and_evaluation():

@@ -175,3 +175,15 @@ def test_the_honest_demonstrations_load():
     import mujoco_demos as md
 
     md.load_demos(ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz")
+
+
+def test_durations_read_as_hours_and_minutes():
+    assert [rf.hours_minutes(s) for s in (0, 59, 61 * 60, 3 * 3600 + 5 * 60)] == \
+        ["0:00", "0:01", "1:01", "3:05"]
+
+
+def test_the_done_line_names_best_with_its_n_final_and_where():
+    line = rf.done_line({"best_return": 12.0, "final_return": 9.5, "run_dir": "runs/x"}, 60, 50,
+                        3 * 3600)
+    assert line == ("done: best 12.0 (max over 60 evaluations), final 9.5 on 50 fresh episodes, "
+                    "3:00 of wall-clock; results in runs/x")

@@ -17,6 +17,7 @@ import functools
 import math
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Literal
 
@@ -30,8 +31,8 @@ from gradient_steps import compiled_steps, gradient_step, make_adam  # noqa: E40
 from mujoco_demos import make_env as make_noisy_env  # noqa: E402
 from mujoco_demos import final_episodes, policy_episodes, terminal_fn  # noqa: E402
 from mujoco_nets import GaussianEnsemble, ReplayBuffer, make_sac, real_split, refresh_model  # noqa: E402
-from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_seed,  # noqa: E402
-                      open_run, run_cli)
+from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive,  # noqa: E402
+                      check_seed, done_line, hours_minutes, open_run, run_cli)
 
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
 
@@ -402,7 +403,7 @@ def evaluation_row(eval_env, net: mm.Learners, is_terminal, state: mm.RunState, 
             "best_return": state.best_return, "reward_corr": corr, "R_corr": r_corr,
             "model_error": state.model_error, **last, "absorbing_logit": logit,
             "alpha": float(net.sac.log_alpha.detach().exp()), "synthetic_ratio": ratio,
-            "sps": timer.sps(step), "wall_s": __import__("time").time() - timer.wall0}
+            "sps": timer.sps(step), "wall_s": time.time() - timer.wall0}
 
 
 def progress_line(args: Args, step: int, state: mm.RunState, timer: Timer) -> str:
@@ -412,15 +413,15 @@ def progress_line(args: Args, step: int, state: mm.RunState, timer: Timer) -> st
     head = f"{args.env_id} {Path(args.run_dir).name} step {step}/{args.total_timesteps}:"
     sps = timer.sps(step)
     if step <= args.starting_step:
-        left = (args.starting_step - step) / max(sps, 1e-9) / 60
+        left = hours_minutes((args.starting_step - step) / max(sps, 1e-9))
         return (f"{head} random actions before learning (STARTING_STEP {args.starting_step}) "
-                f"SPS {sps:.0f}, learning starts in {left:.0f} min")
+                f"SPS {sps:.0f}, learning starts in {left}")
     body = (f"return {state.last['return']:.1f} (best {state.best_return:.1f})"
             if math.isfinite(state.best_return) else "no evaluation yet")
     body += f" disc_loss {float(state.last['disc_loss']):.3f}" if not args.plain_sac else ""
     rate = timer.train_sps() if math.isfinite(timer.train_sps()) else sps
-    eta = (args.total_timesteps - step) / max(rate, 1e-9) / 60
-    return f"{head} {body} SPS {rate:.0f} ETA {eta:.0f} min"
+    eta = hours_minutes((args.total_timesteps - step) / max(rate, 1e-9))
+    return f"{head} {body} SPS {rate:.0f} ETA {eta}"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -448,7 +449,8 @@ def main(args: Args) -> dict:
     run_dir, ckpt_path, ck = open_run(args, mm.RESUME_IGNORES,
                                       " (the D_gen schedule stretches to the new budget)")
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
-    mm.seeded(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     env, eval_env = (make_noisy_env(args.env_id, args.noise_std, args.noise_mode) for _ in range(2))
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -459,7 +461,8 @@ def main(args: Args) -> dict:
         args.demo_seed)
     if expert is not None:
         expert = {k: v.to(device) if torch.is_tensor(v) else v for k, v in expert.items()}
-    mm.seeded(args.seed)
+    np.random.seed(args.seed)  # collecting uncached demonstrations draws from the global RNGs
+    torch.manual_seed(args.seed)
     use_disc, use_model = not args.plain_sac, uses_model(args)
     use_absorbing = use_disc and args.terminal_handling == "absorbing"
     net = make_learners(args, env, expert, use_absorbing, device)
@@ -479,8 +482,11 @@ def main(args: Args) -> dict:
                            args.final_eval_episodes, mm.FINAL_EVAL_SEED_BASE)
     env.close()
     eval_env.close()
-    return {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
-            **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
+    out = {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
+           **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
+    print(done_line(out, -(-args.total_timesteps // args.eval_every), args.final_eval_episodes,
+                    time.time() - timer.wall0))
+    return out
 
 
 def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, timer, ckpt_path,

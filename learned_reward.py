@@ -1,8 +1,11 @@
 """A learned reward as a file: exported from a ME-IRL run (any of its checkpoints), frozen, and
-used as SAC's only reward to judge it as a reward (issue: does it teach a fresh agent?).
+SAC's only reward, to judge it as a reward: does it teach a fresh agent?
 
-    python learned_reward.py RUN_DIR                  # writes RUN_DIR/reward.pt from checkpoint.pt
-    python sac_expert.py --env-id Hopper-v4 --reward-from RUN_DIR --reward-part f
+    python learned_reward.py --reward-from RUN_DIR --export-only   # RUN_DIR/reward.pt
+    python learned_reward.py --env-id Hopper-v4 --reward-from RUN_DIR --reward-part f
+
+The second trains sac_expert.py's SAC from scratch on the frozen reward (every sac_expert.py flag
+applies), with no discriminator and no access to the env's reward, which is only logged.
 
 reward.pt holds what the reward needs and nothing of the policy: R and phi with their input
 normaliser, the absorbing state's logit, the run's arguments (shaping form, gamma, widths) and,
@@ -14,15 +17,17 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import sac_expert as se  # noqa: E402
 import variants.mujoco_variants as vm  # noqa: E402
 from mujoco_demos import make_env, terminal_fn  # noqa: E402
 from mujoco_nets import GaussianEnsemble  # noqa: E402
-from runfiles import UsageError, atomic_save, load_checkpoint  # noqa: E402
+from runfiles import UsageError, atomic_save, load_checkpoint, run_cli  # noqa: E402
 
 FORMAT = "meirl-reward/1"
 PARTS = ("reward_net", "potential_net", "absorbing", "disc_norm", "model")
@@ -105,20 +110,34 @@ def reward_file(source) -> Path:
     return export(source)
 
 
-def main(argv=None) -> int:
-    import argparse
+@dataclasses.dataclass
+class Args(se.Args):
+    """SAC from scratch on a frozen learned reward: sac_expert.py's flags and these."""
 
-    p = argparse.ArgumentParser(description="Export a ME-IRL run's learned reward to reward.pt.")
-    p.add_argument("run_dir", help="a run folder of meirl_mujoco.py or variants/mujoco_variants.py")
-    p.add_argument("--checkpoint", default="checkpoint.pt", help="which checkpoint of the run")
-    a = p.parse_args(argv)
-    try:
-        print(export(a.run_dir, a.checkpoint))
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    reward_from: str = ""  # a ME-IRL run folder (its reward.pt is exported if absent), or reward.pt
+    reward_part: Literal["R", "f"] = "f"  # R(s, a) alone, or f = R + gamma E_T[phi(s')] - phi(s)
+    export_only: bool = False  # write the run's reward.pt and stop
+
+
+def main(args: Args) -> int:
+    if not args.reward_from or not Path(args.reward_from).exists():
+        raise UsageError(f"--reward-from {args.reward_from or '(none)'} does not exist")
+    if args.ship:
+        raise UsageError("--ship publishes experts of the true reward; drop it here")
+    path = reward_file(args.reward_from)
+    if args.export_only:
+        print(path)
+        return 0
+    learned = FrozenReward(path, args.reward_part, args.seed)
+    if learned.env_id != args.env_id:
+        raise UsageError(f"--reward-from {args.reward_from} learned a reward on {learned.env_id}, "
+                         f"not on --env-id {args.env_id}")
+    if args.run_dir is None:
+        name = path.parent.name
+        args = dataclasses.replace(args, run_dir=f"runs/reoptimised/{name}__{args.reward_part}"
+                                                 f"__std{args.noise_std:g}__seed{args.seed}")
+    return se.main(args, learned)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_cli(main, Args))

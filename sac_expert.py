@@ -35,7 +35,6 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -103,10 +102,6 @@ class Args:
     """torch CPU threads (0: every core; 1 lets two trainings share two cores)"""
     compile: bool = False
     """run the SAC update as one torch.compile graph"""
-    reward_from: str | None = None
-    """a ME-IRL run folder (or its reward.pt): its frozen learned reward replaces the env reward"""
-    reward_part: Literal["R", "f"] = "f"
-    """with --reward-from: R(s, a) alone, or the shaped f = R + gamma E_T[phi(s')] - phi(s)"""
 
 
 # flags that never change what a run computes: a resume may change them freely
@@ -214,10 +209,6 @@ def validate(args: Args) -> None:
             raise UsageError(f"{flag(name)} must be a finite number > 0, got {v}")
     if not (np.isfinite(args.alpha) and args.alpha >= 0):
         raise UsageError(f"--alpha must be a finite number >= 0, got {args.alpha}")
-    if args.reward_from is not None and not Path(args.reward_from).exists():
-        raise UsageError(f"--reward-from {args.reward_from} does not exist")
-    if args.reward_from is not None and args.ship:
-        raise UsageError("--ship publishes experts of the true reward; drop it with --reward-from")
     if args.resume and args.warm_start:
         raise UsageError("--resume continues this --run-dir, --warm-start starts a new one from warm.pt: pass one")
     cores = os.cpu_count() or 1
@@ -363,11 +354,6 @@ def load_networks(sac: SAC, ck: dict) -> None:
 
 
 def default_run_dir(args: Args) -> Path:
-    if args.reward_from is not None:
-        source = Path(args.reward_from)
-        name = (source.parent if source.is_file() else source).name
-        return Path(f"runs/reoptimised/{name}__{args.reward_part}__std{args.noise_std:g}"
-                    f"__seed{args.seed}")
     return Path(f"runs/experts/{args.env_id}__std{args.noise_std:g}__seed{args.seed}")
 
 
@@ -400,20 +386,6 @@ class Progress:
     episodes: int = 0
     best_return: float = -np.inf
     ep_ret: float = 0.0
-
-
-def frozen_reward(args: Args):
-    """--reward-from's learned reward, frozen (learned_reward.FrozenReward), or None."""
-    if args.reward_from is None:
-        return None
-    import learned_reward
-
-    frozen = learned_reward.FrozenReward(learned_reward.reward_file(args.reward_from),
-                                         args.reward_part, args.seed)
-    if frozen.env_id != args.env_id:
-        raise UsageError(f"--reward-from {args.reward_from} learned a reward on {frozen.env_id}, "
-                         f"not on --env-id {args.env_id}")
-    return frozen
 
 
 def check_run_dir(args: Args) -> tuple[Path, Path]:
@@ -468,14 +440,14 @@ def start(args: Args, sac, rb, env, rng, run_dir: Path, ck, warm) -> Progress:
 
 
 def save_checkpoint(args: Args, sac, rb, env, rng, p: Progress, step: int, run_dir: Path,
-                    frozen=None) -> None:
+                    learned=None) -> None:
     """checkpoint.pt (everything --resume needs) and warm.pt (the networks, for --warm-start)."""
     weights = {**{k: m.state_dict() for k, m in sac.modules().items()},
                "log_alpha": sac.log_alpha.detach().clone(), "step": step, "episodes": p.episodes,
                "best_return": p.best_return, "commands": p.commands, "args": dataclasses.asdict(args)}
     rf.atomic_save({**weights, "buffer": rb.state(), "update_from": p.update_from,
                     "episode": {"obs": p.obs.copy(), "return": p.ep_ret, "env": env_state(env)},
-                    **rng_states(rng), **({} if frozen is None else {"reward_rng": frozen.rng_state})},
+                    **rng_states(rng), **({} if learned is None else {"reward_rng": learned.rng_state})},
                    run_dir / "checkpoint.pt")
     rf.atomic_save(weights, run_dir / "warm.pt")
 
@@ -497,7 +469,9 @@ def periodic_evaluation(args: Args, sac, p: Progress, step: int, run_dir: Path, 
           f"SPS {sps:.0f} ETA {eta / 60:.0f} min", flush=True)
 
 
-def main(args: Args) -> int:
+def main(args: Args, learned=None) -> int:
+    """SAC on the env reward, or on `learned` (learned_reward.py: a frozen reward called on each
+    transition, its own RNG state kept in the checkpoint), the env's reward then only logged."""
     validate(args)
     run_dir, ckpt_path = check_run_dir(args)
     env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
@@ -505,7 +479,6 @@ def main(args: Args) -> int:
     check_memory(args, obs_dim, act_dim)
     ck = load_resume(args, ckpt_path) if args.resume else None
     warm = load_resume(args, Path(args.warm_start), "--warm-start") if args.warm_start else None
-    frozen = frozen_reward(args)  # refused, if at all, before the run folder exists
     run_dir.mkdir(parents=True, exist_ok=True)
     rf.lock_run_dir(run_dir)
     args_file = run_dir / "args.json"
@@ -519,8 +492,8 @@ def main(args: Args) -> int:
     sac = SAC(args, obs_dim, act_dim, env.action_space.low, env.action_space.high)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim)
     p = start(args, sac, rb, env, rng, run_dir, ck, warm)
-    if ck is not None and frozen is not None:
-        frozen.rng_state = ck["reward_rng"]
+    if ck is not None and learned is not None:
+        learned.rng_state = ck["reward_rng"]
     log_file = open(run_dir / "progress.csv", "a", newline="")
     log = csv.writer(log_file)
     if log_file.tell() == 0:
@@ -534,10 +507,9 @@ def main(args: Args) -> int:
         action = env.action_space.sample() if global_step < args.learning_starts else sac.act(p.obs)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # a truncated episode's next_obs is its real final observation: bootstrap from it
-        if frozen is not None:  # the learned reward alone: the env's reward is only logged
-            reward_learned = frozen(p.obs, action, next_obs, terminated)
-        rb.add(p.obs, action, reward if frozen is None else reward_learned, next_obs,
-               float(terminated))
+        # with a learned reward, SAC sees it alone: the env's reward is only logged
+        r = reward if learned is None else learned(p.obs, action, next_obs, terminated)
+        rb.add(p.obs, action, r, next_obs, float(terminated))
         p.ep_ret += reward
         if terminated or truncated:
             p.episodes += 1
@@ -556,10 +528,10 @@ def main(args: Args) -> int:
             log_file.flush()
         if step % args.checkpoint_every == 0:
             log_file.flush()
-            save_checkpoint(args, sac, rb, env, rng, p, step, run_dir, frozen)
+            save_checkpoint(args, sac, rb, env, rng, p, step, run_dir, learned)
     log_file.close()
     final_step = max(p.step, args.total_timesteps)
-    save_checkpoint(args, sac, rb, env, rng, p, final_step, run_dir, frozen)
+    save_checkpoint(args, sac, rb, env, rng, p, final_step, run_dir, learned)
     timing = {"learning_steps": learn_steps, "learning_seconds": learn_time,
               "learning_sps": learn_steps / max(learn_time, 1e-9)}
     (run_dir / "timing.json").write_text(json.dumps(timing) + "\n")

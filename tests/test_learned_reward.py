@@ -4,6 +4,7 @@
   plain SAC run, bit for bit;
 - the frozen reward's tensors are identical before and after a training run on it;
 - an export from a tiny ME-IRL run reproduces that run's R and f;
+- sac_expert.py, an expert trainer, imports no learner (learned_reward.py hands it the reward);
 - a planted reward that differs from the env reward changes the run (the test above can fail).
 """
 
@@ -58,8 +59,12 @@ def network_digest(run_dir) -> str:
 
 
 def sac_run(tmp_path, name, **kw) -> str:
+    """sac_expert.py on the env reward, or learned_reward.py when given a reward."""
     torch.set_num_threads(1)
-    se.main(se.Args(**TINY, **kw, run_dir=str(tmp_path / name)))
+    if kw:
+        lr.main(lr.Args(**TINY, **kw, run_dir=str(tmp_path / name)))
+    else:
+        se.main(se.Args(**TINY, run_dir=str(tmp_path / name)))
     return network_digest(tmp_path / name)
 
 
@@ -101,8 +106,17 @@ def test_the_export_reproduces_the_runs_R_and_f(meirl_run):
 
 
 def test_a_reward_of_another_env_is_refused(meirl_run, tmp_path):
-    args = se.Args(**{**TINY, "env_id": "Hopper-v4"}, reward_from=str(lr.export(meirl_run)),
+    args = lr.Args(**{**TINY, "env_id": "Hopper-v4"}, reward_from=str(lr.export(meirl_run)),
                    run_dir=str(tmp_path / "x"))
     with pytest.raises(se.UsageError, match="learned a reward on InvertedPendulum-v4"):
-        se.main(args)
+        lr.main(args)
     assert not (tmp_path / "x").exists()
+
+
+def test_the_expert_trainer_imports_no_learner():
+    import ast
+
+    tree = ast.parse((ROOT / "sac_expert.py").read_text())
+    names = {a.name for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))
+             for a in n.names} | {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert not names & {"meirl_mujoco", "learned_reward", "variants", "variants.mujoco_variants"}

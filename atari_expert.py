@@ -314,19 +314,19 @@ def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agen
     gdir = out / f"{args.game}-v5"
     manifest_path = out / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
-    old = manifest.get(args.game)
-    if old is not None and (gdir / "ppo_agent.pt").exists():
-        if old.get("observation_pipeline") == OBS_PIPELINE:
-            old_agent = load_agent(gdir / "ppo_agent.pt", n_actions, args.frame_stack)
-            shipped = play_trajectories(old_agent, args)
-            old_mean = float(np.mean([t["ret"] for t in shipped]))
-            if entry["return_mean"] <= old_mean:
+    current = manifest.get(args.game)
+    if current is not None and (gdir / "ppo_agent.pt").exists():
+        if current.get("observation_pipeline") == OBS_PIPELINE:
+            shipped_agent = load_agent(gdir / "ppo_agent.pt", n_actions, args.frame_stack)
+            replayed = play_trajectories(shipped_agent, args)
+            shipped_mean = float(np.mean([t["ret"] for t in replayed]))
+            if entry["return_mean"] <= shipped_mean:
                 print(f"not shipped: {entry['return_mean']:.1f} does not beat the shipped "
-                      f"expert's {old_mean:.1f} on the same {len(trajs)} episodes")
+                      f"expert's {shipped_mean:.1f} on the same {len(trajs)} episodes")
                 return False
-            entry["replaced_return_same_episodes"] = old_mean
-        entry["replaces"] = {k: old[k] for k in ("agent_steps", "return_mean", "return_std",
-                                                 "command", "observation_pipeline") if k in old}
+            entry["replaced_return_same_episodes"] = shipped_mean
+        kept = ("agent_steps", "return_mean", "return_std", "command", "observation_pipeline")
+        entry["replaces"] = {k: current[k] for k in kept if k in current}
     write_trajectories(trajs, gdir, args.game, n_actions)
     # the policy that played them (about 1.4 MB)
     torch.save(agent.state_dict(), gdir / "ppo_agent.pt")
@@ -354,14 +354,15 @@ def training_of_shipped_weights(weights: Path, args: Args) -> dict:
     if (not (shipped.exists() and manifest_path.exists())
             or shipped.read_bytes() != weights.read_bytes()):
         return unknown
-    old = json.loads(manifest_path.read_text()).get(args.game, {})
+    record = json.loads(manifest_path.read_text()).get(args.game, {})
     keep = ("agent_steps", "frames", "train_cpu_seconds", "learning_rate_schedule", "seed")
-    return dict(unknown, **{k: old[k] for k in keep if k in old},
-                training_command=old.get("training_command", old.get("command")))
+    return dict(unknown, **{k: record[k] for k in keep if k in record},
+                training_command=record.get("training_command", record.get("command")))
 
 
 # ---------------------------------------------------------------- main
-def main(args: Args) -> None:
+def check_args(args: Args) -> None:
+    """Refuse bad arguments before anything is written."""
     if args.game not in PAPER_EXPERT_RETURN:
         raise UsageError(f"unknown game {args.game!r}; "
                          f"choose one of {', '.join(PAPER_EXPERT_RETURN)}")
@@ -381,48 +382,73 @@ def main(args: Args) -> None:
     if args.evaluate_policy == "best" and (args.eval_every == 0 or args.record_only is not None):
         raise UsageError("--evaluate-policy best needs the periodic evaluations of --eval-every N "
                          "(and no --record-only)")
-    torch.set_num_threads(args.threads)
-    name = f"{args.game}__seed{args.seed}"
-    run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / name))
-    ckpt_path = run_dir / "checkpoint.pt"
-    cmd = "python atari_expert.py " + " ".join(sys.argv[1:])
-    if args.record_only is not None:
-        if not Path(args.record_only).is_file():
-            raise UsageError(f"--record-only {args.record_only} is not a file")
-        if (run_dir / "trajectories").exists():
-            raise UsageError(f"{run_dir / 'trajectories'} exists; choose another --run-dir")
-        n_actions = int(make_env(args.game, args.seed).action_space.n)
-        agent = load_agent(Path(args.record_only), n_actions, args.frame_stack)
-        trajs = play_trajectories(agent, args)
-        write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
-        entry = manifest_entry(trajs, args, 0, 0.0, cmd, 0)
-        entry.update(training_of_shipped_weights(Path(args.record_only), args),
-                     recorded_with=str(args.record_only))
-        finish(trajs, entry, args, n_actions, agent, run_dir)
-        return
+
+
+def record_policy(args: Args, run_dir: Path, cmd: str) -> None:
+    """--record-only: the episodes played by the saved weights, no training."""
+    if not Path(args.record_only).is_file():
+        raise UsageError(f"--record-only {args.record_only} is not a file")
+    if (run_dir / "trajectories").exists():
+        raise UsageError(f"{run_dir / 'trajectories'} exists; choose another --run-dir")
+    n_actions = int(make_env(args.game, args.seed).action_space.n)
+    agent = load_agent(Path(args.record_only), n_actions, args.frame_stack)
+    trajs = play_trajectories(agent, args)
+    write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
+    entry = manifest_entry(trajs, args, 0, 0.0, cmd, 0)
+    entry.update(training_of_shipped_weights(Path(args.record_only), args),
+                 recorded_with=str(args.record_only))
+    finish(trajs, entry, args, n_actions, agent, run_dir)
+
+
+def checkpoint_to_resume(args: Args, run_dir: Path, ckpt_path: Path) -> dict | None:
+    """The checkpoint that --resume continues (None for a fresh run), once it is known that these
+    arguments may continue it."""
     has_checkpoint = ckpt_path.exists() or previous_path(ckpt_path).exists()
     if args.resume and not has_checkpoint:
         raise UsageError(f"--resume given but {ckpt_path} does not exist")
     if not args.resume and has_checkpoint:
         raise UsageError(f"{ckpt_path} exists; pass --resume to continue it or choose another "
                          "--run-dir")
-    ck = None
-    if args.resume:
-        remove_stale_tmp(run_dir)
-        ck = read_run_checkpoint(ckpt_path)
-        if ck.get("obs_pipeline") != OBS_PIPELINE:
-            raise UsageError(f"{ckpt_path} was trained through another observation pipeline; "
-                             "start a new --run-dir")
-        defaults = {f.name: f.default for f in dataclasses.fields(Args)}
-        changed, _ = check_resume_args(ck.get("args", {}), dataclasses.asdict(args),
-                                       ignore=RESUME_IGNORES, defaults=defaults)
-        if changed:
-            raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was "
-                             "written with; only a longer budget may differ")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if ck is None:
-        (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+    if not args.resume:
+        return None
+    remove_stale_tmp(run_dir)
+    ck = read_run_checkpoint(ckpt_path)
+    if ck.get("obs_pipeline") != OBS_PIPELINE:
+        raise UsageError(f"{ckpt_path} was trained through another observation pipeline; "
+                         "start a new --run-dir")
+    defaults = {f.name: f.default for f in dataclasses.fields(Args)}
+    changed, _ = check_resume_args(ck.get("args", {}), dataclasses.asdict(args),
+                                   ignore=RESUME_IGNORES, defaults=defaults)
+    if changed:
+        raise UsageError(f"--resume with different {flag_names(changed)} than {ckpt_path} was "
+                         "written with; only a longer budget may differ")
+    return ck
 
+
+def batch_sizes(args: Args) -> tuple[int, int, int]:
+    """(batch, minibatch, updates of the whole run) in agent steps and updates."""
+    batch_size = args.num_envs * args.num_steps
+    minibatch = max(1, batch_size // args.num_minibatches)
+    return batch_size, minibatch, max(1, args.total_timesteps // batch_size)
+
+
+@dataclasses.dataclass
+class Learner:
+    """What a checkpoint saves besides the arguments and the RNG states."""
+    envs: list[StackedEnv]
+    n_actions: int
+    agent: Agent
+    optimizer: torch.optim.Optimizer
+    global_step: int
+    update: int
+    cpu_used: float
+    commands: list[str]  # the start and each resume, in order: the training command
+    recent: list[float]  # the last WINDOW training games' returns
+    best: dict  # the best periodic evaluation so far
+
+
+def start_training(args: Args, cmd: str, ck: dict | None, run_dir: Path) -> Learner:
+    """Seeded envs, network and optimiser; with a checkpoint, its state and RNG draws restored."""
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -430,159 +456,216 @@ def main(args: Args) -> None:
     n_actions = int(envs[0].env.action_space.n)
     agent = Agent(n_actions, args.frame_stack)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    batch_size = args.num_envs * args.num_steps
-    minibatch = max(1, batch_size // args.num_minibatches)
-    num_updates = max(1, args.total_timesteps // batch_size)
-    global_step, update, cpu_used = 0, 0, 0.0
-    # the start and each resume, in order: the expert's training command in the manifest
-    commands = [cmd]
-    recent: list[float] = []
-    # the best periodic evaluation so far
-    best = dict(return_mean=float("-inf"), global_step=None, agent=None)
+    run = Learner(envs, n_actions, agent, optimizer, global_step=0, update=0, cpu_used=0.0,
+                  commands=[cmd], recent=[],
+                  best=dict(return_mean=float("-inf"), global_step=None, agent=None))
     if ck is not None:
-        agent.load_state_dict(ck["agent"])
-        optimizer.load_state_dict(ck["optimizer"])
-        global_step, update, cpu_used = ck["global_step"], ck["update"], ck["cpu_used"]
-        random.setstate(ck["py_rng"])
-        np.random.set_state(ck["np_rng"])
-        torch.set_rng_state(ck["torch_rng"])
-        for e in envs:
-            e.n_resets = ck["n_resets"]
-        recent = ck.get("recent", [])
-        best = ck.get("best", best)
-        commands = ck.get("commands", ["(the first command was not recorded)"]) + commands
-        if args.total_timesteps != ck["args"]["total_timesteps"]:
-            print(f"resume: budget extended from {ck['args']['total_timesteps']} to "
-                  f"{args.total_timesteps} agent steps; the learning rate now decays to 0 at "
-                  f"update {num_updates}")
-        truncate_csv(run_dir / "progress.csv", global_step)
-        truncate_csv(run_dir / "evaluations.csv", global_step)
-        print(f"resumed at step {global_step} (update {update}, {cpu_used:.0f} CPU s used)")
-    cpu_start = time.process_time() - cpu_used
+        resume_training(run, ck, args, run_dir)
+    return run
+
+
+def resume_training(run: Learner, ck: dict, args: Args, run_dir: Path) -> None:
+    """Restore the checkpoint into `run` and cut the logs back to its step."""
+    run.agent.load_state_dict(ck["agent"])
+    run.optimizer.load_state_dict(ck["optimizer"])
+    run.global_step, run.update, run.cpu_used = ck["global_step"], ck["update"], ck["cpu_used"]
+    random.setstate(ck["py_rng"])
+    np.random.set_state(ck["np_rng"])
+    torch.set_rng_state(ck["torch_rng"])
+    for e in run.envs:
+        e.n_resets = ck["n_resets"]
+    run.recent = ck.get("recent", [])
+    run.best = ck.get("best", run.best)
+    run.commands = ck.get("commands", ["(the first command was not recorded)"]) + run.commands
+    if args.total_timesteps != ck["args"]["total_timesteps"]:
+        print(f"resume: budget extended from {ck['args']['total_timesteps']} to "
+              f"{args.total_timesteps} agent steps; the learning rate now decays to 0 at "
+              f"update {batch_sizes(args)[2]}")
+    truncate_csv(run_dir / "progress.csv", run.global_step)
+    truncate_csv(run_dir / "evaluations.csv", run.global_step)
+    print(f"resumed at step {run.global_step} (update {run.update}, {run.cpu_used:.0f} CPU s used)")
+
+
+def save_checkpoint(run: Learner, args: Args, cpu_now: float, path: Path) -> None:
+    atomic_save(dict(agent=run.agent.state_dict(), optimizer=run.optimizer.state_dict(),
+                     global_step=run.global_step, update=run.update, cpu_used=cpu_now,
+                     py_rng=random.getstate(), np_rng=np.random.get_state(),
+                     torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in run.envs),
+                     args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=run.recent,
+                     best=run.best, commands=run.commands), path)
+
+
+def rollout_buffers(args: Args) -> dict[str, torch.Tensor]:
+    """Storage of one rollout: num_steps rows of num_envs."""
+    shape = (args.num_steps, args.num_envs)
+    return dict(obs=torch.zeros(shape + (args.frame_stack, 64, 64), dtype=torch.uint8),
+                act=torch.zeros(shape, dtype=torch.long), logp=torch.zeros(shape),
+                rew=torch.zeros(shape), done=torch.zeros(shape), val=torch.zeros(shape))
+
+
+def collect_rollout(run: Learner, args: Args, buf: dict, next_obs: torch.Tensor,
+                    next_done: torch.Tensor, writer, cpu_start: float):
+    """num_steps steps of every env into `buf`; finished games go to progress.csv and are reset.
+    Returns the (observation, done) the next rollout starts from."""
+    for step in range(args.num_steps):
+        run.global_step += args.num_envs
+        buf["obs"][step], buf["done"][step] = next_obs, next_done
+        with torch.no_grad():
+            logits, value = run.agent(next_obs)
+        dist = torch.distributions.Categorical(logits=logits)
+        action = dist.sample()
+        buf["act"][step], buf["logp"][step], buf["val"][step] = action, dist.log_prob(action), value
+        obs_list, dones = [], []
+        for i, e in enumerate(run.envs):
+            o, r, term, trunc = e.step(int(action[i]))
+            buf["rew"][step, i] = float(np.sign(r))
+            if term or trunc:
+                writer.writerow([run.global_step, round(time.process_time() - cpu_start, 1), e.ret,
+                                 len(e.actions)])
+                run.recent = (run.recent + [e.ret])[-WINDOW:]
+                o = e.reset()
+            dones.append(training_done(term, trunc, e.life_lost, args.life_loss_done))
+            obs_list.append(o)
+        next_obs, next_done = torch.as_tensor(np.stack(obs_list)), torch.tensor(dones)
+    return next_obs, next_done
+
+
+def advantages(agent: Agent, args: Args, buf: dict, next_obs: torch.Tensor,
+               next_done: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE advantages and the value targets (advantage + value) of the rollout in `buf`."""
+    rew, val, done = buf["rew"], buf["val"], buf["done"]
+    with torch.no_grad():
+        _, next_value = agent(next_obs)
+        adv = torch.zeros_like(rew)
+        last = torch.zeros(args.num_envs)
+        for t in reversed(range(args.num_steps)):
+            nonterminal = 1.0 - (next_done if t == args.num_steps - 1 else done[t + 1])
+            nv = next_value if t == args.num_steps - 1 else val[t + 1]
+            delta = rew[t] + args.gamma * nv * nonterminal - val[t]
+            last = delta + args.gamma * args.gae_lambda * nonterminal * last
+            adv[t] = last
+        return adv, adv + val
+
+
+def ppo_update(run: Learner, args: Args, buf: dict, adv: torch.Tensor, ret: torch.Tensor) -> None:
+    """--update-epochs epochs of clipped-PPO minibatch steps over the rollout."""
+    batch_size, minibatch, _ = batch_sizes(args)
+    b_obs = buf["obs"].reshape(-1, args.frame_stack, 64, 64)
+    b_act, b_logp = buf["act"].reshape(-1), buf["logp"].reshape(-1)
+    b_adv, b_ret = adv.reshape(-1), ret.reshape(-1)
+    for _ in range(args.update_epochs):
+        perm = torch.randperm(batch_size)
+        for s in range(0, batch_size, minibatch):
+            idx = perm[s : s + minibatch]
+            logits, v = run.agent(b_obs[idx])
+            dist = torch.distributions.Categorical(logits=logits)
+            ratio = (dist.log_prob(b_act[idx]) - b_logp[idx]).exp()
+            a = b_adv[idx]
+            a = (a - a.mean()) / (a.std() + 1e-8)
+            clipped = ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
+            pg = torch.max(-a * ratio, -a * clipped).mean()
+            vloss = 0.5 * ((v - b_ret[idx]) ** 2).mean()
+            loss = pg + args.vf_coef * vloss - args.ent_coef * dist.entropy().mean()
+            run.optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(run.agent.parameters(), args.max_grad_norm)
+            run.optimizer.step()
+
+
+def print_progress(run: Learner, args: Args, cpu_now: float, sps: float, t0: float,
+                   cpu_start_run: float) -> None:
+    mean_ret = np.mean(run.recent) if run.recent else float("nan")
+    # the run stops at whichever comes first: the step budget or the CPU budget, here at the
+    # CPU seconds per wall second this process has used since it started or resumed
+    cpu_per_s = (time.process_time() - cpu_start_run) / max(time.time() - t0, 1e-9)
+    eta = min((args.total_timesteps - run.global_step) / max(sps, 1e-9),
+              (args.cpu_budget_s - cpu_now) / max(cpu_per_s, 1e-9))
+    print(f"step {run.global_step}/{args.total_timesteps} upd {run.update} "
+          f"cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s SPS {sps:.0f} "
+          f"ETA {max(eta, 0) / 60:.0f} min return(last{WINDOW}) {mean_ret:.1f}", flush=True)
+
+
+def train(run: Learner, args: Args, run_dir: Path, ckpt_path: Path) -> float:
+    """PPO updates until the step or the CPU budget is spent, logging the training games to
+    progress.csv; returns the CPU seconds the run has used in all."""
+    num_updates = batch_sizes(args)[2]
+    cpu_start = time.process_time() - run.cpu_used
     csv_path = run_dir / "progress.csv"
     new_csv = not csv_path.exists()
-    csv_file = open(csv_path, "a", newline="")
-    writer = csv.writer(csv_file)
-    if new_csv:
-        writer.writerow(["global_step", "cpu_s", "episode_return", "episode_length"])
+    with open(csv_path, "a", newline="") as csv_file:
+        writer = csv.writer(csv_file)
+        if new_csv:
+            writer.writerow(["global_step", "cpu_s", "episode_return", "episode_length"])
+        buf = rollout_buffers(args)
+        next_obs = torch.as_tensor(np.stack([e.reset() for e in run.envs]))
+        next_done = torch.zeros(args.num_envs)
+        t0, step0, cpu_start_run = time.time(), run.global_step, time.process_time()
+        while run.update < num_updates and time.process_time() - cpu_start < args.cpu_budget_s:
+            run.update += 1
+            run.optimizer.param_groups[0]["lr"] = learning_rate_at(run.update, num_updates,
+                                                                   args.learning_rate)
+            next_obs, next_done = collect_rollout(run, args, buf, next_obs, next_done, writer,
+                                                  cpu_start)
+            adv, ret = advantages(run.agent, args, buf, next_obs, next_done)
+            ppo_update(run, args, buf, adv, ret)
+            csv_file.flush()
+            cpu_now = time.process_time() - cpu_start
+            sps = (run.global_step - step0) / max(time.time() - t0, 1e-9)
+            if args.eval_every and run.update % args.eval_every == 0:
+                run.best = periodic_evaluation(run.agent, args, run_dir / "evaluations.csv",
+                                               run.global_step, cpu_now, run.best)
+            print_progress(run, args, cpu_now, sps, t0, cpu_start_run)
+            if run.update % args.checkpoint_every == 0:
+                save_checkpoint(run, args, cpu_now, ckpt_path)
+        cpu_total = time.process_time() - cpu_start
+        save_checkpoint(run, args, cpu_total, ckpt_path)
+    return cpu_total
 
-    def checkpoint(cpu_now: float) -> None:
-        atomic_save(dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(),
-                         global_step=global_step, update=update, cpu_used=cpu_now,
-                         py_rng=random.getstate(), np_rng=np.random.get_state(),
-                         torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in envs),
-                         args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=recent,
-                         best=best, commands=commands), ckpt_path)
 
-    # rollout storage
-    obs_buf = torch.zeros((args.num_steps, args.num_envs, args.frame_stack, 64, 64),
-                          dtype=torch.uint8)
-    act_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long)
-    logp_buf = torch.zeros((args.num_steps, args.num_envs))
-    rew_buf = torch.zeros((args.num_steps, args.num_envs))
-    done_buf = torch.zeros((args.num_steps, args.num_envs))
-    val_buf = torch.zeros((args.num_steps, args.num_envs))
-    next_obs = torch.as_tensor(np.stack([e.reset() for e in envs]))
-    next_done = torch.zeros(args.num_envs)
-    t0, step0, cpu_start_run = time.time(), global_step, time.process_time()
-
-    while update < num_updates and time.process_time() - cpu_start < args.cpu_budget_s:
-        update += 1
-        optimizer.param_groups[0]["lr"] = learning_rate_at(update, num_updates, args.learning_rate)
-        # ---- rollout
-        for step in range(args.num_steps):
-            global_step += args.num_envs
-            obs_buf[step], done_buf[step] = next_obs, next_done
-            with torch.no_grad():
-                logits, value = agent(next_obs)
-            dist = torch.distributions.Categorical(logits=logits)
-            action = dist.sample()
-            act_buf[step], logp_buf[step], val_buf[step] = action, dist.log_prob(action), value
-            obs_list, dones = [], []
-            for i, e in enumerate(envs):
-                o, r, term, trunc = e.step(int(action[i]))
-                rew_buf[step, i] = float(np.sign(r))
-                if term or trunc:
-                    writer.writerow([global_step, round(time.process_time() - cpu_start, 1), e.ret,
-                                     len(e.actions)])
-                    recent = (recent + [e.ret])[-WINDOW:]
-                    o = e.reset()
-                dones.append(training_done(term, trunc, e.life_lost, args.life_loss_done))
-                obs_list.append(o)
-            next_obs, next_done = torch.as_tensor(np.stack(obs_list)), torch.tensor(dones)
-        # ---- GAE
-        with torch.no_grad():
-            _, next_value = agent(next_obs)
-            adv = torch.zeros_like(rew_buf)
-            last = torch.zeros(args.num_envs)
-            for t in reversed(range(args.num_steps)):
-                nonterminal = 1.0 - (next_done if t == args.num_steps - 1 else done_buf[t + 1])
-                nv = next_value if t == args.num_steps - 1 else val_buf[t + 1]
-                delta = rew_buf[t] + args.gamma * nv * nonterminal - val_buf[t]
-                last = delta + args.gamma * args.gae_lambda * nonterminal * last
-                adv[t] = last
-            ret = adv + val_buf
-        b_obs = obs_buf.reshape(-1, args.frame_stack, 64, 64)
-        b_act, b_logp = act_buf.reshape(-1), logp_buf.reshape(-1)
-        b_adv, b_ret = adv.reshape(-1), ret.reshape(-1)
-        # ---- PPO update
-        for _ in range(args.update_epochs):
-            perm = torch.randperm(batch_size)
-            for s in range(0, batch_size, minibatch):
-                idx = perm[s : s + minibatch]
-                logits, v = agent(b_obs[idx])
-                dist = torch.distributions.Categorical(logits=logits)
-                ratio = (dist.log_prob(b_act[idx]) - b_logp[idx]).exp()
-                a = b_adv[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                clipped = ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
-                pg = torch.max(-a * ratio, -a * clipped).mean()
-                vloss = 0.5 * ((v - b_ret[idx]) ** 2).mean()
-                loss = pg + args.vf_coef * vloss - args.ent_coef * dist.entropy().mean()
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                optimizer.step()
-        csv_file.flush()
-        cpu_now = time.process_time() - cpu_start
-        sps = (global_step - step0) / max(time.time() - t0, 1e-9)
-        mean_ret = np.mean(recent) if recent else float("nan")
-        if args.eval_every and update % args.eval_every == 0:
-            best = periodic_evaluation(agent, args, run_dir / "evaluations.csv", global_step,
-                                       cpu_now, best)
-        # the run stops at whichever comes first: the step budget or the CPU budget, here at the
-        # CPU seconds per wall second this process has used since it started or resumed
-        cpu_per_s = (time.process_time() - cpu_start_run) / max(time.time() - t0, 1e-9)
-        eta = min((args.total_timesteps - global_step) / max(sps, 1e-9),
-                  (args.cpu_budget_s - cpu_now) / max(cpu_per_s, 1e-9))
-        print(f"step {global_step}/{args.total_timesteps} upd {update} "
-              f"cpu {cpu_now:.0f}/{args.cpu_budget_s:.0f}s SPS {sps:.0f} "
-              f"ETA {max(eta, 0) / 60:.0f} min return(last{WINDOW}) {mean_ret:.1f}", flush=True)
-        if update % args.checkpoint_every == 0:
-            checkpoint(cpu_now)
-    cpu_total = time.process_time() - cpu_start
-    checkpoint(cpu_total)
-    torch.save(agent.state_dict(), run_dir / "agent.pt")
-    if best["agent"] is not None:
-        torch.save(best["agent"], run_dir / "best_agent.pt")
-    csv_file.close()
-    print(f"training stopped at {global_step} agent steps, {cpu_total:.0f} CPU s")
-    played = dict(policy="last", global_step=global_step)
-    if args.evaluate_policy == "best" and best["agent"] is None:
+def final_policy(run: Learner, args: Args) -> dict:
+    """Load the policy that plays the final episodes into run.agent (--evaluate-policy); returns
+    which one it is."""
+    if args.evaluate_policy == "best" and run.best["agent"] is None:
         print("warning: no periodic evaluation was played; the last policy plays the episodes",
               file=sys.stderr)
     elif args.evaluate_policy == "best":
-        agent.load_state_dict(best["agent"])
-        played = dict(policy="best", global_step=best["global_step"],
-                      validation_return=best["return_mean"])
+        run.agent.load_state_dict(run.best["agent"])
         print(f"evaluating the policy of the best periodic evaluation: "
-              f"{best['return_mean']:.1f} at step {best['global_step']}")
-    trajs = play_trajectories(agent, args)
-    write_trajectories(trajs, run_dir / "trajectories", args.game, n_actions)
-    entry = manifest_entry(trajs, args, global_step, cpu_total, cmd, num_updates)
-    entry["training_command"] = "; then ".join(commands)
+              f"{run.best['return_mean']:.1f} at step {run.best['global_step']}")
+        return dict(policy="best", global_step=run.best["global_step"],
+                    validation_return=run.best["return_mean"])
+    return dict(policy="last", global_step=run.global_step)
+
+
+def main(args: Args) -> None:
+    check_args(args)
+    torch.set_num_threads(args.threads)
+    name = f"{args.game}__seed{args.seed}"
+    run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / name))
+    ckpt_path = run_dir / "checkpoint.pt"
+    cmd = "python atari_expert.py " + " ".join(sys.argv[1:])
+    if args.record_only is not None:
+        record_policy(args, run_dir, cmd)
+        return
+    ck = checkpoint_to_resume(args, run_dir, ckpt_path)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if ck is None:
+        (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+
+    run = start_training(args, cmd, ck, run_dir)
+    cpu_total = train(run, args, run_dir, ckpt_path)
+    torch.save(run.agent.state_dict(), run_dir / "agent.pt")
+    if run.best["agent"] is not None:
+        torch.save(run.best["agent"], run_dir / "best_agent.pt")
+    print(f"training stopped at {run.global_step} agent steps, {cpu_total:.0f} CPU s")
+
+    played = final_policy(run, args)
+    trajs = play_trajectories(run.agent, args)
+    write_trajectories(trajs, run_dir / "trajectories", args.game, run.n_actions)
+    entry = manifest_entry(trajs, args, run.global_step, cpu_total, cmd, batch_sizes(args)[2])
+    entry["training_command"] = "; then ".join(run.commands)
     entry["evaluated_policy"] = played
-    finish(trajs, entry, args, n_actions, agent, run_dir)
+    finish(trajs, entry, args, run.n_actions, run.agent, run_dir)
 
 
 def periodic_evaluation(agent: Agent, args: Args, path: Path, global_step: int, cpu_s: float,

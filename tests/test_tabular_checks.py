@@ -292,7 +292,7 @@ def test_committed_theorem2_records_rebuild_and_readme_counts():
         assert float(row["bound"]) == pytest.approx(r.bound, rel=1e-9, abs=1e-15)
     fails = [row for row in stated if row["verdict"] == "VIOLATED"]
     n_con = sum(row["verdict"] == "VIOLATED" for row in construction)
-    readme = (RESULTS.parents[2] / "README.md").read_text()
+    readme = (RESULTS.parents[1] / "README.md").read_text()  # results/README.md
     line = next(ln for ln in readme.splitlines() if ln.startswith("| Theorem 2 "))
     assert f"fails on {len(fails)}/{len(stated)}" in line
     assert f"construction fails on {n_con}/{len(construction)}" in line

@@ -54,7 +54,10 @@ def unexecuted_cells(nb) -> list:
 
 
 def cell_text(cell) -> str:
-    return "".join(o.get("text", "") for o in cell.outputs if o.output_type == "stream")
+    """What a cell printed to stdout (stderr carries progress bars, such as the one of collecting
+    demonstrations that a fresh clone has not cached yet)."""
+    return "".join(o.get("text", "") for o in cell.outputs
+                   if o.output_type == "stream" and o.get("name") == "stdout")
 
 
 def same_numbers(a: str, b: str, round_off: float = ROUND_OFF) -> bool:
@@ -230,6 +233,19 @@ def test_a_cpu_dependent_cell_is_held_to_its_text_not_its_numbers():
     assert stale_cells(nb("return 19.0\n", ["cpu-dependent"]), nb("return 23.0\n", [])) == []
     assert stale_cells(nb("return 19.0\n", ["cpu-dependent"]), nb("score 23.0\n", [])) != []
     assert stale_cells(nb("return 19.0\n", []), nb("return 23.0\n", [])) != []
+
+
+def test_a_progress_bar_on_stderr_is_not_stale_output():
+    """A fresh clone collects demonstrations with a progress bar on stderr that the committed run
+    (cached demonstrations) did not print; stdout is what is compared, and it still is."""
+    def nb(*outs):
+        cell = nbformat.v4.new_code_cell("x", outputs=[nbformat.v4.new_output(
+            "stream", name=n, text=t) for n, t in outs])
+        return nbformat.v4.new_notebook(cells=[cell])
+
+    committed = nb(("stdout", "return 19.0\n"))
+    assert stale_cells(committed, nb(("stderr", "collect 0/10\r"), ("stdout", "return 19.0\n"))) == []
+    assert stale_cells(committed, nb(("stdout", "return 23.0\n"))) != []
 
 
 def test_planted_unexecuted_cell_is_flagged():

@@ -379,25 +379,19 @@ class EvalLog:
     def __init__(self, run_dir: Path, fields: list[str], start_step: int, resumed: bool):
         from torch.utils.tensorboard import SummaryWriter
 
-        if resumed:
-            truncate_csv(run_dir / "eval.csv", start_step)
+        self.fields, self.log = fields, CsvLog(run_dir / "eval.csv", fields, start_step, resumed)
         self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1 if resumed else None)
-        self.fields, self.file = fields, open(run_dir / "eval.csv", "a", newline="")
-        self.csv = csv.writer(self.file)
-        if self.file.tell() == 0:
-            self.csv.writerow(fields)
 
     def write(self, row: dict) -> None:
         """One evaluation row (floats to 6 significant digits), each value also as eval/<name>."""
-        self.csv.writerow([f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]
-                           for k in self.fields])
-        self.file.flush()
+        self.log.write({k: f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]
+                        for k in self.fields})
         for k, v in row.items():
             if k != "step":
                 self.writer.add_scalar(f"eval/{k}", v, row["step"])
 
     def close(self) -> None:
-        self.file.close()
+        self.log.close()
         self.writer.close()
 
 

@@ -51,7 +51,8 @@ SPAN = re.compile(r"(`+)(.+?)\1", re.S)
 
 def documents() -> list[Path]:
     docs = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-    return docs + sorted((ROOT / "results").rglob("README.md"))
+    return docs + sorted((ROOT / "results").rglob("README.md")) + sorted(
+        (ROOT / "studies").rglob("README.md"))
 
 
 def code_texts(text: str) -> list[tuple[int, str]]:

@@ -1,9 +1,10 @@
 """Every command's --help works: exit status 0 and a usage line naming the command.
 
 The commands are the files that run as a program: each *.py at the top level, in scripts/,
-variants/ and tabular/ with a `__main__` block (a library such as scripts/plot_style.py has none), and each
-scripts/*.sh. The Python ones run in this process, as `python FILE --help` or `python -m tabular.X
---help` would run them (one import of torch for all); a shell script runs in bash.
+variants/, tabular/ and a study's folder under studies/ with a `__main__` block (a library such
+as scripts/plot_style.py has none), and each *.sh of scripts/ and studies/. The Python ones run
+in this process, as `python FILE --help` or `python -m tabular.X --help` would
+run them (one import of torch for all); a shell script runs in bash.
 
 Also here: the last line meirl_atari.py prints, with and without timed learning steps.
 """
@@ -23,10 +24,11 @@ MAIN_BLOCK = re.compile(r"""^if __name__ == ["']__main__["']:""", re.M)
 
 
 def commands() -> list[Path]:
-    py = [p for d in (ROOT, ROOT / "scripts", ROOT / "variants", ROOT / "tabular")
-          for p in sorted(d.glob("*.py"))
-          if MAIN_BLOCK.search(p.read_text())]
-    return py + sorted((ROOT / "scripts").glob("*.sh"))
+    folders = [ROOT, ROOT / "scripts", ROOT / "variants", ROOT / "tabular",
+               *sorted(p.parent for p in (ROOT / "studies").rglob("README.md"))]
+    py = [p for d in folders for p in sorted(d.glob("*.py")) if MAIN_BLOCK.search(p.read_text())]
+    shell = [*sorted((ROOT / "scripts").glob("*.sh")), *sorted((ROOT / "studies").rglob("*.sh"))]
+    return py + shell
 
 
 def usage_line(out: str) -> str:

@@ -25,7 +25,7 @@ S = "results/mujoco/hopper_estimators"
 D = "results/mujoco/defaults_check"
 R = "results/mujoco/reduced_budget/runs/Hopper-v4"
 P = "results/mujoco/paper_budget/runs"
-F = "results/mujoco/idp_falling/runs"
+F = "studies/mujoco/idp_falling/runs"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +109,7 @@ STUDIES = (
     Study(f"{D}/walker2d_300k", "Walker2d-v4", (
         f"ME-IRL (seed 0, extended from 200k)={D}/runs/walker_300k_seed0",
         f"DAC (seed 0, extended from 200k)={D}/runs/dac_walker_300k_seed0")),
-    Study("results/mujoco/idp_falling/idp", "InvertedDoublePendulum-v4", (
+    Study("studies/mujoco/idp_falling/idp", "InvertedDoublePendulum-v4", (
         f"defaults={D}/runs/idp_defaults_seed0", f"mask={F}/idp_mask_seed0", f"target-centred={F}/idp_centred_seed0",
         f"mask, target-centred={F}/idp_mask_centred_seed0", f"mask, no entropy term={F}/idp_mask_noent_seed0",
         f"alpha fixed at 1={F}/idp_alpha1_seed0", f"gradient penalty 0={F}/idp_gp0_seed0",

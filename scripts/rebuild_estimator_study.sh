@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Rebuild the tables and figures of results/mujoco/hopper_estimators/, results/mujoco/defaults_check/ and
-# results/mujoco/idp_falling/ from their committed logs (no training). The tables of learning curves are
+# studies/mujoco/idp_falling/ from their committed logs (no training). The tables of learning curves are
 # the studies listed in scripts/estimator_studies.py.
 set -euo pipefail
 case "${1:-}" in
@@ -17,8 +17,8 @@ R=results/mujoco/reduced_budget/runs/Hopper-v4
 $PY scripts/estimator_studies.py
 $PY scripts/hopper_diagnostics.py $S/runs/*/ $R/*/seed0/ > $S/diagnostics.md
 $PY scripts/expert_saturation.py --env-id Hopper-v4 > $S/expert_saturation.md
-for run in $D/runs/idp_defaults_seed0 results/mujoco/idp_falling/runs/idp_mask_seed0 results/mujoco/idp_falling/runs/idp_mask_centred_seed0 \
-        results/mujoco/idp_falling/runs/idp_norollouts_seed0 results/mujoco/idp_falling/runs/idp_unitscale_seed0; do
-    $PY scripts/learned_reward_along_episodes.py $run
+for run in $D/runs/idp_defaults_seed0 studies/mujoco/idp_falling/runs/idp_mask_seed0 studies/mujoco/idp_falling/runs/idp_mask_centred_seed0 \
+        studies/mujoco/idp_falling/runs/idp_norollouts_seed0 studies/mujoco/idp_falling/runs/idp_unitscale_seed0; do
+    $PY studies/mujoco/idp_falling/learned_reward_along_episodes.py $run
     echo
-done > results/mujoco/idp_falling/learned_reward.md
+done > studies/mujoco/idp_falling/learned_reward.md

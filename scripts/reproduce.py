@@ -58,7 +58,7 @@ ATARI_METHODS = {"Ours": "meirl", "CNN-AIRL": "cnn-airl"}
 # Environment steps per CPU-second of one run on one core, for --dry-run's estimate. Sources (all in the
 # repository): MuJoCo ME-IRL and DAC, step / wall_s at 100k steps of results/mujoco/paper_budget/runs
 # (ME-IRL 43-46 on both pendulums, DAC 120-160) and results/mujoco/reduced_budget/runs/Hopper-v4 (44 and 127);
-# mbirl_sac, results/mujoco/components/*no-rollouts.csv vs *ME-IRL.csv at 20k (6% faster than ME-IRL);
+# mbirl_sac, studies/mujoco/components/*no-rollouts.csv vs *ME-IRL.csv at 20k (6% faster than ME-IRL);
 # GAIL and AIRL, docs/reproduce.md ("Cost"); Atari (agent steps), results/atari/throughput.csv, small
 # preset, 18k steps.
 STEPS_PER_CPU_S = {("mujoco", "Ours"): 44.0, ("mujoco", "mbirl_sac"): 47.0, ("mujoco", "DAC"): 130.0,

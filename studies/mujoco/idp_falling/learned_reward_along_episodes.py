@@ -1,7 +1,7 @@
 """Does a run's learned reward pay for ending the episode early? Reads a run's checkpoint, no training.
 
-    python scripts/learned_reward_along_episodes.py runs/idp/idp_mask_seed0 --episodes 10
-    python scripts/learned_reward_along_episodes.py RUN --extract RUN/nets.pt   # keep what it reads (small)
+    python studies/mujoco/idp_falling/learned_reward_along_episodes.py runs/idp/idp_mask_seed0 --episodes 10
+    python studies/mujoco/idp_falling/learned_reward_along_episodes.py RUN --extract RUN/nets.pt   # keep what it reads (small)
 
 Scores, under the run's learned SAC reward, (1) the expert's demonstrations, (2) episodes of the
 run's own deterministic policy on the true noisy env, and prints per source: episode length, the
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402

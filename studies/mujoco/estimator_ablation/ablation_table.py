@@ -1,6 +1,6 @@
 """Table of the InvertedPendulum-v4 estimator ablation of docs/meirl_mujoco.md (DAC path, seed 0).
 
-    python scripts/ablation_table.py            # reads results/mujoco/estimator_ablation/*.csv, prints markdown
+    python studies/mujoco/estimator_ablation/ablation_table.py   # reads the CSVs beside it, prints markdown
 
 Each CSV is the eval.csv of one `python variants/mujoco_variants.py --env-id InvertedPendulum-v4
 --seed 0 --reward-shaping none --no-model-rollouts --model-action-ratio 0 ...` run with the flags
@@ -13,10 +13,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from bench_learning import read_eval  # the eval.csv reader of the learning benchmark
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT / "scripts"))
+from bench_learning import read_eval  # noqa: E402  (the learning benchmark's eval.csv reader)
 
-ROOT = Path(__file__).resolve().parents[1]
-DIAG = ROOT / "results" / "mujoco" / "estimator_ablation"
+DIAG = Path(__file__).resolve().parent
 # file stem -> (--disc-negatives, --absorbing-lr, --grad-penalty, --policy-reward)
 RUNS = {
     "InvertedPendulum-v4_dac_replay_abs3e-2": ("replay", "3e-2", "0", "logit"),

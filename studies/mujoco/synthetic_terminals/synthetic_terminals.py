@@ -1,11 +1,12 @@
-"""Real vs synthetic transitions of an InvertedPendulum-v4 run, read from its checkpoint (docs/meirl_mujoco.md,
-"Which model component"): how often does the model's s' end the episode, compared with the environment from similar states?
+"""Real vs synthetic transitions of an InvertedPendulum-v4 run, read from its checkpoint: how often
+does the model's s' end the episode, compared with the environment from similar states?
 
-    python scripts/synthetic_terminals.py runs/bench_s3/InvertedPendulum-v4/ME-IRL-H1/seed0 [--last 100000]
+    python studies/mujoco/synthetic_terminals/synthetic_terminals.py RUN_DIR [--last 100000]
 
-Prints, for D_env and for the newest --last rows of D_gen: the share of terminal transitions, the mean |pole
-angle| change per step, and the share of terminal transitions among states with |angle| > 0.15 (the episode
-ends at |angle| > 0.2).
+Prints, for D_env and for the newest --last rows of D_gen: the share of terminal transitions, the
+mean |pole angle| change per step, and the share of terminal transitions among states with
+|angle| > 0.15 (the episode ends at |angle| > 0.2). The question and the measured shares: this
+folder's README.md.
 """
 
 from __future__ import annotations

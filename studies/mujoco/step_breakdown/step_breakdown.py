@@ -2,9 +2,9 @@
 functions, over a short Hopper-v4 run of variants/mujoco_variants.py (meirl_mujoco.py's loop with
 the variant flags) at the paper's settings (1 torch thread).
 
-    python scripts/step_breakdown.py                      # 300 pre-training + 500 training steps
-    python scripts/step_breakdown.py --model-bf16 --rollout-every 10
-    python scripts/step_breakdown.py --torch-profile 15  # and torch.profiler's 15 most costly operators
+    python studies/mujoco/step_breakdown/step_breakdown.py   # 300 pre-training + 500 training steps
+    python studies/mujoco/step_breakdown/step_breakdown.py --model-bf16 --rollout-every 10
+    python studies/mujoco/step_breakdown/step_breakdown.py --torch-profile 15  # + the top operators
 
 `--torch-profile N` is the script's own flag; every other flag is a variants/mujoco_variants.py
 flag. Demonstrations come from a randomly initialised actor (speed does not depend on their
@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 import bench_speed  # noqa: E402

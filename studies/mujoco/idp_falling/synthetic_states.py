@@ -1,6 +1,6 @@
 """Do a run's synthetic model states stay where the real ones are? Reads checkpoints, no training.
 
-    python scripts/synthetic_states.py runs/idp/idp_unitscale_seed0 runs/h15/gail_gp10_seed5
+    python studies/mujoco/idp_falling/synthetic_states.py runs/idp/idp_unitscale_seed0 runs/h15/gail_gp10_seed5
 
 For each run folder (a meirl_mujoco.py or variants/mujoco_variants.py run with checkpoint.pt),
 prints one row: the share of the synthetic next states stored in D_gen that leave the box of the
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 from runfiles import UsageError, load_checkpoint, run_cli  # noqa: E402
 

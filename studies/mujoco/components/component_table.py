@@ -1,6 +1,6 @@
 """Table of the model-component ablation of docs/meirl_mujoco.md (seed 0).
 
-    python scripts/component_table.py           # reads results/mujoco/components/*.csv, prints markdown
+    python studies/mujoco/components/component_table.py    # reads the CSVs beside it, prints markdown
 
 Which of ME-IRL's three uses of the model makes it worse than DAC on the stochastic pendulums? Each CSV
 is the eval.csv of one `python variants/mujoco_variants.py --env-id <env> --seed 0 --noise-std 0.5`
@@ -15,11 +15,13 @@ import math
 import sys
 from pathlib import Path
 
-from ablation_table import summaries  # the same loop over RUNS as the estimator ablation table
-from bench_learning import read_eval  # the eval.csv reader of the learning benchmark
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT / "scripts"))
+sys.path.insert(0, str(ROOT / "studies" / "mujoco" / "estimator_ablation"))
+from ablation_table import summaries  # noqa: E402  (the estimator ablation table's loop over RUNS)
+from bench_learning import read_eval  # noqa: E402  (the learning benchmark's eval.csv reader)
 
-ROOT = Path(__file__).resolve().parents[1]
-DIR = ROOT / "results" / "mujoco" / "components"
+DIR = Path(__file__).resolve().parent
 # file stem -> (what differs from the defaults, flags)
 RUNS = {
     "InvertedDoublePendulum-v4_ME-IRL": ("ME-IRL, paper defaults (H = 4)", ""),

@@ -1,5 +1,5 @@
-"""Collect the Atari results from run directories into results/atari/<study>/ and print markdown
-tables.
+"""Collect the Atari results from run directories into a study's folder (--out-dir, studies/atari/<study>/
+for a study, results/atari/expert_training/ for the expert) and print markdown tables.
 
     python scripts/atari_results.py --throughput RUN_DIR [RUN_DIR ...] \\
         --returns RUN_DIR [RUN_DIR ...]
@@ -17,7 +17,7 @@ play, as <seed-table-name>.png.
 --kl-table: progress.csv files of meirl_atari.py runs; per --kl-window agent steps, the median of
 the posterior's KL to the prior and of the world-model loss, and how many logged updates gave the
 prior no gradient (prior_grad_norm 0).
---disc-bce: progress.csv files (meirl_atari.py logs, or their copies under results/atari/); the mean
+--disc-bce: progress.csv files (meirl_atari.py logs, or their copies under studies/atari/); the mean
 and median discriminator cross-entropy (chance 2 ln 2 = 1.386) and policy entropy per window of
 agent steps.
 --episode-table: progress.csv files of meirl_atari.py runs; per --episode-window agent steps, the
@@ -83,8 +83,8 @@ class Args:
     """the paper's numbers"""
     random_csv: str = "results/atari/random_play/random_baseline.csv"
     """uniform-random play (scripts/atari_random.py), marked on the --seed-table figure"""
-    out_dir: str = "results/atari"
-    """where throughput.csv and returns.csv are written"""
+    out_dir: str = "studies/atari"
+    """where the tables are written (a study's folder, studies/atari/<study>, for a committed one)"""
 
 
 def fail(msg: str) -> None:

@@ -5,8 +5,8 @@ import numpy as np
 import meirl_atari as ma
 from test_meirl_atari import atari_results, av, load_script, write_demos
 
-info = load_script("atari_frame_information")
-fit = load_script("atari_world_model_fit")
+info = load_script("atari_frame_information", "studies/atari/frame_information")
+fit = load_script("atari_world_model_fit", "studies/atari/frame_information")
 
 
 def test_mean_and_previous_frame_nll_against_hand_values():
@@ -83,7 +83,7 @@ def test_kl_table_counts_updates_without_prior_gradient(tmp_path):
 
 def test_burn_in_gap_measures_against_the_episode_filtering(tmp_path, capsys):
     import torch
-    gap = load_script("atari_burn_in_gap")
+    gap = load_script("atari_burn_in_gap", "studies/atari/burn_in_gap")
     h, z = torch.randn(5, 4), torch.randn(5, 3)
     sac = ma.DiscreteSAC(7, 6, 8, 1)
     tv, h_gap = gap.gaps(sac, h, z, h, z)
@@ -119,7 +119,7 @@ def test_episode_table_counts_each_training_episode_once(tmp_path):
 
 def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys):
     import json
-    mass = load_script("atari_action_mass")
+    mass = load_script("atari_action_mass", "studies/atari/greedy_actions")
     assert np.allclose(mass.shares(np.array([0, 2, 2, 5]), 6), [0.25, 0, 0.5, 0, 0, 0.25])
     assert mass.fires(["NOOP", "FIRE", "UP", "UPFIRE"]).tolist() == [False, True, False, True]
     names = ["NOOP", "FIRE", "UP", "UPFIRE"]
@@ -153,7 +153,7 @@ def test_action_mass_counts_against_hand_values_and_a_tiny_run(tmp_path, capsys)
 
 
 def test_critic_loss_scale_against_hand_values_and_planted_mistakes(tmp_path, capsys):
-    critic = load_script("atari_critic_loss")
+    critic = load_script("atari_critic_loss", "studies/atari/critic_loss_scale")
     log = tmp_path / "run" / "progress.csv"
     log.parent.mkdir()
     # q_loss = reward^2 exactly: corr(log q, log |r|) = 1; the row at step 100 (before --after-step) and the

@@ -8,10 +8,10 @@ import pytest
 import meirl_atari as ma
 from test_meirl_atari import atari_expert, av, load_script
 
-probe = load_script("probe_latent_disc")
+probe = load_script("probe_latent_disc", "studies/atari/latent_discriminator")
 random_play = load_script("atari_random")
-frame_information = load_script("atari_frame_information")
-world_model_fit = load_script("atari_world_model_fit")
+frame_information = load_script("atari_frame_information", "studies/atari/frame_information")
+world_model_fit = load_script("atari_world_model_fit", "studies/atari/frame_information")
 
 
 @pytest.mark.parametrize("module", [ma, av, atari_expert, probe, random_play, frame_information, world_model_fit],

@@ -20,8 +20,9 @@ sys.path.insert(0, str(ROOT / "variants"))
 import atari_variants as av  # noqa: E402
 
 
-def load_script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+def load_script(name, folder="scripts"):
+    """The script folder/name.py as a module; a study's script lives in its folder, studies/atari/<study>."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / folder / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module  # dataclasses look the module up while the file runs
     spec.loader.exec_module(module)
@@ -514,7 +515,7 @@ def test_expert_script_trains_ships_and_demos_load(tmp_path):
 
 
 # ---------------------------------------------------------------- latent-discriminator probe
-probe = load_script("probe_latent_disc")
+probe = load_script("probe_latent_disc", "studies/atari/latent_discriminator")
 
 
 def test_probe_classifier_separates_only_separable_inputs():

@@ -1,16 +1,19 @@
 """Reproduce one of the paper's result tables: expand its rows into runs, run them on Ray, report.
 
-    python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 --budget-scale 0.3 --dry-run
-    python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 --budget-scale 0.3
+    python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 \
+        --budget-scale 0.3 --dry-run
+    python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 \
+        --budget-scale 0.3
     python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --report
-    python scripts/reproduce.py --table ablation_policy --address auto        # join a running Ray cluster
+    python scripts/reproduce.py --table ablation_policy --address auto  # join a running Ray cluster
 
-The rows come from results/paper/results.csv (the model-capacity ablation, which the paper gives as a
-figure only, from CAPACITY below). Every (row, seed) is one run of variants/mujoco_variants.py (the
-engine with meirl_mujoco.py's ME-IRL and its baselines and ablations as flags), variants/atari_variants.py or
-scripts/imitation_baselines.py (GAIL, AIRL) in its own process, launched by a Ray task holding one
-CPU. Rerunning the same command skips finished runs, resumes unfinished ones from their checkpoints,
-and reports failed ones with the last line of their log; the sweep goes on past a failure.
+The rows come from results/paper/results.csv (the model-capacity ablation, which the paper gives as
+a figure only, from CAPACITY below). Every (row, seed) is one run of variants/mujoco_variants.py
+(the engine with meirl_mujoco.py's ME-IRL and its baselines and ablations as flags),
+variants/atari_variants.py or scripts/imitation_baselines.py (GAIL, AIRL) in its own process,
+launched by a Ray task holding one CPU. Rerunning the same command skips finished runs, resumes
+unfinished ones from their checkpoints, and reports failed ones with the last line of their log; the
+sweep goes on past a failure.
 --report rebuilds the statistics (interquartile mean and 95% stratified bootstrap confidence
 intervals), learning curves and a markdown table next to the paper's numbers from the eval.csv logs
 alone. docs/reproduce.md explains the statistics and the layout of --out-root.
@@ -45,9 +48,10 @@ TABLES = ("stochastic_main", "deterministic_main", "atari", "ablation_noise_std"
           "ablation_capacity")
 # The paper's model-capacity ablation (Supplementary, "Model estimation error and reward learning"):
 # HalfCheetah-v4, noise std 0.5, 10 expert trajectories, three seeds, SAC on real trajectories only
-# (no synthetic rollouts), ensemble members 2-layer MLPs of width 8 to 256. Its results are a figure,
-# so there are no paper numbers; the widths are the powers of two in that range.
-CAPACITY = dict(env_id="HalfCheetah-v4", num_expert_trajs=10, widths=(8, 16, 32, 64, 128, 256), env_steps=1_000_000)
+# (no synthetic rollouts), ensemble members 2-layer MLPs of width 8 to 256. Its results are a
+# figure, so there are no paper numbers; the widths are the powers of two in that range.
+CAPACITY = dict(env_id="HalfCheetah-v4", num_expert_trajs=10, widths=(8, 16, 32, 64, 128, 256),
+                env_steps=1_000_000)
 
 # ---- how each of the paper's methods is run ----
 DAC_AS_FLAGS = ("--reward-shaping", "none", "--no-model-rollouts", "--model-action-ratio", "0")
@@ -55,19 +59,22 @@ MUJOCO_TRAINER = "variants/mujoco_variants.py"  # every MuJoCo learner run; rela
 MUJOCO_FLAGS = {"Ours": (), "mbirl_sac": ("--no-model-rollouts",)}  # DAC: dac_flags()
 IMITATION_ALGOS = {"GAIL": "gail", "AIRL": "airl"}
 ATARI_METHODS = {"Ours": "meirl", "CNN-AIRL": "cnn-airl"}
-# Environment steps per CPU-second of one run on one core, for --dry-run's estimate. Sources (all in the
-# repository): MuJoCo ME-IRL and DAC, step / wall_s at 100k steps of results/mujoco/paper_budget/runs
-# (ME-IRL 43-46 on both pendulums, DAC 120-160) and results/mujoco/reduced_budget/runs/Hopper-v4 (44 and 127);
-# mbirl_sac, studies/mujoco/components/*no-rollouts.csv vs *ME-IRL.csv at 20k (6% faster than ME-IRL);
-# GAIL and AIRL, docs/reproduce.md ("Cost"); Atari (agent steps), results/atari/throughput.csv, small
-# preset, 18k steps.
-STEPS_PER_CPU_S = {("mujoco", "Ours"): 44.0, ("mujoco", "mbirl_sac"): 47.0, ("mujoco", "DAC"): 130.0,
-                   ("imitation", "GAIL"): 1250.0, ("imitation", "AIRL"): 1100.0,
-                   ("atari", "Ours"): 28.6, ("atari", "CNN-AIRL"): 31.2}
-BENCH_NAMES = {"Ours": "ME-IRL", "DAC": "DAC", "mbirl_sac": "no-rollouts"}  # scripts/bench_learning.py layout
+# Environment steps per CPU-second of one run on one core, for --dry-run's estimate. Sources (all in
+# the repository): MuJoCo ME-IRL and DAC, step / wall_s at 100k steps of
+# results/mujoco/paper_budget/runs (ME-IRL 43-46 on both pendulums, DAC 120-160) and
+# results/mujoco/reduced_budget/runs/Hopper-v4 (44 and 127); mbirl_sac,
+# studies/mujoco/components/*no-rollouts.csv vs *ME-IRL.csv at 20k (6% faster than ME-IRL); GAIL and
+# AIRL, docs/reproduce.md ("Cost"); Atari (agent steps), results/atari/throughput.csv, small preset,
+# 18k steps.
+STEPS_PER_CPU_S = {("mujoco", "Ours"): 44.0, ("mujoco", "mbirl_sac"): 47.0,
+                   ("mujoco", "DAC"): 130.0, ("imitation", "GAIL"): 1250.0,
+                   ("imitation", "AIRL"): 1100.0, ("atari", "Ours"): 28.6,
+                   ("atari", "CNN-AIRL"): 31.2}
+# scripts/bench_learning.py layout
+BENCH_NAMES = {"Ours": "ME-IRL", "DAC": "DAC", "mbirl_sac": "no-rollouts"}
 LABELS = {"Ours": "ME-IRL (Ours)"}
-COLOURS = {"Ours": "tab:red", "DAC": "tab:green", "mbirl_sac": "tab:blue", "GAIL": "tab:purple", "AIRL": "tab:orange",
-           "CNN-AIRL": "tab:brown"}
+COLOURS = {"Ours": "tab:red", "DAC": "tab:green", "mbirl_sac": "tab:blue", "GAIL": "tab:purple",
+           "AIRL": "tab:orange", "CNN-AIRL": "tab:brown"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -119,7 +126,8 @@ class Run:
     steps: int
     run_dir: str
     argv: tuple[str, ...]  # without --resume
-    demo: tuple[tuple[str, ...], str] | None = None  # (command that writes the demonstrations, its output)
+    # (command that writes the demonstrations, its output)
+    demo: tuple[tuple[str, ...], str] | None = None
 
     @property
     def name(self) -> str:
@@ -127,7 +135,8 @@ class Run:
 
     @property
     def cpu_hours(self) -> float:
-        return self.steps / STEPS_PER_CPU_S[(self.row.kind, self.row.method if self.row.model_hidden is None
+        return self.steps / STEPS_PER_CPU_S[
+            (self.row.kind, self.row.method if self.row.model_hidden is None
                                              else "mbirl_sac")] / 3600
 
 
@@ -149,18 +158,21 @@ def read_paper_rows(table: str, path: Path = PAPER_CSV) -> list[Row]:
     """The table's rows without the expert's (which are references, not runs)."""
     if table == "ablation_capacity":
         c = CAPACITY
-        return [Row(table, "stochastic", c["env_id"], c["num_expert_trajs"], "Ours", math.nan, math.nan,
+        return [
+            Row(table, "stochastic", c["env_id"], c["num_expert_trajs"], "Ours", math.nan, math.nan,
                     c["env_steps"], w) for w in c["widths"]]
     with open(path, newline="") as f:
-        return [Row(r["table"], r["setting"], r["env_id"], int(r["num_expert_trajs"]), r["method"], float(r["mean"]),
-                    float(r["std"]), int(r["env_steps"])) for r in csv.DictReader(f)
+        return [Row(r["table"], r["setting"], r["env_id"], int(r["num_expert_trajs"]), r["method"],
+                    float(r["mean"]), float(r["std"]), int(r["env_steps"]))
+                for r in csv.DictReader(f)
                 if r["table"] == table and r["method"] != "Expert"]
 
 
 def read_paper_experts(path: Path = PAPER_CSV) -> dict:
     """(table, setting, env_id, num_expert_trajs) -> (mean, std) of the paper's expert."""
     with open(path, newline="") as f:
-        return {(r["table"], r["setting"], r["env_id"], int(r["num_expert_trajs"])): (float(r["mean"]), float(r["std"]))
+        return {(r["table"], r["setting"], r["env_id"],
+                 int(r["num_expert_trajs"])): (float(r["mean"]), float(r["std"]))
                 for r in csv.DictReader(f) if r["method"] == "Expert"}
 
 
@@ -168,7 +180,8 @@ def select_rows(rows: list[Row], envs, methods, num_trajs) -> list[Row]:
     """Keep the rows asked for; a name that the table lacks is a usage error."""
     ids = {r.env_id for r in rows}
     for what, asked, have, accepted in (("env", envs, ids, set().union(*map(env_names, ids))),
-                              ("method", methods, {r.method for r in rows}, {r.method for r in rows}),
+                              ("method", methods, {r.method for r in rows},
+                               {r.method for r in rows}),
                               ("demo count", num_trajs, {r.num_expert_trajs for r in rows},
                                {r.num_expert_trajs for r in rows})):
         bad = [a for a in asked or () if a not in accepted]
@@ -177,11 +190,13 @@ def select_rows(rows: list[Row], envs, methods, num_trajs) -> list[Row]:
             raise UsageError(f"{what} {', '.join(map(str, bad))} not in table {table} "
                              f"(it has: {', '.join(sorted(map(str, have)))})")
     return [r for r in rows if (not envs or env_names(r.env_id) & set(envs))
-            and (not methods or r.method in methods) and (not num_trajs or r.num_expert_trajs in num_trajs)]
+            and (not methods or r.method in methods)
+            and (not num_trajs or r.num_expert_trajs in num_trajs)]
 
 
 def scaled_steps(row: Row, budget_scale: float) -> int:
-    """The run's budget: the paper's for that method times the scale (Atari: agent steps = frames / 4)."""
+    """The run's budget: the paper's for that method times the scale (Atari: agent steps = frames /
+    4)."""
     steps = row.env_steps / 4 if row.kind == "atari" else row.env_steps
     return max(1, int(round(steps * budget_scale)))
 
@@ -191,14 +206,15 @@ def shipped_expert(env_id: str, noise_std: float) -> Path:
 
 
 def in_repo(path: Path) -> str:
-    """A path as a trainer is given it: relative to the repository, the trainers' working directory, when
-    inside it, so that the args.json and run_info.json a run records do not hold this machine's paths."""
+    """A path as a trainer is given it: relative to the repository, the trainers' working directory,
+    when inside it, so that the args.json and run_info.json a run records do not hold this machine's
+    paths."""
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
-def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: str, imitation_python: str,
-           dac_flags: tuple[str, ...], run_args: tuple[str, ...] = (), atari_preset: str = "small",
-           atari_args: tuple[str, ...] = ()) -> list[Run]:
+def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: str,
+           imitation_python: str, dac_flags: tuple[str, ...], run_args: tuple[str, ...] = (),
+           atari_preset: str = "small", atari_args: tuple[str, ...] = ()) -> list[Run]:
     """Every (row, seed) as the command that trains it; runs shared by two rows appear once."""
     runs, seen = [], set()
     for row in rows:
@@ -212,26 +228,31 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
             if row.kind == "atari":
                 argv = (python, "variants/atari_variants.py", "--game",
                         short_env(row.env_id).removesuffix("-v5"),
-                        "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed", str(seed),
-                        "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps),
-                        "--run-dir", in_repo(run_dir), *atari_args)
+                        "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed",
+                        str(seed), "--num-expert-trajs", str(row.num_expert_trajs),
+                        "--total-timesteps", str(steps), "--run-dir", in_repo(run_dir), *atari_args)
             else:
-                common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed", str(seed),
-                          "--num-expert-trajs", str(row.num_expert_trajs), "--total-timesteps", str(steps))
+                common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed",
+                          str(seed), "--num-expert-trajs", str(row.num_expert_trajs),
+                          "--total-timesteps", str(steps))
                 if not shipped_expert(row.env_id, row.noise_std).is_file():
-                    # the noise ablation: the std-0.5 expert's demonstrations recorded under the stronger noise
-                    demo_file = out_root / "demos" / f"{row.env_id}__std{row.noise_std:g}__n{row.num_expert_trajs}.npz"
+                    # the noise ablation: the std-0.5 expert's demonstrations recorded under the
+                    # stronger noise
+                    demo_file = out_root / "demos" / (f"{row.env_id}__std{row.noise_std:g}"
+                                                      f"__n{row.num_expert_trajs}.npz")
                     demo = ((python, "mujoco_demos.py", "collect", "--env-id", row.env_id,
-                             "--noise-std", f"{row.noise_std:g}", "--num-trajs", str(row.num_expert_trajs),
-                             "--seed", "0", "--expert", in_repo(shipped_expert(row.env_id, 0.5)),
-                             "--out", in_repo(demo_file)),
+                             "--noise-std", f"{row.noise_std:g}", "--num-trajs",
+                             str(row.num_expert_trajs), "--seed", "0", "--expert",
+                             in_repo(shipped_expert(row.env_id, 0.5)), "--out", in_repo(demo_file)),
                             str(demo_file))
                     common += ("--demo-path", in_repo(demo_file))
                 if row.kind == "imitation":
                     argv = (imitation_python, "scripts/imitation_baselines.py",
-                            "--algo", IMITATION_ALGOS[row.method], *common, "--run-dir", in_repo(run_dir))
+                            "--algo", IMITATION_ALGOS[row.method], *common, "--run-dir",
+                            in_repo(run_dir))
                 else:
-                    flags = dac_flags if row.method == "DAC" else MUJOCO_FLAGS[row.label.split("__")[0]]
+                    flags = dac_flags if row.method == "DAC" else MUJOCO_FLAGS[
+                        row.label.split("__")[0]]
                     if row.model_hidden is not None:
                         flags = (*flags, "--model-hidden", str(row.model_hidden))
                     argv = (python, MUJOCO_TRAINER, *common, *flags, "--run-dir", in_repo(run_dir),
@@ -254,7 +275,8 @@ def dac_flags(python: str) -> tuple[str, ...]:
 # Logs: state of a run, its curve
 # ----------------------------------------------------------------------------------------------
 def read_eval(path: Path, column: str = "return_mean") -> list[tuple[int, float]]:
-    """(step, column) rows of an eval.csv of any of the three trainers; [] if absent or unreadable."""
+    """(step, column) rows of an eval.csv of any of the three trainers; [] if absent or
+    unreadable."""
     try:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
@@ -270,7 +292,8 @@ def last_step(run_dir: Path) -> int:
 
 
 def plan(d: Path, steps: int) -> str:
-    """done | resume | fresh | restart (a folder with logs but no checkpoint: nothing to resume from)."""
+    """done | resume | fresh | restart (a folder with logs but no checkpoint: nothing to resume
+    from)."""
     if last_step(d) >= steps:
         return "done"
     if (d / "checkpoint.pt").is_file():
@@ -298,7 +321,8 @@ def execute(spec: dict) -> dict:
     state = plan(run_dir, spec["steps"])
     if state == "done":
         return {"name": spec["name"], "status": "done", "rc": 0, "last_line": "", "wall_s": 0.0}
-    if state == "restart":  # killed before its first checkpoint: keep the old files beside, start again
+    # killed before its first checkpoint: keep the old files beside, start again
+    if state == "restart":
         aside = run_dir.with_name(run_dir.name + ".restarted")
         shutil.rmtree(aside, ignore_errors=True)
         run_dir.rename(aside)
@@ -312,8 +336,8 @@ def execute(spec: dict) -> dict:
         for cmd in commands:
             f.write(f"$ {shlex.join(cmd)}\n")
             f.flush()
-            rc = subprocess.run(with_parent_death_signal(cmd), cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
-                                env=env).returncode
+            rc = subprocess.run(with_parent_death_signal(cmd), cwd=ROOT, stdout=f,
+                                stderr=subprocess.STDOUT, env=env).returncode
             if rc != 0:
                 break
     finished = rc == 0 and last_step(run_dir) >= spec["steps"]
@@ -322,11 +346,12 @@ def execute(spec: dict) -> dict:
 
 
 def with_parent_death_signal(cmd: list[str]) -> list[str]:
-    """The trainer gets SIGTERM when its Ray worker dies, so a stopped sweep leaves no orphans (Linux
-    util-linux setpriv; elsewhere the command unchanged). A preexec_fn would do it too, but is unsafe in a
-    threaded parent such as a Ray worker."""
+    """The trainer gets SIGTERM when its Ray worker dies, so a stopped sweep leaves no orphans
+    (Linux util-linux setpriv; elsewhere the command unchanged). A preexec_fn would do it too, but
+    is unsafe in a threaded parent such as a Ray worker."""
     setpriv = shutil.which("setpriv")
-    return [setpriv, "--pdeathsig", "TERM", "--", *cmd] if setpriv and sys.platform == "linux" else cmd
+    return [setpriv, "--pdeathsig", "TERM", "--",
+            *cmd] if setpriv and sys.platform == "linux" else cmd
 
 
 # ----------------------------------------------------------------------------------------------
@@ -348,12 +373,13 @@ def sweep(runs: list[Run], out_root: Path, engine: str, address: str | None, num
           progress_every: float = 60.0) -> int:
     """Run what is not finished; 0 if every run finished, 1 if any failed."""
     todo = [r for r in runs if plan(Path(r.run_dir), r.steps) != "done"]
-    print(f"{len(runs)} runs: {len(runs) - len(todo)} finished already (skipped), {len(todo)} to run "
-          f"({sum(r.cpu_hours for r in todo):.2f} estimated CPU-hours)", flush=True)
+    print(f"{len(runs)} runs: {len(runs) - len(todo)} finished already (skipped), {len(todo)} to "
+          f"run ({sum(r.cpu_hours for r in todo):.2f} estimated CPU-hours)", flush=True)
     if not todo:
         return 0
     specs = {r.name: {"name": r.name, "run_dir": r.run_dir, "steps": r.steps, "argv": list(r.argv),
-                      "demo": [list(r.demo[0]), r.demo[1]] if r.demo else None, "log": str(log_path(r, out_root))}
+                      "demo": [list(r.demo[0]), r.demo[1]] if r.demo else None,
+                      "log": str(log_path(r, out_root))}
              for r in todo}
     for r in todo:
         print(f"  {plan(Path(r.run_dir), r.steps):7s} {r.name}", flush=True)
@@ -365,8 +391,8 @@ def sweep(runs: list[Run], out_root: Path, engine: str, address: str | None, num
         rate = (f - f0) / max(1e-9, time.time() - t0)
         eta = fmt_duration((1 - f) / rate) if rate > 0 else "?"
         failed = sum(x["status"] == "failed" for x in results)
-        print(f"[{n_done}/{len(todo)} runs ended, {failed} failed] {100 * f:.0f}% of the estimated work, "
-              f"elapsed {fmt_duration(time.time() - t0)}, ETA {eta}", flush=True)
+        print(f"[{n_done}/{len(todo)} runs ended, {failed} failed] {100 * f:.0f}% of the estimated "
+              f"work, elapsed {fmt_duration(time.time() - t0)}, ETA {eta}", flush=True)
 
     def on_result(res):
         results.append(res)
@@ -377,7 +403,8 @@ def sweep(runs: list[Run], out_root: Path, engine: str, address: str | None, num
     if engine == "ray":
         import ray
 
-        if execute.__module__ != "__main__":  # imported (tests): ship the function by value to the workers
+        # imported (tests): ship the function by value to the workers
+        if execute.__module__ != "__main__":
             ray.cloudpickle.register_pickle_by_value(sys.modules[execute.__module__])
         if address:
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
@@ -439,9 +466,11 @@ def iqm(x, axis=-1):
 
 
 def stratified_ci(strata: list, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0):
-    """Percentile CI of the IQM of all scores, resampling runs with replacement within each stratum (task).
+    """Percentile CI of the IQM of all scores, resampling runs with replacement within each stratum
+    (task).
 
-    One stratum is the plain bootstrap over seeds. (nan, nan) when a stratum has fewer than two runs.
+    One stratum is the plain bootstrap over seeds. (nan, nan) when a stratum has fewer than two
+    runs.
     """
     from scipy.stats import bootstrap
 
@@ -458,12 +487,14 @@ def stratified_ci(strata: list, confidence: float = 0.95, n_resamples: int = 200
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = bootstrap(tuple(strata), stat, n_resamples=n_resamples, confidence_level=confidence,
-                        method="percentile", vectorized=True, paired=False, rng=np.random.default_rng(seed))
+                        method="percentile", vectorized=True, paired=False,
+                        rng=np.random.default_rng(seed))
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 def ordering(paper_ours: float, paper_x: float, ours: tuple, x: tuple) -> str:
-    """Is the paper's ordering of ME-IRL vs a baseline reproduced? ours, x: (iqm, lo, hi) of best returns."""
+    """Is the paper's ordering of ME-IRL vs a baseline reproduced? ours, x: (iqm, lo, hi) of best
+    returns."""
     if any(map(math.isnan, (paper_ours, paper_x, ours[0], x[0]))):
         return "n/a"
     one_seed = math.isnan(ours[1]) or math.isnan(x[1])  # a single seed has no interval to compare
@@ -471,25 +502,29 @@ def ordering(paper_ours: float, paper_x: float, ours: tuple, x: tuple) -> str:
     our_sign = np.sign(ours[0] - x[0])
     if paper_ours == paper_x:
         if one_seed and our_sign != 0:
-            return f"undecided, one seed (paper: tie; ME-IRL {'higher' if our_sign > 0 else 'lower'} here)"
+            return ("undecided, one seed (paper: tie; ME-IRL "
+                    f"{'higher' if our_sign > 0 else 'lower'} here)")
         return "no (paper: tie; CIs apart)" if separated else "yes (tie)"
     paper_sign = np.sign(paper_ours - paper_x)
     word = "ME-IRL higher" if paper_sign > 0 else "ME-IRL lower"
     if our_sign == paper_sign:
         if one_seed:
             return f"same direction, one seed ({word} in the paper)"
-        return f"yes ({word}, CIs apart)" if separated else f"same direction, CIs overlap ({word} in the paper)"
+        return f"yes ({word}, CIs apart)" if separated else (f"same direction, CIs overlap ({word} "
+                                                             "in the paper)")
     if one_seed:
         return f"reversed, one seed (paper: {word})"
-    return f"no (paper: {word}; CIs apart)" if separated else f"reversed, CIs overlap (paper: {word})"
+    return f"no (paper: {word}; CIs apart)" if separated else ("reversed, CIs overlap (paper: "
+                                                               f"{word})")
 
 
 # ----------------------------------------------------------------------------------------------
 # Report
 # ----------------------------------------------------------------------------------------------
 def find_run(root: Path, row: Row, seed: int) -> Path | None:
-    """A run's folder under root, if it has evaluations: this script's layout, else scripts/bench_learning.py's
-    (<env>/<method>/seed<k>, accepted when its args.json has the row's demo count and noise)."""
+    """A run's folder under root, if it has evaluations: this script's layout, else
+    scripts/bench_learning.py's (<env>/<method>/seed<k>, accepted when its args.json has the row's
+    demo count and noise)."""
     d = root / row.group / row.label / f"seed{seed}"
     if read_eval(d / "eval.csv"):
         return d
@@ -500,7 +535,8 @@ def find_run(root: Path, row: Row, seed: int) -> Path | None:
         a = json.loads((d / "args.json").read_text())
     except (OSError, ValueError):
         return None
-    ok = a.get("num_expert_trajs") == row.num_expert_trajs and math.isclose(a.get("noise_std", -1), row.noise_std)
+    ok = a.get("num_expert_trajs") == row.num_expert_trajs and math.isclose(a.get("noise_std", -1),
+                                                                            row.noise_std)
     return d if ok and read_eval(d / "eval.csv") else None
 
 
@@ -511,9 +547,10 @@ def find_log(root: Path, row: Row, seed: int) -> list[tuple[int, float]]:
 
 
 def demo_returns(dirs: list[Path]) -> str:
-    """The mean return of the demonstrations the runs imitated, as each recorded it in run_info.json: one value,
-    several joined by ' / ' where the runs imitated different files (collected on different CPUs), with
-    '(k of n runs)' where only some recorded it, '-' where none did."""
+    """The mean return of the demonstrations the runs imitated, as each recorded it in
+    run_info.json: one value, several joined by ' / ' where the runs imitated different files
+    (collected on different CPUs), with '(k of n runs)' where only some recorded it, '-' where none
+    did."""
     seen, recorded = [], 0
     for d in dirs:
         try:
@@ -564,29 +601,35 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
         cells.append((row, st))
         run_dirs[row] = dirs
         if logs:
-            curves.setdefault((row.setting, row.env_id, row.num_expert_trajs), []).append((row, logs, st["budget"]))
-    ours = {(r.setting, r.env_id, r.num_expert_trajs): (r, st) for r, st in cells if r.method == "Ours"
+            curves.setdefault((row.setting, row.env_id, row.num_expert_trajs),
+                              []).append((row, logs, st["budget"]))
+    ours = {(r.setting, r.env_id, r.num_expert_trajs): (r, st) for r, st in cells
+            if r.method == "Ours"
             and r.model_hidden is None}
     lines = [f"# {table}: this repository's runs next to the paper's numbers", "",
-             "Budget: column 'steps' = the env steps every seed of the cell reached, then the paper's budget for "
-             "that method and the fraction of it (Atari: agent steps, 4 frames each). Best = the best "
-             "evaluation return during training (the paper's 'best performance'), final = the last evaluation. "
-             "IQM = interquartile mean over seeds with its 95% percentile bootstrap CI (2000 resamples); with "
-             "three seeds the IQM is the mean. Paper: mean +- std over its seeds. Demos here: the mean return of "
-             "the demonstrations this cell's runs imitated, as each run recorded it ('-': none recorded it; "
-             "'(k of n runs)': k of its n runs did; two values: files collected on different CPUs, "
-             "docs/mujoco_experts.md). Ordering: is the paper's "
+             "Budget: column 'steps' = the env steps every seed of the cell reached, then the "
+             "paper's budget for that method and the fraction of it (Atari: agent steps, 4 frames "
+             "each). Best = the best evaluation return during training (the paper's 'best "
+             "performance'), final = the last evaluation. IQM = interquartile mean over seeds with "
+             "its 95% percentile bootstrap CI (2000 resamples); with three seeds the IQM is the "
+             "mean. Paper: mean +- std over its seeds. Demos here: the mean return of the "
+             "demonstrations this cell's runs imitated, as each run recorded it ('-': none "
+             "recorded it; '(k of n runs)': k of its n runs did; two values: files collected on "
+             "different CPUs, docs/mujoco_experts.md). Ordering: is the paper's "
              f"ME-IRL-vs-baseline order of best returns reproduced? Logs: {shown(out_root)}.", "",
-             "| setting | env | demos | method | seeds | steps (paper) | best IQM [95% CI] | final IQM [95% CI] | "
-             "paper best | paper expert | demos here | ordering vs ME-IRL |",
+             "| setting | env | demos | method | seeds | steps (paper) | best IQM [95% CI] | final "
+             "IQM [95% CI] | paper best | paper expert | demos here | ordering vs ME-IRL |",
              "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|"]
     out_csv = []
     for row, st in cells:
-        # a table without an Expert row (the policy ablation) has the main table's for the same task and demo count
+        # a table without an Expert row (the policy ablation) has the main table's for the same task
+        # and demo count
         key = (row.setting, row.env_id, row.num_expert_trajs)
-        e = experts.get((row.table, *key), experts.get(("stochastic_main", *key), (math.nan, math.nan)))
+        e = experts.get((row.table, *key),
+                        experts.get(("stochastic_main", *key), (math.nan, math.nan)))
         paper = f"{row.mean:.1f} +- {row.std:.1f}" if not math.isnan(row.mean) else "figure only"
-        method = f"mbirl_sac, model width {row.model_hidden}" if row.model_hidden else LABELS.get(row.method, row.method)
+        method = f"mbirl_sac, model width {row.model_hidden}" if row.model_hidden else LABELS.get(
+            row.method, row.method)
         order = "n/a"
         o = ours.get((row.setting, row.env_id, row.num_expert_trajs))
         if row.method != "Ours" and o is not None:
@@ -597,25 +640,29 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
                                  (st["best_iqm"], *st["best_ci"]))
         steps_paper = row.env_steps // 4 if row.kind == "atari" else row.env_steps
         if st is None:
-            lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | - | - ({steps_paper}) "
-                         f"| missing | missing | {paper} | {fmt_num(e[0])} | - | {order} |")
+            lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | - "
+                         f"| - ({steps_paper}) | missing | missing | {paper} | {fmt_num(e[0])} | - "
+                         f"| {order} |")
             continue
         lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | "
                      f"{' '.join(map(str, st['seeds']))} | {st['budget']} ({steps_paper}, "
                      f"{st['budget'] / steps_paper:.2g}x) | "
-                     f"{fmt_ci(st['best_iqm'], st['best_ci'])} | {fmt_ci(st['final_iqm'], st['final_ci'])} | "
-                     f"{paper} | {fmt_num(e[0])} | {st['demos']} | {order} |")
+                     f"{fmt_ci(st['best_iqm'], st['best_ci'])} | "
+                     f"{fmt_ci(st['final_iqm'], st['final_ci'])} | {paper} | {fmt_num(e[0])} | "
+                     f"{st['demos']} | {order} |")
         out_csv.append({"table": table, "setting": row.setting, "env_id": row.env_id,
                         "num_expert_trajs": row.num_expert_trajs, "method": row.label,
                         "seeds": " ".join(map(str, st["seeds"])), "env_steps": st["budget"],
-                        "best_iqm": st["best_iqm"], "best_ci_low": st["best_ci"][0], "best_ci_high": st["best_ci"][1],
-                        "final_iqm": st["final_iqm"], "final_ci_low": st["final_ci"][0],
-                        "final_ci_high": st["final_ci"][1], "best_per_seed": " ".join(f"{v:.1f}" for v in st["best"]),
-                        "paper_mean": row.mean, "paper_std": row.std, "paper_env_steps": steps_paper,
-                        "demo_return_here": st["demos"],
+                        "best_iqm": st["best_iqm"], "best_ci_low": st["best_ci"][0],
+                        "best_ci_high": st["best_ci"][1], "final_iqm": st["final_iqm"],
+                        "final_ci_low": st["final_ci"][0], "final_ci_high": st["final_ci"][1],
+                        "best_per_seed": " ".join(f"{v:.1f}" for v in st["best"]),
+                        "paper_mean": row.mean, "paper_std": row.std,
+                        "paper_env_steps": steps_paper, "demo_return_here": st["demos"],
                         "ordering_vs_ours": order})
     if table == "ablation_capacity":
-        lines += ["", "The paper gives this ablation as a figure (return and model error against the model width), "
+        lines += ["", "The paper gives this ablation as a figure (return and model error against "
+                      "the model width), "
                   "not as numbers: there is no paper column to compare with.", ""]
         lines += capacity_lines(cells, run_dirs, report_dir / f"{table}__model_error.png")
     text = "\n".join(lines) + "\n"
@@ -624,7 +671,8 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
         with open(report_dir / f"{table}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(out_csv[0]))
             w.writeheader()
-            w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()} for r in out_csv)
+            w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()}
+                        for r in out_csv)
     for key, entries in curves.items():
         name = f"{table}__{key[0].replace(':', '')}__{short_env(key[1])}__n{key[2]}.png"
         plot_curves(key, entries, report_dir / name)
@@ -634,30 +682,35 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
 
 
 def capacity_lines(cells: list, run_dirs: dict, png: Path) -> list[str]:
-    """The capacity ablation's second half: the model's held-out error (eval.csv's model_error: the elites'
-    one-step mean squared error on the newest held-out real transitions) at the last evaluation every seed
-    reached, against the width, beside the best return; and the error's curves, the paper's other figure."""
-    lines = ["| model width | seeds | model error at the last evaluation, IQM [95% CI] | best return IQM [95% CI] |",
+    """The capacity ablation's second half: the model's held-out error (eval.csv's model_error: the
+    elites' one-step mean squared error on the newest held-out real transitions) at the last
+    evaluation every seed reached, against the width, beside the best return; and the error's
+    curves, the paper's other figure."""
+    lines = ["| model width | seeds | model error at the last evaluation, IQM [95% CI] | best "
+             "return IQM [95% CI] |",
              "|---:|---|---:|---:|"]
     errors = {}
     for row, st in cells:
         if st is None:
             lines.append(f"| {row.model_hidden} | - | missing | missing |")
             continue
-        errs = {s: [(k, v) for k, v in read_eval(d / "eval.csv", "model_error") if k <= st["budget"]]
+        errs = {
+            s: [(k, v) for k, v in read_eval(d / "eval.csv", "model_error") if k <= st["budget"]]
                 for s, d in run_dirs[row].items()}
         errors[row.model_hidden] = errs
         last = [e[-1][1] for e in errs.values() if e]
-        m, ci = (float(iqm(last)), stratified_ci([last])) if last else (math.nan, (math.nan, math.nan))
-        lines.append(f"| {row.model_hidden} | {' '.join(map(str, st['seeds']))} | {fmt_ci(m, ci, 4)} | "
-                     f"{fmt_ci(st['best_iqm'], st['best_ci'])} |")
+        m, ci = (float(iqm(last)), stratified_ci([last])) if last else (math.nan,
+                                                                        (math.nan, math.nan))
+        lines.append(f"| {row.model_hidden} | {' '.join(map(str, st['seeds']))} | "
+                     f"{fmt_ci(m, ci, 4)} | {fmt_ci(st['best_iqm'], st['best_ci'])} |")
     if errors:
         plot_model_error(errors, png)
     return lines
 
 
 def plot_model_error(errors: dict[int, dict], path: Path) -> None:
-    """The model's held-out error against env steps, one line per width (IQM over seeds at common steps)."""
+    """The model's held-out error against env steps, one line per width (IQM over seeds at common
+    steps)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -665,10 +718,12 @@ def plot_model_error(errors: dict[int, dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for i, (width, errs) in enumerate(sorted(errors.items())):
-        common = sorted(set.intersection(*({k for k, v in e if math.isfinite(v)} for e in errs.values())))
+        common = sorted(
+            set.intersection(*({k for k, v in e if math.isfinite(v)} for e in errs.values())))
         if common:
             ys = np.array([[dict(e)[k] for k in common] for e in errs.values()])
-            ax.plot(common, iqm(ys, axis=0), color=f"C{i}", label=f"width {width} ({len(errs)} seed(s))")
+            ax.plot(common, iqm(ys, axis=0), color=f"C{i}",
+                    label=f"width {width} ({len(errs)} seed(s))")
     ax.set_yscale("log")
     ax.set_xlabel("env steps")
     ax.set_ylabel("model error (held-out one-step MSE, IQM)")
@@ -684,24 +739,28 @@ def curve_band(logs: dict[int, list], budget: int):
     common = sorted(set.intersection(*({s for s, _ in r if s <= budget} for r in logs.values())))
     ys = np.array([[dict(r)[s] for s in common] for r in logs.values()])
     bands = [stratified_ci([ys[:, i]], n_resamples=500) for i in range(len(common))]
-    return np.array(common), iqm(ys, axis=0), np.array([b[0] for b in bands]), np.array([b[1] for b in bands])
+    return np.array(common), iqm(ys, axis=0), np.array([b[0] for b in bands]), np.array(
+        [b[1] for b in bands])
 
 
 def draw_curves(ax, key, entries, title_size: float = 9, paper_in_legend: bool = True) -> None:
-    """One cell group's learning curves on ax: each method's IQM over seeds with its 95% CI band, and the
-    paper's best as a dashed line of the method's colour."""
+    """One cell group's learning curves on ax: each method's IQM over seeds with its 95% CI band,
+    and the paper's best as a dashed line of the method's colour."""
     setting, env_id, n = key
     for i, (row, logs, budget) in enumerate(entries):
         colour = COLOURS.get(row.method, f"C{i}") if row.model_hidden is None else f"C{i}"
         x, m, lo, hi = curve_band(logs, budget)
-        name = LABELS.get(row.method, row.method) + (f" h{row.model_hidden}" if row.model_hidden else "")
+        name = LABELS.get(row.method,
+                          row.method) + (f" h{row.model_hidden}" if row.model_hidden else "")
         ax.plot(x, m, color=colour, label=f"{name} ({len(logs)} seeds)")
         if not np.all(np.isnan(lo)):
             ax.fill_between(x, lo, hi, color=colour, alpha=0.2)
         if not math.isnan(row.mean):
             ax.axhline(row.mean, color=colour, ls="--", lw=1,
-                       label=f"paper {name} (best, {row.env_steps:,} steps)" if paper_in_legend else None)
-    ax.set_xlabel("environment steps" if not env_id.startswith("ALE/") else "agent steps (x4 frames)")
+                       label=f"paper {name} (best, {row.env_steps:,} steps)" if paper_in_legend
+                       else None)
+    ax.set_xlabel("environment steps" if not env_id.startswith("ALE/")
+                  else "agent steps (x4 frames)")
     ax.set_title(f"{env_id}, {setting}, {n} expert trajectories", fontsize=title_size)
     ax.legend(fontsize=6)
 
@@ -721,8 +780,8 @@ def plot_curves(key, entries, path: Path) -> None:
 
 
 def plot_overview(curves: dict, path: Path, columns: int = 3) -> None:
-    """Every cell group of the report in one figure, one panel each, in the table's order. The step axis is
-    logarithmic, since the on-policy rows run 10x the off-policy rows' budget."""
+    """Every cell group of the report in one figure, one panel each, in the table's order. The step
+    axis is logarithmic, since the on-policy rows run 10x the off-policy rows' budget."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -738,8 +797,8 @@ def plot_overview(curves: dict, path: Path, columns: int = 3) -> None:
         ax.axis("off")
     for ax in axes[:, 0]:
         ax.set_ylabel("evaluation return (IQM, 95% CI)")
-    fig.suptitle("IQM over seeds with 95% CI bands; dashed: the paper's best return of the method of the same "
-                 "colour, at the paper's budget", fontsize=9)
+    fig.suptitle("IQM over seeds with 95% CI bands; dashed: the paper's best return of the method "
+                 "of the same colour, at the paper's budget", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -758,12 +817,18 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--table", required=True, choices=TABLES, help="the paper's table to reproduce")
     p.add_argument("--envs", nargs="+", help="tasks to keep (default: all of the table's)")
     p.add_argument("--methods", nargs="+", help="methods to keep, the paper's names (default: all)")
-    p.add_argument("--num-expert-trajs", nargs="+", type=int, help="demo counts to keep (default: all)")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 5, 10], help="seeds (the paper's: 0 5 10)")
-    p.add_argument("--budget-scale", type=float, default=1.0, help="fraction of the paper's env steps per run")
-    p.add_argument("--out-root", default="runs/reproduce", help="where runs, logs and demonstrations go")
-    p.add_argument("--dry-run", action="store_true", help="list the runs and their CPU-hours, run nothing")
-    p.add_argument("--report", action="store_true", help="only rebuild statistics, curves and table from the logs")
+    p.add_argument("--num-expert-trajs", nargs="+", type=int,
+                   help="demo counts to keep (default: all)")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 5, 10],
+                   help="seeds (the paper's: 0 5 10)")
+    p.add_argument("--budget-scale", type=float, default=1.0,
+                   help="fraction of the paper's env steps per run")
+    p.add_argument("--out-root", default="runs/reproduce",
+                   help="where runs, logs and demonstrations go")
+    p.add_argument("--dry-run", action="store_true",
+                   help="list the runs and their CPU-hours, run nothing")
+    p.add_argument("--report", action="store_true",
+                   help="only rebuild statistics, curves and table from the logs")
     p.add_argument("--report-dir", help="where --report writes (default: <out-root>/report)")
     p.add_argument("--address", help="Ray cluster to join (default: start a local one)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
@@ -771,19 +836,22 @@ def parse(argv=None) -> argparse.Namespace:
                    help="ray, or a local process pool (concurrent.futures)")
     p.add_argument("--run-args", default="",
                    help="extra flags for every MuJoCo learner run (quoted)")
-    p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"), help="meirl_atari --preset")
+    p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"),
+                   help="meirl_atari --preset")
     p.add_argument("--atari-args", default="",
                    help="extra flags for every variants/atari_variants.py run (quoted)")
     p.add_argument("--imitation-python", default=str(ROOT / ".venv-imitation" / "bin" / "python"),
                    help="python of the imitation venv (GAIL, AIRL)")
-    p.add_argument("--progress-every", type=float, default=60.0, help="seconds between progress lines")
+    p.add_argument("--progress-every", type=float, default=60.0,
+                   help="seconds between progress lines")
     a = p.parse_args(argv)
     if not (a.budget_scale > 0 and math.isfinite(a.budget_scale)):
         raise UsageError(f"--budget-scale must be a positive number, got {a.budget_scale}")
     for seed in a.seeds:
         check_seed(seed, "--seeds")
     if not (a.progress_every > 0 and math.isfinite(a.progress_every)):
-        raise UsageError(f"--progress-every must be a positive number of seconds, got {a.progress_every}")
+        raise UsageError("--progress-every must be a positive number of seconds, got "
+                         f"{a.progress_every}")
     if len(set(a.seeds)) != len(a.seeds):
         raise UsageError(f"--seeds has duplicates: {' '.join(map(str, a.seeds))}")
     if a.dry_run and a.report:
@@ -799,23 +867,28 @@ def main(argv=None) -> int:
         rows = select_rows(read_paper_rows(a.table), a.envs, a.methods, a.num_expert_trajs)
         out_root = Path(a.out_root).resolve()
         if a.report:
-            print(report(a.table, rows, a.seeds, out_root, Path(a.report_dir or out_root / "report").resolve()), end="")
+            print(report(a.table, rows, a.seeds, out_root,
+                         Path(a.report_dir or out_root / "report").resolve()), end="")
             return 0
         if a.report_dir:
             raise UsageError("--report-dir needs --report")
-        if any(r.kind == "imitation" for r in rows) and not a.dry_run and not Path(a.imitation_python).is_file():
-            raise UsageError(f"GAIL/AIRL rows need the imitation venv ({a.imitation_python} is missing): create it "
-                             "as docs/reproduce.md says, or leave them out with --methods")
+        if any(r.kind == "imitation"
+               for r in rows) and not a.dry_run and not Path(a.imitation_python).is_file():
+            raise UsageError(f"GAIL/AIRL rows need the imitation venv ({a.imitation_python} is "
+                             "missing): create it as docs/reproduce.md says, or leave them out "
+                             "with --methods")
         dac = dac_flags(sys.executable) if any(r.method == "DAC" for r in rows) else DAC_AS_FLAGS
-        runs = expand(rows, a.seeds, a.budget_scale, out_root, sys.executable, a.imitation_python, dac,
-                      tuple(shlex.split(a.run_args)), a.atari_preset, tuple(shlex.split(a.atari_args)))
+        runs = expand(rows, a.seeds, a.budget_scale, out_root, sys.executable, a.imitation_python,
+                      dac, tuple(shlex.split(a.run_args)), a.atari_preset,
+                      tuple(shlex.split(a.atari_args)))
     except (UsageError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if a.dry_run:
         dry_run(runs, a.num_cpus)
         return 0
-    signal.signal(signal.SIGTERM, _interrupt)  # a killed sweep still shuts Ray down and ends its runs
+    # a killed sweep still shuts Ray down and ends its runs
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         return sweep(runs, out_root, a.engine, a.address, a.num_cpus, a.progress_every)
     except KeyboardInterrupt:

@@ -1,8 +1,8 @@
 """The committed results hold no machine paths: a run records its folder and inputs relative to the
 repository root (the trainers' working directory), so a clone's logs read the same on every machine.
 
-The scanner reads every tracked .json, .csv and .md file under results/ (a link to a folder is
-skipped; a link to a file is read through).
+The scanner reads every tracked .json, .csv and .md file under results/ and studies/ (a link to a
+folder is skipped; a link to a file is read through).
 """
 
 import re
@@ -25,13 +25,14 @@ def machine_paths(text: str) -> list[str]:
 
 
 def result_files() -> list[Path]:
-    """The tracked files under results/ with a scanned suffix (without git: every such file)."""
+    """The tracked files under results/ and studies/ with a scanned suffix (without git: every
+    such file)."""
     try:
-        out = subprocess.run(["git", "ls-files", "-z", "results"], cwd=ROOT, capture_output=True,
-                             text=True, check=True).stdout
+        out = subprocess.run(["git", "ls-files", "-z", "results", "studies"], cwd=ROOT,
+                             capture_output=True, text=True, check=True).stdout
         paths = [ROOT / p for p in out.split("\0") if p]
     except (OSError, subprocess.CalledProcessError):
-        paths = list((ROOT / "results").rglob("*"))
+        paths = [*(ROOT / "results").rglob("*"), *(ROOT / "studies").rglob("*")]
     return [p for p in paths if p.suffix in SUFFIXES and p.is_file()]
 
 

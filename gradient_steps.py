@@ -92,7 +92,8 @@ def run_device(args) -> torch.device:
     cuda = torch.cuda.is_available()
     if args.device == "cuda" and not cuda:
         raise UsageError("--device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and cuda) else "cpu")
+    return torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and cuda)
+                        else "cpu")
 
 
 def compiled_steps(enabled: bool, **fns):

@@ -162,7 +162,8 @@ class Actor(nn.Module):
         )
         self.mean = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
-        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high,
+                                                                               dtype=torch.float32)
         self.register_buffer("action_scale", (high - low) / 2.0)
         self.register_buffer("action_bias", (high + low) / 2.0)
 
@@ -183,7 +184,8 @@ class Actor(nn.Module):
         action = y * self.action_scale + self.action_bias
         normal_log_prob = -((x - mean) ** 2) / (2 * std**2) - std.log() - LOG_SQRT_2PI
         log_prob = normal_log_prob - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)
-        return action, log_prob.sum(1, keepdim=True), torch.tanh(mean) * self.action_scale + self.action_bias
+        return action, log_prob.sum(1, keepdim=True), torch.tanh(
+            mean) * self.action_scale + self.action_bias
 
     def get_action(self, obs):
         """sample() with fresh draws from torch's global generator."""
@@ -219,12 +221,13 @@ def load_actor(path: Path) -> tuple[Actor, dict]:
         raise DemoError(f"expert weights not found: {path}")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-        actor = Actor(blob["obs_dim"], blob["act_dim"], np.zeros(blob["act_dim"]), np.ones(blob["act_dim"]),
-                      blob["hidden"])
+        actor = Actor(blob["obs_dim"], blob["act_dim"], np.zeros(blob["act_dim"]),
+                      np.ones(blob["act_dim"]), blob["hidden"])
         actor.load_state_dict(blob["state_dict"])
         meta = json.loads(blob["meta"])
     except Exception as e:  # truncated zip, an .npz, a foreign checkpoint: all end here
-        raise DemoError(f"{path} is not a readable expert file written by sac_expert.py ({type(e).__name__})") from None
+        raise DemoError(f"{path} is not a readable expert file written by sac_expert.py "
+                        f"({type(e).__name__})") from None
     actor.eval()
     return actor, meta
 
@@ -262,8 +265,9 @@ def shipped_expert(env_id: str, noise_std: float) -> Path:
     if not path.is_file():
         have = sorted(read_manifest())
         raise DemoError(
-            f"no shipped expert for {env_id} with noise std {noise_std:g} (shipped: {', '.join(have) or 'none'});"
-            f" train one with: python sac_expert.py --env-id {env_id} --noise-std {noise_std:g}"
+            f"no shipped expert for {env_id} with noise std {noise_std:g} (shipped: "
+            f"{', '.join(have) or 'none'}); train one with: python sac_expert.py --env-id {env_id} "
+            f"--noise-std {noise_std:g}"
         )
     return path
 
@@ -366,7 +370,8 @@ def final_episodes(env, act, run_dir: Path, total_timesteps: int, episodes: int,
 def rollout(actor: Actor, env: gym.Env, seed: int) -> dict:
     """One episode with the deterministic expert action; the env's noise stays hidden from it."""
     obs, _ = env.reset(seed=seed)
-    traj = {k: [] for k in ("observations", "actions", "next_observations", "rewards", "terminated", "truncated")}
+    traj = {k: [] for k in ("observations", "actions", "next_observations", "rewards", "terminated",
+                            "truncated")}
     done = False
     while not done:
         action = actor.act(obs)
@@ -393,7 +398,8 @@ def check_episodes(episodes: int, seed: int, what: str = "episodes") -> None:
         raise DemoError(f"--seed must be in [0, 2^32 - {what}], got {seed}")
 
 
-def demo_path(env_id: str, noise_std: float, num_trajs: int, seed: int, noise_mode: NoiseMode = "action") -> Path:
+def demo_path(env_id: str, noise_std: float, num_trajs: int, seed: int,
+              noise_mode: NoiseMode = "action") -> Path:
     mode = "" if noise_mode == "action" else f"__{noise_mode}"
     return DEMO_DIR / f"{env_id}__std{noise_std:g}{mode}__n{num_trajs}__seed{seed}.npz"
 
@@ -405,8 +411,9 @@ def package_versions() -> dict:
             "mujoco": mujoco.__version__, "python": sys.version.split()[0]}
 
 
-def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expert: Path | None = None,
-                  out: Path | None = None, noise_mode: NoiseMode = "action", progress: bool = True) -> Path:
+def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int,
+                  expert: Path | None = None, out: Path | None = None,
+                  noise_mode: NoiseMode = "action", progress: bool = True) -> Path:
     """Roll out the expert for num_trajs episodes (seeds seed, seed+1, ...) into one .npz file.
 
     Format (all arrays concatenated over episodes, N transitions in total):
@@ -414,7 +421,8 @@ def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expe
       the expert chose; the dynamics noise is not recorded because the learner must not see it);
       rewards [N] float32 (true env reward, for evaluation only); terminated, truncated [N] bool;
       episode_starts [num_trajs] int64 (index of each episode's first transition);
-      episode_returns [num_trajs] float64; meta: a JSON string (env id, noise, expert, seed, versions).
+      episode_returns [num_trajs] float64; meta: a JSON string (env id, noise, expert, seed,
+      versions).
     """
     check_env_id(env_id)
     if not 1 <= num_trajs <= 100_000:
@@ -426,7 +434,8 @@ def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expe
     check_actor_fits(actor, expert_meta, env, env_id, expert.name)
     from tqdm import tqdm
 
-    trajs = [rollout(actor, env, seed + i) for i in tqdm(range(num_trajs), desc=f"collect {env_id}", disable=not progress)]
+    trajs = [rollout(actor, env, seed + i)
+             for i in tqdm(range(num_trajs), desc=f"collect {env_id}", disable=not progress)]
     env.close()
     lengths = np.array([len(t["rewards"]) for t in trajs])
     data = {k: np.concatenate([t[k] for t in trajs]) for k in trajs[0]}
@@ -440,10 +449,12 @@ def collect_demos(env_id: str, noise_std: float, num_trajs: int, seed: int, expe
         "expert_sha256": sha256_file(expert),
         "expert_return_mean": float(data["episode_returns"].mean()),
         "expert_return_std": float(data["episode_returns"].std()),
-        "expert_manifest_return": expert_meta.get("eval_return_mean"), "versions": package_versions(),
+        "expert_manifest_return": expert_meta.get("eval_return_mean"),
+        "versions": package_versions(),
     }
     data["meta"] = np.array(json.dumps(meta))
-    out = Path(out) if out is not None else demo_path(env_id, noise_std, num_trajs, seed, noise_mode)
+    out = Path(out) if out is not None else demo_path(env_id, noise_std, num_trajs, seed,
+                                                      noise_mode)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name + ".", suffix=".tmp")
     with os.fdopen(fd, "wb") as f:
@@ -470,7 +481,8 @@ def check_episodes_of(name: str, data: dict, meta, n: int) -> None:
 
 def load_demos(path, env_id: str | None = None, noise_std: float | None = None,
                obs_dim: int | None = None, act_dim: int | None = None) -> dict:
-    """Load a demonstration file and check it against what the caller expects; one-line DemoError."""
+    """Load a demonstration file and check it against what the caller expects; one-line
+    DemoError."""
     path = Path(path)
     if not path.is_file():
         raise DemoError(f"demonstration file not found: {path}")
@@ -479,7 +491,8 @@ def load_demos(path, env_id: str | None = None, noise_std: float | None = None,
             data = {k: f[k] for k in f.files}
         meta = json.loads(str(data.pop("meta")))
     except Exception as e:  # zip/npz/json corruption all end here
-        raise DemoError(f"{path.name} is not a readable demonstration file ({type(e).__name__})") from None
+        raise DemoError(
+            f"{path.name} is not a readable demonstration file ({type(e).__name__})") from None
     missing = sorted(set(REQUIRED) - set(data))
     if missing:
         raise DemoError(f"{path.name} lacks arrays: {', '.join(missing)}")
@@ -501,19 +514,23 @@ def load_demos(path, env_id: str | None = None, noise_std: float | None = None,
     if env_id is not None and meta.get("env_id") != env_id:
         raise DemoError(f"{path.name} holds demonstrations for {meta.get('env_id')}, not {env_id}")
     if noise_std is not None and not np.isclose(meta.get("noise_std", -1), noise_std):
-        raise DemoError(f"{path.name} was recorded with noise std {meta.get('noise_std')}, not {noise_std:g}")
+        raise DemoError(f"{path.name} was recorded with noise std {meta.get('noise_std')}, not "
+                        f"{noise_std:g}")
     if obs_dim is not None and data["observations"].shape[1] != obs_dim:
-        raise DemoError(f"{path.name}: observation dim {data['observations'].shape[1]}, env has {obs_dim}")
+        raise DemoError(f"{path.name}: observation dim {data['observations'].shape[1]}, env has "
+                        f"{obs_dim}")
     if act_dim is not None and data["actions"].shape[1] != act_dim:
         raise DemoError(f"{path.name}: action dim {data['actions'].shape[1]}, env has {act_dim}")
     data["meta"] = meta
     return data
 
 
-def cache_key(expert: Path, env_id: str, noise_std: float, noise_mode: str, num_trajs: int, seed: int) -> dict:
+def cache_key(expert: Path, env_id: str, noise_std: float, noise_mode: str, num_trajs: int,
+              seed: int) -> dict:
     """What a cached demonstration file must have been collected with to be reused."""
     return {"expert_sha256": sha256_file(expert), "env_id": env_id, "noise_std": float(noise_std),
-            "noise_mode": noise_mode, "num_trajs": num_trajs, "seed": seed, "format_version": DEMO_FORMAT_VERSION}
+            "noise_mode": noise_mode, "num_trajs": num_trajs, "seed": seed,
+            "format_version": DEMO_FORMAT_VERSION}
 
 
 def stale_reason(meta: dict, key: dict) -> str | None:
@@ -521,7 +538,8 @@ def stale_reason(meta: dict, key: dict) -> str | None:
     for k, want in key.items():
         if meta.get(k) != want:
             if k == "expert_sha256":
-                return f"it was collected from another version of experts/{meta.get('expert_file', '?')}"
+                return ("it was collected from another version of "
+                        f"experts/{meta.get('expert_file', '?')}")
             return f"it was collected with {k} {meta.get(k)!r}, not {want!r}"
     return None
 
@@ -542,8 +560,9 @@ def get_demonstrations(env_id: str, noise_std: float = 0.5, num_trajs: int = 10,
         recorded = data["meta"].get("expert_sha256")
         if recorded and data["meta"].get("expert_file") == shipped.name and shipped.is_file() \
                 and recorded != sha256_file(shipped):
-            raise DemoError(f"{path} was collected from an earlier experts/{shipped.name}; recollect it with "
-                            f"python mujoco_demos.py collect --env-id {env_id} --noise-std {noise_std:g} --out {path} --force")
+            raise DemoError(f"{path} was collected from an earlier experts/{shipped.name}; "
+                            f"recollect it with python mujoco_demos.py collect --env-id {env_id} "
+                            f"--noise-std {noise_std:g} --out {path} --force")
         return data
     expert = shipped_expert(env_id, noise_std)
     key = cache_key(expert, env_id, noise_std, noise_mode, num_trajs, seed)
@@ -557,7 +576,8 @@ def get_demonstrations(env_id: str, noise_std: float = 0.5, num_trajs: int = 10,
         if reason is None:
             return data
         print(f"warning: rebuilding {cached}: {reason}", file=sys.stderr)
-    collect_demos(env_id, noise_std, num_trajs, seed, expert=expert, out=cached, noise_mode=noise_mode)
+    collect_demos(env_id, noise_std, num_trajs, seed, expert=expert, out=cached,
+                  noise_mode=noise_mode)
     return load_demos(cached, env_id, noise_std, **dims)
 
 
@@ -605,13 +625,15 @@ class Evaluate:
 
 
 def check_output_file(out: Path, force: bool) -> None:
-    """Refuse an output that exists (unless force), is a directory, or lies where nothing can be written."""
+    """Refuse an output that exists (unless force), is a directory, or lies where nothing can be
+    written."""
     if out.is_dir():
         raise DemoError(f"--out {out} is a directory; give a file name")
     if out.exists() and not force:
         raise DemoError(f"--out {out} exists; pass --force to replace it or choose another --out")
     if out.parent.exists() and not out.parent.is_dir():
-        raise DemoError(f"--out {out} lies under {out.parent}, which is a file; choose another --out")
+        raise DemoError(f"--out {out} lies under {out.parent}, which is a file; choose another "
+                        "--out")
     check_writable_dir(out.parent, "--out folder")
 
 
@@ -619,14 +641,14 @@ def main(argv=None) -> int:
     try:
         cmd = parse_cli(None, argv, {"collect": Collect, "evaluate": Evaluate})
         if isinstance(cmd, Collect):
-            out = Path(cmd.out) if cmd.out else demo_path(cmd.env_id, cmd.noise_std, cmd.num_trajs, cmd.seed,
-                                                          cmd.noise_mode)
+            out = Path(cmd.out) if cmd.out else demo_path(cmd.env_id, cmd.noise_std, cmd.num_trajs,
+                                                          cmd.seed, cmd.noise_mode)
             check_output_file(out, cmd.force)
             out = collect_demos(cmd.env_id, cmd.noise_std, cmd.num_trajs, cmd.seed,
                                 Path(cmd.expert) if cmd.expert else None, out, cmd.noise_mode)
             meta = load_demos(out)["meta"]
-            print(f"wrote {out} ({cmd.num_trajs} trajectories, return {meta['expert_return_mean']:.1f} "
-                  f"+- {meta['expert_return_std']:.1f})")
+            print(f"wrote {out} ({cmd.num_trajs} trajectories, return "
+                  f"{meta['expert_return_mean']:.1f} +- {meta['expert_return_std']:.1f})")
         else:
             check_env_id(cmd.env_id)
             check_episodes(cmd.episodes, cmd.seed)
@@ -635,9 +657,10 @@ def main(argv=None) -> int:
             env = make_env(cmd.env_id, cmd.noise_std)
             check_actor_fits(actor, meta, env, cmd.env_id, expert.name)
             env.close()
-            r = evaluate_actor(actor, cmd.env_id, cmd.noise_std, cmd.episodes, cmd.seed, cmd.noise_mode)
-            print(f"{cmd.env_id} noise {cmd.noise_std:g} ({cmd.noise_mode}): return {r.mean():.1f} +- {r.std():.1f} "
-                  f"over {len(r)} episodes")
+            r = evaluate_actor(actor, cmd.env_id, cmd.noise_std, cmd.episodes, cmd.seed,
+                               cmd.noise_mode)
+            print(f"{cmd.env_id} noise {cmd.noise_std:g} ({cmd.noise_mode}): return {r.mean():.1f} "
+                  f"+- {r.std():.1f} over {len(r)} episodes")
     except DemoError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

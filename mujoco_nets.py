@@ -67,8 +67,10 @@ class Actor(nn.Module):
                                    nn.Tanh())
         self.mean = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
-        self.register_buffer("action_scale", torch.as_tensor((high - low) / 2.0, dtype=torch.float32))
-        self.register_buffer("action_bias", torch.as_tensor((high + low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_scale",
+                             torch.as_tensor((high - low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias",
+                             torch.as_tensor((high + low) / 2.0, dtype=torch.float32))
 
     def forward(self, obs):
         h = self.trunk(obs)
@@ -142,7 +144,8 @@ class GaussianEnsemble(nn.Module):
             bound = 1.0 / math.sqrt(d_in)  # nn.Linear's default initialisation, per member
             w = torch.empty(ensemble_size, d_in, d_out).uniform_(-bound, bound)
             self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(torch.empty(ensemble_size, 1, d_out).uniform_(-bound, bound)))
+            self.biases.append(
+                nn.Parameter(torch.empty(ensemble_size, 1, d_out).uniform_(-bound, bound)))
         self.max_log_var = nn.Parameter(torch.full((obs_dim,), 0.5))
         self.min_log_var = nn.Parameter(torch.full((obs_dim,), -10.0))
         self.input_norm = Normaliser(obs_dim + act_dim)
@@ -244,7 +247,8 @@ class SAC:
 def make_sac(obs_dim, act_dim, low, high, hidden: tuple, lrs: tuple, alpha: float, device) -> SAC:
     """SAC on device; hidden: actor and critic widths; lrs: actor, critics, entropy coefficient."""
     actor = Actor(obs_dim, act_dim, low, high, hidden[0]).to(device)
-    qf1, qf2, qf1_t, qf2_t = (SoftQNetwork(obs_dim, act_dim, hidden[1]).to(device) for _ in range(4))
+    qf1, qf2, qf1_t, qf2_t = (SoftQNetwork(obs_dim, act_dim, hidden[1]).to(device)
+                              for _ in range(4))
     qf1_t.load_state_dict(qf1.state_dict())
     qf2_t.load_state_dict(qf2.state_dict())
     q_opt = make_adam([*qf1.parameters(), *qf2.parameters()], lrs[1])

@@ -139,11 +139,14 @@ def load_checkpoint(path, **torch_load_kwargs):
             problems.append(f"{candidate.name} is unreadable ({type(e).__name__})")
             continue
         if candidate == prev:
-            print(f"warning: {problems[0]}; resuming from the previous checkpoint {prev}", file=sys.stderr)
+            print(f"warning: {problems[0]}; resuming from the previous checkpoint {prev}",
+                  file=sys.stderr)
         elif not digests:
-            print(f"warning: {path} has no sha256 digest beside it; loaded unverified", file=sys.stderr)
+            print(f"warning: {path} has no sha256 digest beside it; loaded unverified",
+                  file=sys.stderr)
         return obj
-    raise UsageError(f"no usable checkpoint in {path.parent}: {'; '.join(problems)}; start a new --run-dir")
+    raise UsageError(f"no usable checkpoint in {path.parent}: {'; '.join(problems)}; start a new "
+                     "--run-dir")
 
 
 def remove_stale_tmp(folder) -> list[Path]:
@@ -170,7 +173,8 @@ def rng_states(rng) -> dict:
 
 
 def set_rng_states(rng, ck: dict) -> None:
-    """Restore what rng_states saved (a checkpoint without the global states restores the other two)."""
+    """Restore what rng_states saved (a checkpoint without the global states restores the other
+    two)."""
     import random
 
     import numpy as np
@@ -269,7 +273,8 @@ def truncate_csv(path, max_step: int) -> None:
 # Checks made before a run starts
 # ----------------------------------------------------------------------------------------------
 def check_seed(seed: int, flag: str = "--seed") -> None:
-    """Seeds every generator here accepts (numpy's legacy seeding stops at 2^32 - 1; episode offsets are added)."""
+    """Seeds every generator here accepts (numpy's legacy seeding stops at 2^32 - 1; episode offsets
+    are added)."""
     if not 0 <= seed < 2**31:
         raise UsageError(f"{flag} must be in [0, 2^31), got {seed}")
 
@@ -291,7 +296,8 @@ def check_range(args, name: str, low, high) -> None:
 
 
 def check_writable_dir(path, flag: str = "--run-dir") -> Path:
-    """Refuse an output dir that is a file, lies under a file, or cannot be written; creates nothing."""
+    """Refuse an output dir that is a file, lies under a file, or cannot be written; creates
+    nothing."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise UsageError(f"{flag} {path} is a file, not a directory; choose another {flag}")
@@ -301,7 +307,8 @@ def check_writable_dir(path, flag: str = "--run-dir") -> Path:
             break
         existing = existing.parent
     if not existing.is_dir():
-        raise UsageError(f"{flag} {path} lies under {existing}, which is a file; choose another {flag}")
+        raise UsageError(f"{flag} {path} lies under {existing}, which is a file; choose another "
+                         f"{flag}")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise UsageError(f"{flag} {path}: {existing} is not writable; choose another {flag}")
     return path
@@ -333,7 +340,8 @@ def check_resume_args(stored: dict, new: dict, may_grow=("total_timesteps",), ig
         old, value = _normalise(old), _normalise(new[key])
         if old == value:
             continue
-        if key in may_grow and isinstance(old, (int, float)) and isinstance(value, (int, float)) and value > old:
+        if (key in may_grow and isinstance(old, (int, float))
+                and isinstance(value, (int, float)) and value > old):
             grown.append(f"--{key.replace('_', '-')} {old} -> {value}")
         else:
             changed.append(key)
@@ -346,9 +354,9 @@ def flag_names(fields) -> str:
 
 
 def open_run(args, ignore=(), grow_note: str = "") -> tuple[Path, Path, dict | None]:
-    """The run folder of a dataclass `args` (run_dir, resume): refuse to overwrite a run, or load its
-    checkpoint for --resume with the arguments checked against the stored ones (fields in `ignore`
-    may differ). Returns (run_dir, checkpoint path, the checkpoint or None)."""
+    """The run folder of a dataclass `args` (run_dir, resume): refuse to overwrite a run, or load
+    its checkpoint for --resume with the arguments checked against the stored ones (fields in
+    `ignore` may differ). Returns (run_dir, checkpoint path, the checkpoint or None)."""
     run_dir = check_writable_dir(args.run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     if not args.resume:
@@ -380,7 +388,8 @@ class EvalLog:
         from torch.utils.tensorboard import SummaryWriter
 
         self.fields, self.log = fields, CsvLog(run_dir / "eval.csv", fields, start_step, resumed)
-        self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1 if resumed else None)
+        self.writer = SummaryWriter(str(run_dir / "tb"),
+                                    purge_step=start_step + 1 if resumed else None)
 
     def write(self, row: dict) -> None:
         """One evaluation row (floats to 6 significant digits), each value also as eval/<name>."""
@@ -439,15 +448,16 @@ class Timer:
 
     def summary(self, step) -> dict:
         return {"steps": step - self.start_step, "sps": self.sps(step),
-                "train_steps": self.train_steps, "train_sps": self.train_steps / max(self.train, 1e-9)}
+                "train_steps": self.train_steps,
+                "train_sps": self.train_steps / max(self.train, 1e-9)}
 
 
 # ----------------------------------------------------------------------------------------------
 # The command line
 # ----------------------------------------------------------------------------------------------
 def parse_cli(cls, argv: list[str] | None, subcommands: dict | None = None):
-    """tyro.cli (or tyro's subcommand CLI over `subcommands`), with its boxed parse error turned into one
-    UsageError line."""
+    """tyro.cli (or tyro's subcommand CLI over `subcommands`), with its boxed parse error turned
+    into one UsageError line."""
     import contextlib
     import io
 
@@ -478,8 +488,9 @@ def parse_error_line(text: str) -> str:
 
 
 def run_cli(main, cls, argv: list[str] | None = None) -> int:
-    """A command line's entry point: parse argv into `cls`, run `main` on it and return its exit status
-    (0 unless main returns an int); a user's mistake prints one `error: ...` line and returns 2."""
+    """A command line's entry point: parse argv into `cls`, run `main` on it and return its exit
+    status (0 unless main returns an int); a user's mistake prints one `error: ...` line and returns
+    2."""
     try:
         result = main(parse_cli(cls, argv))
     except UsageError as e:
@@ -499,22 +510,24 @@ def run_cli(main, cls, argv: list[str] | None = None) -> int:
 
 
 def run_info(demo_return: float | None) -> dict:
-    """What made this run: the command line, the code's git commit and the tracked files that differed from it
-    (if in a git checkout), the start time, the CPU's vector unit and the mean return of the demonstrations
-    it imitates (both differ between machines: docs/mujoco_experts.md)."""
+    """What made this run: the command line, the code's git commit and the tracked files that
+    differed from it (if in a git checkout), the start time, the CPU's vector unit and the mean
+    return of the demonstrations it imitates (both differ between machines:
+    docs/mujoco_experts.md)."""
     import subprocess
 
     import torch
 
     def git(*cmd):
         try:
-            return subprocess.run(["git", "-C", str(Path(__file__).parent), *cmd], capture_output=True, text=True,
-                                  timeout=10).stdout
+            return subprocess.run(["git", "-C", str(Path(__file__).parent), *cmd],
+                                  capture_output=True, text=True, timeout=10).stdout
         except (OSError, subprocess.SubprocessError):
             return ""
 
     commit = git("rev-parse", "HEAD").strip() or None
-    changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines() if line.strip()]
+    changed = [line[3:] for line in git("status", "--porcelain",
+                                        "--untracked-files=no").splitlines() if line.strip()]
     return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git_commit": commit,
             "uncommitted_changes": changed if commit else None,
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

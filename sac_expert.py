@@ -3,7 +3,8 @@
     python sac_expert.py --env-id Hopper-v4 --noise-std 0.5 --total-timesteps 300000
     python sac_expert.py --env-id Hopper-v4 --noise-std 0.5 --total-timesteps 500000 --resume --ship
     python sac_expert.py --env-id HalfCheetah-v4 --noise-std 0 --total-timesteps 800000 \
-        --warm-start runs/experts/HalfCheetah-v4__std0__seed1/warm.pt --run-dir runs/experts/cheetah_part2
+        --warm-start runs/experts/HalfCheetah-v4__std0__seed1/warm.pt --run-dir
+        runs/experts/cheetah_part2
 
 Differences from cleanrl/sac_continuous_action.py that matter on gymnasium 1.x:
 - one env, stepped by hand: a time-limit truncation stores the true final observation as s' and
@@ -87,7 +88,8 @@ class Args:
     eval_episodes: int = 10
     """episodes per periodic evaluation"""
     final_eval_episodes: int = 50
-    """episodes (seeds 100000, 100001, ...) on which --ship compares the new and the shipped expert"""
+    """episodes (seeds 100000, 100001, ...) on which --ship compares the new and the shipped
+    expert"""
     checkpoint_every: int = 10_000
     """full checkpoint every this many steps"""
     run_dir: str | None = None
@@ -105,10 +107,10 @@ class Args:
 
 
 # flags that never change what a run computes: a resume may change them freely
-RESUME_FREE = ("resume", "run_dir", "ship", "threads", "compile", "checkpoint_every", "final_eval_episodes",
-               "warm_start")
-# and those a warm start may change besides: the new run refills its own buffer and only has to go past
-# the step it starts from
+RESUME_FREE = ("resume", "run_dir", "ship", "threads", "compile", "checkpoint_every",
+               "final_eval_episodes", "warm_start")
+# and those a warm start may change besides: the new run refills its own buffer and only has to go
+# past the step it starts from
 WARM_FREE = RESUME_FREE + ("seed", "buffer_size", "learning_starts", "total_timesteps")
 FINAL_EVAL_SEED = 100_000
 PERIODIC_EVAL_SEED = 10_000_000
@@ -141,22 +143,26 @@ class ReplayBuffer:
 
     def add(self, o, a, r, o2, d):
         i = self.pos
-        self.obs[i], self.actions[i], self.rewards[i], self.next_obs[i], self.dones[i] = o, a, r, o2, d
+        (self.obs[i], self.actions[i], self.rewards[i], self.next_obs[i],
+         self.dones[i]) = o, a, r, o2, d
         self.pos = (self.pos + 1) % self.capacity
         self.full = self.full or self.pos == 0
 
     def sample(self, n, rng):
         idx = rng.integers(0, len(self), n)
-        return [torch.from_numpy(x[idx]) for x in (self.obs, self.actions, self.rewards, self.next_obs, self.dones)]
+        return [torch.from_numpy(x[idx])
+                for x in (self.obs, self.actions, self.rewards, self.next_obs, self.dones)]
 
     def state(self):
         n = len(self)
-        return {"pos": self.pos, "full": self.full, **{k: getattr(self, k)[:n].copy() for k in BUFFER_FIELDS}}
+        return {"pos": self.pos, "full": self.full,
+                **{k: getattr(self, k)[:n].copy() for k in BUFFER_FIELDS}}
 
     def load(self, s):
         n = len(s["obs"])
         if n > self.capacity:
-            raise UsageError(f"the checkpoint's buffer holds {n} transitions, more than --buffer-size {self.capacity}")
+            raise UsageError(f"the checkpoint's buffer holds {n} transitions, more than "
+                             f"--buffer-size {self.capacity}")
         for k in BUFFER_FIELDS:
             getattr(self, k)[:n] = s[k]
         # a buffer saved exactly full continues in a larger one by appending, not by overwriting
@@ -202,7 +208,8 @@ def validate(args: Args) -> None:
     for name, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):
         v = getattr(args, name)
         if not (np.isfinite(v) and lo <= v <= hi) or (name == "tau" and v == 0):
-            raise UsageError(f"{flag(name)} must be in {'(0, 1]' if name == 'tau' else '[0, 1]'}, got {v}")
+            raise UsageError(f"{flag(name)} must be in {'(0, 1]' if name == 'tau' else '[0, 1]'}, "
+                             f"got {v}")
     for name in ("policy_lr", "q_lr"):
         v = getattr(args, name)
         if not (np.isfinite(v) and v > 0):
@@ -210,7 +217,8 @@ def validate(args: Args) -> None:
     if not (np.isfinite(args.alpha) and args.alpha >= 0):
         raise UsageError(f"--alpha must be a finite number >= 0, got {args.alpha}")
     if args.resume and args.warm_start:
-        raise UsageError("--resume continues this --run-dir, --warm-start starts a new one from warm.pt: pass one")
+        raise UsageError("--resume continues this --run-dir, --warm-start starts a new one from "
+                         "warm.pt: pass one")
     cores = os.cpu_count() or 1
     if args.threads < 0:
         raise UsageError(f"--threads must be >= 0 (0: every core), got {args.threads}")
@@ -226,10 +234,11 @@ def check_memory(args: Args, obs_dim: int, act_dim: int) -> None:
 
 
 def command_line(args: Args, with_run_dir: bool = False) -> str:
-    """The command that reproduces this run: every flag that differs from its default (and --run-dir,
-    which a later --warm-start names, when asked)."""
-    parts = ["python", "sac_expert.py", "--env-id", args.env_id, "--noise-std", f"{args.noise_std:g}",
-             "--seed", str(args.seed), "--total-timesteps", str(args.total_timesteps)]
+    """The command that reproduces this run: every flag that differs from its default (and
+    --run-dir, which a later --warm-start names, when asked)."""
+    parts = ["python", "sac_expert.py", "--env-id", args.env_id, "--noise-std",
+             f"{args.noise_std:g}", "--seed", str(args.seed), "--total-timesteps",
+             str(args.total_timesteps)]
     shown = {"env_id", "noise_std", "seed", "total_timesteps", "resume", "run_dir", "ship"}
     for f in dataclasses.fields(Args):
         value = getattr(args, f.name)
@@ -279,14 +288,17 @@ class SAC:
         self.args = args
         self.act_dim = act_dim
         self.actor = md.Actor(obs_dim, act_dim, low, high, args.hidden)
-        self.qf1, self.qf2 = SoftQNetwork(obs_dim, act_dim, args.hidden), SoftQNetwork(obs_dim, act_dim, args.hidden)
-        self.qf1_t, self.qf2_t = SoftQNetwork(obs_dim, act_dim, args.hidden), SoftQNetwork(obs_dim, act_dim, args.hidden)
+        self.qf1, self.qf2 = SoftQNetwork(obs_dim, act_dim,
+                                          args.hidden), SoftQNetwork(obs_dim, act_dim, args.hidden)
+        self.qf1_t, self.qf2_t = SoftQNetwork(obs_dim, act_dim, args.hidden), SoftQNetwork(
+            obs_dim, act_dim, args.hidden)
         self.qf1_t.load_state_dict(self.qf1.state_dict())
         self.qf2_t.load_state_dict(self.qf2.state_dict())
         self.q_params = list(self.qf1.parameters()) + list(self.qf2.parameters())
         self.q_target_params = list(self.qf1_t.parameters()) + list(self.qf2_t.parameters())
         self.actor_params = list(self.actor.parameters())
-        # eagerly, torch's unfused Adam (the recorded numbers); compiled, adam_step, equal to float tolerance
+        # eagerly, torch's unfused Adam (the recorded numbers); compiled, adam_step, equal to float
+        # tolerance
         self.q_opt = make_adam(self.q_params, args.q_lr, fused=False)
         self.actor_opt = make_adam(self.actor_params, args.policy_lr, fused=False)
         self.target_entropy = -float(act_dim)
@@ -298,8 +310,9 @@ class SAC:
         self.step = MaybeCompiled(self.step_fn, args.compile)  # the whole update, one graph
 
     def modules(self) -> dict:
-        return {"actor": self.actor, "qf1": self.qf1, "qf2": self.qf2, "qf1_t": self.qf1_t, "qf2_t": self.qf2_t,
-                "q_opt": self.q_opt, "actor_opt": self.actor_opt, "a_opt": self.a_opt}
+        return {"actor": self.actor, "qf1": self.qf1, "qf2": self.qf2, "qf1_t": self.qf1_t,
+                "qf2_t": self.qf2_t, "q_opt": self.q_opt, "actor_opt": self.actor_opt,
+                "a_opt": self.a_opt}
 
     @staticmethod
     def detached(net: nn.Module) -> dict:
@@ -317,22 +330,28 @@ class SAC:
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
-        return self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None], self.noise(1))[0][0].numpy()
+        return self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None],
+                                 self.noise(1))[0][0].numpy()
 
     def update(self, batch, step: int) -> None:
-        """One critic step; every policy_frequency steps, policy_frequency actor (and alpha) steps."""
+        """One critic step; every policy_frequency steps, policy_frequency actor (and alpha)
+        steps."""
         o = batch[0]
         actor_steps = self.args.policy_frequency if step % self.args.policy_frequency == 0 else 0
-        noise = [self.noise(len(o)) for _ in range(1 + (2 if self.args.autotune else 1) * actor_steps)]
+        noise = [self.noise(len(o))
+                 for _ in range(1 + (2 if self.args.autotune else 1) * actor_steps)]
         self.step(*batch, noise, self.alpha(), actor_steps)
 
     def step_fn(self, o, act, r, o2, d, noise, alpha, actor_steps: int) -> None:
         a, noise = self.args, iter(noise)
-        gradient_step(self.q_opt, critic_loss(self.actor, self.qf1, self.qf2, self.qf1_t, self.qf2_t, o, act, r,
+        gradient_step(self.q_opt,
+                      critic_loss(self.actor, self.qf1, self.qf2, self.qf1_t, self.qf2_t, o, act, r,
                                               o2, d, next(noise), alpha, a.gamma))
         for _ in range(actor_steps):
-            gradient_step(self.actor_opt, actor_loss(self.actor, self.qf1, self.qf2, self.detached(self.qf1),
-                                                     self.detached(self.qf2), o, next(noise), alpha))
+            gradient_step(self.actor_opt,
+                          actor_loss(self.actor, self.qf1, self.qf2, self.detached(self.qf1),
+                                                     self.detached(self.qf2), o, next(noise),
+                                     alpha))
             if a.autotune:
                 gradient_step(self.a_opt, alpha_loss(self.actor, self.log_alpha, o, next(noise),
                                                      self.target_entropy))
@@ -358,19 +377,22 @@ def default_run_dir(args: Args) -> Path:
 
 
 def load_resume(args: Args, ckpt_path: Path, how: str = "--resume") -> dict:
-    """The checkpoint (or warm.pt) to continue, after checking that the new arguments do not alter the run."""
+    """The checkpoint (or warm.pt) to continue, after checking that the new arguments do not alter
+    the run."""
     ck = rf.load_checkpoint(ckpt_path)
     stored = ck.get("args", {})
     defaults = {f.name: f.default for f in dataclasses.fields(Args)}
     ignore = RESUME_FREE if how == "--resume" else WARM_FREE
-    changed, note = rf.check_resume_args(stored, dataclasses.asdict(args), ignore=ignore, defaults=defaults)
+    changed, note = rf.check_resume_args(stored, dataclasses.asdict(args), ignore=ignore,
+                                         defaults=defaults)
     if changed:
-        raise UsageError(f"{how} with different {rf.flag_names(changed)} than {ckpt_path} was written with "
-                         f"({', '.join(f'{k}={stored.get(k, defaults.get(k))!r}' for k in changed)}); "
-                         "drop them or start a new --run-dir")
+        raise UsageError(
+            f"{how} with different {rf.flag_names(changed)} than {ckpt_path} was written with "
+            f"({', '.join(f'{k}={stored.get(k, defaults.get(k))!r}' for k in changed)}); "
+            "drop them or start a new --run-dir")
     if how == "--warm-start" and args.total_timesteps <= ck["step"]:
-        raise UsageError(f"--total-timesteps {args.total_timesteps} is not beyond the {ck['step']} steps {ckpt_path} "
-                         "has trained")
+        raise UsageError(f"--total-timesteps {args.total_timesteps} is not beyond the {ck['step']} "
+                         f"steps {ckpt_path} has trained")
     if note:
         print(note)
     return ck
@@ -397,7 +419,8 @@ def check_run_dir(args: Args) -> tuple[Path, Path]:
     ckpt_path = run_dir / "checkpoint.pt"
     has_ckpt = ckpt_path.exists() or rf.previous_path(ckpt_path).exists()
     if has_ckpt and not args.resume:
-        raise UsageError(f"{ckpt_path} exists: pass --resume to continue it or choose another --run-dir")
+        raise UsageError(f"{ckpt_path} exists: pass --resume to continue it or choose another "
+                         "--run-dir")
     if not args.resume and run_dir.is_dir() and any(run_dir.iterdir()):
         raise UsageError(f"{run_dir} already holds another run's files; choose another --run-dir")
     if args.resume and not has_ckpt:
@@ -444,10 +467,12 @@ def save_checkpoint(args: Args, sac, rb, env, rng, p: Progress, step: int, run_d
     """checkpoint.pt (everything --resume needs) and warm.pt (the networks, for --warm-start)."""
     weights = {**{k: m.state_dict() for k, m in sac.modules().items()},
                "log_alpha": sac.log_alpha.detach().clone(), "step": step, "episodes": p.episodes,
-               "best_return": p.best_return, "commands": p.commands, "args": dataclasses.asdict(args)}
+               "best_return": p.best_return, "commands": p.commands,
+               "args": dataclasses.asdict(args)}
     rf.atomic_save({**weights, "buffer": rb.state(), "update_from": p.update_from,
                     "episode": {"obs": p.obs.copy(), "return": p.ep_ret, "env": env_state(env)},
-                    **rng_states(rng), **({} if learned is None else {"reward_rng": learned.rng_state})},
+                    **rng_states(rng),
+                    **({} if learned is None else {"reward_rng": learned.rng_state})},
                    run_dir / "checkpoint.pt")
     rf.atomic_save(weights, run_dir / "warm.pt")
 
@@ -524,7 +549,8 @@ def main(args: Args, learned=None) -> int:
             learn_time, learn_steps = learn_time + time.perf_counter() - t_iter, learn_steps + 1
         step = global_step + 1
         if step % args.eval_every == 0:
-            periodic_evaluation(args, sac, p, step, run_dir, log, (step - t0_step) / (time.time() - t0))
+            periodic_evaluation(args, sac, p, step, run_dir, log,
+                                (step - t0_step) / (time.time() - t0))
             log_file.flush()
         if step % args.checkpoint_every == 0:
             log_file.flush()
@@ -541,17 +567,18 @@ def main(args: Args, learned=None) -> int:
 
 
 def ship(args: Args, run_dir: Path, step: int, sources: list[str] = ()) -> bool:
-    """Publish the best actor in experts/ if it beats the shipped one on the same fresh episodes; `sources`
-    are the commands of the runs a warm start continued, named first in the entry's train_command."""
+    """Publish the best actor in experts/ if it beats the shipped one on the same fresh episodes;
+    `sources` are the commands of the runs a warm start continued, named first in the entry's
+    train_command."""
     best = run_dir / "best_actor.pt"
     if not best.exists():
         raise UsageError(f"no evaluated actor in {run_dir}: train past --eval-every first")
     name = md.expert_filename(args.env_id, args.noise_std)
     kind = md.read_manifest().get(name, {}).get("noise_mode", args.noise_mode)
     if (md.EXPERT_DIR / name).exists() and kind != args.noise_mode:
-        raise UsageError(f"experts/{name} is a --noise-mode {kind} expert, and the runs that read it "
-                         f"imitate that kind; a --noise-mode {args.noise_mode} expert is not shipped "
-                         f"over it (experts/ is unchanged)")
+        raise UsageError(f"experts/{name} is a --noise-mode {kind} expert, and the runs that read "
+                         f"it imitate that kind; a --noise-mode {args.noise_mode} expert is not "
+                         "shipped over it (experts/ is unchanged)")
     actor, meta = md.load_actor(best)
     episodes = args.final_eval_episodes
     protocol = f"{episodes} episodes, seeds {FINAL_EVAL_SEED}..{FINAL_EVAL_SEED + episodes - 1}"
@@ -560,20 +587,24 @@ def ship(args: Args, run_dir: Path, step: int, sources: list[str] = ()) -> bool:
     shipped = md.EXPERT_DIR / name
     if shipped.exists():
         old, _ = md.load_actor(shipped)
-        old_rets = md.evaluate_actor(old, args.env_id, args.noise_std, episodes, seed=FINAL_EVAL_SEED,
-                                     noise_mode=args.noise_mode)
+        old_rets = md.evaluate_actor(old, args.env_id, args.noise_std, episodes,
+                                     seed=FINAL_EVAL_SEED, noise_mode=args.noise_mode)
         if rets.mean() <= old_rets.mean():
-            print(f"not shipped: the new actor's return {rets.mean():.1f} does not beat the shipped experts/{name}'s "
-                  f"{old_rets.mean():.1f} ({protocol}); experts/ is unchanged")
+            print(f"not shipped: the new actor's return {rets.mean():.1f} does not beat the "
+                  f"shipped experts/{name}'s {old_rets.mean():.1f} ({protocol}); experts/ is "
+                  "unchanged")
             return False
     entry = {
         "env_id": args.env_id, "noise_std": args.noise_std, "noise_mode": args.noise_mode,
         "seed": args.seed, "trained_steps": step, "selected_at_step": meta["step"],
-        "eval_episodes": len(rets), "eval_seeds": f"{FINAL_EVAL_SEED}..{FINAL_EVAL_SEED + len(rets) - 1}",
-        "eval_return_mean": round(float(rets.mean()), 2), "eval_return_std": round(float(rets.std()), 2),
-        "train_command": " && ".join([*sources, command_line(dataclasses.replace(args, total_timesteps=step))]),
-        "eval_command": f"python mujoco_demos.py evaluate --env-id {args.env_id} --noise-std {args.noise_std:g} "
-                        f"--episodes {len(rets)}",
+        "eval_episodes": len(rets),
+        "eval_seeds": f"{FINAL_EVAL_SEED}..{FINAL_EVAL_SEED + len(rets) - 1}",
+        "eval_return_mean": round(float(rets.mean()), 2),
+        "eval_return_std": round(float(rets.std()), 2),
+        "train_command": " && ".join(
+            [*sources, command_line(dataclasses.replace(args, total_timesteps=step))]),
+        "eval_command": f"python mujoco_demos.py evaluate --env-id {args.env_id} --noise-std "
+                        f"{args.noise_std:g} --episodes {len(rets)}",
     }
     md.save_actor(actor, shipped, entry)
     md.update_manifest(name, entry)

@@ -2,8 +2,8 @@
 value-iteration loop on the same random MDP (2,000 states x 8 actions, gamma 0.99,
 residual 1e-10). Prints both times and their ratio in one run.
 
-    python scripts/bench_soft_vi.py                      # the dense 2,000 x 8 instance of docs/tabular.md
-    python scripts/bench_soft_vi.py --branching 10       # sparse successors (slower mixing)
+    python scripts/bench_soft_vi.py                # the dense 2,000 x 8 instance of docs/tabular.md
+    python scripts/bench_soft_vi.py --branching 10 # sparse successors (slower mixing)
 """
 
 import os

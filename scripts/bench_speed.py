@@ -1,16 +1,19 @@
-"""Steady-state env steps per second of ME-IRL and of plain SAC, every variant in one process, one thread.
+"""Steady-state env steps per second of ME-IRL and of plain SAC, every variant in one process, one
+thread.
 
-    python scripts/bench_speed.py --baseline-commit HEAD~1          # Hopper-v4, the default variants
-    python scripts/bench_speed.py --variants "ME-IRL (paper settings)" "ME-IRL --compile" --steps 2000
+    python scripts/bench_speed.py --baseline-commit HEAD~1  # Hopper-v4, the default variants
+    python scripts/bench_speed.py --variants "ME-IRL (paper settings)" "ME-IRL --compile" \
+        --steps 2000
 
-Each variant runs --starting-step pre-training steps, then --warmup-steps training steps (compilation
-included), then the --steps training steps of the window. Only the window is timed: from the wall-clock
-of its first env step to that of the step after its last, so evaluation, checkpoints and the warm-up stay
-outside it; the warm-up's own time is reported on its own line. Two plain-SAC baselines, on the true reward:
+Each variant runs --starting-step pre-training steps, then --warmup-steps training steps
+(compilation included), then the --steps training steps of the window. Only the window is timed:
+from the wall-clock of its first env step to that of the step after its last, so evaluation,
+checkpoints and the warm-up stay outside it; the warm-up's own time is reported on its own line. Two
+plain-SAC baselines, on the true reward:
   * "plain SAC (sac_expert.py)": the experts' SAC (CleanRL's sizes: [256, 256], batch 256, the actor
     updated twice every second step);
-  * "plain SAC (meirl_mujoco --plain-sac)": meirl_mujoco's own SAC at the paper's sizes, exactly the SAC
-    inside ME-IRL, so the ratio to it is ME-IRL's overhead.
+  * "plain SAC (meirl_mujoco --plain-sac)": meirl_mujoco's own SAC at the paper's sizes, exactly the
+    SAC inside ME-IRL, so the ratio to it is ME-IRL's overhead.
 The ME-IRL, DAC and small-SAC variants run variants/mujoco_variants.py (meirl_mujoco.py's loop with
 the variant flags). `--baseline-commit` times that engine (where the commit has one, else the
 commit's meirl_mujoco.py, which held those flags) and sac_expert.py as they were at that commit,
@@ -69,9 +72,9 @@ VARIANTS = {
     "DAC (--method dac)": ("engine", {"method": "dac"}),
     "DAC (--method dac --compile)": ("engine", {"method": "dac", "compile": True}),
 }
-DEFAULT_VARIANTS = (EXPERT_BASELINE, EXPERT_SAC, "plain SAC (sac_expert.py --compile)", SMALL_BASELINE,
-                    SMALL_SAC, "plain SAC (meirl_mujoco --plain-sac --compile)", BASELINE,
-                    "ME-IRL (paper settings)", "ME-IRL --compile")
+DEFAULT_VARIANTS = (EXPERT_BASELINE, EXPERT_SAC, "plain SAC (sac_expert.py --compile)",
+                    SMALL_BASELINE, SMALL_SAC, "plain SAC (meirl_mujoco --plain-sac --compile)",
+                    BASELINE, "ME-IRL (paper settings)", "ME-IRL --compile")
 
 
 @dataclasses.dataclass
@@ -103,10 +106,11 @@ class Bench:
 def random_actor_demos(env_id: str, folder: Path) -> Path:
     env = md.make_env(env_id, 0.5)
     torch.manual_seed(0)
-    actor = md.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
-                     env.action_space.high, hidden=16)
+    actor = md.Actor(env.observation_space.shape[0], env.action_space.shape[0],
+                     env.action_space.low, env.action_space.high, hidden=16)
     md.save_actor(actor, folder / "actor.pt", {})
-    return md.collect_demos(env_id, 0.5, 10, 0, expert=folder / "actor.pt", out=folder / "demo.npz", progress=False)
+    return md.collect_demos(env_id, 0.5, 10, 0, expert=folder / "actor.pt", out=folder / "demo.npz",
+                            progress=False)
 
 
 def engine_file(folder: Path) -> Path:
@@ -124,8 +128,8 @@ def baseline_module(commit: str, folder: Path, script: str):
     import subprocess
 
     if not folder.exists():
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(folder), commit], check=True,
-                       capture_output=True)
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(folder), commit],
+                       check=True, capture_output=True)
     path = engine_file(folder) if script == "engine" else folder / f"{script}.py"
     local = [p.stem for p in folder.glob("*.py")]
     saved = {name: sys.modules.pop(name) for name in local if name in sys.modules}
@@ -145,8 +149,8 @@ def baseline_module(commit: str, folder: Path, script: str):
 
 
 def clocked(make_env, stamps: list):
-    """make_env whose envs append the wall-clock of every step call to stamps (the env object is unchanged,
-    so checkpoints still see its own wrappers)."""
+    """make_env whose envs append the wall-clock of every step call to stamps (the env object is
+    unchanged, so checkpoints still see its own wrappers)."""
     def make(*a, **kw):
         env = make_env(*a, **kw)
         step = env.step
@@ -162,30 +166,36 @@ def clocked(make_env, stamps: list):
 
 
 def run_variant(name: str, module, b: Bench, demo: Path, run_dir: Path) -> dict:
-    """Run one variant to the end of its window; its warm-up and window rates from the env-step clock."""
+    """Run one variant to the end of its window; its warm-up and window rates from the env-step
+    clock."""
     script, flags = VARIANTS[name]
     stamps: list[float] = []
     total = b.starting_step + b.warmup_steps + b.steps
     if script == "sac_expert":
-        module.md.make_env = clocked(MAKE_ENV, stamps)  # sac_expert builds its envs with md.make_env
+        # sac_expert builds its envs with md.make_env
+        module.md.make_env = clocked(MAKE_ENV, stamps)
         known = {f.name for f in dataclasses.fields(module.Args)}
         module.main(module.Args(**{k: v for k, v in dict(
             env_id=b.env_id, seed=b.seed, total_timesteps=total, learning_starts=b.starting_step,
-            eval_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), ship=False, **flags).items()
+            eval_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), ship=False,
+            **flags).items()
             if k in known}))
     else:
         module.make_noisy_env = clocked(module.make_noisy_env, stamps)  # the commit's own env
         known = {f.name for f in dataclasses.fields(module.Args)}
         device = {"device": b.device} if "device" in known else {}
-        module.main(module.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=total,
+        module.main(
+            module.Args(env_id=b.env_id, seed=b.seed, demo_path=str(demo), total_timesteps=total,
                                 starting_step=b.starting_step, eval_every=10**9, eval_episodes=1,
-                                log_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir), **device,
+                                log_every=10**9, checkpoint_every=10**9, run_dir=str(run_dir),
+                        **device,
                                 **flags))
     start, window = b.starting_step, b.starting_step + b.warmup_steps
     stamps.append(time.perf_counter())  # the end of the last step
     warm_s = stamps[window] - stamps[start]
-    return {"variant": name, "env_id": b.env_id, "warmup_steps": b.warmup_steps, "warmup_s": round(warm_s, 1),
-            "timed_steps": b.steps, "sps": round(b.steps / (stamps[total] - stamps[window]), 1)}
+    return {"variant": name, "env_id": b.env_id, "warmup_steps": b.warmup_steps,
+            "warmup_s": round(warm_s, 1), "timed_steps": b.steps,
+            "sps": round(b.steps / (stamps[total] - stamps[window]), 1)}
 
 
 def gpu_name(device: str) -> str:
@@ -205,9 +215,11 @@ def main(b: Bench) -> int:
         md.check_env_id(b.env_id)
         check_seed(b.seed)
         out_path = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
-        existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md")) if p.exists()]
+        existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md"))
+                    if p.exists()]
         if existing and not b.force:
-            raise UsageError(f"{existing[0]} exists: pass --force to replace it or choose another --out")
+            raise UsageError(f"{existing[0]} exists: pass --force to replace it or choose another "
+                             "--out")
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -232,12 +244,14 @@ def main(b: Bench) -> int:
                         module.make_noisy_env = MAKE_ENV
                 rows.append(row)
                 print(f"{name}: warm-up {row['warmup_steps']} steps in {row['warmup_s']} s; "
-                      f"{row['sps']} env steps/s over the {row['timed_steps']}-step window", flush=True)
+                      f"{row['sps']} env steps/s over the {row['timed_steps']}-step window",
+                      flush=True)
         finally:
             if b.baseline_commit is not None and (tmp / "baseline").exists():
                 import subprocess
 
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp / "baseline")],
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
+                                str(tmp / "baseline")],
                                capture_output=True)
     for key, ref in (("cost_vs_expert_sac", EXPERT_SAC), ("cost_vs_small_sac", SMALL_SAC)):
         base = next((r["sps"] for r in rows if r["variant"] == ref), float("nan"))
@@ -245,7 +259,8 @@ def main(b: Bench) -> int:
             r[key] = round(base / r["sps"], 2)
     for r in rows:
         script, flags = VARIANTS[r["variant"]]
-        ref = (EXPERT_BASELINE if script == "sac_expert" else SMALL_BASELINE if flags.get("plain_sac")
+        ref = (EXPERT_BASELINE if script == "sac_expert" else SMALL_BASELINE
+               if flags.get("plain_sac")
                else BASELINE)
         base = next((x["sps"] for x in rows if x["variant"] == ref), float("nan"))
         r["speedup_vs_baseline"] = round(r["sps"] / base, 2)
@@ -255,16 +270,18 @@ def main(b: Bench) -> int:
         w.writeheader()
         w.writerows(rows)
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() \
+                if ln.startswith("model name")),
+               platform.processor()) if Path("/proc/cpuinfo").exists() \
         else platform.processor()
-    lines = [f"Steady-state speed on {b.env_id}, seed {b.seed}: {b.starting_step} pre-training steps, "
-             f"{b.warmup_steps} warm-up training steps (compilation included), then a {b.steps}-step timed "
-             f"window; {cpu} ({platform.machine()}, {os.cpu_count()} cores), torch {torch.__version__}, "
-             f"1 torch thread, the ME-IRL learner on {gpu_name(b.device)}, {b.machine_note}.", ""]
+    lines = [f"Steady-state speed on {b.env_id}, seed {b.seed}: {b.starting_step} pre-training "
+             f"steps, {b.warmup_steps} warm-up training steps (compilation included), then a "
+             f"{b.steps}-step timed window; {cpu} ({platform.machine()}, {os.cpu_count()} cores), "
+             f"torch {torch.__version__}, 1 torch thread, the ME-IRL learner on "
+             f"{gpu_name(b.device)}, {b.machine_note}.", ""]
     if b.baseline_commit is not None:
         lines[0] += f" Baseline: the MuJoCo engine and sac_expert.py at commit {b.baseline_commit}."
-    lines += ["| variant | warm-up s | env steps/s | time per step vs sac_expert.py SAC | vs --plain-sac SAC "
-              "| speed vs its baseline |", "|---|---:|---:|---:|---:|---:|"]
+    lines += ["| variant | warm-up s | env steps/s | time per step vs sac_expert.py SAC | vs "
+              "--plain-sac SAC | speed vs its baseline |", "|---|---:|---:|---:|---:|---:|"]
     lines += [f"| {r['variant']} | {r['warmup_s']} | {r['sps']} | {r['cost_vs_expert_sac']}x | "
               f"{r['cost_vs_small_sac']}x | {r['speedup_vs_baseline']}x |" for r in rows]
     text = "\n".join(lines) + "\n"

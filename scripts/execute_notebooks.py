@@ -36,10 +36,12 @@ def main(names: list[str]) -> int:
             NotebookClient(nb, timeout=900, kernel_name="python3", record_timing=False,
                            resources={"metadata": {"path": str(NB_DIR)}}).execute()
         except CellExecutionError as e:
-            print(f"error: {name} failed, left unchanged: {str(e).splitlines()[0]}", file=sys.stderr)
+            print(f"error: {name} failed, left unchanged: {str(e).splitlines()[0]}",
+                  file=sys.stderr)
             return 1
         nbformat.write(nb, path)
-        print(f"{name}: executed in {time.perf_counter() - t0:.0f} s, {path.stat().st_size / 1e3:.0f} kB")
+        print(f"{name}: executed in {time.perf_counter() - t0:.0f} s, "
+              f"{path.stat().st_size / 1e3:.0f} kB")
     return 0
 
 

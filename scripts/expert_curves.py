@@ -1,6 +1,6 @@
-"""Periodic evaluations of the SAC expert trainings logged in results/mujoco/expert_training/: one panel
-per expert, with the paper's expert and 0.9x of it, and the mean evaluation per block of steps (the
-table that folder's README quotes to judge whether a curve still rises).
+"""Periodic evaluations of the SAC expert trainings logged in results/mujoco/expert_training/: one
+panel per expert, with the paper's expert and 0.9x of it, and the mean evaluation per block of steps
+(the table that folder's README quotes to judge whether a curve still rises).
 
     python scripts/expert_curves.py                  # prints the block means of every expert
     python scripts/expert_curves.py --plot results/mujoco/expert_training/expert_curves.png
@@ -35,7 +35,8 @@ def part_order(part: str) -> tuple:
 
 
 def curves(logs: Path = LOGS) -> dict:
-    """{(env_id, std): [(step, eval return), ...] in step order}, later folders replacing repeated steps."""
+    """{(env_id, std): [(step, eval return), ...] in step order}, later folders replacing repeated
+    steps."""
     folders = {}
     for d in sorted(p for p in logs.iterdir() if (p / "progress.csv").is_file()):
         m = FOLDER.match(d.name)
@@ -54,11 +55,13 @@ def curves(logs: Path = LOGS) -> dict:
 
 
 def block_means(curve: list, block: int) -> list:
-    """[(start, end, n, mean)] of the evaluations at steps in (start, end], for every block that has one."""
+    """[(start, end, n, mean)] of the evaluations at steps in (start, end], for every block that has
+    one."""
     blocks = {}
     for step, ret in curve:
         blocks.setdefault((step - 1) // block, []).append(ret)
-    return [(b * block, (b + 1) * block, len(r), sum(r) / len(r)) for b, r in sorted(blocks.items())]
+    return [(b * block, (b + 1) * block, len(r), sum(r) / len(r))
+            for b, r in sorted(blocks.items())]
 
 
 def table(all_curves: dict, block: int) -> str:
@@ -66,7 +69,8 @@ def table(all_curves: dict, block: int) -> str:
     for (env, std), curve in sorted(all_curves.items()):
         lines += [f"{env}, noise std {std:g}: mean evaluation per {block // 1000}k steps", "",
                   "| steps | evaluations | mean |", "|---|---:|---:|"]
-        lines += [f"| {a // 1000}k-{b // 1000}k | {n} | {mean:.0f} |" for a, b, n, mean in block_means(curve, block)]
+        lines += [f"| {a // 1000}k-{b // 1000}k | {n} | {mean:.0f} |"
+                  for a, b, n, mean in block_means(curve, block)]
         lines.append("")
     return "\n".join(lines)
 
@@ -79,7 +83,8 @@ def plot(all_curves: dict, out: Path) -> None:
     fig, axes = figure(len(keys))
     for ax, key in zip(axes, keys):
         steps, rets = zip(*all_curves[key])
-        ax.plot([s / 1000 for s in steps], rets, lw=1.2, color="tab:red", label="periodic evaluation (10 ep.)")
+        ax.plot([s / 1000 for s in steps], rets, lw=1.2, color="tab:red",
+                label="periodic evaluation (10 ep.)")
         if key in paper:
             reference_line(ax, paper[key][0], "paper's expert")
             reference_line(ax, 0.9 * paper[key][0], "0.9x the paper's", colour="tab:gray")
@@ -109,7 +114,8 @@ def main(argv=None) -> int:
         return 2
     all_curves = curves(a.logs)
     if not all_curves:
-        print(f"error: no <env>_std<s>_<part>/progress.csv with evaluations in {a.logs}", file=sys.stderr)
+        print(f"error: no <env>_std<s>_<part>/progress.csv with evaluations in {a.logs}",
+              file=sys.stderr)
         return 2
     print(table(all_curves, a.block))
     if a.plot is not None:

@@ -1,16 +1,19 @@
-"""How much of the model's held-out error is the task's own noise? Reads checkpoints and steps the simulator.
+"""How much of the model's held-out error is the task's own noise? Reads checkpoints and steps the
+simulator.
 
     python scripts/model_error_floor.py results/mujoco/defaults_check/runs/walker_200k_seed0
-    python scripts/model_error_floor.py --demo-env-ids Hopper-v4 Walker2d-v4   # the floor on the expert's states
+    # the floor on the expert's states
+    python scripts/model_error_floor.py --demo-env-ids Hopper-v4 Walker2d-v4
 
 `model_error` in a run's eval.csv is the elites' mean squared error of their mean prediction against
 the observed s' of held-out real transitions. Under the action noise even the true conditional mean
 E[s'|s,a] has an error: the variance of s' given (s,a), which no model can remove. For held-out rows
 of the checkpoint's D_env this script puts the simulator back in each state (the observation holds
-every joint but the root's x, which the dynamics do not depend on), steps it --draws times with fresh
-noise on the same action, and prints one row per run:
+every joint but the root's x, which the dynamics do not depend on), steps it --draws times with
+fresh noise on the same action, and prints one row per run:
 
-- the floor: the noise's variance of s', averaged over coordinates and rows (the least possible MSE);
+- the floor: the noise's variance of s', averaged over coordinates and rows (the least possible
+  MSE);
 - the observed s' against the simulated mean (about the floor times 1 + 1/draws, a check that the
   simulator was put back in the right state);
 - the elites' MSE against the observed s' (the logged `model_error`) and against the simulated
@@ -40,7 +43,8 @@ from mujoco_nets import ELITE_SCORING_ROWS, GaussianEnsemble, real_split  # noqa
 from mujoco_demos import get_demonstrations, make_env  # noqa: E402
 from runfiles import UsageError, load_checkpoint, run_cli  # noqa: E402
 
-# observation = qpos without the root's x, then qvel (clipped at this bound where gymnasium clips it)
+# observation = qpos without the root's x, then qvel (clipped at this bound where gymnasium clips
+# it)
 ROOT_X_DROPPED = {"Hopper-v4": 10.0, "Walker2d-v4": 10.0, "HalfCheetah-v4": None}
 FULL_STATE = {"InvertedPendulum-v4": None}  # observation = qpos, qvel
 
@@ -62,12 +66,13 @@ class Cli:
 def check_supported(env_id: str) -> None:
     """Refuse a task whose observation does not determine the simulator state."""
     if env_id not in ROOT_X_DROPPED and env_id not in FULL_STATE:
-        raise UsageError(f"{env_id}: its observation does not determine the simulator state; supported: "
-                         f"{', '.join([*ROOT_X_DROPPED, *FULL_STATE])}")
+        raise UsageError(f"{env_id}: its observation does not determine the simulator state; "
+                         f"supported: {', '.join([*ROOT_X_DROPPED, *FULL_STATE])}")
 
 
 def state_from_obs(env_id: str, obs: np.ndarray, nq: int):
-    """(qpos, qvel) that produce obs, or None where obs does not determine them (a clipped velocity)."""
+    """(qpos, qvel) that produce obs, or None where obs does not determine them (a clipped
+    velocity)."""
     check_supported(env_id)
     if env_id in ROOT_X_DROPPED:
         qpos, qvel = np.concatenate([[0.0], obs[:nq - 1]]), obs[nq - 1:]
@@ -80,7 +85,8 @@ def state_from_obs(env_id: str, obs: np.ndarray, nq: int):
 
 
 def simulate_next(env, qpos, qvel, action, std: float, draws: int, rng) -> np.ndarray:
-    """`draws` next observations from (qpos, qvel) under clip(action + N(0, std^2)): [draws, obs]."""
+    """`draws` next observations from (qpos, qvel) under clip(action + N(0, std^2)): [draws,
+    obs]."""
     u = env.unwrapped
     low, high = u.action_space.low, u.action_space.high
     out = []
@@ -109,8 +115,8 @@ def elite_predictions(ck: dict, obs: np.ndarray, act: np.ndarray):
 
 
 def simulated(env_id: str, noise_std: float, obs: np.ndarray, act: np.ndarray, draws: int, rng):
-    """Simulated next states [rows, draws, obs] of the rows whose state the observation determines, the kept
-    rows' indices and the number skipped."""
+    """Simulated next states [rows, draws, obs] of the rows whose state the observation determines,
+    the kept rows' indices and the number skipped."""
     env = make_env(env_id, 0.0)
     env.reset(seed=0)
     nq = env.unwrapped.model.nq
@@ -118,7 +124,8 @@ def simulated(env_id: str, noise_std: float, obs: np.ndarray, act: np.ndarray, d
     for i in range(len(obs)):
         state = state_from_obs(env_id, obs[i].astype(np.float64), nq)
         if state is not None:
-            sims.append(simulate_next(env, *state, act[i].astype(np.float64), noise_std, draws, rng))
+            sims.append(
+                simulate_next(env, *state, act[i].astype(np.float64), noise_std, draws, rng))
             kept.append(i)
     if not kept:
         raise UsageError(f"{env_id}: every chosen row has a clipped velocity")
@@ -126,8 +133,8 @@ def simulated(env_id: str, noise_std: float, obs: np.ndarray, act: np.ndarray, d
 
 
 def floor_stats(sims: np.ndarray, observed: np.ndarray) -> dict:
-    """The noise floor (mean variance of s' over coordinates and rows) and the observed s' against the
-    simulated mean."""
+    """The noise floor (mean variance of s' over coordinates and rows) and the observed s' against
+    the simulated mean."""
     return {"floor": float(sims.var(1, ddof=1).mean()),
             "observed_vs_sim_mean": float(((observed - sims.mean(1)) ** 2).mean())}
 
@@ -145,14 +152,16 @@ def run_row(run: Path, cli: Cli) -> dict:
         raise UsageError(f"{run}: its D_env has no held-out rows yet")
     rng = np.random.default_rng(cli.seed)
     pick = rng.choice(held, size=min(cli.rows, len(held)), replace=False)
-    sims, kept, skipped = simulated(a["env_id"], a["noise_std"], rb["obs"][pick], rb["actions"][pick], cli.draws, rng)
+    sims, kept, skipped = simulated(a["env_id"], a["noise_std"], rb["obs"][pick],
+                                    rb["actions"][pick], cli.draws, rng)
     rows = pick[kept]
     observed = rb["next_obs"][rows].astype(np.float64)
     stats = floor_stats(sims, observed)
     pred_mean, pred_var = elite_predictions(ck, rb["obs"][rows], rb["actions"][rows])
     return {"source": str(run), "step": ck["step"], "rows": len(rows), "skipped": skipped, **stats,
             "model_vs_observed": float(((pred_mean - observed) ** 2).mean()),
-            "model_vs_sim_mean": float(((pred_mean - sims.mean(1)) ** 2).mean() - stats["floor"] / cli.draws),
+            "model_vs_sim_mean": float(((pred_mean - sims.mean(1)) ** 2).mean() - stats["floor"]
+                                       / cli.draws),
             "model_var": float(pred_var.mean())}
 
 
@@ -160,10 +169,13 @@ def demo_row(env_id: str, cli: Cli) -> dict:
     """The floor on the expert's (s, a) of a task's 10 demonstrations at noise std 0.5."""
     d = get_demonstrations(env_id, 0.5, 10)
     rng = np.random.default_rng(cli.seed)
-    pick = rng.choice(len(d["observations"]), size=min(cli.rows, len(d["observations"])), replace=False)
-    sims, kept, skipped = simulated(env_id, 0.5, d["observations"][pick], d["actions"][pick], cli.draws, rng)
+    pick = rng.choice(len(d["observations"]), size=min(cli.rows, len(d["observations"])),
+                      replace=False)
+    sims, kept, skipped = simulated(env_id, 0.5, d["observations"][pick], d["actions"][pick],
+                                    cli.draws, rng)
     stats = floor_stats(sims, d["next_observations"][pick[kept]].astype(np.float64))
-    return {"source": f"{env_id} demonstrations", "step": "", "rows": len(kept), "skipped": skipped, **stats}
+    return {"source": f"{env_id} demonstrations", "step": "", "rows": len(kept), "skipped": skipped,
+            **stats}
 
 
 def main(cli: Cli) -> int:
@@ -176,12 +188,13 @@ def main(cli: Cli) -> int:
         raise UsageError(f"--rows must be >= 1 and --draws >= 2, got {cli.rows} and {cli.draws}")
     for env_id in cli.demo_env_ids:
         check_supported(env_id)
-    print("| source | step | rows (skipped) | noise floor | observed s' vs simulated mean | elites vs observed s' "
-          "| elites vs simulated mean (reducible) | elites' predicted variance |")
+    print("| source | step | rows (skipped) | noise floor | observed s' vs simulated mean | elites "
+          "vs observed s' | elites vs simulated mean (reducible) | elites' predicted variance |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     rows = [demo_row(e, cli) for e in cli.demo_env_ids] + [run_row(r, cli) for r in cli.run_dirs]
     for r in rows:
-        model = (f"{r['model_vs_observed']:.4g} | {r['model_vs_sim_mean']:.4g} | {r['model_var']:.4g}"
+        model = (f"{r['model_vs_observed']:.4g} | {r['model_vs_sim_mean']:.4g} | "
+                 f"{r['model_var']:.4g}"
                  if "model_var" in r else " | | ")
         print(f"| {r['source']} | {r['step']} | {r['rows']} ({r['skipped']}) | {r['floor']:.4g} | "
               f"{r['observed_vs_sim_mean']:.4g} | {model} |")

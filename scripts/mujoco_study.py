@@ -5,10 +5,11 @@
                 "DAC=results/mujoco/hopper_estimators/runs/dac_seed*" \
         --out results/mujoco/hopper_estimators/hopper
 
---group takes one or more LABEL=GLOB of run folders (one seed each). The table gives, over seeds, mean +- std of the
-best evaluation return (the paper's "best performance"), of the last one and of the mean of the last three,
-the discriminator's state at the last evaluation, and the paper's number for the label where it has one.
-The figure shows the mean over seeds with a min-max band and the paper's numbers as dashed lines.
+--group takes one or more LABEL=GLOB of run folders (one seed each). The table gives, over seeds,
+mean +- std of the best evaluation return (the paper's "best performance"), of the last one and of
+the mean of the last three, the discriminator's state at the last evaluation, and the paper's number
+for the label where it has one. The figure shows the mean over seeds with a min-max band and the
+paper's numbers as dashed lines.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ class Cli:
 def read_eval(run: Path, max_step: int | None = None) -> dict[str, np.ndarray]:
     with open(run / "eval.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if max_step is None or int(r["step"]) <= max_step]
-    return {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]}
+    return {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows])
+            for k in rows[0]}
 
 
 def paper_numbers(env_id: str, n: int) -> dict[str, float]:
@@ -51,8 +53,10 @@ def paper_numbers(env_id: str, n: int) -> dict[str, float]:
         return {}
     with open(PAPER, newline="") as f:
         # the paper calls its method "Ours"
-        return {("ME-IRL" if r["method"] == "Ours" else r["method"]): float(r["mean"]) for r in csv.DictReader(f)
-                if r["table"] == "stochastic_main" and r["env_id"] == env_id and int(r["num_expert_trajs"]) == n}
+        return {("ME-IRL" if r["method"] == "Ours" else r["method"]): float(r["mean"])
+                for r in csv.DictReader(f)
+                if r["table"] == "stochastic_main" and r["env_id"] == env_id
+                and int(r["num_expert_trajs"]) == n}
 
 
 def summary(label: str, runs: list[Path], max_step: int | None = None) -> dict:
@@ -62,11 +66,13 @@ def summary(label: str, runs: list[Path], max_step: int | None = None) -> dict:
     last3 = [np.mean(g["return_mean"][-3:]) for g in logs]
     steps = sorted({int(g["step"][-1]) for g in logs})
     fmt = lambda v: f"{np.mean(v):.1f} +- {np.std(v):.1f}"  # noqa: E731
-    at_end = lambda k: f"{np.mean([g[k][-1] for g in logs]):.3g}" if k in logs[0] else "nan"  # noqa: E731
+    at_end = lambda k: (f"{np.mean([g[k][-1] for g in logs]):.3g}"  # noqa: E731
+                        if k in logs[0] else "nan")
     return {"label": label, "seeds": " ".join(r.name.rsplit("seed", 1)[-1] for r in runs),
-            "steps": "/".join(map(str, steps)), "best": fmt(best), "last": fmt(last), "last3": fmt(last3),
-            "disc_loss": at_end("disc_loss"), "expert_D": at_end("expert_D"), "policy_D": at_end("policy_D"),
-            "absorbing_logit": at_end("absorbing_logit"), "alpha": at_end("alpha"), "logs": logs}
+            "steps": "/".join(map(str, steps)), "best": fmt(best), "last": fmt(last),
+            "last3": fmt(last3), "disc_loss": at_end("disc_loss"), "expert_D": at_end("expert_D"),
+            "policy_D": at_end("policy_D"), "absorbing_logit": at_end("absorbing_logit"),
+            "alpha": at_end("alpha"), "logs": logs}
 
 
 def main(cli: Cli) -> int:
@@ -76,21 +82,24 @@ def main(cli: Cli) -> int:
             print(f"error: --group must be LABEL=GLOB, got {g!r}", file=sys.stderr)
             return 2
         label, pattern = g.split("=", 1)
-        runs = sorted((Path(p) for p in glob.glob(pattern) if (Path(p) / "eval.csv").exists()), key=lambda p: int(p.name.rsplit("seed", 1)[-1]) if p.name.rsplit("seed", 1)[-1].isdigit() else 0)
+        runs = sorted((Path(p) for p in glob.glob(pattern) if (Path(p) / "eval.csv").exists()),
+                      key=lambda p: int(p.name.rsplit("seed", 1)[-1])
+                      if p.name.rsplit("seed", 1)[-1].isdigit() else 0)
         if not runs:
             print(f"error: no run folder with an eval.csv matches {pattern!r}", file=sys.stderr)
             return 2
         groups.append(summary(label, runs, cli.max_step))
     paper = paper_numbers(cli.env_id, cli.num_expert_trajs)
-    lines = [f"{cli.env_id}, noise std 0.5, {cli.num_expert_trajs} demonstrations; mean +- std over seeds.", "",
-             "| method | seeds | env steps | best return | last return | mean of last 3 evals | disc_loss | expert_D "
-             "| policy_D | absorbing logit | alpha | paper (its budget) |",
+    lines = [f"{cli.env_id}, noise std 0.5, {cli.num_expert_trajs} demonstrations; mean +- std "
+             "over seeds.", "",
+             "| method | seeds | env steps | best return | last return | mean of last 3 evals | "
+             "disc_loss | expert_D | policy_D | absorbing logit | alpha | paper (its budget) |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for s in groups:
         ref = paper.get(s["label"].split()[0], float("nan"))
-        lines.append(f"| {s['label']} | {s['seeds']} | {s['steps']} | {s['best']} | {s['last']} | {s['last3']} | "
-                     f"{s['disc_loss']} | {s['expert_D']} | {s['policy_D']} | {s['absorbing_logit']} | {s['alpha']} "
-                     f"| {ref:.1f} |")
+        lines.append(f"| {s['label']} | {s['seeds']} | {s['steps']} | {s['best']} | {s['last']} | "
+                     f"{s['last3']} | {s['disc_loss']} | {s['expert_D']} | {s['policy_D']} | "
+                     f"{s['absorbing_logit']} | {s['alpha']} | {ref:.1f} |")
     if "Expert" in paper:
         lines += ["", f"The paper's expert on this task: {paper['Expert']:.1f}."]
     text = "\n".join(lines) + "\n"
@@ -115,12 +124,14 @@ def plot(groups, paper, env_id, path: Path) -> None:
         steps = s["logs"][0]["step"][:n] / 1000
         r = np.stack([g["return_mean"][:n] for g in s["logs"]])
         color = f"C{i}"
-        ax.plot(steps, np.nanmean(r, 0), color=color, label=f"{s['label']} ({len(s['logs'])} seeds)")
+        ax.plot(steps, np.nanmean(r, 0), color=color,
+                label=f"{s['label']} ({len(s['logs'])} seeds)")
         if len(r) > 1:
             ax.fill_between(steps, np.nanmin(r, 0), np.nanmax(r, 0), color=color, alpha=0.2)
     for method, style in (("ME-IRL", "--"), ("DAC", ":"), ("Expert", "-.")):
         if method in paper:
-            ax.axhline(paper[method], color="k", ls=style, lw=1, label=f"paper {method} ({paper[method]:.0f})")
+            ax.axhline(paper[method], color="k", ls=style, lw=1,
+                       label=f"paper {method} ({paper[method]:.0f})")
     ax.set_xlabel("environment steps (thousands)")
     ax.set_ylabel("evaluation return (10 episodes)")
     ax.set_title(f"{env_id}, noise std 0.5: mean over seeds, band = min-max")

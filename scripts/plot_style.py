@@ -15,8 +15,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 WIDTH_IN = 8.0  # x DPI = 800 px, the width a README renders at
 DPI = 100
-COLOURS = {"ME-IRL": "tab:red", "DAC": "tab:green", "CNN-AIRL": "tab:blue", "ME-IRL-H1": "tab:orange",
-           "ME-IRL-GP10": "tab:purple", "DAC-GP10": "tab:olive"}
+COLOURS = {"ME-IRL": "tab:red", "DAC": "tab:green", "CNN-AIRL": "tab:blue",
+           "ME-IRL-H1": "tab:orange", "ME-IRL-GP10": "tab:purple", "DAC-GP10": "tab:olive"}
 plt.rcParams.update({"font.size": 9, "axes.titlesize": 9, "legend.fontsize": 7, "axes.grid": True,
                      "grid.alpha": 0.3, "savefig.dpi": DPI})
 

@@ -135,9 +135,9 @@ class Run:
 
     @property
     def cpu_hours(self) -> float:
-        return self.steps / STEPS_PER_CPU_S[
-            (self.row.kind, self.row.method if self.row.model_hidden is None
-                                             else "mbirl_sac")] / 3600
+        return self.steps / STEPS_PER_CPU_S[(
+            self.row.kind,
+            self.row.method if self.row.model_hidden is None else "mbirl_sac")] / 3600
 
 
 def shown(path: Path) -> str:
@@ -251,8 +251,8 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
                             "--algo", IMITATION_ALGOS[row.method], *common, "--run-dir",
                             in_repo(run_dir))
                 else:
-                    flags = dac_flags if row.method == "DAC" else MUJOCO_FLAGS[
-                        row.label.split("__")[0]]
+                    flags = (dac_flags if row.method == "DAC"
+                             else MUJOCO_FLAGS[row.label.split("__")[0]])
                     if row.model_hidden is not None:
                         flags = (*flags, "--model-hidden", str(row.model_hidden))
                     argv = (python, MUJOCO_TRAINER, *common, *flags, "--run-dir", in_repo(run_dir),

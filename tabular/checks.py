@@ -7,8 +7,8 @@ makes no claim about (verdict "contrast"), reported against the bound we derive 
 
 Interpretations where the paper is silent (see docs/tabular.md):
   * R_max = ||R^E||_inf, the true expert-feasible reward (Section 4.3 says ||R||_inf <= R_max).
-  * Assumption 1's eps_T = max_t E_{s ~ d_t^E, a ~ pi^E(.|s)} D_TV(T(.|s,a), That(.|s,a)), with d_t^E
-    the expert's state distribution at step t from rho0 (t < `assumption_horizon`); the
+  * Assumption 1's eps_T = max_t E_{s ~ d_t^E, a ~ pi^E(.|s)} D_TV(T(.|s,a), That(.|s,a)), with
+    d_t^E the expert's state distribution at step t from rho0 (t < `assumption_horizon`); the
     alternative "worst case" eps_T = max_{s,a} D_TV.
   * Proposition 1 is checked in the finite-horizon undiscounted setting with tabular R_theta [S, A]
     and a time-indexed tabular potential phi_theta [H + 1, S] (the soft advantage A_t is
@@ -64,7 +64,8 @@ def make_record(check, instance, measured, bound, claim=True, eps_T=float("nan")
 
 
 # ---------------------------------------------------------------------------------------------
-# Theorem 1: policy invariance of the transition-aware shaping (Section 3, Eq. def::transition_reward)
+# Theorem 1: policy invariance of the transition-aware shaping (Section 3, Eq.
+# def::transition_reward)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -158,7 +159,8 @@ def theorem1_contrast_records(n_instances=6, seed=0, mixes=(0.01, 0.03, 0.1, 0.3
         for lam in mixes:
             P_model = (1 - lam) * m.P + lam * other
             tv = total_variation(m.P, P_model).max()
-            measured = advantage_gap(m.P, m.R, potential_shaping(m.R, P_model, phi, m.gamma), m.gamma)
+            measured = advantage_gap(m.P, m.R, potential_shaping(m.R, P_model, phi, m.gamma),
+                                     m.gamma)
             records.append(make_record("thm1/wrong_model_contrast", f"mdp{i}/mix{lam}", measured,
                                        shaping_error_bound(m.P, P_model, phi, m.gamma), claim=False,
                                        eps_T=tv, tv_max=tv))
@@ -183,7 +185,8 @@ def _torch():
 
 
 def soft_vi_finite_torch(P, R, H):
-    """Differentiable finite-horizon undiscounted soft VI: returns (log_pi [H, S, A], V [H+1, S])."""
+    """Differentiable finite-horizon undiscounted soft VI: returns (log_pi [H, S, A], V [H+1,
+    S])."""
     torch = _torch()
     S = P.shape[0]
     V = [torch.zeros(S, dtype=R.dtype)]
@@ -319,7 +322,8 @@ def proposition1_instances(n_random=8, seed=0):
         m = random_mdp(S, A, 0.9, concentration=conc, seed=int(rng.integers(1 << 31)),
                        deterministic=bool(i % 4 == 3))
         _, _, pi_E = soft_value_iteration_finite(m.P, rng.uniform(-2, 2, (S, A)), H)
-        out.append((f"random{i}(S={S},A={A},H={H},c={conc})", m, rng.uniform(-1, 1, (S, A)), pi_E, H))
+        out.append(
+            (f"random{i}(S={S},A={A},H={H},c={conc})", m, rng.uniform(-1, 1, (S, A)), pi_E, H))
     return out
 
 
@@ -352,7 +356,8 @@ def proposition1_records(instances, seed=0, n_traj_list=(10, 100, 1000, 10000),
             return relative_error(g, h), relative_error(g[:nR], h[:nR])
 
         err, err_R = rel(Prop1Setting())
-        records.append(make_record("prop1/population", iid, err, PROP1_TOL, atol=0.0, rel_err_R=err_R))
+        records.append(
+            make_record("prop1/population", iid, err, PROP1_TOL, atol=0.0, rel_err_R=err_R))
         for n in n_traj_list:
             err, err_R = rel(Prop1Setting(n_traj=n))
             records.append(make_record("prop1/finite_data", f"{iid}/N{n}", err, PROP1_TOL, atol=0.0,
@@ -368,11 +373,13 @@ def proposition1_records(instances, seed=0, n_traj_list=(10, 100, 1000, 10000),
         records.append(make_record("prop1/free_terminal_phi", iid, err, PROP1_TOL, atol=0.0,
                                    rel_err_R=err_R))
         err, err_R = rel(Prop1Setting(phi_mode="stationary"))
-        records.append(make_record("prop1/stationary_phi_contrast", iid, err, PROP1_TOL, claim=False,
+        records.append(
+            make_record("prop1/stationary_phi_contrast", iid, err, PROP1_TOL, claim=False,
                                    rel_err_R=err_R))
         for sigma in noise_list:
             err, err_R = rel(Prop1Setting(phi_mode="noisy", noise=sigma))
-            records.append(make_record("prop1/phi_off_soft_value_contrast", f"{iid}/sigma{sigma}", err,
+            records.append(
+                make_record("prop1/phi_off_soft_value_contrast", f"{iid}/sigma{sigma}", err,
                                        PROP1_TOL, claim=False, noise=sigma, rel_err_R=err_R))
     return records
 
@@ -477,7 +484,8 @@ def feasible_instances(n_random=30, seed=0, mixes=(0.003, 0.01, 0.03, 0.1, 0.3, 
         xi = rng.uniform(0, 1, (S, A))
         lam = float(mixes[i % len(mixes)])
         out.append(FeasibleInstance(f"sweep{i}(S={S},A={A},g={gamma},c={conc},mix={lam})", m.P,
-                                    mixed_model(m.P, lam, rng), pi_E, V, xi, gamma, m.rho0, "sweep"))
+                                    mixed_model(m.P, lam, rng), pi_E, V, xi, gamma, m.rho0,
+                                    "sweep"))
     for gamma in (0.5, 0.9, 0.99):
         out.append(tight_two_state(gamma))
         out.append(off_support_instance(gamma, rng))
@@ -732,7 +740,8 @@ def eps_sweep_instances(seed=0, lams=tuple(np.geomspace(1e-3, 1.0, 10)), S=10, A
     family = "sweep_off_support" if off_support_only else "sweep"
     out = []
     for lam in lams:
-        w = np.where(pi_E > 0, on_support_fraction * lam, lam)[..., None] if off_support_only else lam
+        w = np.where(pi_E > 0, on_support_fraction * lam, lam)[...,
+                                                               None] if off_support_only else lam
         out.append(FeasibleInstance(f"{family}(lam={lam:.3g})", P, (1 - w) * P + w * other, pi_E, V,
                                     xi, gamma, np.full(S, 1.0 / S), family))
     return out

@@ -47,7 +47,8 @@ from tabular.irl import (
 from tabular.mdp import TabularMDP, gridworld, random_mdp, random_transition
 from tabular.solvers import policy_entropy, soft_value_iteration
 
-METRICS = ("return_fraction", "reward_corr", "adv_corr", "adv_rmse", "transfer_fraction", "final_loss")
+METRICS = ("return_fraction", "reward_corr", "adv_corr", "adv_rmse", "transfer_fraction",
+           "final_loss")
 FORM_LABELS = {
     "transition_aware": "transition-aware (ours)",
     "state_action": "state-action (DAC-like)",
@@ -67,7 +68,8 @@ class Args:
     out_dir: str = "runs/tabular_experiments"
     """where the table, plots and per-run CSV go"""
     quick: bool = False
-    """tiny budget for tests (2 seeds, 2 values per sweep, 10-state MDPs, 5 iterations); flags given keep their value"""
+    """tiny budget for tests (2 seeds, 2 values per sweep, 10-state MDPs, 5 iterations); flags
+    given keep their value"""
     force: bool = False
     """replace the outputs of an earlier run in out_dir (refused otherwise)"""
     plots: bool = True
@@ -118,8 +120,8 @@ class Args:
 
 
 QUICK = dict(
-    n_seeds=2, n_iterations=5, demos=(1, 30), random_concentrations=(0.0, 1.0), grid_slips=(0.0, 0.4),
-    n_states=10, gen_trajs=5, horizon=10, ablation_demos=3,
+    n_seeds=2, n_iterations=5, demos=(1, 30), random_concentrations=(0.0, 1.0),
+    grid_slips=(0.0, 0.4), n_states=10, gen_trajs=5, horizon=10, ablation_demos=3,
 )
 
 
@@ -139,13 +141,15 @@ def explicit_fields(argv: list[str]) -> set[str]:
 
 
 def memory_estimate(args: Args) -> int:
-    """Bytes of the dense transition tensors [S, A, S] (true, estimated and a solver copy) per worker."""
+    """Bytes of the dense transition tensors [S, A, S] (true, estimated and a solver copy) per
+    worker."""
     return 3 * 8 * args.n_states * args.n_actions * args.n_states * args.workers
 
 
 def validate_args(args: Args) -> None:
     if args.n_seeds < 1 or args.workers < 1:
-        raise ValueError(f"--n-seeds and --workers must be >= 1, got {args.n_seeds} and {args.workers}")
+        raise ValueError(f"--n-seeds and --workers must be >= 1, got {args.n_seeds} and "
+                         f"{args.workers}")
     cores = max(os.cpu_count() or 1, 2)
     if args.workers > cores:
         raise ValueError(f"--workers {args.workers} exceeds the {cores} CPU cores of this machine")
@@ -153,16 +157,20 @@ def validate_args(args: Args) -> None:
         raise ValueError(f"--seed must be in [0, 2^32), got {args.seed}")
     for name in ("lr", "reward_scale", "grid_reward"):
         if not (np.isfinite(getattr(args, name)) and getattr(args, name) > 0):
-            raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got {getattr(args, name)}")
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got "
+                             f"{getattr(args, name)}")
     if args.state_reward_branching < 1:
         raise ValueError(f"state_reward_branching must be >= 1, got {args.state_reward_branching}")
     if args.n_states < 2 or args.n_actions < 2:
-        raise ValueError(f"need n_states >= 2 and n_actions >= 2, got {args.n_states}, {args.n_actions}")
+        raise ValueError(f"need n_states >= 2 and n_actions >= 2, got {args.n_states}, "
+                         f"{args.n_actions}")
     if not 0.0 <= args.gamma < 1.0:
         raise ValueError(f"gamma must be in [0, 1), got {args.gamma}")
-    if not args.demos or min(args.demos) < 1 or args.demos_stoch_sweep < 1 or args.ablation_demos < 1:
+    if (not args.demos or min(args.demos) < 1 or args.demos_stoch_sweep < 1
+            or args.ablation_demos < 1):
         raise ValueError("numbers of demonstrations must be >= 1")
-    if any(not (np.isfinite(c) and c >= 0) for c in args.random_concentrations + (args.random_concentration,)):
+    if any(not (np.isfinite(c) and c >= 0)
+           for c in args.random_concentrations + (args.random_concentration,)):
         raise ValueError("concentrations must be >= 0 (0 = deterministic)")
     if any(not 0.0 <= p < 0.75 for p in args.grid_slips + (args.grid_slip,)):
         # at slip 0.75 every action moves uniformly at random: the expert equals the uniform policy
@@ -171,9 +179,9 @@ def validate_args(args: Args) -> None:
               gen_trajs=args.gen_trajs, horizon=args.horizon).validate()
     need, have = memory_estimate(args), available_memory()
     if have is not None and need > have:
-        raise ValueError(f"--n-states {args.n_states} and --n-actions {args.n_actions} with {args.workers} workers "
-                         f"need about {need / 2**30:.1f} GiB for the transition tensors, "
-                         f"{have / 2**30:.1f} GiB is available; lower them")
+        raise ValueError(f"--n-states {args.n_states} and --n-actions {args.n_actions} with "
+                         f"{args.workers} workers need about {need / 2**30:.1f} GiB for the "
+                         f"transition tensors, {have / 2**30:.1f} GiB is available; lower them")
     try:
         check_writable_dir(args.out_dir, "--out-dir")
     except UsageError as e:
@@ -208,9 +216,9 @@ def make_mdp(args: Args, env: str, knob: float, seed_index: int) -> TabularMDP:
     R(s) = R(s, 0)."""
     mdp_seed = seed_int(args.seed, seed_index, 0)
     if env in ("random", "random_state"):
-        m = random_mdp(args.n_states, args.n_actions, gamma=args.gamma, branching=branching(args, env),
-                       concentration=knob if knob > 0 else 1.0, deterministic=knob == 0,
-                       seed=mdp_seed, reward_scale=args.reward_scale)
+        m = random_mdp(args.n_states, args.n_actions, gamma=args.gamma,
+                       branching=branching(args, env), concentration=knob if knob > 0 else 1.0,
+                       deterministic=knob == 0, seed=mdp_seed, reward_scale=args.reward_scale)
         if env == "random":
             return m
         R = np.repeat(m.R[:, :1], args.n_actions, axis=1)
@@ -219,15 +227,16 @@ def make_mdp(args: Args, env: str, knob: float, seed_index: int) -> TabularMDP:
     return TabularMDP(P=g.P, R=args.grid_reward * g.R, gamma=g.gamma, rho0=g.rho0).validate()
 
 
-def make_transfer_mdp(args: Args, env: str, knob: float, seed_index: int, mdp: TabularMDP) -> TabularMDP:
+def make_transfer_mdp(args: Args, env: str, knob: float, seed_index: int,
+                      mdp: TabularMDP) -> TabularMDP:
     """Same true reward, other dynamics. Random MDPs: fresh transitions with the same
     concentration. Gridworld: every action moves as the next one clockwise did (up -> right,
     ...); its reward is state-only, so a reward that encodes where to go (not which button to
     press) transfers exactly."""
     if env in ("random", "random_state"):
         rng = np.random.default_rng(seed_int(args.seed, seed_index, 3))
-        P = random_transition(args.n_states, args.n_actions, branching(args, env), knob if knob > 0 else 1.0, rng,
-                              knob == 0)
+        P = random_transition(args.n_states, args.n_actions, branching(args, env),
+                              knob if knob > 0 else 1.0, rng, knob == 0)
     else:
         P = mdp.P[:, (np.arange(mdp.n_actions) + 1) % mdp.n_actions, :]
     return TabularMDP(P=P, R=mdp.R, gamma=mdp.gamma, rho0=mdp.rho0).validate()
@@ -250,11 +259,13 @@ def run_one(task: dict) -> dict:
                     gen_trajs=args.gen_trajs, horizon=args.horizon,
                     seed=seed_int(args.seed, task["seed_index"], 2))
     result = run_irl(mdp, demos, cfg)
-    row = {k: task[k] for k in ("sweep", "env", "knob", "n_demos", "form", "policy_reward", "seed_index")}
+    row = {k: task[k]
+           for k in ("sweep", "env", "knob", "n_demos", "form", "policy_reward", "seed_index")}
     row["T_entropy"] = mean_transition_entropy(mdp)
     row.update(evaluate(mdp, result, task["form"], expert.pi, expert.A))
     new_mdp = make_transfer_mdp(args, task["env"], task["knob"], task["seed_index"], mdp)
-    row["transfer_fraction"] = transfer_return_fraction(new_mdp, reward_table(result.params, task["form"], mdp.n_actions))
+    row["transfer_fraction"] = transfer_return_fraction(
+        new_mdp, reward_table(result.params, task["form"], mdp.n_actions))
     return row
 
 
@@ -284,8 +295,10 @@ def build_tasks(args: Args) -> list[dict]:
     for env, knob in (("random", args.random_concentration), ("gridworld", args.grid_slip)):
         settings += [("demos", env, knob, n, "f") for n in args.demos]
     for env in ("random", "random_state"):
-        settings += [("stochasticity", env, c, args.demos_stoch_sweep, "f") for c in args.random_concentrations]
-    settings += [("stochasticity", "gridworld", p, args.demos_stoch_sweep, "f") for p in args.grid_slips]
+        settings += [("stochasticity", env, c, args.demos_stoch_sweep, "f")
+                     for c in args.random_concentrations]
+    settings += [("stochasticity", "gridworld", p, args.demos_stoch_sweep, "f")
+                 for p in args.grid_slips]
     for env, knob in (("random", args.random_concentration), ("gridworld", args.grid_slip)):
         settings += [("ablation", env, knob, args.ablation_demos, pr) for pr in ("f", "logit")]
     arg_dict = dataclasses.asdict(args)
@@ -294,8 +307,9 @@ def build_tasks(args: Args) -> list[dict]:
         forms = FORMS_BY_ENV[env] if sweep != "ablation" else ("transition_aware", "state_action")
         for form in forms:
             for i in range(args.n_seeds):
-                tasks.append(dict(args=arg_dict, sweep=sweep, env=env, knob=float(knob), n_demos=int(n_demos),
-                                  form=form, policy_reward=policy_reward, seed_index=i))
+                tasks.append(dict(args=arg_dict, sweep=sweep, env=env, knob=float(knob),
+                                  n_demos=int(n_demos), form=form, policy_reward=policy_reward,
+                                  seed_index=i))
     return tasks
 
 
@@ -303,25 +317,32 @@ def state_only_checks(args: Args) -> list[dict]:
     """For every MDP of the stochasticity sweeps: does f = R(s) have an equilibrium at the expert?
     (tabular.irl.state_only_equilibrium_check; exact, no data involved.)"""
     out = []
-    for env, knobs in (("random", args.random_concentrations), ("random_state", args.random_concentrations),
+    for env, knobs in (("random", args.random_concentrations),
+                       ("random_state", args.random_concentrations),
                        ("gridworld", args.grid_slips)):
         for knob in knobs:
             for i in range(args.n_seeds):
                 mdp = make_mdp(args, env, knob, i)
-                check = state_only_equilibrium_check(mdp, soft_value_iteration(mdp.P, mdp.R, mdp.gamma).pi)
-                out.append(dict(env=env, knob=float(knob), seed_index=i, tv_to_expert=check["tv_to_expert"],
+                check = state_only_equilibrium_check(
+                    mdp, soft_value_iteration(mdp.P, mdp.R, mdp.gamma).pi)
+                out.append(dict(env=env, knob=float(knob), seed_index=i,
+                                tv_to_expert=check["tv_to_expert"],
                                 return_fraction=check["return_fraction"]))
     return out
 
 
 def state_only_markdown(checks: list[dict]) -> str:
-    lines = ["**State-only f = R(s): the R(s) that zeroes the discriminator gradient at pi = pi_E, and its "
-             "soft-optimal policy** (mean ± std over seeds; an equilibrium at the expert would give TV 0 and "
-             "fraction 1)", "", "| env | knob | TV to expert (expert-visited states) | return fraction |", "|---|---|---|---|"]
+    lines = ["**State-only f = R(s): the R(s) that zeroes the discriminator gradient at pi = pi_E, "
+             "and its soft-optimal policy** (mean ± std over seeds; an equilibrium at the expert "
+             "would give TV 0 and fraction 1)", "", "| env | knob | TV to expert (expert-visited "
+                                                    "states) | return fraction |",
+             "|---|---|---|---|"]
     for env, knob in dict.fromkeys((c["env"], c["knob"]) for c in checks):
         cs = [c for c in checks if (c["env"], c["knob"]) == (env, knob)]
-        tv, fr = np.array([c["tv_to_expert"] for c in cs]), np.array([c["return_fraction"] for c in cs])
-        lines.append(f"| {env} | {knob:g} | {tv.mean():.3f} ± {tv.std():.3f} | {fr.mean():.3f} ± {fr.std():.3f} |")
+        tv, fr = np.array([c["tv_to_expert"] for c in cs]), np.array(
+            [c["return_fraction"] for c in cs])
+        lines.append(f"| {env} | {knob:g} | {tv.mean():.3f} ± {tv.std():.3f} | {fr.mean():.3f} ± "
+                     f"{fr.std():.3f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -362,26 +383,32 @@ def paired_differences(rows: list[dict], metric: str, ours: str, baselines) -> l
                 continue
             d = np.array([by_run[(setting, ours, i)] - by_run[(setting, base, i)] for i in seeds])
             out.append(dict(zip(keys, setting), metric=metric, ours=ours, baseline=base,
-                            diff_mean=float(d.mean()), diff_std=float(d.std()), wins=int((d > 0).sum()), n=len(d)))
+                            diff_mean=float(d.mean()), diff_std=float(d.std()),
+                            wins=int((d > 0).sum()), n=len(d)))
     return out
 
 
 def paired_markdown(paired: list[dict]) -> str:
     lines = []
     for ours, metric in dict.fromkeys((p["ours"], p["metric"]) for p in paired):
-        rows = [p for p in paired if p["ours"] == ours and p["metric"] == metric and p["sweep"] != "ablation"]
+        rows = [p for p in paired if p["ours"] == ours and p["metric"] == metric
+                and p["sweep"] != "ablation"]
         if not rows:
             continue
         bases = [b for b in REWARD_FORMS if any(p["baseline"] == b for p in rows)]
         lines += [f"**Paired difference, {FORM_LABELS[ours]} minus baseline, `{metric}`** "
                   "(mean ± std over seeds, wins / seeds)", ""]
-        lines.append("| sweep | env | knob | demos | " + " | ".join(f"vs {FORM_LABELS[b]}" for b in bases) + " |")
+        lines.append("| sweep | env | knob | demos | "
+                     + " | ".join(f"vs {FORM_LABELS[b]}" for b in bases) + " |")
         lines.append("|" + "---|" * (4 + len(bases)))
         for setting in dict.fromkeys((p["sweep"], p["env"], p["knob"], p["n_demos"]) for p in rows):
-            cells = {p["baseline"]: p for p in rows if (p["sweep"], p["env"], p["knob"], p["n_demos"]) == setting}
-            vals = [f"{cells[b]['diff_mean']:+.3f} ± {cells[b]['diff_std']:.3f} ({cells[b]['wins']}/{cells[b]['n']})"
+            cells = {p["baseline"]: p for p in rows
+                     if (p["sweep"], p["env"], p["knob"], p["n_demos"]) == setting}
+            vals = [f"{cells[b]['diff_mean']:+.3f} ± {cells[b]['diff_std']:.3f} "
+                    f"({cells[b]['wins']}/{cells[b]['n']})"
                     if b in cells else "—" for b in bases]
-            lines.append(f"| {setting[0]} | {setting[1]} | {setting[2]:g} | {setting[3]} | " + " | ".join(vals) + " |")
+            lines.append(f"| {setting[0]} | {setting[1]} | {setting[2]:g} | {setting[3]} | "
+                         + " | ".join(vals) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -400,9 +427,12 @@ def markdown_tables(summary: list[dict]) -> str:
         ("demos", "return_fraction", "Return fraction vs number of expert trajectories"),
         ("stochasticity", "return_fraction", "Return fraction vs stochasticity"),
         ("demos", "reward_corr", "Correlation of learned R with the true reward vs demos"),
-        ("demos", "adv_corr", "Correlation of f with the expert soft advantage (expert-visited states) vs demos"),
-        ("stochasticity", "reward_corr", "Correlation of learned R with the true reward vs stochasticity"),
-        ("demos", "transfer_fraction", "Reward transfer: learned R re-optimised under new dynamics, vs demos"),
+        ("demos", "adv_corr",
+         "Correlation of f with the expert soft advantage (expert-visited states) vs demos"),
+        ("stochasticity", "reward_corr",
+         "Correlation of learned R with the true reward vs stochasticity"),
+        ("demos", "transfer_fraction",
+         "Reward transfer: learned R re-optimised under new dynamics, vs demos"),
         ("stochasticity", "transfer_fraction", "Reward transfer vs stochasticity"),
         ("ablation", "return_fraction", "Generator reward: f vs log D - log(1 - D) = f - log pi"),
     ):
@@ -413,10 +443,12 @@ def markdown_tables(summary: list[dict]) -> str:
         settings = sorted({(s["env"], s["knob"], s["n_demos"], s["policy_reward"]) for s in rows},
                           key=lambda k: (ENVS.index(k[0]), k[1], k[2], k[3]))
         lines += [f"**{title}** (`{metric}`, mean ± std over seeds)", ""]
-        lines.append("| env | knob | demos | T entropy | gen. reward | " + " | ".join(FORM_LABELS[f] for f in forms) + " |")
+        lines.append("| env | knob | demos | T entropy | gen. reward | "
+                     + " | ".join(FORM_LABELS[f] for f in forms) + " |")
         lines.append("|" + "---|" * (5 + len(forms)))
         for env, knob, n, pr in settings:
-            cell = {s["form"]: s for s in rows if (s["env"], s["knob"], s["n_demos"], s["policy_reward"]) == (env, knob, n, pr)}
+            cell = {s["form"]: s for s in rows if (s["env"], s["knob"], s["n_demos"],
+                                                   s["policy_reward"]) == (env, knob, n, pr)}
             best = max(c[f"{metric}_mean"] for c in cell.values())
             vals = []
             for f in forms:
@@ -427,7 +459,8 @@ def markdown_tables(summary: list[dict]) -> str:
                 txt = f"{m:.3f} ± {sd:.3f}"
                 vals.append(f"**{txt}**" if m == best else txt)
             ent = next(iter(cell.values()))["T_entropy"]
-            lines.append(f"| {env} | {knob:g} | {n} | {ent:.2f} | {pr} | " + " | ".join(vals) + " |")
+            lines.append(f"| {env} | {knob:g} | {n} | {ent:.2f} | {pr} | " + " | ".join(vals)
+                         + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -460,9 +493,11 @@ def plot(summary: list[dict], out: Path) -> None:
         ("stochasticity", "T_entropy", "mean entropy of T(.|s,a) (nats)", False, "return_fraction"),
         ("demos", "n_demos", "expert trajectories", True, "reward_corr"),
         ("demos", "n_demos", "expert trajectories", True, "adv_corr"),
-        ("stochasticity", "T_entropy", "mean entropy of T(.|s,a) (nats)", False, "transfer_fraction"),
+        ("stochasticity", "T_entropy", "mean entropy of T(.|s,a) (nats)", False,
+         "transfer_fraction"),
     )
-    fig, axes = plt.subplots(len(rows_spec), len(ENVS), figsize=(16, 3.2 * len(rows_spec)), squeeze=False)
+    fig, axes = plt.subplots(len(rows_spec), len(ENVS), figsize=(16, 3.2 * len(rows_spec)),
+                             squeeze=False)
     for i, (sweep, x_key, xlabel, logx, metric) in enumerate(rows_spec):
         for j, env in enumerate(ENVS):
             rows = [s for s in summary if s["sweep"] == sweep and s["env"] == env]
@@ -483,7 +518,8 @@ def main(args: Args, explicit: set[str] | None = None) -> int:
     if args.quick:
         if explicit is None:
             defaults = Args()
-            explicit = {f.name for f in dataclasses.fields(Args) if getattr(args, f.name) != getattr(defaults, f.name)}
+            explicit = {f.name for f in dataclasses.fields(Args)
+                        if getattr(args, f.name) != getattr(defaults, f.name)}
         args = apply_quick(args, explicit)
     try:
         validate_args(args)
@@ -492,7 +528,8 @@ def main(args: Args, explicit: set[str] | None = None) -> int:
         return 2
     out = Path(args.out_dir)
     if (out / "results.csv").exists() and not args.force:
-        print(f"error: {out / 'results.csv'} exists; pass --force or another --out-dir", file=sys.stderr)
+        print(f"error: {out / 'results.csv'} exists; pass --force or another --out-dir",
+              file=sys.stderr)
         return 2
     tasks = build_tasks(args)
     t0 = time.time()
@@ -501,7 +538,8 @@ def main(args: Args, explicit: set[str] | None = None) -> int:
         for i, item in enumerate(pool.map(timed_run, tasks, chunksize=4)):
             timed.append(item)
             if (i + 1) % max(1, len(tasks) // 10) == 0:
-                print(f"{i + 1}/{len(tasks)} runs, {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
+                print(f"{i + 1}/{len(tasks)} runs, {time.time() - t0:.0f} s", file=sys.stderr,
+                      flush=True)
     wall = time.time() - t0
     rows = [row for row, _ in timed]
     cpu = sum(c for _, c in timed)
@@ -509,21 +547,24 @@ def main(args: Args, explicit: set[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "results.csv", rows)
     write_csv(out / "summary.csv", summary)
-    paired = [p for ours, bases in PAIRS for m in ("return_fraction", "reward_corr", "transfer_fraction")
+    paired = [p for ours, bases in PAIRS
+              for m in ("return_fraction", "reward_corr", "transfer_fraction")
               for p in paired_differences(rows, m, ours, bases)]
     write_csv(out / "paired.csv", paired)
     checks = state_only_checks(args)
     write_csv(out / "state_only_check.csv", checks)
-    report = markdown_tables(summary) + "\n" + paired_markdown(paired) + "\n" + state_only_markdown(checks)
+    report = markdown_tables(summary) + "\n" + paired_markdown(paired) + "\n" + state_only_markdown(
+        checks)
     (out / "summary.md").write_text(report)
     if args.plots:
         plot(summary, out)
     info = dict(args=dataclasses.asdict(args), runs=len(rows), wall_seconds=round(wall, 1),
-                cpu_seconds_in_runs=round(cpu, 1), cpu_count=os.cpu_count(), load_average_1min=os.getloadavg()[0])
+                cpu_seconds_in_runs=round(cpu, 1), cpu_count=os.cpu_count(),
+                load_average_1min=os.getloadavg()[0])
     (out / "run_info.json").write_text(json.dumps(info, indent=2))
     print(report)
-    print(f"{len(rows)} runs in {wall:.1f} s wall ({cpu:.1f} s CPU in the runs) with {args.workers} workers; "
-          f"outputs in {out}/")
+    print(f"{len(rows)} runs in {wall:.1f} s wall ({cpu:.1f} s CPU in the runs) with "
+          f"{args.workers} workers; outputs in {out}/")
     return 0
 
 

@@ -172,7 +172,8 @@ def policy_f(params: RewardParams, form: str, T_hat, P, gamma) -> np.ndarray:
     """f(s, a) as the generator sees it (see the module docstring): That for the model-shaped
     forms, the true-T expectation for the sampled-s' forms, R itself for the unshaped forms."""
     if FORM_SPEC[form][1] == "sampled":
-        return transition_aware_shaping(reward_table(params, form, P.shape[1]), params.phi, P, gamma)
+        return transition_aware_shaping(reward_table(params, form, P.shape[1]), params.phi, P,
+                                        gamma)
     return discriminator_f(params, form, T_hat, gamma)
 
 
@@ -259,7 +260,8 @@ class IRLConfig:
     def validate(self) -> "IRLConfig":
         check_form(self.form)
         if self.policy_reward not in POLICY_REWARDS:
-            raise ValueError(f"policy_reward must be one of {POLICY_REWARDS}, got {self.policy_reward!r}")
+            raise ValueError(f"policy_reward must be one of {POLICY_REWARDS}, got "
+                             f"{self.policy_reward!r}")
         for name in ("n_iterations", "disc_steps", "gen_trajs", "horizon"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -296,7 +298,8 @@ def run_irl(mdp: TabularMDP, expert: Transitions, cfg: IRLConfig) -> IRLResult:
     if len(expert) == 0:
         raise ValueError("need at least one expert transition")
     S, A, gamma = mdp.n_states, mdp.n_actions, mdp.gamma
-    for name, idx, n in (("state", expert.s, S), ("action", expert.a, A), ("next state", expert.s_next, S)):
+    for name, idx, n in (("state", expert.s, S), ("action", expert.a, A),
+                         ("next state", expert.s_next, S)):
         if idx.min() < 0 or idx.max() >= n:
             raise ValueError(f"expert transitions hold a {name} index outside [0, {n})")
     rng = np.random.default_rng(cfg.seed)
@@ -313,7 +316,8 @@ def run_irl(mdp: TabularMDP, expert: Transitions, cfg: IRLConfig) -> IRLResult:
         T_hat = estimate_T_hat(counts)
         w_gen = empirical_weights(gen, cfg.form, S, A)
         for k in range(cfg.disc_steps):
-            loss, grads = disc_loss_and_grad(params, cfg.form, T_hat, gamma, w_expert, w_gen, log_pi)
+            loss, grads = disc_loss_and_grad(params, cfg.form, T_hat, gamma, w_expert, w_gen,
+                                             log_pi)
             if k == 0:
                 losses.append(loss)
             opt.step(params, grads)
@@ -356,10 +360,11 @@ def weighted_corr(x, y, w=None) -> float:
 
 
 def evaluate(mdp: TabularMDP, result: IRLResult, form: str, pi_expert, A_expert) -> dict:
-    """Metrics of the tabular comparison: return fraction of the final generator; Pearson correlation of the
-    learned R with the true reward over all (s, a); and how close f is to the expert's soft
-    advantage A^E = log pi_E, as a correlation and an RMSE, both weighted by the expert's
-    discounted state visitation (uniform over actions), since f is unconstrained elsewhere."""
+    """Metrics of the tabular comparison: return fraction of the final generator; Pearson
+    correlation of the learned R with the true reward over all (s, a); and how close f is to the
+    expert's soft advantage A^E = log pi_E, as a correlation and an RMSE, both weighted by the
+    expert's discounted state visitation (uniform over actions), since f is unconstrained
+    elsewhere."""
     d_E = state_visitation(mdp.P, pi_expert, mdp.rho0, mdp.gamma)
     w = np.repeat(d_E[:, None], mdp.n_actions, axis=1) / mdp.n_actions
     err = result.f - A_expert
@@ -398,7 +403,8 @@ def state_only_equilibrium_check(mdp: TabularMDP, pi_expert) -> dict:
         up = np.sum(pi_expert * (e - pi_expert) / (e + pi_expert), axis=1) > 0
         hi, lo = np.where(up, mid, hi), np.where(up, lo, mid)
     R_star = 0.5 * (lo + hi)
-    pi_star = soft_value_iteration(mdp.P, np.repeat(R_star[:, None], mdp.n_actions, axis=1), mdp.gamma).pi
+    pi_star = soft_value_iteration(mdp.P, np.repeat(R_star[:, None], mdp.n_actions, axis=1),
+                                   mdp.gamma).pi
     d_E = state_visitation(mdp.P, pi_expert, mdp.rho0, mdp.gamma)
     tv = float(d_E @ (0.5 * np.abs(pi_star - pi_expert).sum(axis=1)))
     try:

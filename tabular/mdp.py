@@ -83,11 +83,13 @@ def validate_reward(R, n_states: int, n_actions: int, batch_shape=()) -> np.ndar
 def validate_distribution(d, n_states: int, name: str = "rho0") -> np.ndarray:
     d = np.asarray(d, dtype=float)
     if d.shape[-1:] != (n_states,):
-        raise ValueError(f"{name} must have last dimension {n_states} (states), got shape {d.shape}")
+        raise ValueError(
+            f"{name} must have last dimension {n_states} (states), got shape {d.shape}")
     if not np.all(np.isfinite(d)) or np.any(d < -PROB_ATOL):
         raise ValueError(f"{name} must be finite and non-negative")
     if np.any(np.abs(d.sum(axis=-1) - 1.0) > 1e-6):
-        raise ValueError(f"{name} must sum to 1, sums to {np.asarray(d.sum(axis=-1)).ravel()[0]:.6g}")
+        raise ValueError(f"{name} must sum to 1, sums to "
+                         f"{np.asarray(d.sum(axis=-1)).ravel()[0]:.6g}")
     return d
 
 
@@ -220,7 +222,8 @@ def gridworld(size=5, slip=0.1, gamma=0.9, goal=None, seed=0, reward_noise=0.0) 
     P[goal] = 0.0
     P[goal, :, goal] = 1.0
     rng = _rng(seed)
-    R = rng.uniform(-reward_noise, reward_noise, size=(n, 4)) if reward_noise > 0 else np.zeros((n, 4))
+    R = rng.uniform(-reward_noise, reward_noise,
+                    size=(n, 4)) if reward_noise > 0 else np.zeros((n, 4))
     R[goal] = 1.0
     rho0 = np.full(n, 1.0 / (n - 1))
     rho0[goal] = 0.0

@@ -32,7 +32,8 @@ class SoftVIResult:
     pi: np.ndarray  # [..., S, A] soft-optimal policy exp(Q - V)
     A: np.ndarray  # [..., S, A] soft advantage Q - V = log pi
     iterations: int
-    residual: float  # ||T V_k - V_k||_inf of the last iterate V_k; the returned V = T V_k, and Q, pi,
+    # ||T V_k - V_k||_inf of the last iterate V_k; the returned V = T V_k, and Q, pi,
+    residual: float
     # A are computed from that same step, so they are mutually consistent
 
 
@@ -254,7 +255,8 @@ def state_visitation_finite(P, pi, rho0, horizon) -> np.ndarray:
     Unbatched P only."""
     P = validate_transition(P)
     if P.ndim != 3:
-        raise ValueError(f"state_visitation_finite takes one MDP, P must be [S, A, S], got {P.shape}")
+        raise ValueError("state_visitation_finite takes one MDP, P must be [S, A, S], got "
+                         f"{P.shape}")
     H = validate_horizon(horizon)
     S, A = P.shape[0], P.shape[1]
     pi = np.asarray(pi, dtype=float)

@@ -47,7 +47,8 @@ MAX_COUNT = 100_000
 def validate_args(args: Args) -> None:
     for name in ("n_thm1", "n_prop1", "n_feasible", "search_trials", "search_refine"):
         if not 1 <= getattr(args, name) <= MAX_COUNT:
-            raise ValueError(f"--{name.replace('_', '-')} must be in [1, {MAX_COUNT}], got {getattr(args, name)}")
+            raise ValueError(f"--{name.replace('_', '-')} must be in [1, {MAX_COUNT}], got "
+                             f"{getattr(args, name)}")
     if not 0 <= args.seed < 2**32:
         raise ValueError(f"--seed must be in [0, 2^32), got {args.seed}")
     try:
@@ -56,7 +57,8 @@ def validate_args(args: Args) -> None:
         raise ValueError(str(e)) from None
     existing = os.path.join(args.out_dir, "records.csv")
     if os.path.exists(existing) and not args.force:
-        raise ValueError(f"{existing} exists; pass --force to replace it or choose another --out-dir")
+        raise ValueError(f"{existing} exists; pass --force to replace it or choose another "
+                         "--out-dir")
 
 
 def run_all(args: Args):
@@ -82,13 +84,15 @@ def summarise(records):
         groups.setdefault(r.check, []).append(r)
     rows = []
     for name, recs in groups.items():
-        worst = max(recs, key=lambda r: (r.ratio, r.measured))  # among inf ratios, the largest error
+        # among inf ratios, the largest error
+        worst = max(recs, key=lambda r: (r.ratio, r.measured))
         if not recs[0].claim:
             verdict = "contrast"
         else:
             bad = sum(r.verdict == "VIOLATED" for r in recs)
             verdict = "holds" if bad == 0 else f"VIOLATED {bad}/{len(recs)}"
-        rows.append((name, "claim" if recs[0].claim else "contrast", len(recs), worst.ratio, verdict,
+        rows.append(
+            (name, "claim" if recs[0].claim else "contrast", len(recs), worst.ratio, verdict,
                      worst.instance, worst.measured, worst.bound))
     return rows
 
@@ -131,7 +135,8 @@ def write_csv(path, records):
         w.writerow(["check", "instance", "measured", "bound", "ratio", "verdict", "claim", "eps_T",
                     "extra"])
         for r in records:
-            w.writerow([r.check, r.instance, repr(r.measured), repr(r.bound), repr(r.ratio), r.verdict,
+            w.writerow(
+                [r.check, r.instance, repr(r.measured), repr(r.bound), repr(r.ratio), r.verdict,
                         r.claim, repr(r.eps_T), json.dumps(r.extra, sort_keys=True)])
 
 
@@ -144,7 +149,8 @@ def _save(fig, path):
     plt.close(fig)
 
 
-SWEEP_YLABELS = {"thm2/": "||R^E - Rhat^E||_inf (reward units)", "thm3/practical_gap_": "value gap (return units)",
+SWEEP_YLABELS = {"thm2/": "||R^E - Rhat^E||_inf (reward units)",
+                 "thm3/practical_gap_": "value gap (return units)",
                  "thm3/lemma_same_policy_": "value error (return units)"}
 
 
@@ -157,7 +163,8 @@ def _plot_sweeps(plt, sweep, path):
     for row, family in enumerate(("sweep", "sweep_off_support")):
         for col, (prefix, title) in enumerate(checks_to_plot):
             ax = axes[row, col]
-            recs = [r for r in sweep if r.extra.get("family") == family and r.check.startswith(prefix)
+            recs = [r for r in sweep if r.extra.get("family") == family
+                    and r.check.startswith(prefix)
                     and r.check[len(prefix):] in ("eps_assumption1", "eps_worst")]
             meas = [r for r in recs if r.check.endswith("eps_worst")]
             x = [r.eps_T for r in meas]
@@ -213,7 +220,8 @@ def _plot_thm1_prop1(plt, records, path):
     fig.subplots_adjust(left=0.05, right=0.98, bottom=0.13, top=0.88, wspace=0.25)
     wm = [r for r in records if r.check == "thm1/wrong_model_contrast"]
     axes[0].loglog([r.eps_T for r in wm], [r.measured for r in wm], "ko", ms=4, label="measured")
-    axes[0].loglog([r.eps_T for r in wm], [r.bound for r in wm], "b_", label="2 g TV span(phi)/(1-g)")
+    axes[0].loglog([r.eps_T for r in wm], [r.bound for r in wm], "b_",
+                   label="2 g TV span(phi)/(1-g)")
     axes[0].set_xlabel("TV(T, That) (max over (s, a))")
     axes[0].set_title("Thm 1 contrast: shaping with a wrong model\nmax |A_R - A_Rhat|", fontsize=9)
     axes[0].legend(fontsize=8)
@@ -225,7 +233,8 @@ def _plot_thm1_prop1(plt, records, path):
     axes[2].loglog([r.extra["n_traj"] for r in fd], [r.measured for r in fd], "ko", ms=4,
                    label="finite data (rel. error)")
     n = np.array(sorted({r.extra["n_traj"] for r in fd}), dtype=float)
-    axes[2].loglog(n, np.median([r.measured for r in fd if r.extra["n_traj"] == n[0]]) * np.sqrt(n[0] / n),
+    axes[2].loglog(n, np.median([r.measured for r in fd if r.extra["n_traj"] == n[0]])
+                   * np.sqrt(n[0] / n),
                    "b--", label="1/sqrt(N)")
     pop = [r.measured for r in records if r.check == "prop1/population"]
     axes[2].axhline(max(max(pop), 1e-17), color="g", label="population (exact occupancy)")
@@ -263,8 +272,9 @@ def main(args: Args) -> int:
     write_csv(os.path.join(args.out_dir, "records.csv"), records + sweep)
     write_plots(args.out_dir, records, sweep)
     violated = [r for r in rows if r[4].startswith("VIOLATED")]
-    print(f"\n{len(records) + len(sweep)} records, {len(violated)} claimed sub-checks with violations; "
-          f"seed {args.seed}; {time.perf_counter() - t0:.1f} s; outputs in {args.out_dir}/")
+    print(f"\n{len(records) + len(sweep)} records, {len(violated)} claimed sub-checks with "
+          f"violations; seed {args.seed}; {time.perf_counter() - t0:.1f} s; outputs in "
+          f"{args.out_dir}/")
     for name, _, _, ratio, verdict, inst, _, _ in violated:
         print(f"  {name}: {verdict} (worst ratio {ratio:.3g} on {inst})")
     return 0

@@ -1,10 +1,10 @@
 """The research engine beside meirl_mujoco.py: every baseline, preset and ablation of ME-IRL on
 stochastic MuJoCo, built on the teaching file's maths and networks.
 
-    python variants/mujoco_variants.py --env-id Hopper-v4 --method dac          # faithful DAC
-    python variants/mujoco_variants.py --env-id Hopper-v4 --method meirl-paper  # the paper literally
+    python variants/mujoco_variants.py --env-id Hopper-v4 --method dac       # faithful DAC
+    python variants/mujoco_variants.py --env-id Hopper-v4 --method meirl-paper # the paper literally
     python variants/mujoco_variants.py --env-id Hopper-v4 --reward-shaping none # shaping off
-    python variants/mujoco_variants.py --env-id Hopper-v4 --plain-sac           # SAC on the env reward
+    python variants/mujoco_variants.py --env-id Hopper-v4 --plain-sac        # SAC on the env reward
 
 At meirl_mujoco.py's defaults it computes exactly what that file computes (tests/golden). What
 each flag changes, and why, is in docs/meirl_mujoco.md.
@@ -30,7 +30,8 @@ import meirl_mujoco as mm  # noqa: E402
 from gradient_steps import compiled_steps, gradient_step, make_adam  # noqa: E402
 from mujoco_demos import make_env as make_noisy_env  # noqa: E402
 from mujoco_demos import final_episodes, policy_episodes, terminal_fn  # noqa: E402
-from mujoco_nets import GaussianEnsemble, ReplayBuffer, make_sac, real_split, refresh_model  # noqa: E402
+from mujoco_nets import (GaussianEnsemble, ReplayBuffer, make_sac, real_split,  # noqa: E402
+                        refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive,  # noqa: E402
                       check_seed, done_line, hours_minutes, open_run, run_cli)
 
@@ -105,10 +106,12 @@ def apply_preset(args: Args) -> dict:
     """The fields --method sets; refuses a flag that was given another value than the preset's."""
     preset = PRESETS.get(args.method, {})
     defaults = {f.name: f.default for f in dataclasses.fields(Args)}
-    clash = [k for k, v in preset.items() if getattr(args, k) != v and getattr(args, k) != defaults[k]]
+    clash = [k for k, v in preset.items() if getattr(args, k) != v
+             and getattr(args, k) != defaults[k]]
     if clash:
         given = ", ".join(f"--{k.replace('_', '-')} {preset[k]}" for k in clash)
-        raise UsageError(f"--method {args.method} sets {given}; drop those flags or use --method meirl")
+        raise UsageError(f"--method {args.method} sets {given}; drop those flags or use --method "
+                         "meirl")
     return dict(preset)
 
 
@@ -157,7 +160,8 @@ def check_memory(args: Args, obs_dim: int, act_dim: int) -> None:
     """Refuse buffer sizes that cannot fit in this machine's memory, before allocating."""
     row = 4 * (2 * obs_dim + act_dim + 1) + 1  # float32 s, a, s', r and a bool
     real = min(args.buffer_size, args.total_timesteps)
-    synthetic = min(args.gen_buffer_size, args.horizon * args.rollout_batch_size * args.total_timesteps)
+    synthetic = min(args.gen_buffer_size,
+                    args.horizon * args.rollout_batch_size * args.total_timesteps)
     need = row * (real + synthetic)
     try:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
@@ -250,7 +254,8 @@ class VariantReward(mm.ShapedReward):
         return self.norm(obs) if self.shaping == "state-only" else super().reward_input(obs, act)
 
     def forward(self, obs, act, next_obs, next_terminal):
-        return super().forward(obs, act, next_obs, next_terminal) if self.use_phi else self.R(obs, act)
+        return super().forward(obs, act, next_obs, next_terminal) if self.use_phi else self.R(obs,
+                                                                                              act)
 
     def trained_parameters(self) -> list:
         return super().trained_parameters() if self.use_phi else [*self.reward_net.parameters()]
@@ -356,7 +361,8 @@ def update_sac(sac, obs, act, next_obs, term, real, reward, extra_alpha: float, 
     loss = mm.actor_loss(sac.qf1, sac.qf2, obs, pi, log_pi, alpha)
     gradient_step(sac.actor_opt, loss, args.max_grad_norm)
     if args.autotune:
-        gradient_step(sac.alpha_opt, -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean())
+        gradient_step(sac.alpha_opt,
+                      -(sac.log_alpha * (log_pi.detach() + sac.target_entropy)).mean())
     with torch.no_grad():
         torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()],
                              [*sac.qf1.parameters(), *sac.qf2.parameters()], args.tau)
@@ -493,9 +499,11 @@ def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, time
           uses) -> None:
     """Algorithm 1 as in meirl_mujoco.main, with each variant's switch where it acts."""
     use_disc, use_model, use_absorbing = uses
-    actor, shaped, model, is_terminal = net.sac.actor, net.shaped, net.model, terminal_fn(args.env_id)
+    actor, shaped, model, is_terminal = net.sac.actor, net.shaped, net.model, terminal_fn(
+        args.env_id)
     steps = compiled_steps(args.compile, rollout=mm.rollout_steps, disc_inputs=discriminator_inputs,
-                           discriminator=update_discriminator, reward=learned_reward, sac=update_sac)
+                           discriminator=update_discriminator, reward=learned_reward,
+                           sac=update_sac)
     rollout = functools.partial(steps.rollout, actor, model, is_terminal, horizon=args.horizon,
                                 noise=args.rollout_sampling == "sample")
     resample_negatives = (use_disc and args.disc_negatives == "policy-actions"
@@ -509,7 +517,8 @@ def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, time
         mm.interact(env, actor, model, state.ep, rb, rng, args.seed,
                     args.model_action_ratio if use_model and training else 0.0)
         step = global_step + 1
-        if use_model and (step in (args.starting_step, min(args.model_batch_size, args.starting_step))
+        if use_model and (
+            step in (args.starting_step, min(args.model_batch_size, args.starting_step))
                           or step % args.elite_every == 0):
             state.model_error = refresh_model(model, rb, args.num_elites, args.holdout_every)
         if use_model and step % args.model_train_every == 0:
@@ -517,7 +526,8 @@ def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, time
         if training:
             frac = mm.linear_schedule(global_step, args.starting_step, ramp)
             if rollouts and global_step % args.rollout_every == 0:
-                mm.synthetic_rollouts(rollout, rb, gen, rng, args.rollout_batch_size * args.rollout_every)
+                mm.synthetic_rollouts(rollout, rb, gen, rng,
+                                      args.rollout_batch_size * args.rollout_every)
             batch = mm.sample_batches(rb, gen, expert, rng, frac, G, args, args.gen_buffer_size)
             rows = batch.sac_rows
             if use_disc:

@@ -1,6 +1,7 @@
 """Table of the InvertedPendulum-v4 estimator ablation of docs/meirl_mujoco.md (DAC path, seed 0).
 
-    python studies/mujoco/estimator_ablation/ablation_table.py   # reads the CSVs beside it, prints markdown
+    # reads the CSVs beside it, prints markdown
+    python studies/mujoco/estimator_ablation/ablation_table.py
 
 Each CSV is the eval.csv of one `python variants/mujoco_variants.py --env-id InvertedPendulum-v4
 --seed 0 --reward-shaping none --no-model-rollouts --model-action-ratio 0 ...` run with the flags
@@ -39,13 +40,15 @@ def summarise(path: Path) -> dict:
     rows = read_eval(path)
     best = max(rows, key=lambda r: r["return_mean"])
     first_1000 = next((int(r["step"]) for r in rows if r["return_mean"] >= 1000), None)
-    return {"steps": int(rows[-1]["step"]), "best": best["return_mean"], "best_step": int(best["step"]),
-            "last": rows[-1]["return_mean"], "first_1000": first_1000, "policy_D": rows[-1]["policy_D"],
+    return {"steps": int(rows[-1]["step"]), "best": best["return_mean"],
+            "best_step": int(best["step"]), "last": rows[-1]["return_mean"],
+            "first_1000": first_1000, "policy_D": rows[-1]["policy_D"],
             "abs": rows[-1]["absorbing_logit"]}
 
 
 def summaries(directory: Path, runs: dict, summarise):
-    """(stem, RUNS entry, summary) for each run whose directory/<stem>.csv exists; a missing one is reported."""
+    """(stem, RUNS entry, summary) for each run whose directory/<stem>.csv exists; a missing one is
+    reported."""
     for stem, entry in runs.items():
         path = directory / f"{stem}.csv"
         if not path.is_file():
@@ -55,11 +58,13 @@ def summaries(directory: Path, runs: dict, summarise):
 
 
 def main() -> int:
-    lines = ["| --disc-negatives | --absorbing-lr | --grad-penalty | --policy-reward | steps | best (at step) | last "
-             "| first step at 1000 | last policy D | last absorbing logit |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| --disc-negatives | --absorbing-lr | --grad-penalty | --policy-reward | steps | "
+             "best (at step) | last | first step at 1000 | last policy D | last absorbing logit |",
+             "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for _, flags, s in summaries(DIAG, RUNS, summarise):
-        lines.append(f"| {' | '.join(flags)} | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | {s['last']:.1f} | "
-                     f"{s['first_1000'] or 'never'} | {s['policy_D']:.3g} | {s['abs']:.2f} |")
+        lines.append(f"| {' | '.join(flags)} | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | "
+                     f"{s['last']:.1f} | {s['first_1000'] or 'never'} | {s['policy_D']:.3g} | "
+                     f"{s['abs']:.2f} |")
     print("\n".join(lines))
     return 0
 

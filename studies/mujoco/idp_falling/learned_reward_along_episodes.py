@@ -1,15 +1,18 @@
-"""Does a run's learned reward pay for ending the episode early? Reads a run's checkpoint, no training.
+"""Does a run's learned reward pay for ending the episode early? Reads a run's checkpoint, no
+training.
 
-    python studies/mujoco/idp_falling/learned_reward_along_episodes.py runs/idp/idp_mask_seed0 --episodes 10
-    python studies/mujoco/idp_falling/learned_reward_along_episodes.py RUN --extract RUN/nets.pt   # keep what it reads (small)
+    python studies/mujoco/idp_falling/learned_reward_along_episodes.py runs/idp/idp_mask_seed0 \
+        --episodes 10
+    # keep what it reads (small)
+    python studies/mujoco/idp_falling/learned_reward_along_episodes.py RUN --extract RUN/nets.pt
 
 Scores, under the run's learned SAC reward, (1) the expert's demonstrations, (2) episodes of the
 run's own deterministic policy on the true noisy env, and prints per source: episode length, the
 learned reward per step (split into the first steps of the episode and its last three), and the
 discounted learned return sum_t gamma^t r_t including the absorbing state's value after a fall
-(--terminal-handling absorbing) or nothing (mask), and the run's critic Q on the expert's (s, a): the
-value it should approximate is of the size of those returns. A source whose discounted learned return is
-higher while its episodes are shorter is the evidence that falling pays under that reward.
+(--terminal-handling absorbing) or nothing (mask), and the run's critic Q on the expert's (s, a):
+the value it should approximate is of the size of those returns. A source whose discounted learned
+return is higher while its episodes are shorter is the evidence that falling pays under that reward.
 
 f here uses the observed next state, f = R + gamma (1 - done) phi(s') - phi(s) (the
 sampled-next-state estimate), not the model's expectation E_T[phi(s')] the run trained with: an
@@ -59,35 +62,40 @@ def learned_rewards(shaped, actor, args, obs, act, next_obs, term):
 def summarise(name, episodes, r_abs, gamma):
     """episodes: list of (rewards [T], terminated at the end)."""
     lengths = [len(r) for r, _ in episodes]
-    disc = [float(np.sum(r * gamma ** np.arange(len(r)))) + (gamma ** len(r) * r_abs / (1 - gamma) if t else 0.0)
+    disc = [float(np.sum(r * gamma ** np.arange(len(r))))
+            + (gamma ** len(r) * r_abs / (1 - gamma) if t else 0.0)
             for r, t in episodes]
     early = np.concatenate([r[:-3] for r, _ in episodes if len(r) > 3] or [np.array([np.nan])])
     late = np.concatenate([r[-3:] for r, _ in episodes])
-    return (f"| {name} | {len(episodes)} | {np.mean(lengths):.1f} | {np.mean(early):.3f} | {np.mean(late):.3f} | "
-            f"{np.mean(disc):.2f} +- {np.std(disc):.2f} |")
+    return (f"| {name} | {len(episodes)} | {np.mean(lengths):.1f} | {np.mean(early):.3f} | "
+            f"{np.mean(late):.3f} | {np.mean(disc):.2f} +- {np.std(disc):.2f} |")
 
 
 def critic_line(qf1, expert, starts, low, high) -> str:
-    """The critic's Q at the expert's (s, a), beside the discounted learned returns it should match, and Q at
-    the expert's first states for constant actions from the lower to the upper bound (all dimensions alike)."""
+    """The critic's Q at the expert's (s, a), beside the discounted learned returns it should match,
+    and Q at the expert's first states for constant actions from the lower to the upper bound (all
+    dimensions alike)."""
     obs0 = expert["obs"][starts]
     with torch.no_grad():
         q_expert = float(qf1(expert["obs"], expert["actions"]).mean())
-        sweep = [float(qf1(obs0, torch.as_tensor(low + c * (high - low), dtype=torch.float32).expand(len(obs0), -1)).mean())
+        sweep = [float(qf1(obs0, torch.as_tensor(low + c * (high - low),
+                                                 dtype=torch.float32).expand(len(obs0), -1)).mean())
                  for c in np.linspace(0.0, 1.0, 5)]
-    return (f"critic: mean Q(s_E, a_E) {q_expert:.1f}; at the expert's first states, constant actions from the lower "
-            f"to the upper bound: {', '.join(f'{q:.1f}' for q in sweep)}")
+    return (f"critic: mean Q(s_E, a_E) {q_expert:.1f}; at the expert's first states, constant "
+            f"actions from the lower to the upper bound: {', '.join(f'{q:.1f}' for q in sweep)}")
 
 
 def main(cli: Cli) -> int:
-    ckpt = next((p for p in (cli.run_dir / "checkpoint.pt", cli.run_dir / "nets.pt") if p.is_file()), None)
+    ckpt = next(
+        (p for p in (cli.run_dir / "checkpoint.pt", cli.run_dir / "nets.pt") if p.is_file()), None)
     if not (cli.run_dir / "args.json").is_file() or ckpt is None:
         raise UsageError(f"{cli.run_dir} holds no args.json and checkpoint.pt (or nets.pt) of an "
                          f"ME-IRL run")
     if cli.extract is not None and cli.extract.exists():
         raise UsageError(f"{cli.extract} exists; choose a new file for --extract")
     args = vm.stored_args(cli.run_dir)  # the engine's Args: a teaching-file run at its defaults
-    ck = load_checkpoint(ckpt) if ckpt.name == "checkpoint.pt" else torch.load(ckpt, weights_only=True)
+    ck = load_checkpoint(ckpt) if ckpt.name == "checkpoint.pt" else torch.load(ckpt,
+                                                                               weights_only=True)
     if cli.extract is not None:
         atomic_save({k: ck[k] for k in NETS}, cli.extract, checkpoint=False)
     env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
@@ -112,8 +120,8 @@ def main(cli: Cli) -> int:
     term_exp = expert["terminated"].view(-1).numpy()
     starts = expert["episode_starts"]
     ends = np.r_[starts[1:] - 1, len(term_exp) - 1]
-    r_exp = learned_rewards(shaped, actor, args, expert["obs"], expert["actions"], expert["next_obs"],
-                            expert["terminated"])
+    r_exp = learned_rewards(shaped, actor, args, expert["obs"], expert["actions"],
+                            expert["next_obs"], expert["terminated"])
     exp_eps = [(r_exp[s:e + 1], bool(term_exp[e])) for s, e in zip(starts, ends)]
 
     pol_eps = []
@@ -122,8 +130,9 @@ def main(cli: Cli) -> int:
         term = torch.as_tensor(ep["term"], dtype=torch.bool)
         pol_eps.append((learned_rewards(shaped, actor, args, *cols, term), bool(ep["term"][-1])))
 
-    print(f"{cli.run_dir}: step {ck['step']}, {args.env_id}, --terminal-handling {args.terminal_handling}, "
-          f"--policy-reward {args.policy_reward}; absorbing reward per step {r_abs:.3f}; f from the observed s'")
+    print(f"{cli.run_dir}: step {ck['step']}, {args.env_id}, --terminal-handling "
+          f"{args.terminal_handling}, --policy-reward {args.policy_reward}; absorbing reward per "
+          f"step {r_abs:.3f}; f from the observed s'")
     print(critic_line(qf1, expert, starts, low, high))
     print("| source | episodes | mean length | reward per step, before the last 3 | last 3 steps | "
           "discounted learned return |")

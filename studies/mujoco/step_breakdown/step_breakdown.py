@@ -1,6 +1,6 @@
-"""Where one ME-IRL environment step spends its time: wall-clock per call of each of Algorithm 1's step
-functions, over a short Hopper-v4 run of variants/mujoco_variants.py (meirl_mujoco.py's loop with
-the variant flags) at the paper's settings (1 torch thread).
+"""Where one ME-IRL environment step spends its time: wall-clock per call of each of Algorithm 1's
+step functions, over a short Hopper-v4 run of variants/mujoco_variants.py (meirl_mujoco.py's loop
+with the variant flags) at the paper's settings (1 torch thread).
 
     python studies/mujoco/step_breakdown/step_breakdown.py   # 300 pre-training + 500 training steps
     python studies/mujoco/step_breakdown/step_breakdown.py --model-bf16 --rollout-every 10
@@ -32,8 +32,8 @@ import meirl_mujoco as mm  # noqa: E402
 import variants.mujoco_variants as vm  # noqa: E402
 from runfiles import UsageError  # noqa: E402
 
-STEPS = ("interact", "update_model", "refresh_model", "synthetic_rollouts", "sample_batches", "discriminator_inputs",
-         "update_discriminator", "learned_reward", "update_sac")
+STEPS = ("interact", "update_model", "refresh_model", "synthetic_rollouts", "sample_batches",
+         "discriminator_inputs", "update_discriminator", "learned_reward", "update_sac")
 
 
 def operator_table(prof: torch.profiler.profile, top: int) -> list[str]:
@@ -87,12 +87,13 @@ def timed_run(argv, ns, timed, calls) -> int:
         demo = bench_speed.random_actor_demos("Hopper-v4", Path(tmp))
         defaults = vm.Args(env_id="Hopper-v4", demo_path=str(demo), total_timesteps=800,
                            starting_step=300,
-                           eval_every=10**9, eval_episodes=1, log_every=10**9, checkpoint_every=10**9,
-                           run_dir=str(Path(tmp) / "run"))
+                           eval_every=10**9, eval_episodes=1, log_every=10**9,
+                           checkpoint_every=10**9, run_dir=str(Path(tmp) / "run"))
         try:
             args = tyro.cli(vm.Args, args=argv, default=defaults)
             torch.set_num_threads(1)
-            profiler = (torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) if ns.torch_profile
+            profiler = (torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+                        if ns.torch_profile
                         else contextlib.nullcontext())
             with profiler as prof:
                 out = vm.main(args)

@@ -40,18 +40,21 @@ def main() -> int:
         return 2
     ck = torch.load(ck_path, weights_only=False)
     if ck["args"]["env_id"] != "InvertedPendulum-v4":
-        print(f"error: {ck_path} is a {ck['args']['env_id']} run; this check reads InvertedPendulum-v4's pole angle",
+        print(f"error: {ck_path} is a {ck['args']['env_id']} run; this check reads "
+              "InvertedPendulum-v4's pole angle",
               file=sys.stderr)
         return 2
     print(f"step {ck['step']}, absorbing logit {float(ck['absorbing']['logit']):.2f}")
-    print("| buffer | rows | terminal share | mean abs angle change | share with abs angle > 0.15 | terminal share there |")
+    print("| buffer | rows | terminal share | mean abs angle change | share with abs angle > 0.15 "
+          "| terminal share there |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, buf, last in (("D_env", ck["rb"], None), ("D_gen (newest)", ck["gen"], a.last)):
         if buf["size"] == 0:
             print(f"| {name} | 0 | | | | |")
             continue
         s = stats(buf, last)
-        print(f"| {name} | {s['rows']} | {s['terminal']:.4f} | {s['dangle']:.4f} | {s['near']:.4f} | {s['terminal_near']:.3f} |")
+        print(f"| {name} | {s['rows']} | {s['terminal']:.4f} | {s['dangle']:.4f} | {s['near']:.4f} "
+              f"| {s['terminal_near']:.3f} |")
     return 0
 
 

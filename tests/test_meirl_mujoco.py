@@ -32,8 +32,8 @@ ENV = "InvertedPendulum-v4"
 def make_demo(folder: Path, env_id=ENV, num_trajs=2, mutate=None) -> Path:
     env = md.make_env(env_id, 0.5)
     torch.manual_seed(0)
-    actor = md.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
-                     env.action_space.high, hidden=8)
+    actor = md.Actor(env.observation_space.shape[0], env.action_space.shape[0],
+                     env.action_space.low, env.action_space.high, hidden=8)
     md.save_actor(actor, folder / f"{env_id}_actor.pt", {})
     out = md.collect_demos(env_id, 0.5, num_trajs, 0, expert=folder / f"{env_id}_actor.pt",
                            out=folder / f"{env_id}_demo.npz", progress=False)
@@ -52,11 +52,11 @@ def demo(tmp_path_factory):
 
 
 def tiny_args(demo_file, run_dir, **kw):
-    base = dict(env_id=ENV, demo_path=str(demo_file), num_expert_trajs=2, total_timesteps=40, starting_step=20,
-                batch_size=16, model_batch_size=16, model_hidden=16, ensemble_size=3, num_elites=2,
-                policy_hidden=16, critic_hidden=16, disc_hidden=16, rollout_batch_size=4, elite_every=10,
-                eval_every=20, eval_episodes=1, log_every=10**6, checkpoint_every=20, run_dir=str(run_dir),
-                model_action_ratio=0.5)
+    base = dict(env_id=ENV, demo_path=str(demo_file), num_expert_trajs=2, total_timesteps=40,
+                starting_step=20, batch_size=16, model_batch_size=16, model_hidden=16,
+                ensemble_size=3, num_elites=2, policy_hidden=16, critic_hidden=16, disc_hidden=16,
+                rollout_batch_size=4, elite_every=10, eval_every=20, eval_episodes=1,
+                log_every=10**6, checkpoint_every=20, run_dir=str(run_dir), model_action_ratio=0.5)
     base.update(kw)
     return vm.Args(**base)
 
@@ -77,7 +77,8 @@ def read_eval(run_dir):
 
 # ---- the paper's formulas against hand-computed values ----
 def test_shaping_term_and_logit_hand_values():
-    R, phi_s, next_phi, gamma, log_pi = torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0), 0.9, torch.tensor(-0.5)
+    R, phi_s, next_phi, gamma, log_pi = torch.tensor(1.0), torch.tensor(2.0), torch.tensor(
+        3.0), 0.9, torch.tensor(-0.5)
     assert mm.shaping_term(phi_s, next_phi, gamma).item() == pytest.approx(0.9 * 3 - 2)
     f = mm.shaped_reward(R, phi_s, next_phi, gamma)
     assert f.item() == pytest.approx(1.0 + 2.7 - 2.0)
@@ -88,7 +89,8 @@ def test_shaping_term_and_logit_hand_values():
     assert torch.sigmoid(logit).item() == pytest.approx(D)
     # the loss of eq. (disc_loss) from logits equals -log D - log(1 - D') computed by hand
     loss = vm.disc_loss(logit.view(1), torch.tensor([0.3]))
-    assert loss.item() == pytest.approx(-math.log(D) - math.log(1 - 1 / (1 + math.exp(-0.3))), rel=1e-6)
+    assert loss.item() == pytest.approx(-math.log(D) - math.log(1 - 1 / (1 + math.exp(-0.3))),
+                                        rel=1e-6)
     # planted failure: a wrong gamma gives a different value, so the check above can fail
     assert mm.shaped_reward(R, phi_s, next_phi, 0.5).item() != pytest.approx(f.item())
 
@@ -102,7 +104,8 @@ def test_zero_potential_reduces_to_R():
     R = torch.randn(5, 1)
     zero = torch.zeros(5, 1)
     assert torch.equal(mm.shaped_reward(R, zero, zero, 0.99), R)
-    assert not torch.allclose(mm.shaped_reward(R, zero + 1.0, zero, 0.99), R)  # planted: phi != 0 changes f
+    # planted: phi != 0 changes f
+    assert not torch.allclose(mm.shaped_reward(R, zero + 1.0, zero, 0.99), R)
 
 
 def test_terminal_next_state_has_zero_potential():
@@ -124,12 +127,16 @@ def test_critic_target_terminal_vs_truncated():
 
 
 def test_soft_next_value_sac_and_target_centred():
-    q, log_pi = torch.tensor([[10.0], [10.0]]), torch.tensor([[3.0], [1.0]])  # entropy estimates -3 and -1
+    # entropy estimates -3 and -1
+    q, log_pi = torch.tensor([[10.0], [10.0]]), torch.tensor([[3.0], [1.0]])
     sac = vm.soft_next_value(q, log_pi, 0.5, 0.0)
-    assert sac.squeeze(-1).tolist() == pytest.approx([8.5, 9.5])  # below zero entropy the bonus is negative
+    # below zero entropy the bonus is negative
+    assert sac.squeeze(-1).tolist() == pytest.approx([8.5, 9.5])
     centred = vm.soft_next_value(q, log_pi, 0.5, -1.0)  # target entropy -|A| = -1
-    assert centred.squeeze(-1).tolist() == pytest.approx([9.0, 10.0])  # at the target (log pi = 1) the bonus is 0
-    # a survived step is worth alpha |A| more than under SAC, whatever the action: the actor's loss is unchanged
+    # at the target (log pi = 1) the bonus is 0
+    assert centred.squeeze(-1).tolist() == pytest.approx([9.0, 10.0])
+    # a survived step is worth alpha |A| more than under SAC, whatever the action: the actor's loss
+    # is unchanged
     assert (centred - sac).squeeze(-1).tolist() == pytest.approx([0.5, 0.5])
 
 
@@ -144,12 +151,14 @@ def test_policy_reward_equals_logit():
 
 
 def test_soft_logit_is_the_logit_objective_at_one_more_temperature():
-    # soft value of one state with 5 actions: reward f - log pi at temperature alpha == reward f at alpha + 1
+    # soft value of one state with 5 actions: reward f - log pi at temperature alpha == reward f at
+    # alpha + 1
     rng = np.random.default_rng(0)
     pi = torch.as_tensor(rng.dirichlet(np.ones(5)))
     f = torch.as_tensor(rng.normal(size=5))
     alpha = 0.3
-    logit_form = (pi * (vm.policy_reward_from_logit(f - pi.log(), f, "logit") - alpha * pi.log())).sum()
+    logit_form = (
+        pi * (vm.policy_reward_from_logit(f - pi.log(), f, "logit") - alpha * pi.log())).sum()
     for kind, equal in (("soft-logit", True), ("f", False)):
         t = alpha + vm.extra_temperature(kind)
         other = (pi * (vm.policy_reward_from_logit(f - pi.log(), f, kind) - t * pi.log())).sum()
@@ -176,20 +185,24 @@ def test_negative_samples_come_from_the_current_policy():
 @pytest.mark.parametrize("negatives", ["policy-actions", "replay"])
 def test_disc_synthetic_puts_the_d_gen_rows_on_the_policy_side(negatives):
     """The discriminator's policy side: D_env rows only, or with --disc-synthetic exactly SAC's rows
-    (the first n_real D_env rows and the D_gen rows), so R and phi train where SAC takes its reward."""
+    (the first n_real D_env rows and the D_gen rows), so R and phi train where SAC takes its
+    reward."""
     torch.manual_seed(0)
     B, n_gen, obs_dim, act_dim = 4, 2, 3, 1
     actor = nets.Actor(obs_dim, act_dim, -np.ones(1, np.float32), np.ones(1, np.float32), 8)
     # expert rows hold 0, D_env rows 1, D_gen rows 2 in every coordinate
-    obs = torch.cat([torch.zeros(B, obs_dim), torch.ones(B, obs_dim), 2 * torch.ones(n_gen, obs_dim)])
+    obs = torch.cat(
+        [torch.zeros(B, obs_dim), torch.ones(B, obs_dim), 2 * torch.ones(n_gen, obs_dim)])
     act = torch.zeros(len(obs), act_dim)
     sac_rows = torch.cat([torch.arange(B, 2 * B - n_gen), torch.arange(2 * B, 2 * B + n_gen)])
     term = torch.zeros(len(obs), 1, dtype=torch.bool)
     sides = {}
     for flag in (False, True):
-        args = vm.Args(env_id=ENV, reward_shaping="none", disc_synthetic=flag, disc_negatives=negatives)
-        o, _, _, _, _, _, rows = vm.discriminator_inputs(None, actor, None, None, obs, act, obs.clone(), term,
-                                                         sac_rows, B, args, negatives == "policy-actions")
+        args = vm.Args(env_id=ENV, reward_shaping="none", disc_synthetic=flag,
+                       disc_negatives=negatives)
+        o, _, _, _, _, _, rows = vm.discriminator_inputs(None, actor, None, None, obs, act,
+                                                         obs.clone(), term, sac_rows, B, args,
+                                                         negatives == "policy-actions")
         assert len(rows) == 2 * B and (o[rows[:B]] == 0).all()
         sides[flag] = o[rows[B:], 0].tolist()
     assert sides[False] == [1.0] * B
@@ -197,7 +210,8 @@ def test_disc_synthetic_puts_the_d_gen_rows_on_the_policy_side(negatives):
 
 
 def test_normaliser_keeps_a_constant_coordinate_at_unit_scale():
-    """A coordinate that never varies (InvertedDoublePendulum's constraint forces) is centred, not divided by a
+    """A coordinate that never varies (InvertedDoublePendulum's constraint forces) is centred, not
+    divided by a
     floor: an error of 0.01 there stays 0.01, where a 1e-3 floor made it 10 standard units."""
     data = torch.stack([torch.tensor([0.0, 2.0, 4.0, 6.0]), torch.zeros(4)], -1)
     norm = nets.Normaliser(2)
@@ -215,7 +229,8 @@ def test_expert_log_probs_finite_at_action_bounds():
     assert torch.isfinite(lp).all()
     # planted failure: without clipping before atanh the same actions give an infinite log-prob
     x = torch.atanh((bounds - actor.action_bias) / actor.action_scale)
-    assert not torch.isfinite(nets.squashed_gaussian_log_prob(x, mean, log_std, actor.action_scale)).all()
+    assert not torch.isfinite(
+        nets.squashed_gaussian_log_prob(x, mean, log_std, actor.action_scale)).all()
 
 
 def test_squashed_log_prob_matches_change_of_variables():
@@ -225,7 +240,8 @@ def test_squashed_log_prob_matches_change_of_variables():
     a, lp = actor.sample(mean, log_std)
     # log pi(a) = log N(x) - log |da/dx|, da/dx = scale (1 - tanh(x)^2)
     x = torch.atanh(a / 2.0)
-    ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(2.0 * (1 - torch.tanh(x) ** 2))
+    ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(
+        2.0 * (1 - torch.tanh(x) ** 2))
     assert torch.allclose(lp, ref, atol=1e-3)
     assert torch.allclose(actor.log_prob(mean, log_std, a), lp, atol=1e-3)
 
@@ -282,7 +298,8 @@ def test_elites_are_lowest_heldout_error_and_sampling_uses_only_elites():
     model.elites.copy_(elites)
     samples = model.sample_next(s, a, num_samples=3)
     assert samples.shape == (3, 300, 2)
-    assert ((samples - s2).abs().mean() < 2.0).item()  # member 1 would be off by about 5 in every row
+    # member 1 would be off by about 5 in every row
+    assert ((samples - s2).abs().mean() < 2.0).item()
     model.elites.copy_(torch.tensor([1, 1]))  # planted failure: the ruined member is visibly off
     assert ((model.sample_next(s, a, 1) - s2).abs().mean() > 2.0).item()
 
@@ -301,8 +318,8 @@ def test_mean_rollouts_are_the_elite_mean_without_noise():
 
 
 def test_elites_are_picked_at_forward_time_after_optimiser_steps():
-    """No cached copy of the elites' weights: a prediction after an optimiser step or an elite change uses
-    the current weights of the current elites."""
+    """No cached copy of the elites' weights: a prediction after an optimiser step or an elite
+    change uses the current weights of the current elites."""
     torch.manual_seed(0)
     model = nets.GaussianEnsemble(3, 2, 1, 8, 2)
     opt = torch.optim.Adam(model.parameters(), lr=0.5, fused=True)
@@ -312,7 +329,8 @@ def test_elites_are_picked_at_forward_time_after_optimiser_steps():
     model.loss(s.expand(3, -1, -1), a.expand(3, -1, -1), s2.expand(3, -1, -1)).backward()
     opt.step()
     after = model(*x, model.elites)[0]
-    assert not torch.equal(before, after)  # a stale copy of the weights would give the old prediction
+    # a stale copy of the weights would give the old prediction
+    assert not torch.equal(before, after)
     every = model(s[None].expand(3, -1, -1), a[None].expand(3, -1, -1))[0]
     assert torch.equal(after, every[:2])
     model.elites.copy_(torch.tensor([2, 0]))
@@ -327,7 +345,8 @@ def test_terminal_fn_matches_env():
         o, _ = env.reset(seed=0)
         seen = 0
         for i in range(400):
-            o, _, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+            o, _, term, trunc, _ = env.step(
+                rng.uniform(env.action_space.low, env.action_space.high))
             assert bool(fn(torch.as_tensor(o, dtype=torch.float32))) == term, env_id
             seen += term
             if term or trunc:
@@ -339,12 +358,15 @@ def test_terminal_fn_matches_env():
 COMBOS = [dict(reward_shaping=sh, model_rollouts=ro, policy_reward=pr)
           for sh in ("transition-aware", "none", "state-only", "sampled-next-state")
           for ro in (True, False) for pr in ("logit", "f")]
-COMBOS += [dict(plain_sac=True), dict(terminal_handling="mask"), dict(grad_penalty=10.0, num_next_state_samples=3, noise_std=0.0),
-           dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0, model_train_every=3),
-           dict(disc_negatives="replay"), dict(disc_negatives="replay", reward_shaping="none", grad_penalty=1.0),
+COMBOS += [dict(plain_sac=True), dict(terminal_handling="mask"),
+           dict(grad_penalty=10.0, num_next_state_samples=3, noise_std=0.0),
+           dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0,
+                model_train_every=3), dict(disc_negatives="replay"),
+           dict(disc_negatives="replay", reward_shaping="none", grad_penalty=1.0),
            dict(policy_reward="soft-logit", disc_form="airl"), dict(rollout_sampling="mean"),
-           dict(policy_reward="soft-logit", disc_form="airl", reward_shaping="none", model_rollouts=False),
-           dict(method="dac", model_action_ratio=0.0), dict(method="meirl-paper"), dict(disc_form="airl", terminal_handling="mask"),
+           dict(policy_reward="soft-logit", disc_form="airl", reward_shaping="none",
+                model_rollouts=False), dict(method="dac", model_action_ratio=0.0),
+           dict(method="meirl-paper"), dict(disc_form="airl", terminal_handling="mask"),
            dict(disc_synthetic=True), dict(disc_synthetic=True, disc_negatives="replay")]
 
 
@@ -370,7 +392,8 @@ def test_same_seed_same_run(demo, tmp_path):
     a, b = read_eval(tmp_path / "a"), read_eval(tmp_path / "b")
     assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
     mm.main(teaching_args(demo, tmp_path / "c", total_timesteps=60, seed=1))
-    assert [r["disc_loss"] for r in read_eval(tmp_path / "c")] != [r["disc_loss"] for r in a]  # planted
+    # planted
+    assert [r["disc_loss"] for r in read_eval(tmp_path / "c")] != [r["disc_loss"] for r in a]
 
 
 def test_run_info_names_the_demonstrations_return_and_the_cpu(demo, tmp_path):
@@ -382,10 +405,12 @@ def test_run_info_names_the_demonstrations_return_and_the_cpu(demo, tmp_path):
 
 
 def test_same_seed_same_networks_whether_or_not_demos_were_cached(tmp_path, monkeypatch):
-    monkeypatch.setattr(md, "DEMO_DIR", tmp_path / "demos")  # collects from the shipped expert on first use
+    # collects from the shipped expert on first use
+    monkeypatch.setattr(md, "DEMO_DIR", tmp_path / "demos")
     runs = []
     for name in ("miss", "hit"):
-        args = tiny_args(None, tmp_path / name, demo_path=None, num_expert_trajs=1, total_timesteps=30)
+        args = tiny_args(None, tmp_path / name, demo_path=None, num_expert_trajs=1,
+                         total_timesteps=30)
         vm.main(args)
         runs.append(torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)["actor"])
     assert len(list((tmp_path / "demos").glob("*.npz"))) == 1
@@ -394,8 +419,9 @@ def test_same_seed_same_networks_whether_or_not_demos_were_cached(tmp_path, monk
 
 
 def test_final_policy_is_evaluated_once_on_fresh_episodes(demo, tmp_path):
-    """final.json: the final policy on --final-eval-episodes episodes whose seeds no periodic evaluation uses;
-    a resumed finished run keeps it, a longer budget evaluates its own final policy."""
+    """final.json: the final policy on --final-eval-episodes episodes whose seeds no periodic
+    evaluation uses; a resumed finished run keeps it, a longer budget evaluates its own final
+    policy."""
     run = tmp_path / "run"
     out = vm.main(tiny_args(demo, run, total_timesteps=40, final_eval_episodes=7))
     final = json.loads((run / "final.json").read_text())
@@ -403,7 +429,8 @@ def test_final_policy_is_evaluated_once_on_fresh_episodes(demo, tmp_path):
     assert final["seeds_from"] >= mm.EVAL_SEED_BASE + 10**6  # far from the periodic seeds
     assert out["final_return"] == pytest.approx(np.mean(final["returns"]))
     env = md.make_env(ENV, 0.5)
-    actor = nets.Actor(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
+    actor = nets.Actor(env.observation_space.shape[0], env.action_space.shape[0],
+                       env.action_space.low,
                      env.action_space.high, 16)
     actor.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["actor"])
     played = md.policy_episodes(env, actor.act, 7, mm.FINAL_EVAL_SEED_BASE)
@@ -424,7 +451,8 @@ def test_resume_continues_where_it_stopped(demo, tmp_path):
     before = (run / "args.json").read_text()
     with pytest.raises(ValueError, match="already holds a run"):
         vm.main(tiny_args(demo, run, total_timesteps=80))
-    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 40  # nothing overwritten
+    # nothing overwritten
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 40
     out = vm.main(tiny_args(demo, run, total_timesteps=80, resume=True))
     assert out["steps"] == 40  # only the 40 new steps ran
     assert [int(r["step"]) for r in read_eval(run)] == [20, 40, 60, 80]
@@ -436,7 +464,8 @@ def test_resume_continues_where_it_stopped(demo, tmp_path):
 
 
 def test_resume_of_a_record_without_a_newer_flag_compares_with_what_it_did(demo, tmp_path):
-    """A run recorded before --entropy-bonus existed ran SAC's bonus: resuming it with another value is refused."""
+    """A run recorded before --entropy-bonus existed ran SAC's bonus: resuming it with another value
+    is refused."""
     run = tmp_path / "run"
     vm.main(tiny_args(demo, run, total_timesteps=40))
     path = run / "checkpoint.pt"
@@ -444,8 +473,10 @@ def test_resume_of_a_record_without_a_newer_flag_compares_with_what_it_did(demo,
     del ck["args"]["entropy_bonus"]
     atomic_save(ck, path)
     with pytest.raises(ValueError, match="different --entropy-bonus"):
-        vm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="target-centred"))
-    assert vm.main(tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="sac"))["steps"] == 20
+        vm.main(
+            tiny_args(demo, run, total_timesteps=60, resume=True, entropy_bonus="target-centred"))
+    assert vm.main(tiny_args(demo, run, total_timesteps=60, resume=True,
+                             entropy_bonus="sac"))["steps"] == 20
 
 
 # ---- bad input ----
@@ -492,8 +523,10 @@ def test_bad_input_one_clear_error_and_nothing_written(demo, tmp_path):
 
 
 def test_obs_shape_mismatch_is_rejected(demo, tmp_path):
-    bad = make_demo(tmp_path, mutate=lambda d: d.update(observations=np.zeros((len(d["observations"]), 3), np.float32),
-                                                       next_observations=np.zeros((len(d["observations"]), 3), np.float32)))
+    bad = make_demo(tmp_path, mutate=lambda d: d.update(
+        observations=np.zeros((len(d["observations"]), 3), np.float32),
+                                                       next_observations=np.zeros((
+                                                           len(d["observations"]), 3), np.float32)))
     with pytest.raises(ValueError, match="observation dim 3"):
         vm.main(tiny_args(demo, tmp_path / "run", demo_path=str(bad)))
 
@@ -502,9 +535,11 @@ def test_obs_shape_mismatch_is_rejected(demo, tmp_path):
 def test_cli_bad_input_exits_nonzero_with_one_line(tmp_path, script):
     with warnings.catch_warnings():
         r = subprocess.run([sys.executable, str(ROOT / script), "--env-id", "Nope-v0",
-                            "--run-dir", str(tmp_path / "r")], capture_output=True, text=True, cwd=ROOT)
+                            "--run-dir", str(tmp_path / "r")], capture_output=True, text=True,
+                           cwd=ROOT)
     assert r.returncode == 2
-    assert r.stderr.strip().startswith("error: unknown env id") and len(r.stderr.strip().splitlines()) == 1
+    assert r.stderr.strip().startswith("error: unknown env id") and len(
+        r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
 
 
@@ -545,21 +580,26 @@ def test_buffer_state_survives_wrap_and_larger_capacity():
 # ---- discriminator forms, the GAIL reward and the --method presets ----
 def test_gail_form_and_reward_hand_values():
     f, log_pi = torch.tensor([0.3, -2.0]), torch.tensor([-1.0, -5.0])
-    assert torch.equal(vm.discriminator_logit(f, log_pi, "gail"), f)  # D = sigmoid(f): no policy term
+    # D = sigmoid(f): no policy term
+    assert torch.equal(vm.discriminator_logit(f, log_pi, "gail"), f)
     assert torch.allclose(vm.discriminator_logit(f, log_pi, "airl"), f - log_pi)
     D = torch.sigmoid(f)
     r = vm.policy_reward_from_logit(f, f, "gail")
     assert torch.allclose(r, -torch.log(1 - D), atol=1e-6)  # GAIL's -log(1 - D)
     assert (r > 0).all()  # positive everywhere: surviving one more step always pays
-    assert torch.allclose(vm.absorbing_reward(torch.tensor([-21.0]), "gail"), torch.tensor([0.0]), atol=1e-8)
-    assert vm.absorbing_reward(torch.tensor([-21.0]), "logit").item() == -21.0  # planted: unbounded below
+    assert torch.allclose(vm.absorbing_reward(torch.tensor([-21.0]), "gail"), torch.tensor([0.0]),
+                          atol=1e-8)
+    # planted: unbounded below
+    assert vm.absorbing_reward(torch.tensor([-21.0]), "logit").item() == -21.0
 
 
 def test_method_presets_set_their_fields_and_refuse_clashes(tmp_path):
     dac = vm.resolve_defaults(vm.Args(env_id=ENV, method="dac", run_dir=str(tmp_path / "r")))
-    assert (dac.disc_form, dac.reward_shaping, dac.model_rollouts, dac.grad_penalty, dac.disc_negatives,
-            dac.policy_reward, dac.model_action_ratio) == ("gail", "none", False, 10.0, "replay", "logit", 0.0)
-    paper = vm.resolve_defaults(vm.Args(env_id=ENV, method="meirl-paper", run_dir=str(tmp_path / "r")))
+    assert (dac.disc_form, dac.reward_shaping, dac.model_rollouts, dac.grad_penalty,
+            dac.disc_negatives, dac.policy_reward,
+            dac.model_action_ratio) == ("gail", "none", False, 10.0, "replay", "logit", 0.0)
+    paper = vm.resolve_defaults(
+        vm.Args(env_id=ENV, method="meirl-paper", run_dir=str(tmp_path / "r")))
     assert (paper.disc_form, paper.policy_reward, paper.grad_penalty) == ("airl", "logit", 0.0)
     with pytest.raises(UsageError, match="--method dac sets --grad-penalty 10.0"):
         vm.resolve_defaults(vm.Args(env_id=ENV, method="dac", grad_penalty=1.0))
@@ -568,10 +608,13 @@ def test_method_presets_set_their_fields_and_refuse_clashes(tmp_path):
 
 
 def test_synthetic_share_cap_is_per_task_and_a_given_value_stays(tmp_path):
-    share = {env: mm.resolve_defaults(mm.Args(env_id=env, run_dir=str(tmp_path / "r"))).max_synthetic_ratio
+    share = {env: mm.resolve_defaults(
+        mm.Args(env_id=env, run_dir=str(tmp_path / "r"))).max_synthetic_ratio
              for env in ("InvertedPendulum-v4", "InvertedDoublePendulum-v4", "Hopper-v4")}
-    assert share == {"InvertedPendulum-v4": 0.25, "InvertedDoublePendulum-v4": 0.5, "Hopper-v4": 0.5}
-    given = mm.resolve_defaults(mm.Args(env_id="InvertedPendulum-v4", max_synthetic_ratio=0.5, run_dir=str(tmp_path)))
+    assert share == {"InvertedPendulum-v4": 0.25, "InvertedDoublePendulum-v4": 0.5,
+                     "Hopper-v4": 0.5}
+    given = mm.resolve_defaults(
+        mm.Args(env_id="InvertedPendulum-v4", max_synthetic_ratio=0.5, run_dir=str(tmp_path)))
     assert given.max_synthetic_ratio == 0.5
     with pytest.raises(UsageError, match="--max-synthetic-ratio must be .*in"):
         mm.validate(mm.resolve_defaults(mm.Args(env_id="Hopper-v4", max_synthetic_ratio=1.5)))
@@ -598,8 +641,8 @@ def test_progress_line_names_the_phase_before_learning(tmp_path):
     assert "random actions before learning" in line and "model" not in line and "nan" not in line
     line = progress(vm, dac, dac.starting_step + 1, last, -math.inf, math.nan, 100.0)
     assert "no evaluation yet" in line
-    line = progress(vm, dac, dac.starting_step + 1, {"return": 1.0, "disc_loss": 0.5}, 1.0, math.nan,
-                    100.0)
+    line = progress(vm, dac, dac.starting_step + 1, {"return": 1.0, "disc_loss": 0.5}, 1.0,
+                    math.nan, 100.0)
     assert "return 1.0 (best 1.0) disc_loss 0.500" in line and "nan" not in line
 
 

@@ -1,17 +1,18 @@
 """meirl_mujoco.py reproduces its recorded numbers (eager, CPU, one thread), to float rounding.
 
-tests/golden/meirl_mujoco.json holds, for tiny fixed-seed runs covering every code path (each shaping
-form, rollouts, absorbing and masked terminals, Section 4.2's action mixing, gradient penalty, replay
-negatives, plain SAC), a fingerprint of every final network tensor (its sum and its sum of absolute
-values, in float64) and the evaluation rows. It was written by `python tests/test_meirl_mujoco_golden.py
---write`; a change that alters the numbers of these runs fails here, so a refactoring or speed-up can
-show that it changed nothing.
+tests/golden/meirl_mujoco.json holds, for tiny fixed-seed runs covering every code path (each
+shaping form, rollouts, absorbing and masked terminals, Section 4.2's action mixing, gradient
+penalty, replay negatives, plain SAC), a fingerprint of every final network tensor (its sum and its
+sum of absolute values, in float64) and the evaluation rows. It was written by `python
+tests/test_meirl_mujoco_golden.py
+--write`; a change that alters the numbers of these runs fails here, so a refactoring or speed-up
+can show that it changed nothing.
 
 Why a tolerance and not a hash: CPUs with different vector units round float32 matmuls differently
 (oneDNN picks its kernels by instruction set). The same code on an Intel AVX-512 machine and an AMD
 AVX2 machine gave network sums that differ by at most 1.8e-7 of each tensor's sum of |x| after
-sac_expert.py's tiny golden run (test_sac_expert.py compares it the same way); RTOL is 500 times that.
-Real changes of one hyper-parameter move these runs' sums by 8e-4 to 2.5e-3 of it, and
+sac_expert.py's tiny golden run (test_sac_expert.py compares it the same way); RTOL is 500 times
+that. Real changes of one hyper-parameter move these runs' sums by 8e-4 to 2.5e-3 of it, and
 test_tolerance_sees_a_real_change plants one. Bit-exact equality on one machine is what the resume
 tests check.
 """
@@ -39,15 +40,16 @@ CONFIGS = {
     "defaults": {},
     "meirl-paper": dict(method="meirl-paper"),
     "dac": dict(method="dac", model_action_ratio=0.0),
-    "sampled-next-state_mask_logit": dict(reward_shaping="sampled-next-state", terminal_handling="mask",
-                                          policy_reward="logit"),
+    "sampled-next-state_mask_logit": dict(reward_shaping="sampled-next-state",
+                                          terminal_handling="mask", policy_reward="logit"),
     "state-only_f_gp_replay": dict(reward_shaping="state-only", policy_reward="f", grad_penalty=1.0,
                                    disc_negatives="replay", disc_form="airl"),
     "soft-logit": dict(policy_reward="soft-logit", disc_form="airl", grad_penalty=0.0),
-    "none_norollouts_nomixing": dict(reward_shaping="none", model_rollouts=False, model_action_ratio=0.0),
+    "none_norollouts_nomixing": dict(reward_shaping="none", model_rollouts=False,
+                                     model_action_ratio=0.0),
     "plain_sac": dict(plain_sac=True),
-    "k3_mean_every2": dict(num_next_state_samples=3, rollout_sampling="mean", rollout_every=2, model_train_every=2,
-                           grad_penalty=10.0),
+    "k3_mean_every2": dict(num_next_state_samples=3, rollout_sampling="mean", rollout_every=2,
+                           model_train_every=2, grad_penalty=10.0),
 }
 SKIP_COLUMNS = ("sps", "wall_s")
 NETS = ("actor", "qf1", "qf2", "reward_net", "potential_net", "model", "log_alpha")
@@ -55,11 +57,12 @@ RTOL = 1e-4
 
 
 def tiny_args(run_dir, **kw):
-    base = dict(env_id="InvertedPendulum-v4", demo_path=str(DEMO), num_expert_trajs=2, total_timesteps=60,
-                starting_step=20, batch_size=16, model_batch_size=16, model_hidden=16, ensemble_size=3,
-                num_elites=2, policy_hidden=16, critic_hidden=16, disc_hidden=16, rollout_batch_size=4,
-                elite_every=10, eval_every=20, eval_episodes=1, log_every=10**6, checkpoint_every=60,
-                run_dir=str(run_dir), model_action_ratio=0.5, max_synthetic_ratio=0.5, compile=False)
+    base = dict(env_id="InvertedPendulum-v4", demo_path=str(DEMO), num_expert_trajs=2,
+                total_timesteps=60, starting_step=20, batch_size=16, model_batch_size=16,
+                model_hidden=16, ensemble_size=3, num_elites=2, policy_hidden=16, critic_hidden=16,
+                disc_hidden=16, rollout_batch_size=4, elite_every=10, eval_every=20,
+                eval_episodes=1, log_every=10**6, checkpoint_every=60, run_dir=str(run_dir),
+                model_action_ratio=0.5, max_synthetic_ratio=0.5, compile=False)
     base.update(kw)
     fields = {f.name for f in mm.dataclasses.fields(mm.Args)}
     return mm.Args(**{k: v for k, v in base.items() if k in fields})
@@ -85,9 +88,11 @@ def digest(obj, h) -> None:
 
 
 def fingerprint(obj, prefix="") -> dict:
-    """{path: [sum, sum of |x|]} in float64 of every tensor / array under obj, in a fixed key order."""
+    """{path: [sum, sum of |x|]} in float64 of every tensor / array under obj, in a fixed key
+    order."""
     if isinstance(obj, dict):
-        return {k: v for key in sorted(obj, key=str) for k, v in fingerprint(obj[key], f"{prefix}{key}.").items()}
+        return {k: v for key in sorted(obj, key=str)
+                for k, v in fingerprint(obj[key], f"{prefix}{key}.").items()}
     if isinstance(obj, (list, tuple)):
         return {k: v for i, x in enumerate(obj) for k, v in fingerprint(x, f"{prefix}{i}.").items()}
     if isinstance(obj, torch.Tensor):
@@ -99,9 +104,9 @@ def fingerprint(obj, prefix="") -> dict:
 
 
 def mismatches(got: dict, expected: dict, rtol: float = RTOL) -> list[str]:
-    """What differs between two record() results beyond rtol: a tensor's sums measured against its sum of
-    |x| (so a sum near zero is not held to a relative error of itself), an evaluation number relative to
-    itself; anything else (keys, text, nan) exactly."""
+    """What differs between two record() results beyond rtol: a tensor's sums measured against its
+    sum of |x| (so a sum near zero is not held to a relative error of itself), an evaluation number
+    relative to itself; anything else (keys, text, nan) exactly."""
     out = []
     if got["networks"].keys() != expected["networks"].keys():
         return [f"tensors {sorted(set(got['networks']) ^ set(expected['networks']))}"]
@@ -141,9 +146,10 @@ def test_reproduces_recorded_numbers(name, tmp_path):
 
 
 def test_compiled_run_agrees_with_eager_and_never_recompiles(tmp_path, capsys, monkeypatch):
-    """--compile reproduces the eager golden numbers to float rounding, and every compiled step keeps its
-    shapes: with error_on_recompile a second compilation of any step would fail it and fall back to eager
-    with a warning, which is refused here."""
+    """--compile reproduces the eager golden numbers to float rounding, and every compiled step
+    keeps its
+    shapes: with error_on_recompile a second compilation of any step would fail it and fall back to
+    eager with a warning, which is refused here."""
     import torch._dynamo
 
     torch._dynamo.reset()
@@ -162,8 +168,8 @@ def test_device_auto_without_a_gpu_is_the_cpu_run(tmp_path):
 
 
 def test_a_changing_shape_is_caught_as_a_recompilation(monkeypatch):
-    """Planted failure for the test above: rollouts from 8 and then 9 states recompile, and error_on_recompile
-    turns that into an error."""
+    """Planted failure for the test above: rollouts from 8 and then 9 states recompile, and
+    error_on_recompile turns that into an error."""
     import torch._dynamo
 
     torch._dynamo.reset()
@@ -185,9 +191,10 @@ def test_tolerance_sees_a_real_change(tmp_path):
 
 
 def test_tolerance_sees_one_perturbed_weight():
-    """Planted failure: in a tensor of 101 weights, one moved by 5% of their mean |x| is caught; rounding noise
-    (1e-6 relative on every weight) is not. The sums see a shift of all weights far better than one weight's:
-    a single weight must move by more than RTOL times the tensor's sum of |x|."""
+    """Planted failure: in a tensor of 101 weights, one moved by 5% of their mean |x| is caught;
+    rounding noise (1e-6 relative on every weight) is not. The sums see a shift of all weights far
+    better than one weight's: a single weight must move by more than RTOL times the tensor's sum of
+    |x|."""
     w = torch.linspace(-1.0, 1.0, 101)
     base = {"networks": fingerprint({"w": w}), "eval": []}
     moved = w.clone()
@@ -198,7 +205,8 @@ def test_tolerance_sees_one_perturbed_weight():
 
 
 def test_digest_sees_a_one_ulp_change():
-    """Planted failure: the digest the resume tests use is sensitive to the smallest change of one weight."""
+    """Planted failure: the digest the resume tests use is sensitive to the smallest change of one
+    weight."""
     a = {"w": torch.ones(3)}
     b = {"w": torch.nextafter(torch.ones(3), torch.full((3,), 2.0))}
     ha, hb = hashlib.sha256(), hashlib.sha256()
@@ -267,10 +275,12 @@ if __name__ == "__main__":
     import tempfile
 
     if "--write" not in sys.argv:
-        sys.exit("usage: python tests/test_meirl_mujoco_golden.py --write   (records the golden numbers)")
+        sys.exit("usage: python tests/test_meirl_mujoco_golden.py --write   (records the golden "
+                 "numbers)")
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in CONFIGS:
             out[name] = record(name, Path(tmp) / name)
-            print(name, len(out[name]["networks"]), "tensors", [r["return_mean"] for r in out[name]["eval"]])
+            print(name, len(out[name]["networks"]), "tensors",
+                  [r["return_mean"] for r in out[name]["eval"]])
     GOLDEN.write_text(json.dumps(out, indent=1) + "\n")

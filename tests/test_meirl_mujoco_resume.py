@@ -1,6 +1,7 @@
 """A killed ME-IRL run (variants/mujoco_variants.py, which resumes through meirl_mujoco.py's
 start_or_resume) resumes exactly: kill -9 at a random point (inside a checkpoint write
-included), or a corrupt checkpoint, then --resume gives the logs and final weights of an uninterrupted run."""
+included), or a corrupt checkpoint, then --resume gives the logs and final weights of an
+uninterrupted run."""
 
 import csv
 import dataclasses
@@ -39,7 +40,8 @@ def cli_flags(args: mm.Args) -> list[str]:
 def fingerprint(run_dir: Path):
     ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
     h = hashlib.sha256()
-    digest({k: ck[k] for k in ("actor", "qf1", "qf2", "reward_net", "potential_net", "model", "log_alpha",
+    digest({k: ck[k]
+            for k in ("actor", "qf1", "qf2", "reward_net", "potential_net", "model", "log_alpha",
                                "rb", "gen")}, h)
     with open(run_dir / "eval.csv", newline="") as f:
         rows = [{k: v for k, v in r.items() if k not in SKIP_COLUMNS} for r in csv.DictReader(f)]
@@ -54,8 +56,10 @@ def reference(tmp_path_factory):
 
 
 def run_cli(args: mm.Args, resume=False, kill_after_checkpoint=False, seed=0):
-    cmd = [sys.executable, str(ROOT / "variants" / "mujoco_variants.py"), *cli_flags(args)] + (["--resume"] if resume else [])
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    cmd = [sys.executable, str(ROOT / "variants" / "mujoco_variants.py"),
+           *cli_flags(args)] + (["--resume"] if resume else [])
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
     if kill_after_checkpoint:
         ck = Path(args.run_dir) / "checkpoint.pt"
         while not ck.exists() and proc.poll() is None:
@@ -80,7 +84,8 @@ def test_kill_then_resume_equals_uninterrupted(reference, tmp_path, seed):
 
 def test_corrupt_checkpoint_falls_back_to_the_previous_one(reference, tmp_path, capsys):
     run = tmp_path / "run"
-    mm.main(tiny_args(run, **RUN))  # the finished run: checkpoint at step 100, the previous one at step 80
+    # the finished run: checkpoint at step 100, the previous one at step 80
+    mm.main(tiny_args(run, **RUN))
     ck = run / "checkpoint.pt"
     data = bytearray(ck.read_bytes())
     data[len(data) // 2: len(data) // 2 + 4096] = bytes(4096)  # a 4 KB hole in the middle
@@ -96,6 +101,7 @@ def test_corrupt_checkpoint_falls_back_to_the_previous_one(reference, tmp_path, 
 def test_resume_refuses_a_changed_network_in_one_line(tmp_path):
     args = tiny_args(tmp_path / "run", **{**RUN, "total_timesteps": 40})
     assert run_cli(args)[0] == 0  # in its own process: this one would hold the folder's lock
-    rc, err = run_cli(tiny_args(tmp_path / "run", **{**RUN, "total_timesteps": 40, "critic_hidden": 32}), resume=True)
+    rc, err = run_cli(tiny_args(tmp_path / "run",
+                                **{**RUN, "total_timesteps": 40, "critic_hidden": 32}), resume=True)
     assert rc == 2
     assert err.strip().count("\n") == 0 and "--critic-hidden" in err

@@ -1,5 +1,5 @@
-"""scripts/model_error_floor.py: the simulator put back in an observed state steps where the real env
-stepped, the floor's arithmetic against hand values, and a smoke run on a tiny checkpoint."""
+"""scripts/model_error_floor.py: the simulator put back in an observed state steps where the real
+env stepped, the floor's arithmetic against hand values, and a smoke run on a tiny checkpoint."""
 
 import sys
 from pathlib import Path
@@ -17,7 +17,8 @@ from runfiles import UsageError  # noqa: E402
 
 
 def real_transitions(env_id, steps=40, seed=3):
-    """(obs, action, next_obs) of a noise-free env under small random actions (the pendulum stays up)."""
+    """(obs, action, next_obs) of a noise-free env under small random actions (the pendulum stays
+    up)."""
     env = md.make_env(env_id, 0.0)
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -47,7 +48,8 @@ def test_the_simulator_put_back_in_an_observed_state_steps_as_the_env_did(env_id
         checked += 1
     assert checked >= 5
     # planted failure: a state off by 0.1 in one joint does not step to the recorded next state
-    obs, a, nxt = next(r for r in rows if mef.state_from_obs(env_id, r[0].astype(np.float64), nq) is not None)
+    obs, a, nxt = next(r for r in rows
+                       if mef.state_from_obs(env_id, r[0].astype(np.float64), nq) is not None)
     qpos, qvel = mef.state_from_obs(env_id, obs.astype(np.float64), nq)
     qpos = qpos.copy()
     qpos[-1] += 0.1
@@ -64,8 +66,8 @@ def test_clipped_velocities_and_other_tasks_are_refused():
 
 
 def test_floor_stats_hand_values():
-    # two rows, two draws of one coordinate: variances (ddof 1) 2 and 0, so the floor is 1; the observed
-    # s' are 1 and 4 against simulated means 2 and 4
+    # two rows, two draws of one coordinate: variances (ddof 1) 2 and 0, so the floor is 1; the
+    # observed s' are 1 and 4 against simulated means 2 and 4
     sims = np.array([[[1.0], [3.0]], [[4.0], [4.0]]])
     stats = mef.floor_stats(sims, np.array([[1.0], [4.0]]))
     assert stats == {"floor": 1.0, "observed_vs_sim_mean": 0.5}

@@ -1,4 +1,5 @@
-"""Stochastic-dynamics wrapper, expert tooling, demonstration format and cache, SAC expert resume."""
+"""Stochastic-dynamics wrapper, expert tooling, demonstration format and cache, SAC expert
+resume."""
 
 import csv
 import json
@@ -125,11 +126,13 @@ def test_collect_round_trip_and_cache(tiny_expert):
     np.testing.assert_array_equal(starts[1:], ends[:-1] + 1)
     # consecutive transitions chain: s'_t == s_{t+1} inside an episode
     inside = np.setdiff1d(np.arange(n - 1), ends)
-    np.testing.assert_array_equal(demos["next_observations"][inside], demos["observations"][inside + 1])
+    np.testing.assert_array_equal(demos["next_observations"][inside],
+                                  demos["observations"][inside + 1])
     ret = [demos["rewards"][s:e + 1].sum() for s, e in zip(starts, ends)]
     np.testing.assert_allclose(ret, demos["episode_returns"], rtol=1e-5)
     meta = demos["meta"]
-    assert meta["env_id"] == "InvertedPendulum-v4" and meta["noise_std"] == 0.5 and meta["seed"] == 11
+    assert (meta["env_id"] == "InvertedPendulum-v4" and meta["noise_std"] == 0.5
+            and meta["seed"] == 11)
     assert "gymnasium" in meta["versions"]
     cached = md.demo_path("InvertedPendulum-v4", 0.5, 3, 11)
     mtime = cached.stat().st_mtime_ns
@@ -141,7 +144,8 @@ def test_collect_round_trip_and_cache(tiny_expert):
 def test_collection_is_reproducible(tiny_expert, tmp_path):
     a = md.collect_demos("InvertedPendulum-v4", 0.5, 2, 4, out=tmp_path / "a.npz", progress=False)
     b = md.collect_demos("InvertedPendulum-v4", 0.5, 2, 4, out=tmp_path / "b.npz", progress=False)
-    np.testing.assert_array_equal(md.load_demos(a)["observations"], md.load_demos(b)["observations"])
+    np.testing.assert_array_equal(md.load_demos(a)["observations"],
+                                  md.load_demos(b)["observations"])
 
 
 def test_missing_expert_is_a_clear_error(tiny_expert):
@@ -165,7 +169,8 @@ def _write_variant(src, dst, **changes):
 
 
 def test_loader_rejects_mismatches(tiny_expert, tmp_path):
-    good = md.collect_demos("InvertedPendulum-v4", 0.5, 2, 0, out=tmp_path / "good.npz", progress=False)
+    good = md.collect_demos("InvertedPendulum-v4", 0.5, 2, 0, out=tmp_path / "good.npz",
+                            progress=False)
     data = md.load_demos(good)
     with pytest.raises(md.DemoError, match="not Hopper-v4"):
         md.load_demos(good, env_id="Hopper-v4")
@@ -184,7 +189,8 @@ def test_loader_rejects_mismatches(tiny_expert, tmp_path):
     with pytest.raises(md.DemoError, match="rows"):
         md.load_demos(_write_variant(good, tmp_path / "short.npz", actions=data["actions"][:-1]))
     with pytest.raises(md.DemoError, match="dtype"):
-        md.load_demos(_write_variant(good, tmp_path / "int.npz", actions=data["actions"].astype(np.int64)))
+        md.load_demos(
+            _write_variant(good, tmp_path / "int.npz", actions=data["actions"].astype(np.int64)))
     corrupt = tmp_path / "corrupt.npz"
     corrupt.write_bytes(b"this is not a zip file")
     with pytest.raises(md.DemoError, match="not a readable"):
@@ -204,8 +210,8 @@ def test_shipped_experts_match_manifest():
     manifest = md.read_manifest()
     for name, entry in manifest.items():
         assert (md.EXPERT_DIR / name).is_file(), name
-        for key in ("env_id", "noise_std", "trained_steps", "seed", "eval_return_mean", "eval_return_std",
-                    "eval_episodes", "train_command", "eval_command"):
+        for key in ("env_id", "noise_std", "trained_steps", "seed", "eval_return_mean",
+                    "eval_return_std", "eval_episodes", "train_command", "eval_command"):
             assert key in entry, (name, key)
         assert entry["eval_episodes"] >= 50
         actor, meta = md.load_actor(md.EXPERT_DIR / name)
@@ -217,8 +223,8 @@ def test_shipped_experts_match_manifest():
 
 def _sac_args(run_dir, steps, resume=False):
     return sac_expert.Args(env_id="InvertedPendulum-v4", total_timesteps=steps, learning_starts=100,
-                           batch_size=32, hidden=16, eval_every=150, eval_episodes=1, checkpoint_every=150,
-                           run_dir=str(run_dir), resume=resume, ship=False)
+                           batch_size=32, hidden=16, eval_every=150, eval_episodes=1,
+                           checkpoint_every=150, run_dir=str(run_dir), resume=resume, ship=False)
 
 
 def test_sac_expert_trains_checkpoints_and_resumes(tmp_path):
@@ -237,7 +243,8 @@ def test_sac_expert_trains_checkpoints_and_resumes(tmp_path):
     np.testing.assert_array_equal(ck2["buffer"]["obs"][:300], ck["buffer"]["obs"])
     rows = list(csv.DictReader(open(run / "progress.csv")))
     assert [int(r["step"]) for r in rows if r["kind"] == "eval"] == [150, 300, 450]
-    assert json.loads((run / "timing.json").read_text())["learning_steps"] == 150  # this invocation only
+    # this invocation only
+    assert json.loads((run / "timing.json").read_text())["learning_steps"] == 150
 
 
 def test_sac_expert_is_seeded(tmp_path):
@@ -276,8 +283,10 @@ def test_corrupt_cache_is_rebuilt(tiny_expert, capsys):
 
 
 def test_user_demo_file_from_a_replaced_expert_is_refused(tiny_expert, tmp_path):
-    path = md.collect_demos("InvertedPendulum-v4", 0.5, 2, 0, out=tmp_path / "d.npz", progress=False)
-    md.get_demonstrations("InvertedPendulum-v4", 0.5, path=str(path))  # accepted while the expert is the same
+    path = md.collect_demos("InvertedPendulum-v4", 0.5, 2, 0, out=tmp_path / "d.npz",
+                            progress=False)
+    # accepted while the expert is the same
+    md.get_demonstrations("InvertedPendulum-v4", 0.5, path=str(path))
     md.save_actor(md.Actor(4, 1, [-3.0], [3.0], hidden=8), tiny_expert, {})
     with pytest.raises(md.DemoError, match="earlier experts/"):
         md.get_demonstrations("InvertedPendulum-v4", 0.5, path=str(path))
@@ -292,13 +301,15 @@ def run_main(capsys, *argv):
 
 def test_collect_refuses_an_existing_out_unless_forced(tiny_expert, tmp_path, capsys):
     out = tmp_path / "d.npz"
-    assert run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "3", "--out", str(out))[0] == 0
+    assert run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "3",
+                    "--out", str(out))[0] == 0
     before = out.read_bytes()
-    code, err = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "1", "--out", str(out))
+    code, err = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "1",
+                         "--out", str(out))
     assert code == 2 and err.count("\n") == 1 and "--force" in err
     assert out.read_bytes() == before
-    code, _ = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "1", "--out", str(out),
-                       "--force")
+    code, _ = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--num-trajs", "1",
+                       "--out", str(out), "--force")
     assert code == 0 and len(md.load_demos(out)["episode_starts"]) == 1
 
 
@@ -316,32 +327,40 @@ def test_meaningless_requests_are_refused(tiny_expert, capsys, argv, message):
 def test_evaluate_runs_the_noise_mode_it_is_given(tiny_expert, capsys):
     actor, _ = md.load_actor(tiny_expert)
     for mode in ("action", "state"):
-        assert md.main(["evaluate", "--env-id", "InvertedPendulum-v4", "--noise-std", "3", "--noise-mode", mode,
-                        "--episodes", "3", "--expert", str(tiny_expert)]) == 0
+        assert md.main(["evaluate", "--env-id", "InvertedPendulum-v4", "--noise-std", "3",
+                        "--noise-mode", mode, "--episodes", "3", "--expert", str(tiny_expert)]) == 0
         r = md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000, mode)
-        assert capsys.readouterr().out.strip() == (f"InvertedPendulum-v4 noise 3 ({mode}): return {r.mean():.1f} "
-                                                   f"+- {r.std():.1f} over 3 episodes")
-    assert not np.array_equal(md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000, "action"),
-                              md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000, "state"))
+        assert capsys.readouterr().out.strip() == (f"InvertedPendulum-v4 noise 3 ({mode}): return "
+                                                   f"{r.mean():.1f} +- {r.std():.1f} over 3 "
+                                                   "episodes")
+    assert not np.array_equal(
+        md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000, "action"),
+                              md.evaluate_actor(actor, "InvertedPendulum-v4", 3.0, 3, 100_000,
+                                                "state"))
 
 
 def test_bad_expert_files_are_one_line(tiny_expert, tmp_path, capsys):
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(tiny_expert.read_bytes()[:300])
-    demos = md.collect_demos("InvertedPendulum-v4", 0.5, 1, 0, out=tmp_path / "d.npz", progress=False)
+    demos = md.collect_demos("InvertedPendulum-v4", 0.5, 1, 0, out=tmp_path / "d.npz",
+                             progress=False)
     hopper = tmp_path / "hopper.pt"
     env = md.make_env("Hopper-v4", 0.5)
-    md.save_actor(md.Actor(11, 3, env.action_space.low, env.action_space.high, 8), hopper, {"env_id": "Hopper-v4"})
+    md.save_actor(md.Actor(11, 3, env.action_space.low, env.action_space.high, 8), hopper,
+                  {"env_id": "Hopper-v4"})
     cheetah = tmp_path / "cheetah.pt"  # same dims as Walker2d: caught by the recorded env id
-    md.save_actor(md.Actor(17, 6, -np.ones(6), np.ones(6), 8), cheetah, {"env_id": "HalfCheetah-v4"})
+    md.save_actor(md.Actor(17, 6, -np.ones(6), np.ones(6), 8), cheetah,
+                  {"env_id": "HalfCheetah-v4"})
     for cmd, env_id, expert, message in (
             ("evaluate", "InvertedPendulum-v4", truncated, "not a readable expert"),
             ("evaluate", "InvertedPendulum-v4", demos, "not a readable expert"),
             ("evaluate", "InvertedPendulum-v4", hopper, "trained on Hopper-v4"),
             ("evaluate", "Walker2d-v4", cheetah, "trained on HalfCheetah-v4"),
             ("collect", "InvertedPendulum-v4", hopper, "trained on Hopper-v4")):
-        code, err = run_main(capsys, cmd, "--env-id", env_id, "--expert", str(expert), "--episodes" if cmd ==
-                             "evaluate" else "--num-trajs", "1", *(["--out", str(tmp_path / "x.npz")] if cmd ==
+        code, err = run_main(capsys, cmd, "--env-id", env_id, "--expert", str(expert),
+                             "--episodes" if cmd ==
+                             "evaluate" else "--num-trajs", "1",
+                             *(["--out", str(tmp_path / "x.npz")] if cmd ==
                                                                   "collect" else []))
         assert code == 2 and err.count("\n") == 1 and message in err, (cmd, expert, err)
     assert not (tmp_path / "x.npz").exists()
@@ -350,5 +369,6 @@ def test_bad_expert_files_are_one_line(tiny_expert, tmp_path, capsys):
 def test_collect_out_under_a_file_is_refused(tiny_expert, tmp_path, capsys):
     f = tmp_path / "file"
     f.write_text("x")
-    code, err = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--out", str(f / "d.npz"))
+    code, err = run_main(capsys, "collect", "--env-id", "InvertedPendulum-v4", "--out",
+                         str(f / "d.npz"))
     assert code == 2 and "which is a file" in err

@@ -21,12 +21,15 @@ def test_component_table_reads_the_committed_logs(capsys):
 
 
 def test_learned_reward_table_rebuilds_from_the_committed_networks(capsys, monkeypatch):
-    """studies/mujoco/idp_falling/learned_reward.md is what the script makes of the committed nets.pt files."""
+    """studies/mujoco/idp_falling/learned_reward.md is what the script makes of the committed
+    nets.pt files."""
     import learned_reward_along_episodes as lr
 
     monkeypatch.chdir(ROOT)
-    runs = ["results/mujoco/defaults_check/runs/idp_defaults_seed0", "studies/mujoco/idp_falling/runs/idp_mask_seed0",
-            "studies/mujoco/idp_falling/runs/idp_mask_centred_seed0", "studies/mujoco/idp_falling/runs/idp_norollouts_seed0",
+    runs = ["results/mujoco/defaults_check/runs/idp_defaults_seed0",
+            "studies/mujoco/idp_falling/runs/idp_mask_seed0",
+            "studies/mujoco/idp_falling/runs/idp_mask_centred_seed0",
+            "studies/mujoco/idp_falling/runs/idp_norollouts_seed0",
             "studies/mujoco/idp_falling/runs/idp_unitscale_seed0"]
     out = ""
     for run in runs:
@@ -43,14 +46,15 @@ def test_learned_reward_script_refuses_a_folder_without_a_run(tmp_path, capsys):
 
 
 def test_synthetic_states_share_outside_the_real_box(tmp_path, capsys):
-    """Hand values: the real box is [0, 1] x [0, 0]; of four synthetic states one leaves it in the first
-    coordinate (beyond the 10% margin) and two in the constant second one."""
+    """Hand values: the real box is [0, 1] x [0, 0]; of four synthetic states one leaves it in the
+    first coordinate (beyond the 10% margin) and two in the constant second one."""
     import numpy as np
     import synthetic_states as ss
     from runfiles import atomic_save
 
     real = np.array([[0.0, 0.0], [1.0, 0.0]], np.float32)
-    synth = np.array([[0.5, 0.0], [1.05, 0.0], [1.2, 0.0], [0.5, 0.01], [0.5, -0.01]], np.float32)[1:]
+    synth = np.array([[0.5, 0.0], [1.05, 0.0], [1.2, 0.0], [0.5, 0.01], [0.5, -0.01]],
+                     np.float32)[1:]
     share, share_varying, per = ss.outside_share(real, synth, 0.1)
     assert share == 0.75 and share_varying == 0.25 and per.tolist() == [0.25, 0.5]
     run = tmp_path / "run"
@@ -75,7 +79,8 @@ def test_step_breakdown_operator_table_ranks_by_self_cpu_time():
             a @ a
         torch.relu(torch.randn(4))
     rows = step_breakdown.operator_table(prof, 3)
-    assert rows[:2] == ["| operator | self CPU share | self CPU ms | calls |", "|---|---:|---:|---:|"]
+    assert rows[:2] == ["| operator | self CPU share | self CPU ms | calls |",
+                        "|---|---:|---:|---:|"]
     assert len(rows) == 5
     shares = [float(r.split("|")[2].strip().rstrip("%")) for r in rows[2:]]
     assert shares == sorted(shares, reverse=True) and 0 < shares[0] <= 100

@@ -1,5 +1,6 @@
-"""scripts/reproduce.py: rows to commands, --dry-run, the statistics against hand values, run states,
-the report from logs, and a two-run sweep on a local Ray instance that reruns idempotently."""
+"""scripts/reproduce.py: rows to commands, --dry-run, the statistics against hand values, run
+states, the report from logs, and a two-run sweep on a local Ray instance that reruns
+idempotently."""
 
 import csv
 import json
@@ -21,7 +22,8 @@ DAC = rp.DAC_AS_FLAGS
 
 
 def runs_for(table, tmp_path, scale=0.3, seeds=(0,), **select):
-    rows = rp.select_rows(rp.read_paper_rows(table), select.get("envs"), select.get("methods"), select.get("n"))
+    rows = rp.select_rows(rp.read_paper_rows(table), select.get("envs"), select.get("methods"),
+                          select.get("n"))
     return rp.expand(rows, seeds, scale, tmp_path, PY, IPY, DAC)
 
 
@@ -35,12 +37,14 @@ def test_stochastic_hopper_rows_become_the_right_commands(tmp_path):
     runs = runs_for("stochastic_main", tmp_path, envs=["Hopper-v4"], n=[10])
     by = {r.row.method: r for r in runs}
     assert sorted(by) == ["AIRL", "DAC", "GAIL", "Ours"]
-    common = ["--env-id", "Hopper-v4", "--noise-std", "0.5", "--seed", "0", "--num-expert-trajs", "10"]
+    common = ["--env-id", "Hopper-v4", "--noise-std", "0.5", "--seed", "0", "--num-expert-trajs",
+              "10"]
     # relative: the trainers run in the repository
     assert by["Ours"].argv[:2] == (PY, "variants/mujoco_variants.py")
     assert tail(by["Ours"], tmp_path) == [*common, "--total-timesteps", "300000",
                                          "--run-dir", "OUT/std0.5/Hopper-v4/n10/Ours/seed0"]
-    assert tail(by["DAC"], tmp_path) == [*common, "--total-timesteps", "300000", "--reward-shaping", "none",
+    assert tail(by["DAC"], tmp_path) == [*common, "--total-timesteps", "300000", "--reward-shaping",
+                                         "none",
                                         "--no-model-rollouts", "--model-action-ratio", "0",
                                         "--run-dir", "OUT/std0.5/Hopper-v4/n10/DAC/seed0"]
     # GAIL and AIRL: the imitation venv's python, the paper's 10M steps scaled
@@ -51,15 +55,16 @@ def test_stochastic_hopper_rows_become_the_right_commands(tmp_path):
 
 
 def test_paths_inside_the_repository_are_passed_relative_to_it(tmp_path):
-    """What a trainer is given it records in args.json and run_info.json: no machine paths for runs under
-    the repository; an output root elsewhere stays absolute (the trainers' working directory is the
-    repository)."""
+    """What a trainer is given it records in args.json and run_info.json: no machine paths for runs
+    under the repository; an output root elsewhere stays absolute (the trainers' working directory
+    is the repository)."""
     rows = rp.select_rows(rp.read_paper_rows("ablation_noise_std"), None, ["Ours"], None)
     inside = [r for r in rp.expand(rows, (0,), 0.1, ROOT / "runs" / "x", PY, IPY, DAC) if r.demo]
     assert inside, "the noise ablation has rows whose demonstrations are recorded first"
     a, demo_cmd = inside[0].argv, inside[0].demo[0]
     assert a[a.index("--run-dir") + 1] == str(Path(inside[0].run_dir).relative_to(ROOT))
-    assert a[a.index("--run-dir") + 1].startswith("runs/x/") and Path(inside[0].run_dir).is_absolute()
+    assert a[a.index("--run-dir")
+             + 1].startswith("runs/x/") and Path(inside[0].run_dir).is_absolute()
     assert a[a.index("--demo-path") + 1] == demo_cmd[demo_cmd.index("--out") + 1]
     assert not any(str(ROOT) in x for x in (*a[1:], *demo_cmd[1:]))
     outside = rp.expand(rows, (0,), 0.1, tmp_path, PY, IPY, DAC)[0].argv
@@ -69,7 +74,8 @@ def test_paths_inside_the_repository_are_passed_relative_to_it(tmp_path):
 def test_policy_ablation_and_deterministic_table(tmp_path):
     pol = {r.row.method: r for r in runs_for("ablation_policy", tmp_path, scale=1.0)}
     assert sorted(pol) == ["DAC", "Ours", "mbirl_sac"]
-    assert "--no-model-rollouts" in pol["mbirl_sac"].argv and "--reward-shaping" not in pol["mbirl_sac"].argv
+    assert ("--no-model-rollouts" in pol["mbirl_sac"].argv
+            and "--reward-shaping" not in pol["mbirl_sac"].argv)
     a = pol["Ours"].argv
     assert a[a.index("--num-expert-trajs") + 1] == "1000"
     assert pol["Ours"].steps == 1_000_000
@@ -83,8 +89,8 @@ def test_capacity_ablation_varies_the_model_width_on_sac_without_rollouts(tmp_pa
     assert len(runs) == 12
     h8 = next(r for r in runs if r.row.model_hidden == 8 and r.seed == 5)
     assert tail(h8, tmp_path) == ["--env-id", "HalfCheetah-v4", "--noise-std", "0.5", "--seed", "5",
-                                  "--num-expert-trajs", "10", "--total-timesteps", "100000", "--no-model-rollouts",
-                                  "--model-hidden", "8",
+                                  "--num-expert-trajs", "10", "--total-timesteps", "100000",
+                                  "--no-model-rollouts", "--model-hidden", "8",
                                   "--run-dir", "OUT/std0.5/HalfCheetah-v4/n10/mbirl_sac__h8/seed5"]
     # width 256 is the default model: the same run as mbirl_sac, so the same folder
     h256 = next(r for r in runs if r.row.model_hidden == 256 and r.seed == 0)
@@ -94,7 +100,8 @@ def test_capacity_ablation_varies_the_model_width_on_sac_without_rollouts(tmp_pa
 def test_noise_ablation_records_demos_under_the_stronger_noise(tmp_path):
     runs = {r.row.noise_std: r for r in runs_for("ablation_noise_std", tmp_path, scale=1.0)}
     assert sorted(runs) == [0.5, 0.55, 0.6, 0.65, 0.7]
-    assert runs[0.5].demo is None and "--demo-path" not in runs[0.5].argv  # the shipped std-0.5 expert's demos
+    # the shipped std-0.5 expert's demos
+    assert runs[0.5].demo is None and "--demo-path" not in runs[0.5].argv
     cmd, out = runs[0.6].demo
     assert [a.replace(str(tmp_path), "OUT") for a in cmd[1:]] == [
         "mujoco_demos.py", "collect", "--env-id", "InvertedPendulum-v4", "--noise-std", "0.6",
@@ -105,23 +112,33 @@ def test_noise_ablation_records_demos_under_the_stronger_noise(tmp_path):
 
 
 def test_shared_runs_appear_once_and_atari_counts_agent_steps(tmp_path):
-    main = runs_for("stochastic_main", tmp_path, envs=["InvertedPendulum-v4"], methods=["Ours"], n=[100])
+    main = runs_for("stochastic_main", tmp_path, envs=["InvertedPendulum-v4"], methods=["Ours"],
+                    n=[100])
     noise = runs_for("ablation_noise_std", tmp_path)
-    assert main[0].run_dir in {r.run_dir for r in noise}  # std 0.5, 100 demos: one run serves both tables
-    atari = {r.row.method: r for r in runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))}
-    assert tail(atari["Ours"], tmp_path) == ["--game", "SpaceInvaders", "--method", "meirl", "--preset", "small",
-                                            "--seed", "1", "--num-expert-trajs", "10", "--total-timesteps", "30000",
-                                            "--run-dir", "OUT/atari/SpaceInvaders-v5/n10/Ours/seed1"]
+    # std 0.5, 100 demos: one run serves both tables
+    assert main[0].run_dir in {r.run_dir for r in noise}
+    atari = {r.row.method: r
+             for r in runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))}
+    assert tail(atari["Ours"], tmp_path) == ["--game", "SpaceInvaders", "--method", "meirl",
+                                             "--preset", "small",
+                                            "--seed", "1", "--num-expert-trajs", "10",
+                                             "--total-timesteps", "30000",
+                                            "--run-dir",
+                                             "OUT/atari/SpaceInvaders-v5/n10/Ours/seed1"]
     assert atari["CNN-AIRL"].argv[atari["CNN-AIRL"].argv.index("--method") + 1] == "cnn-airl"
 
 
 def test_extra_flags_go_to_their_own_trainer_only(tmp_path):
-    rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedPendulum-v4"], ["Ours"], [10])
+    rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedPendulum-v4"], ["Ours"],
+                          [10])
     rows += rp.select_rows(rp.read_paper_rows("atari"), ["SpaceInvaders"], ["Ours"], None)
-    mujoco, atari = rp.expand(rows, (1,), 0.3, tmp_path, PY, IPY, DAC, run_args=("--max-synthetic-ratio", "0.25"),
+    mujoco, atari = rp.expand(rows, (1,), 0.3, tmp_path, PY, IPY, DAC,
+                              run_args=("--max-synthetic-ratio", "0.25"),
                               atari_args=("--cnn-multiplier", "16"))
-    assert mujoco.argv[-2:] == ("--max-synthetic-ratio", "0.25") and "--cnn-multiplier" not in mujoco.argv
-    assert atari.argv[-2:] == ("--cnn-multiplier", "16") and "--max-synthetic-ratio" not in atari.argv
+    assert mujoco.argv[-2:] == ("--max-synthetic-ratio",
+                                "0.25") and "--cnn-multiplier" not in mujoco.argv
+    assert atari.argv[-2:] == ("--cnn-multiplier",
+                               "16") and "--max-synthetic-ratio" not in atari.argv
 
 
 def test_every_trainer_command_parses_under_its_trainers_own_arguments(tmp_path):
@@ -134,7 +151,8 @@ def test_every_trainer_command_parses_under_its_trainers_own_arguments(tmp_path)
     from runfiles import UsageError, parse_cli
 
     trainers = {"mujoco_variants.py": vm.Args, "atari_variants.py": va.Args}
-    runs = runs_for("stochastic_main", tmp_path, envs=["Hopper-v4"], methods=["Ours", "DAC"], n=[10])
+    runs = runs_for("stochastic_main", tmp_path, envs=["Hopper-v4"], methods=["Ours", "DAC"],
+                    n=[10])
     runs += runs_for("atari", tmp_path, envs=["SpaceInvaders"], seeds=(1,))
     checked = 0
     for run in runs:
@@ -143,7 +161,8 @@ def test_every_trainer_command_parses_under_its_trainers_own_arguments(tmp_path)
             parse_cli(trainers[script], list(run.argv[2:]))
             checked += 1
     assert checked >= 3
-    with pytest.raises(UsageError, match="--num-demos"):  # the planted failure: a flag the trainer lacks
+    # the planted failure: a flag the trainer lacks
+    with pytest.raises(UsageError, match="--num-demos"):
         parse_cli(meirl_atari.Args, ["--game", "SpaceInvaders", "--num-demos", "10"])
 
 
@@ -157,9 +176,10 @@ def test_select_rows_rejects_what_the_table_lacks():
 
 # ---- command line ------------------------------------------------------------------------------
 def cli(*args, timeout=120):
-    """The command as a user runs it; past the timeout it gets SIGTERM, so Ray shuts down before the test fails."""
-    p = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *args], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    """The command as a user runs it; past the timeout it gets SIGTERM, so Ray shuts down before the
+    test fails."""
+    p = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         out, err = p.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -177,7 +197,8 @@ def cli(*args, timeout=120):
     (["--table", "ablation_policy", "--seeds", "-1", "--dry-run"], "--seeds must be in [0, 2^31)"),
     (["--table", "ablation_policy", "--seeds", "-1"], "--seeds must be in [0, 2^31)"),
     (["--table", "ablation_policy", "--progress-every", "0"], "--progress-every must be"),
-    (["--table", "stochastic_main", "--methods", "GAIL", "--imitation-python", "/no/python"], "imitation venv"),
+    (["--table", "stochastic_main", "--methods", "GAIL", "--imitation-python", "/no/python"],
+     "imitation venv"),
 ])
 def test_user_mistakes_get_one_line_and_exit_2(tmp_path, args, msg):
     r = cli(*args, "--out-root", str(tmp_path / "out"))
@@ -187,12 +208,14 @@ def test_user_mistakes_get_one_line_and_exit_2(tmp_path, args, msg):
 
 
 def test_dry_run_lists_runs_with_cpu_hours_and_writes_nothing(tmp_path):
-    r = cli("--table", "stochastic_main", "--envs", "Hopper-v4", "--methods", "Ours", "GAIL", "--num-expert-trajs",
-            "10", "--seeds", "0", "5", "--budget-scale", "0.3", "--dry-run", "--out-root", str(tmp_path / "out"))
+    r = cli("--table", "stochastic_main", "--envs", "Hopper-v4", "--methods", "Ours", "GAIL",
+            "--num-expert-trajs", "10", "--seeds", "0", "5", "--budget-scale", "0.3", "--dry-run",
+            "--out-root", str(tmp_path / "out"))
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     ours = [ln for ln in lines if "/Ours/seed" in ln]
-    assert len(ours) == 2 and all(ln.split()[:3] == ["fresh", f"{300_000 / 44 / 3600:.2f}", "300000"] for ln in ours)
+    assert len(ours) == 2 and all(
+        ln.split()[:3] == ["fresh", f"{300_000 / 44 / 3600:.2f}", "300000"] for ln in ours)
     gail = [ln for ln in lines if "/GAIL/seed" in ln]
     assert len(gail) == 2 and gail[0].split()[1] == f"{3_000_000 / 1250 / 3600:.2f}"
     total = 2 * 300_000 / 44 / 3600 + 2 * 3_000_000 / 1250 / 3600
@@ -218,25 +241,31 @@ def test_bootstrap_ci_brackets_the_iqm_and_shrinks_with_more_runs():
 
 
 def test_bootstrap_is_stratified_by_task():
-    # each task's runs agree, so resampling within tasks never changes the IQM; pooled resampling would
+    # each task's runs agree, so resampling within tasks never changes the IQM; pooled resampling
+    # would
     lo, hi = rp.stratified_ci([[0.0] * 4, [10.0] * 4])
     assert (lo, hi) == pytest.approx((5.0, 5.0))
 
 
 @pytest.mark.parametrize("paper,ours,x,verdict", [
     ((2408, 1000), (2000, 1900, 2100), (900, 800, 1000), "yes (ME-IRL higher, CIs apart)"),
-    ((2408, 1000), (2000, 1000, 2500), (900, 800, 1100), "same direction, CIs overlap (ME-IRL higher in the paper)"),
-    ((2408, 1000), (800, 700, 900), (900, 800, 1000), "reversed, CIs overlap (paper: ME-IRL higher)"),
+    ((2408, 1000), (2000, 1000, 2500), (900, 800, 1100),
+     "same direction, CIs overlap (ME-IRL higher in the paper)"),
+    ((2408, 1000), (800, 700, 900), (900, 800, 1000),
+     "reversed, CIs overlap (paper: ME-IRL higher)"),
     ((2408, 1000), (800, 700, 850), (900, 860, 1000), "no (paper: ME-IRL higher; CIs apart)"),
     ((6509, 10102), (6000, 5000, 7000), (9000, 8000, 9500), "yes (ME-IRL lower, CIs apart)"),
     ((1000, 1000), (1000, 1000, 1000), (990, 950, 1000), "yes (tie)"),
     ((1000, 1000), (1000, 1000, 1000), (500, 400, 600), "no (paper: tie; CIs apart)"),
     ((math.nan, 1000), (1000, 1000, 1000), (500, 400, 600), "n/a"),
     # one seed of the baseline: no interval, so neither "CIs overlap" nor "CIs apart" can be said
-    ((1000, 1000), (1000, 1000, 1000), (208, math.nan, math.nan), "undecided, one seed (paper: tie; ME-IRL higher here)"),
+    ((1000, 1000), (1000, 1000, 1000), (208, math.nan, math.nan),
+     "undecided, one seed (paper: tie; ME-IRL higher here)"),
     ((1000, 1000), (1000, 1000, 1000), (1000, math.nan, math.nan), "yes (tie)"),
-    ((2408, 1000), (2000, 1900, 2100), (900, math.nan, math.nan), "same direction, one seed (ME-IRL higher in the paper)"),
-    ((2408, 1000), (800, 700, 900), (900, math.nan, math.nan), "reversed, one seed (paper: ME-IRL higher)"),
+    ((2408, 1000), (2000, 1900, 2100), (900, math.nan, math.nan),
+     "same direction, one seed (ME-IRL higher in the paper)"),
+    ((2408, 1000), (800, 700, 900), (900, math.nan, math.nan),
+     "reversed, one seed (paper: ME-IRL higher)"),
 ])
 def test_ordering_verdicts(paper, ours, x, verdict):
     assert rp.ordering(*paper, ours, x) == verdict
@@ -275,7 +304,8 @@ def spec(tmp_path, *flags):
     script = tmp_path / "fake_trainer.py"
     script.write_text(FAKE_TRAINER)
     d = tmp_path / "run"
-    return {"name": "x/seed0", "run_dir": str(d), "steps": 300, "demo": None, "log": str(tmp_path / "x.log"),
+    return {"name": "x/seed0", "run_dir": str(d), "steps": 300, "demo": None,
+            "log": str(tmp_path / "x.log"),
             "argv": [sys.executable, str(script), "--run-dir", str(d), *flags]}
 
 
@@ -305,7 +335,8 @@ def test_sweep_goes_on_past_a_failure_and_retries_it_next_time(tmp_path, capsys)
     script.write_text(FAKE_TRAINER)
     row = rp.read_paper_rows("ablation_policy")[0]
     runs = [rp.Run(row, seed, 300, str(tmp_path / f"seed{seed}"),
-                   (sys.executable, str(script), "--run-dir", str(tmp_path / f"seed{seed}"), *flags))
+                   (sys.executable, str(script), "--run-dir", str(tmp_path / f"seed{seed}"),
+                    *flags))
             for seed, flags in ((0, ("--fail",)), (5, ()))]
     assert rp.sweep(runs, tmp_path, "processes", None, 2, progress_every=5) == 1
     out = capsys.readouterr().out
@@ -313,15 +344,19 @@ def test_sweep_goes_on_past_a_failure_and_retries_it_next_time(tmp_path, capsys)
     assert f"FAILED {runs[0].name}: error: the planted failure" in out
     assert rp.sweep(runs, tmp_path, "processes", None, 2, progress_every=5) == 1
     out = capsys.readouterr().out
-    assert "2 runs: 1 finished already (skipped), 1 to run" in out and "  fresh   " + runs[0].name in out  # retried
+    # retried
+    assert ("2 runs: 1 finished already (skipped), 1 to run" in out
+            and "  fresh   " + runs[0].name in out)
 
 
 # ---- report ------------------------------------------------------------------------------------
 def test_capacity_report_gives_the_model_error_per_width(tmp_path):
-    """The error column is the last evaluation's model_error at the budget every seed reached, per width."""
+    """The error column is the last evaluation's model_error at the budget every seed reached, per
+    width."""
     root = tmp_path / "runs"
     widths = {8: "mbirl_sac__h8", 256: "mbirl_sac"}
-    errors = {8: {0: [0.9, 0.5, 0.4], 5: [0.8, 0.6, 0.2]}, 256: {0: [0.5, 0.1, 0.05], 5: [0.4, 0.2, 0.07]}}
+    errors = {8: {0: [0.9, 0.5, 0.4], 5: [0.8, 0.6, 0.2]},
+              256: {0: [0.5, 0.1, 0.05], 5: [0.4, 0.2, 0.07]}}
     for width, label in widths.items():
         for seed, errs in errors[width].items():
             d = root / "std0.5/HalfCheetah-v4/n10" / label / f"seed{seed}"
@@ -332,7 +367,8 @@ def test_capacity_report_gives_the_model_error_per_width(tmp_path):
                 w.writerows([1000 * (i + 1), 10.0 * width + i, e] for i, e in enumerate(errs))
     rows = [r for r in rp.read_paper_rows("ablation_capacity") if r.model_hidden in (8, 16, 256)]
     text = rp.report("ablation_capacity", rows, [0, 5], root, tmp_path / "rep")
-    err = {ln.split(" | ")[0]: ln for ln in text.splitlines() if ln.startswith("| 8 |") or ln.startswith("| 256 |")
+    err = {ln.split(" | ")[0]: ln for ln in text.splitlines() if ln.startswith("| 8 |")
+           or ln.startswith("| 256 |")
            or ln.startswith("| 16 |")}
     assert err["| 8"] == "| 8 | 0 5 | 0.3000 [0.2000, 0.4000] | 82.0 [82.0, 82.0] |"
     assert err["| 256"].startswith("| 256 | 0 5 | 0.0600 [0.0500, 0.0700] | 2562.0")
@@ -353,20 +389,25 @@ def test_report_from_logs_table_csv_and_curves(tmp_path):
         write_eval(d, [(1000 * (i + 1), v) for i, v in enumerate(dac[seed])])
         (d / "args.json").write_text(json.dumps({"num_expert_trajs": 10, "noise_std": 0.5}))
     for seed in (0, 5):  # seed 10 records no demonstration return
-        (root / "std0.5/InvertedDoublePendulum-v4/n10/Ours" / f"seed{seed}" / "run_info.json").write_text(
+        (root / "std0.5/InvertedDoublePendulum-v4/n10/Ours" / f"seed{seed}"
+         / "run_info.json").write_text(
             json.dumps({"demo_return_mean": 159.54}))
-    rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedDoublePendulum-v4"], None, [10])
+    rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedDoublePendulum-v4"],
+                          None, [10])
     text = rp.report("stochastic_main", rows, [0, 5, 10], root, tmp_path / "rep")
     line = {ln.split(" | ")[3]: ln for ln in text.splitlines() if ln.startswith("| stochastic")}
-    assert " | 0 5 10 | 3000 (100000, 0.03x) | 1000.0 [1000.0, 1000.0] | 980.0 [" in line["ME-IRL (Ours)"]
-    assert "| 131.3 | 159.5 (2 of 3 runs) | n/a |" in line["ME-IRL (Ours)"] and "| 131.3 | - |" in line["DAC"]
+    assert (" | 0 5 10 | 3000 (100000, 0.03x) | 1000.0 [1000.0, 1000.0] | 980.0 ["
+            in line["ME-IRL (Ours)"])
+    assert ("| 131.3 | 159.5 (2 of 3 runs) | n/a |" in line["ME-IRL (Ours)"]
+            and "| 131.3 | - |" in line["DAC"])
     best_dac = np.mean([200, 180, 210])
     assert f"| {best_dac:.1f} [" in line["DAC"] and "yes (ME-IRL higher, CIs apart)" in line["DAC"]
     assert "missing" in line["GAIL"]
     rows_csv = list(csv.DictReader(open(tmp_path / "rep" / "stochastic_main.csv")))
     assert [r["method"] for r in rows_csv] == ["DAC", "Ours"]
     assert float(rows_csv[1]["final_iqm"]) == pytest.approx(980.0)
-    assert (tmp_path / "rep" / "stochastic_main__stochastic__InvertedDoublePendulum-v4__n10.png").stat().st_size > 0
+    assert (tmp_path / "rep"
+            / "stochastic_main__stochastic__InvertedDoublePendulum-v4__n10.png").stat().st_size > 0
 
 
 def test_demo_returns_from_run_info(tmp_path):
@@ -391,14 +432,15 @@ def test_report_ignores_bench_logs_of_another_demo_count(tmp_path):
 
 
 # ---- a tiny sweep on a local Ray instance ------------------------------------------------------
-TINY = ("--starting-step 100 --eval-every 150 --eval-episodes 1 --model-hidden 16 --ensemble-size 2 --num-elites 1 "
-        "--critic-hidden 16 --policy-hidden 16 --disc-hidden 16")
+TINY = ("--starting-step 100 --eval-every 150 --eval-episodes 1 --model-hidden 16 --ensemble-size "
+        "2 --num-elites 1 --critic-hidden 16 --policy-hidden 16 --disc-hidden 16")
 
 
 def test_two_run_sweep_on_ray_then_rerun_skips_both(tmp_path):
-    args = ["--table", "stochastic_main", "--envs", "InvertedPendulum-v4", "--methods", "Ours", "--num-expert-trajs",
-            "10", "--seeds", "0", "5", "--budget-scale", "0.003", "--out-root", str(tmp_path), "--num-cpus", "2",
-            "--run-args", TINY, "--progress-every", "10"]
+    args = ["--table", "stochastic_main", "--envs", "InvertedPendulum-v4", "--methods", "Ours",
+            "--num-expert-trajs", "10", "--seeds", "0", "5", "--budget-scale", "0.003",
+            "--out-root", str(tmp_path), "--num-cpus", "2", "--run-args", TINY, "--progress-every",
+            "10"]
     r = cli(*args, timeout=900)  # 30 s with free cores, 550 s at nice 15 behind two training runs
     assert r.returncode == 0, r.stdout + r.stderr
     assert "2 runs: 0 finished already (skipped), 2 to run" in r.stdout
@@ -408,11 +450,13 @@ def test_two_run_sweep_on_ray_then_rerun_skips_both(tmp_path):
     assert [rp.read_eval(e)[-1][0] for e in evals] == [300, 300]
     before = [e.stat().st_mtime_ns for e in evals]
     again = cli(*args)
-    assert again.returncode == 0 and "2 runs: 2 finished already (skipped), 0 to run" in again.stdout
+    assert (again.returncode == 0
+            and "2 runs: 2 finished already (skipped), 0 to run" in again.stdout)
     assert [e.stat().st_mtime_ns for e in evals] == before
 
 
-# ---- scripts/imitation_baselines.py: the parts that need no imitation install ----------------------
+# ---- scripts/imitation_baselines.py: the parts that need no imitation install
+# ----------------------
 import imitation_baselines as ib  # noqa: E402
 
 
@@ -420,13 +464,15 @@ def demo_dict():
     """Two episodes, of 3 and 2 steps; the first ends in a termination, the second is truncated."""
     obs = np.arange(10, dtype=np.float32).reshape(5, 2)
     nxt = obs + 100
-    return {"observations": obs, "next_observations": nxt, "actions": np.arange(5, dtype=np.float32)[:, None],
+    return {"observations": obs, "next_observations": nxt,
+            "actions": np.arange(5, dtype=np.float32)[:, None],
             "terminated": np.array([0, 0, 1, 0, 0], bool), "episode_starts": np.array([0, 3])}
 
 
 def test_run_info_records_the_mean_return_of_the_demonstrations_used():
     info = ib.run_info({"episode_returns": np.array([10.0, 20.0, 90.0])}, 2)
-    assert info["demo_return_mean"] == 15.0 and info["started_utc"].endswith("Z") and info["command"]
+    assert (info["demo_return_mean"] == 15.0 and info["started_utc"].endswith("Z")
+            and info["command"])
 
 
 def test_episodes_from_demos_appends_the_last_next_state_and_keeps_terminals():
@@ -442,19 +488,23 @@ def test_episodes_from_demos_appends_the_last_next_state_and_keeps_terminals():
 def test_settings_from_the_librarys_tuned_json():
     blob = {"algorithm_kwargs": {"demo_batch_size": 2048, "gen_replay_buffer_capacity": 8192,
                                  "n_disc_updates_per_round": 16},
-            "reward": {"net_cls": {"py/type": "imitation.rewards.reward_nets.BasicShapedRewardNet"}},
+            "reward": {
+                "net_cls": {"py/type": "imitation.rewards.reward_nets.BasicShapedRewardNet"}},
             "rl": {"batch_size": 8192, "rl_kwargs": {"gamma": 0.995, "n_epochs": 20}},
             "policy": {"policy_cls": "MlpPolicy", "policy_kwargs": {
                 "activation_fn": {"py/type": "torch.nn.modules.activation.ReLU"},
                 "net_arch": [{"pi": [64, 64], "vf": [64, 64]}]}}}
     s = ib.settings_from_tuned(blob)
-    assert s == {"reward_net": "BasicShapedRewardNet", "rl_batch_size": 8192, "ppo": {"gamma": 0.995, "n_epochs": 20},
-                 "algo": blob["algorithm_kwargs"], "net_arch": {"pi": [64, 64], "vf": [64, 64]},
-                 "activation": "ReLU"}
-    # HalfCheetah's files name imitation's FeedForward32Policy and no net_arch: 32 x 32 at SB3's default Tanh
+    assert s == {"reward_net": "BasicShapedRewardNet", "rl_batch_size": 8192,
+                 "ppo": {"gamma": 0.995, "n_epochs": 20}, "algo": blob["algorithm_kwargs"],
+                 "net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation": "ReLU"}
+    # HalfCheetah's files name imitation's FeedForward32Policy and no net_arch: 32 x 32 at SB3's
+    # default Tanh
     blob["policy"] = {"policy_cls": {"py/type": "imitation.policies.base.FeedForward32Policy"},
-                      "policy_kwargs": {"features_extractor_class": {"py/type": "NormalizeFeaturesExtractor"}}}
-    assert (ib.settings_from_tuned(blob)["net_arch"], ib.settings_from_tuned(blob)["activation"]) == ([32, 32], "Tanh")
+                      "policy_kwargs": {
+                          "features_extractor_class": {"py/type": "NormalizeFeaturesExtractor"}}}
+    assert (ib.settings_from_tuned(blob)["net_arch"],
+            ib.settings_from_tuned(blob)["activation"]) == ([32, 32], "Tanh")
     blob["policy"]["policy_cls"] = {"py/type": "imitation.policies.base.SAC1024Policy"}
     with pytest.raises(ib.UsageError, match="not one this script builds"):
         ib.settings_from_tuned(blob)
@@ -469,7 +519,8 @@ def test_eval_points_are_whole_rounds_ending_at_or_past_the_budget():
 def test_imitation_script_resume_truncates_and_usage_errors(tmp_path, capsys):
     d = tmp_path / "run"
     d.mkdir()
-    ib.write_rows(d / "eval.csv", [{"step": s, "return_mean": 1, "return_std": 0, "best_return": 1, "sps": 1,
+    ib.write_rows(d / "eval.csv",
+                  [{"step": s, "return_mean": 1, "return_std": 0, "best_return": 1, "sps": 1,
                                     "wall_s": 1} for s in (100, 200, 300)])
     ib.keep_rows_until(d / "eval.csv", 200)
     assert [r["step"] for r in ib.read_rows(d / "eval.csv")] == ["100", "200"]
@@ -477,7 +528,8 @@ def test_imitation_script_resume_truncates_and_usage_errors(tmp_path, capsys):
     assert ib.main(["--algo", "gail", "--run-dir", str(d), "--resume"]) == 2  # no checkpoint
     assert ib.main(["--algo", "bc", "--run-dir", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert len(err) == 3 and "already holds a run" in err[0] and "checkpoint.pt does not exist" in err[1]
+    assert (len(err) == 3 and "already holds a run" in err[0]
+            and "checkpoint.pt does not exist" in err[1])
     assert not (tmp_path / "x").exists()
 
 
@@ -486,7 +538,8 @@ TRAJ = """import sys; sys.path.insert(0, sys.argv[1])
 import numpy as np, mujoco_demos as md
 out = []
 for env_id in md.SUPPORTED_ENVS:
-    env = md.make_env(env_id, 0.5); obs, _ = env.reset(seed=3); rng = np.random.default_rng(0); out.append(obs)
+    env = md.make_env(env_id, 0.5); obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(0); out.append(obs)
     for _ in range(100):
         obs, r, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
         out.append(np.append(obs, r))
@@ -496,25 +549,32 @@ np.save(sys.argv[2], np.concatenate(out))
 """
 
 
-@pytest.mark.skipif(not IMITATION_PY.is_file(), reason="the imitation venv (.venv-imitation) is not installed")
+@pytest.mark.skipif(not IMITATION_PY.is_file(),
+                    reason="the imitation venv (.venv-imitation) is not installed")
 def test_noise_wrapper_gives_the_same_transitions_under_gymnasium_029(tmp_path):
     script = tmp_path / "traj.py"
     script.write_text(TRAJ)
     for py, name in ((sys.executable, "main"), (str(IMITATION_PY), "imitation")):
         subprocess.run([py, str(script), str(ROOT), str(tmp_path / name)], check=True, timeout=300)
-    np.testing.assert_array_equal(np.load(tmp_path / "main.npy"), np.load(tmp_path / "imitation.npy"))
+    np.testing.assert_array_equal(np.load(tmp_path / "main.npy"),
+                                  np.load(tmp_path / "imitation.npy"))
 
 
-@pytest.mark.skipif(not IMITATION_PY.is_file(), reason="the imitation venv (.venv-imitation) is not installed")
+@pytest.mark.skipif(not IMITATION_PY.is_file(),
+                    reason="the imitation venv (.venv-imitation) is not installed")
 def test_imitation_run_resumes_from_one_checkpoint_file_and_survives_a_damaged_one(tmp_path):
     run = tmp_path / "run"
-    base = [str(IMITATION_PY), str(ROOT / "scripts" / "imitation_baselines.py"), "--algo", "gail", "--env-id",
-            "InvertedPendulum-v4", "--eval-every", "1024", "--rl-batch-size", "1024", "--eval-episodes", "1",
-            "--run-dir", str(run)]
-    subprocess.run(base + ["--total-timesteps", "2048"], check=True, timeout=600, capture_output=True)
-    assert not (run / "ppo.zip").exists()  # the policy lives inside checkpoint.pt, saved with the reward net
-    (run / "checkpoint.pt").write_bytes(b"garbled")  # a kill mid-write: the previous checkpoint (step 1024) loads
-    r = subprocess.run(base + ["--total-timesteps", "3072", "--resume"], timeout=600, capture_output=True, text=True)
+    base = [str(IMITATION_PY), str(ROOT / "scripts" / "imitation_baselines.py"), "--algo", "gail",
+            "--env-id", "InvertedPendulum-v4", "--eval-every", "1024", "--rl-batch-size", "1024",
+            "--eval-episodes", "1", "--run-dir", str(run)]
+    subprocess.run(base + ["--total-timesteps", "2048"], check=True, timeout=600,
+                   capture_output=True)
+    # the policy lives inside checkpoint.pt, saved with the reward net
+    assert not (run / "ppo.zip").exists()
+    # a kill mid-write: the previous checkpoint (step 1024) loads
+    (run / "checkpoint.pt").write_bytes(b"garbled")
+    r = subprocess.run(base + ["--total-timesteps", "3072", "--resume"], timeout=600,
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "resumed" in r.stdout and "at step 1024" in r.stdout and "does not match" in r.stderr
     assert [row["step"] for row in ib.read_rows(run / "eval.csv")] == ["1024", "2048", "3072"]

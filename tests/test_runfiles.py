@@ -118,12 +118,15 @@ def test_check_resume_args():
     assert changed == [] and "--total-timesteps 100 -> 500" in note
     assert rf.check_resume_args(stored, {**stored, "total_timesteps": 50})[0] == ["total_timesteps"]
     # a field the record lacks is compared with its default
-    assert rf.check_resume_args(stored, {**stored, "compile": False}, defaults={"compile": False}) == ([], None)
-    assert rf.check_resume_args(stored, {**stored, "compile": True}, defaults={"compile": False})[0] == ["compile"]
+    assert rf.check_resume_args(stored, {**stored, "compile": False},
+                                defaults={"compile": False}) == ([], None)
+    assert rf.check_resume_args(stored, {**stored, "compile": True},
+                                defaults={"compile": False})[0] == ["compile"]
 
 
 def test_every_command_line_reports_a_parse_error_in_one_line(tmp_path):
-    """tyro's boxed parse errors become one line on stderr and exit code 2, on every command line."""
+    """tyro's boxed parse errors become one line on stderr and exit code 2, on every command
+    line."""
     import subprocess
     import sys
 
@@ -131,11 +134,14 @@ def test_every_command_line_reports_a_parse_error_in_one_line(tmp_path):
     cases = [["meirl_mujoco.py", "--seed", "abc"], ["variants/mujoco_variants.py", "--tau", "x"],
              ["meirl_atari.py", "--game", "Pong"],
              ["sac_expert.py", "--gamma", "x"], ["atari_expert.py", "--game", "Pong"],
-             ["mujoco_demos.py", "collect", "--num-trajs", "x"], ["-m", "tabular.verify", "--seed", "q"],
+             ["mujoco_demos.py", "collect", "--num-trajs", "x"],
+             ["-m", "tabular.verify", "--seed", "q"],
              ["-m", "tabular.experiments", "--no-such-flag"]]
     for argv in cases:
-        r = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=root, timeout=120)
-        err = [ln for ln in r.stderr.splitlines() if ln.strip() and "Warning" not in ln and "warn(" not in ln]
+        r = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=root,
+                           timeout=120)
+        err = [ln for ln in r.stderr.splitlines() if ln.strip() and "Warning" not in ln
+               and "warn(" not in ln]
         assert r.returncode == 2, (argv, r.stderr)
         assert len(err) == 1 and err[0].startswith("error: "), (argv, r.stderr)
 

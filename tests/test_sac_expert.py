@@ -1,4 +1,5 @@
-"""sac_expert.py: golden numbers, exact resume (also after SIGKILL), resume checks, shipping rule, arguments."""
+"""sac_expert.py: golden numbers, exact resume (also after SIGKILL), resume checks, shipping rule,
+arguments."""
 
 import csv
 import dataclasses
@@ -28,9 +29,11 @@ NETS = ("actor", "qf1", "qf2", "qf1_t", "qf2_t")
 
 
 def golden_args(run_dir, **kw):
-    """Hopper-v4, 400 steps, learning from step 150: warm-up, critic, actor and alpha paths all run."""
-    base = dict(env_id="Hopper-v4", total_timesteps=400, learning_starts=150, batch_size=32, hidden=32,
-                eval_every=200, eval_episodes=1, checkpoint_every=200, run_dir=str(run_dir))
+    """Hopper-v4, 400 steps, learning from step 150: warm-up, critic, actor and alpha paths all
+    run."""
+    base = dict(env_id="Hopper-v4", total_timesteps=400, learning_starts=150, batch_size=32,
+                hidden=32, eval_every=200, eval_episodes=1, checkpoint_every=200,
+                run_dir=str(run_dir))
     return sac_expert.Args(**{**base, **kw})
 
 
@@ -41,8 +44,8 @@ def progress(run_dir) -> list[list[str]]:
 
 
 def summary(run_dir) -> dict:
-    """The golden record: every network tensor's fingerprint and the progress rows, compared to float
-    rounding by test_meirl_mujoco_golden.mismatches (whose docstring says why CPUs differ)."""
+    """The golden record: every network tensor's fingerprint and the progress rows, compared to
+    float rounding by test_meirl_mujoco_golden.mismatches (whose docstring says why CPUs differ)."""
     ck = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)
     header, *rows = progress(run_dir)
     return {"networks": fingerprint({k: ck[k] for k in NETS + ("log_alpha",)}),
@@ -90,8 +93,8 @@ def test_eager_update_reproduces_the_golden_run(uninterrupted):
 
 
 def test_compiled_update_agrees_with_the_golden_run(tmp_path, capsys):
-    """--compile runs the whole update as one compiled graph (adam_step for the optimiser): the same numbers
-    as the eager golden run to float tolerance, with no fallback to eager."""
+    """--compile runs the whole update as one compiled graph (adam_step for the optimiser): the same
+    numbers as the eager golden run to float tolerance, with no fallback to eager."""
     sac_expert.main(golden_args(tmp_path / "run", compile=True))
     assert "torch.compile failed" not in capsys.readouterr().err
     assert mismatches(summary(tmp_path / "run"), json.loads(GOLDEN.read_text())) == []
@@ -139,22 +142,27 @@ sac_expert.main(tyro.cli(sac_expert.Args))
 def cli(run, *extra):
     a = golden_args(run)
     return ["--env-id", a.env_id, "--total-timesteps", str(a.total_timesteps), "--learning-starts",
-            str(a.learning_starts), "--batch-size", str(a.batch_size), "--hidden", str(a.hidden), "--eval-every",
-            str(a.eval_every), "--eval-episodes", "1", "--checkpoint-every", "50", "--run-dir", str(run), *extra]
+            str(a.learning_starts), "--batch-size", str(a.batch_size), "--hidden", str(a.hidden),
+            "--eval-every", str(a.eval_every), "--eval-episodes", "1", "--checkpoint-every", "50",
+            "--run-dir", str(run), *extra]
 
 
 def test_sigkill_then_resume_equals_uninterrupted(uninterrupted, tmp_path):
-    """One run killed inside a checkpoint write, one at a random instant; both resumed to the end."""
+    """One run killed inside a checkpoint write, one at a random instant; both resumed to the
+    end."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     inside = tmp_path / "inside"
-    code = KILL_IN_SAVE.format(root=str(ROOT), n=9)  # 9th rename: inside the 4th checkpoint write (step 200)
-    p = subprocess.run([sys.executable, "-c", code, *cli(inside)], env=env, capture_output=True, text=True)
+    # 9th rename: inside the 4th checkpoint write (step 200)
+    code = KILL_IN_SAVE.format(root=str(ROOT), n=9)
+    p = subprocess.run([sys.executable, "-c", code, *cli(inside)], env=env, capture_output=True,
+                       text=True)
     assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
     randomly = tmp_path / "random"
     proc = subprocess.Popen([sys.executable, "sac_expert.py", *cli(randomly)], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 600  # a loaded machine can take long to import torch and reach step 50
-    while not (randomly / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+    while not (randomly
+               / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     time.sleep(random.Random(os.getpid()).uniform(0.0, 0.5))
     proc.send_signal(signal.SIGKILL)
@@ -170,11 +178,13 @@ def test_resume_refuses_changes_that_alter_the_run(tmp_path, capsys):
     sac_expert.main(golden_args(run, total_timesteps=160))
     record = (run / "args.json").read_text()
     with pytest.raises(rf.UsageError, match=r"--batch-size, --hidden, --noise-std"):
-        sac_expert.main(golden_args(run, total_timesteps=170, resume=True, hidden=64, noise_std=0.3, batch_size=8))
+        sac_expert.main(golden_args(run, total_timesteps=170, resume=True, hidden=64, noise_std=0.3,
+                                    batch_size=8))
     with pytest.raises(rf.UsageError, match="--total-timesteps"):
         sac_expert.main(golden_args(run, total_timesteps=150, resume=True))
     capsys.readouterr()
-    sac_expert.main(golden_args(run, total_timesteps=170, resume=True, threads=1, checkpoint_every=5))
+    sac_expert.main(
+        golden_args(run, total_timesteps=170, resume=True, threads=1, checkpoint_every=5))
     assert "--total-timesteps 160 -> 170" in capsys.readouterr().out
     assert (run / "args.json").read_text() == record  # the original record is kept
 
@@ -186,7 +196,8 @@ def test_corrupt_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     raw[len(raw) // 2: len(raw) // 2 + 4096] = bytes(4096)  # a 4 KB bit-flip
     (run / "checkpoint.pt").write_bytes(bytes(raw))
     capsys.readouterr()
-    sac_expert.main(golden_args(run, total_timesteps=200, checkpoint_every=100, eval_every=100, resume=True))
+    sac_expert.main(
+        golden_args(run, total_timesteps=200, checkpoint_every=100, eval_every=100, resume=True))
     out = capsys.readouterr()
     assert "previous checkpoint" in out.err and out.err.count("\n") == 1
     assert "resumed" in out.out and "at step 200" in out.out
@@ -196,7 +207,8 @@ def test_corrupt_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
 def test_warm_pt_holds_the_checkpoints_networks_without_the_buffer(tmp_path):
     run = tmp_path / "a"
     sac_expert.main(golden_args(run, total_timesteps=200))
-    warm, ck = rf.load_checkpoint(run / "warm.pt"), torch.load(run / "checkpoint.pt", weights_only=False)
+    warm, ck = rf.load_checkpoint(run / "warm.pt"), torch.load(run / "checkpoint.pt",
+                                                               weights_only=False)
     assert "buffer" not in warm and warm["step"] == ck["step"] == 200
     assert (run / "warm.pt").stat().st_size < (run / "checkpoint.pt").stat().st_size
     for k in NETS + ("log_alpha",):
@@ -209,9 +221,11 @@ def test_warm_start_refills_the_buffer_before_it_updates_again(tmp_path):
     src = tmp_path / "a"
     sac_expert.main(golden_args(src, total_timesteps=200))
     before = torch.load(src / "checkpoint.pt", weights_only=False)
-    # 100 refill steps without an update: the networks arrive unchanged, the buffer holds only new steps
+    # 100 refill steps without an update: the networks arrive unchanged, the buffer holds only new
+    # steps
     refill = tmp_path / "b"
-    sac_expert.main(golden_args(refill, total_timesteps=300, learning_starts=100, warm_start=str(src / "warm.pt")))
+    sac_expert.main(golden_args(refill, total_timesteps=300, learning_starts=100,
+                                warm_start=str(src / "warm.pt")))
     ck = torch.load(refill / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 300 and len(ck["buffer"]["obs"]) == 100 and ck["update_from"] == 300
     for k in NETS:
@@ -220,21 +234,23 @@ def test_warm_start_refills_the_buffer_before_it_updates_again(tmp_path):
     assert ck["episodes"] > before["episodes"]
     # past the refill it learns again; the chain of commands names the source run first
     cont = tmp_path / "c"
-    sac_expert.main(golden_args(cont, total_timesteps=400, learning_starts=100, warm_start=str(src / "warm.pt")))
+    sac_expert.main(golden_args(cont, total_timesteps=400, learning_starts=100,
+                                warm_start=str(src / "warm.pt")))
     ck = torch.load(cont / "checkpoint.pt", weights_only=False)
     assert not torch.equal(ck["actor"]["mean.weight"], before["actor"]["mean.weight"])
     assert len(ck["commands"]) == 2 and f"--run-dir {src}" in ck["commands"][0]
     assert "--warm-start" in ck["commands"][1]
     rows = progress(cont)
-    assert rows[0][0] == "step" and all(int(r[0]) > 200 for r in rows[1:]) and ["400", "eval"] == rows[-1][:2]
+    assert rows[0][0] == "step" and all(int(r[0]) > 200
+                                        for r in rows[1:]) and ["400", "eval"] == rows[-1][:2]
     assert (cont / "best_actor.pt").exists()  # the source's best, kept for --ship's comparison
     warm = rf.load_checkpoint(cont / "warm.pt")
     assert warm["commands"] == ck["commands"]  # a second warm start continues the chain
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"hidden": 64}, "--hidden"), ({"total_timesteps": 200}, "not beyond"), ({"resume": True}, "pass one"),
-    ({"warm_start": "nowhere/warm.pt"}, "not a file"),
+    ({"hidden": 64}, "--hidden"), ({"total_timesteps": 200}, "not beyond"),
+    ({"resume": True}, "pass one"), ({"warm_start": "nowhere/warm.pt"}, "not a file"),
 ])
 def test_warm_start_refuses_what_would_not_continue_the_run(tmp_path, change, message):
     src = tmp_path / "a"
@@ -248,7 +264,8 @@ def test_warm_start_refuses_what_would_not_continue_the_run(tmp_path, change, me
 # ---- shipping ----------------------------------------------------------------------------------
 @pytest.fixture
 def expert_copy(tmp_path, monkeypatch):
-    """A private copy of the shipped InvertedPendulum experts; the real experts/ is never touched."""
+    """A private copy of the shipped InvertedPendulum experts; the real experts/ is never
+    touched."""
     d = tmp_path / "experts"
     d.mkdir()
     for name in ("InvertedPendulum-v4__std0.5.pt", "manifest.json"):
@@ -259,8 +276,9 @@ def expert_copy(tmp_path, monkeypatch):
 
 
 def pendulum_args(run_dir, **kw):
-    base = dict(env_id="InvertedPendulum-v4", total_timesteps=120, learning_starts=100, batch_size=16, hidden=16,
-                eval_every=60, eval_episodes=1, final_eval_episodes=2, checkpoint_every=60, run_dir=str(run_dir))
+    base = dict(env_id="InvertedPendulum-v4", total_timesteps=120, learning_starts=100,
+                batch_size=16, hidden=16, eval_every=60, eval_episodes=1, final_eval_episodes=2,
+                checkpoint_every=60, run_dir=str(run_dir))
     return sac_expert.Args(**{**base, **kw})
 
 
@@ -300,7 +318,8 @@ def test_ship_after_a_warm_start_records_the_whole_chain(expert_copy, tmp_path):
         weak.mean.bias.fill_(10.0)
     md.save_actor(weak, expert_copy / name, {})
     sac_expert.main(pendulum_args(tmp_path / "a"))
-    sac_expert.main(pendulum_args(tmp_path / "b", total_timesteps=180, learning_starts=20, ship=True,
+    sac_expert.main(
+        pendulum_args(tmp_path / "b", total_timesteps=180, learning_starts=20, ship=True,
                                   warm_start=str(tmp_path / "a" / "warm.pt")))
     first, second = md.read_manifest()[name]["train_command"].split(" && ")
     assert "--total-timesteps 120" in first and f"--run-dir {tmp_path / 'a'}" in first
@@ -310,10 +329,11 @@ def test_ship_after_a_warm_start_records_the_whole_chain(expert_copy, tmp_path):
 # ---- arguments ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("change, message", [
     ({"gamma": float("nan")}, "--gamma"), ({"gamma": 1.5}, "--gamma"), ({"tau": 0.0}, "--tau"),
-    ({"q_lr": -1.0}, "--q-lr"), ({"policy_lr": float("inf")}, "--policy-lr"), ({"alpha": -0.1}, "--alpha"),
-    ({"seed": -1}, "--seed"), ({"threads": -1}, "--threads"), ({"threads": 10_000}, "CPU cores"),
-    ({"learning_starts": -5}, "--learning-starts"), ({"noise_std": float("nan")}, "--noise-std"),
-    ({"buffer_size": 10**12}, "GiB"), ({"hidden": 10**6}, "GiB"),
+    ({"q_lr": -1.0}, "--q-lr"), ({"policy_lr": float("inf")}, "--policy-lr"),
+    ({"alpha": -0.1}, "--alpha"), ({"seed": -1}, "--seed"), ({"threads": -1}, "--threads"),
+    ({"threads": 10_000}, "CPU cores"), ({"learning_starts": -5}, "--learning-starts"),
+    ({"noise_std": float("nan")}, "--noise-std"), ({"buffer_size": 10**12}, "GiB"),
+    ({"hidden": 10**6}, "GiB"),
 ])
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, message):
     with pytest.raises(rf.UsageError, match=message):
@@ -331,7 +351,8 @@ def test_output_dir_that_is_a_file_is_refused(tmp_path):
 
 
 def test_cli_error_is_one_line_exit_2(tmp_path):
-    p = subprocess.run([sys.executable, "sac_expert.py", "--gamma", "nan", "--run-dir", str(tmp_path / "r")],
+    p = subprocess.run(
+        [sys.executable, "sac_expert.py", "--gamma", "nan", "--run-dir", str(tmp_path / "r")],
                        cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2 and p.stderr.startswith("error: --gamma") and p.stderr.count("\n") == 1
 

@@ -21,7 +21,8 @@ OUTSIDE = [
     ("parent of the repository root", re.compile(r"\bROOT\s*\.\s*parents?\b")),
     ("relative path out of the repository", re.compile(r"""["'`(\s]\.\./""")),
     ("os.pardir", re.compile(r"\bos\.pardir\b")),
-    ("absolute path of a developer machine", re.compile(r"""(?<![\w.])/(?:work|home|root|Users|mnt)/""")),
+    ("absolute path of a developer machine",
+     re.compile(r"""(?<![\w.])/(?:work|home|root|Users|mnt)/""")),
     ("the project's shared folder", re.compile(r"""["'/]shared["']\s*/|\bshared/paper\b""")),
     ("a notes file that is not in the repository", re.compile(r"\bNOTES\.md\b")),
 ]
@@ -29,13 +30,16 @@ DOC_LINK = re.compile(r"\bdocs/[\w./-]+?\.md\b")
 
 
 def tracked_files() -> list[Path]:
-    """The tracked files (what a clone has); a copy without git falls back to every file but the venv and runs."""
+    """The tracked files (what a clone has); a copy without git falls back to every file but the
+    venv and runs."""
     try:
-        out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout
         return [ROOT / p for p in out.splitlines()]
     except (OSError, subprocess.CalledProcessError):
         skip = {".venv", "runs", "demos", ".git"}
-        return [p for p in ROOT.rglob("*") if p.is_file() and not skip & set(p.relative_to(ROOT).parts)]
+        return [p for p in ROOT.rglob("*") if p.is_file()
+                and not skip & set(p.relative_to(ROOT).parts)]
 
 
 def code_files() -> list[Path]:
@@ -48,25 +52,29 @@ def source_text(path: Path) -> str:
     """A file's code; a notebook's cell sources joined (its outputs are results, not code)."""
     if path.suffix == ".ipynb":
         cells = json.loads(path.read_text())["cells"]
-        return "\n".join("".join(c["source"]) if isinstance(c["source"], list) else c["source"] for c in cells)
+        return "\n".join("".join(c["source"]) if isinstance(c["source"], list) else c["source"]
+                         for c in cells)
     return path.read_text()
 
 
 def outside_reads(text: str) -> list[str]:
-    """'line N: what' for each line of text that reaches outside the repository or cites a missing doc."""
+    """'line N: what' for each line of text that reaches outside the repository or cites a missing
+    doc."""
     found = []
     for n, line in enumerate(text.splitlines(), 1):
-        found += [f"line {n}: {name}: {line.strip()[:100]}" for name, pat in OUTSIDE if pat.search(line)]
-        found += [f"line {n}: cites {m} that is not in the repository" for m in DOC_LINK.findall(line)
+        found += [f"line {n}: {name}: {line.strip()[:100]}" for name, pat in OUTSIDE
+                  if pat.search(line)]
+        found += [f"line {n}: cites {m} that is not in the repository"
+                  for m in DOC_LINK.findall(line)
                   if not (ROOT / m).is_file()]
     return found
 
 
 def test_the_scan_covers_the_code_scripts_and_notebooks():
     names = {p.relative_to(ROOT).as_posix() for p in code_files()}
-    assert {"meirl_mujoco.py", "meirl_atari.py", "scripts/bench_learning.py", "notebooks/walkthrough.ipynb",
-            "scripts/train_experts.sh", ".ci/run", "variants/mujoco_variants.py",
-            "mujoco_nets.py"} <= names
+    assert {"meirl_mujoco.py", "meirl_atari.py", "scripts/bench_learning.py",
+            "notebooks/walkthrough.ipynb", "scripts/train_experts.sh", ".ci/run",
+            "variants/mujoco_variants.py", "mujoco_nets.py"} <= names
 
 
 @pytest.mark.parametrize("path", code_files(), ids=lambda p: p.relative_to(ROOT).as_posix())

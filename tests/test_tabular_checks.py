@@ -158,7 +158,8 @@ def test_assumption1_eps_is_blind_to_off_support_error(feasible):
     by = _by_check(checks.theorem23_records(feasible))
     off = [r for r in by["thm2/eps_assumption1"] if r.extra["family"] == "off_support"]
     assert off and all(r.eps_T == 0.0 and r.measured > 0 and r.verdict == "VIOLATED" for r in off)
-    gap = [r for r in by["thm3/practical_gap_eps_assumption1"] if r.extra["family"] == "off_support"]
+    gap = [r for r in by["thm3/practical_gap_eps_assumption1"]
+           if r.extra["family"] == "off_support"]
     assert all(r.verdict == "VIOLATED" for r in gap)
 
 
@@ -175,7 +176,8 @@ def test_theorem2_detects_wrong_sign():
     assert all(r.verdict == "VIOLATED" for r in by["thm2/expert_feasible_in_model"])
     assert all(r.verdict == "VIOLATED" for r in by["thm2/eps_worst"])
     honest = _by_check(checks.theorem23_records(SMALL_ERROR))
-    assert all(r.verdict == "holds" for r in honest["thm2/eps_worst"] + honest["thm3/stated_eps_worst"])
+    assert all(r.verdict == "holds"
+               for r in honest["thm2/eps_worst"] + honest["thm3/stated_eps_worst"])
 
 
 def test_theorem3_detects_non_optimal_model_policy():

@@ -30,12 +30,14 @@ from tabular.solvers import soft_value_iteration
 
 
 def small_mdp(seed=0, deterministic=False):
-    return random_mdp(8, 3, gamma=0.9, concentration=0.5, seed=seed, deterministic=deterministic, reward_scale=2.0)
+    return random_mdp(8, 3, gamma=0.9, concentration=0.5, seed=seed, deterministic=deterministic,
+                      reward_scale=2.0)
 
 
 def expert_data(mdp, n_trajs, horizon=20, seed=1):
     sol = soft_value_iteration(mdp.P, mdp.R, mdp.gamma)
-    return sol, sample_trajectories(mdp.P, sol.pi, mdp.rho0, n_trajs, horizon, np.random.default_rng(seed))
+    return sol, sample_trajectories(mdp.P, sol.pi, mdp.rho0, n_trajs, horizon,
+                                    np.random.default_rng(seed))
 
 
 def deterministic_grid():
@@ -64,7 +66,8 @@ def test_sampled_trajectories_are_nested_and_follow_the_policy():
 
 
 def test_T_hat_is_the_count_estimate_and_uniform_where_unseen():
-    trans = Transitions(s=np.array([0, 0, 0, 1]), a=np.array([1, 1, 1, 0]), s_next=np.array([2, 2, 1, 0]))
+    trans = Transitions(s=np.array([0, 0, 0, 1]), a=np.array([1, 1, 1, 0]),
+                        s_next=np.array([2, 2, 1, 0]))
     T_hat = estimate_T_hat(transition_counts(trans, 3, 2))
     np.testing.assert_allclose(T_hat[0, 1], [0.0, 1 / 3, 2 / 3])
     np.testing.assert_allclose(T_hat[1, 0], [1.0, 0.0, 0.0])
@@ -82,17 +85,20 @@ def test_T_hat_error_shrinks_with_data():
     assert tv[0] > tv[1] > tv[2] and tv[2] < 0.15
 
 
-# ----------------------------------------------------------------------------- reward forms and loss
+# ----------------------------------------------------------------------------- reward forms and
+# loss
 
 
 def test_transition_aware_shaping_keeps_the_soft_advantage_with_the_true_model_only():
     mdp = small_mdp()
     phi = np.random.default_rng(0).normal(size=mdp.n_states) * 3
     A = soft_value_iteration(mdp.P, mdp.R, mdp.gamma).A
-    A_true_T = soft_value_iteration(mdp.P, transition_aware_shaping(mdp.R, phi, mdp.P, mdp.gamma), mdp.gamma).A
+    A_true_T = soft_value_iteration(mdp.P, transition_aware_shaping(mdp.R, phi, mdp.P, mdp.gamma),
+                                    mdp.gamma).A
     assert np.max(np.abs(A - A_true_T)) < 1e-8  # Theorem 1
     wrong_T = small_mdp(seed=5).P  # planted: shaping computed with a wrong model
-    A_wrong_T = soft_value_iteration(mdp.P, transition_aware_shaping(mdp.R, phi, wrong_T, mdp.gamma), mdp.gamma).A
+    A_wrong_T = soft_value_iteration(
+        mdp.P, transition_aware_shaping(mdp.R, phi, wrong_T, mdp.gamma), mdp.gamma).A
     assert np.max(np.abs(A - A_wrong_T)) > 0.1
 
 
@@ -125,7 +131,8 @@ def loss_setup(form, seed=0):
     pi = rng.dirichlet(np.ones(A), size=S)
     gen = sample_trajectories(mdp.P, pi, mdp.rho0, 5, 20, rng)
     T_hat = estimate_T_hat(transition_counts(expert, S, A) + transition_counts(gen, S, A))
-    args = (T_hat, mdp.gamma, empirical_weights(expert, form, S, A), empirical_weights(gen, form, S, A), np.log(pi))
+    args = (T_hat, mdp.gamma, empirical_weights(expert, form, S, A),
+            empirical_weights(gen, form, S, A), np.log(pi))
     return params, args
 
 
@@ -239,7 +246,8 @@ def test_recovery_check_fails_when_demos_come_from_a_non_expert():
 def test_a_run_is_reproducible_for_a_seed_and_changes_with_it():
     mdp = small_mdp()
     sol, expert = expert_data(mdp, 3)
-    runs = [run_irl(mdp, expert, IRLConfig(form="sampled_shaping", seed=s, n_iterations=15)) for s in (4, 4, 5)]
+    runs = [run_irl(mdp, expert, IRLConfig(form="sampled_shaping", seed=s, n_iterations=15))
+            for s in (4, 4, 5)]
     assert np.array_equal(runs[0].pi, runs[1].pi) and runs[0].loss_history == runs[1].loss_history
     assert not np.array_equal(runs[0].pi, runs[2].pi)
     metrics = evaluate(mdp, runs[0], "sampled_shaping", sol.pi, sol.A)
@@ -272,7 +280,8 @@ def read_rows(path):
         return list(csv.DictReader(fh))
 
 
-def test_quick_experiment_writes_outputs_is_deterministic_and_refuses_to_overwrite(tmp_path, capsys):
+def test_quick_experiment_writes_outputs_is_deterministic_and_refuses_to_overwrite(tmp_path,
+                                                                                   capsys):
     out = tmp_path / "quick"
     args = experiments.Args(out_dir=str(out), quick=True, workers=1)
     assert experiments.main(args) == 0
@@ -290,7 +299,8 @@ def test_quick_experiment_writes_outputs_is_deterministic_and_refuses_to_overwri
     assert (out / "results.csv").read_bytes() == before
     # the same seed again (elsewhere) reproduces every number
     again = tmp_path / "again"
-    assert experiments.main(experiments.Args(out_dir=str(again), quick=True, workers=1, plots=False)) == 0
+    assert experiments.main(
+        experiments.Args(out_dir=str(again), quick=True, workers=1, plots=False)) == 0
     assert (again / "results.csv").read_bytes() == before
 
 
@@ -303,17 +313,20 @@ def test_experiment_rejects_bad_arguments_without_writing(tmp_path, capsys):
 
 
 def test_quick_keeps_explicitly_given_flags():
-    assert experiments.explicit_fields(["--quick", "--n-seeds", "4", "--horizon=7", "--no-plots"]) == {
+    assert experiments.explicit_fields(
+        ["--quick", "--n-seeds", "4", "--horizon=7", "--no-plots"]) == {
         "quick", "n_seeds", "horizon", "plots"}
-    args = experiments.apply_quick(experiments.Args(quick=True, n_seeds=4, horizon=7), {"n_seeds", "horizon"})
+    args = experiments.apply_quick(experiments.Args(quick=True, n_seeds=4, horizon=7),
+                                   {"n_seeds", "horizon"})
     assert args.n_seeds == 4 and args.horizon == 7
-    assert args.n_iterations == experiments.QUICK["n_iterations"] and args.n_states == experiments.QUICK["n_states"]
+    assert (args.n_iterations == experiments.QUICK["n_iterations"]
+            and args.n_states == experiments.QUICK["n_states"])
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"seed": -2}, "--seed"), ({"lr": float("nan")}, "--lr"), ({"reward_scale": float("inf")}, "--reward-scale"),
-    ({"workers": 10_000}, "CPU cores"), ({"n_states": 10**6}, "GiB"),
-    ({"random_concentrations": (float("nan"),)}, "concentrations"),
+    ({"seed": -2}, "--seed"), ({"lr": float("nan")}, "--lr"),
+    ({"reward_scale": float("inf")}, "--reward-scale"), ({"workers": 10_000}, "CPU cores"),
+    ({"n_states": 10**6}, "GiB"), ({"random_concentrations": (float("nan"),)}, "concentrations"),
 ])
 def test_experiment_refuses_bad_numbers_in_one_line(tmp_path, capsys, change, message):
     out = tmp_path / "bad"

@@ -1,4 +1,5 @@
-"""Exact solvers of `tabular/`: closed forms, brute-force enumeration, reference loops, bad input."""
+"""Exact solvers of `tabular/`: closed forms, brute-force enumeration, reference loops, bad
+input."""
 
 import itertools
 
@@ -119,7 +120,8 @@ def test_default_solver_matches_reference_loop():
     assert fast.iterations < 20 < slow.iterations
     # residual 1e-10 bounds the error by 1e-10 * gamma / (1 - gamma)
     np.testing.assert_allclose(fast.Q, slow.Q, atol=3e-9)
-    np.testing.assert_allclose(fast.V, soft_policy_evaluation(m.P, m.R, fast.pi, m.gamma), atol=3e-9)
+    np.testing.assert_allclose(fast.V, soft_policy_evaluation(m.P, m.R, fast.pi, m.gamma),
+                               atol=3e-9)
 
 
 def test_unreachable_tol_stops_at_round_off():
@@ -232,7 +234,8 @@ def test_other_bad_inputs():
     with pytest.raises(ValueError, match="method"):
         soft_value_iteration(TWO_STATE_P, np.zeros((2, 2)), 0.9, method="newton")
     with pytest.raises(ValueError, match="gamma"):
-        TabularMDP(P=TWO_STATE_P, R=np.zeros((2, 2)), gamma=1.0, rho0=np.array([0.5, 0.5])).validate()
+        TabularMDP(P=TWO_STATE_P, R=np.zeros((2, 2)), gamma=1.0,
+                   rho0=np.array([0.5, 0.5])).validate()
     with pytest.raises(ValueError, match="branching"):
         random_mdp(4, 2, branching=5)
     with pytest.raises(ValueError, match="slip"):

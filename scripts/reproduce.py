@@ -64,8 +64,8 @@ ATARI_METHODS = {"Ours": "meirl", "CNN-AIRL": "cnn-airl"}
 # results/mujoco/paper_budget/runs (ME-IRL 43-46 on both pendulums, DAC 120-160) and
 # results/mujoco/reduced_budget/runs/Hopper-v4 (44 and 127); mbirl_sac,
 # studies/mujoco/components/*no-rollouts.csv vs *ME-IRL.csv at 20k (6% faster than ME-IRL); GAIL and
-# AIRL, docs/reproduce.md ("Cost"); Atari (agent steps), results/atari/throughput.csv, small preset,
-# 18k steps.
+# AIRL, docs/reproduce.md ("Cost"); Atari (agent steps),
+# studies/atari/first_experts_20k/throughput.csv, small preset, 18k steps.
 STEPS_PER_CPU_S = {("mujoco", "Ours"): 44.0, ("mujoco", "mbirl_sac"): 47.0,
                    ("mujoco", "DAC"): 130.0, ("imitation", "GAIL"): 1250.0,
                    ("imitation", "AIRL"): 1100.0, ("atari", "Ours"): 28.6,

@@ -113,7 +113,7 @@ def test_learning_tables_rebuild_from_the_committed_logs(tmp_path):
 def test_atari_seed_table_rebuilds_from_the_committed_logs(tmp_path, capsys):
     import atari_results
 
-    study = ROOT / "results" / "atari" / "spaceinvaders_100k"
+    study = ROOT / "studies" / "atari" / "spaceinvaders_100k"
     entries = [f"{m}={study}/SpaceInvaders_{f}_small_100k_seed{s}_eval.csv"
                for m, f in (("ME-IRL", "meirl"), ("CNN-AIRL", "cnn-airl")) for s in (1, 2, 3)]
     atari_results.main(atari_results.Args(seed_table=entries, out_dir=str(tmp_path)))
@@ -125,7 +125,7 @@ def test_atari_seed_table_rebuilds_from_the_committed_logs(tmp_path, capsys):
 def test_atari_entropy_target_table_rebuilds_from_the_committed_logs(tmp_path):
     import atari_results
 
-    atari = ROOT / "results" / "atari"
+    atari = ROOT / "studies" / "atari"
     study = atari / "spaceinvaders_100k_entropy"
     entries = []
     for name, flag in (("ME-IRL", "meirl"), ("CNN-AIRL", "cnn-airl")):
@@ -148,7 +148,7 @@ def test_atari_entropy_target_table_rebuilds_from_the_committed_logs(tmp_path):
 def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys):
     import atari_results
 
-    study = ROOT / "results" / "atari" / "spaceinvaders_100k_entropy"
+    study = ROOT / "studies" / "atari" / "spaceinvaders_100k_entropy"
     entries = [
         f"{flag}-seed{s}={study}/SpaceInvaders_{flag}_cnn16_ent043_small_100k_seed{s}_eval.csv"
                for flag in ("meirl", "cnn-airl") for s in (1, 2, 3)]
@@ -156,7 +156,7 @@ def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys)
     atari_results.main(
         atari_results.Args(run_summary=entries, run_summary_name=name, best_at_games=5,
                                           out_dir=str(tmp_path)))
-    committed = ROOT / "results" / "atari" / "spaceinvaders_100k_policy_reward" / name
+    committed = ROOT / "studies" / "atari" / "spaceinvaders_100k_policy_reward" / name
     assert (tmp_path / name).read_text() == committed.read_text()
     table = capsys.readouterr().out  # hand-checked against the eval.csv: ten evaluations, 10k-100k
     assert ("| meirl-seed1 | 226.1 | 275.0 (90k) | 242.5 | 320.6 | 482.5 (70k) | 362.0 | 1.16 | 10 "
@@ -183,7 +183,7 @@ def test_atari_run_summary_rebuilds_the_policy_reward_baseline(tmp_path, capsys)
 def test_atari_per_method_default_tables_rebuild_and_match_the_readme(tmp_path):
     import atari_results
 
-    atari = ROOT / "results" / "atari"
+    atari = ROOT / "studies" / "atari"
     study = atari / "spaceinvaders_100k_per_method_default"
     cnn_airl_123 = (atari / "spaceinvaders_100k_entropy"
                     / "SpaceInvaders_cnn-airl_cnn16_ent043_small_100k")

@@ -73,6 +73,34 @@ def test_committed_results_hold_no_machine_paths():
     assert not found, f"{len(found)} files under results/ hold machine paths: {first}"
 
 
+def broken_links(paths: list[Path]) -> list[str]:
+    """The repository-relative names of the symbolic links in paths whose target does not exist."""
+    return [p.relative_to(ROOT).as_posix() for p in paths if p.is_symlink() and not p.exists()]
+
+
+def tracked(*folders: str) -> list[Path]:
+    """The tracked files under folders (without git: every file under them)."""
+    try:
+        out = subprocess.run(["git", "ls-files", "-z", *folders], cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout
+        return [ROOT / p for p in out.split("\0") if p]
+    except (OSError, subprocess.CalledProcessError):
+        return [p for f in folders for p in (ROOT / f).rglob("*")]
+
+
+def test_every_committed_link_under_results_and_studies_resolves(tmp_path):
+    planted = ROOT / "results" / "test_results_paths_planted_link.csv"
+    planted.symlink_to("no_such_file.csv")
+    try:
+        assert broken_links([planted, ROOT / "README.md"]) == [
+            "results/test_results_paths_planted_link.csv"]
+    finally:
+        planted.unlink()
+    links = [p for p in tracked("results", "studies") if p.is_symlink()]
+    assert links, "the report folders link to the study logs"
+    assert broken_links(links) == []
+
+
 def test_bench_learning_gives_a_run_folder_inside_the_repository_relative(monkeypatch, tmp_path):
     sys.path.insert(0, str(ROOT / "scripts"))
     import bench_learning

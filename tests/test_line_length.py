@@ -30,7 +30,6 @@ NOT_YET = (
     "tests/test_atari_help.py",
     "tests/test_atari_resume.py",
     "tests/test_meirl_atari.py",
-    "scripts/policy_gait.py",  # holds uncommitted edits of its own
 )
 
 

@@ -1,0 +1,90 @@
+"""scripts/render_policy.py: the GIF shows the run's own evaluation episode, side by side per run;
+a wrong command line changes nothing. Rendering needs OpenGL (MuJoCo's osmesa backend on a
+machine without a display, Debian's libosmesa6): the rendering tests skip where there is none."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import render_policy as rp  # noqa: E402  (sets MUJOCO_GL before MuJoCo renders)
+
+RUNS = ROOT / "results/reproduce/deterministic_main/runs/std0/Hopper-v4/n1000/Ours"
+
+
+def opengl() -> bool:
+    """Whether MuJoCo can render one frame here."""
+    import gymnasium as gym
+
+    try:
+        env = gym.make("Hopper-v4", render_mode="rgb_array", width=8, height=8)
+        env.reset(seed=0)
+        ok = env.render().shape == (8, 8, 3)
+        env.close()
+        return ok
+    except Exception:
+        return False
+
+
+needs_gl = pytest.mark.skipif(not opengl(), reason="no OpenGL for MuJoCo (apt install libosmesa6)")
+
+
+def test_refusals_leave_everything_as_it_was(tmp_path, capsys):
+    kept = tmp_path / "kept.gif"
+    kept.write_bytes(b"kept")
+    run = str(RUNS / "seed0")
+    for argv in ([str(tmp_path), "--out", str(tmp_path / "a.gif")],
+                 [run, "--out", str(kept)],
+                 [run, "--out", str(tmp_path / "a.png")],
+                 [run, "--out", str(tmp_path / "a.gif"), "--every", "0"],
+                 [run, "--out", str(tmp_path / "a.gif"), "--size", "-1"],
+                 [run, "--out", str(tmp_path / "a.gif"), "--episode", "-1"]):
+        assert rp.run_cli(rp.main, rp.Cli, argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("error"), (argv, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.gif"]
+    assert kept.read_bytes() == b"kept"
+
+
+def test_side_by_side_holds_a_finished_clip_on_its_last_frame():
+    a = [np.full((2, 2, 3), v, np.uint8) for v in (1, 2, 3)]
+    b = [np.full((2, 2, 3), 9, np.uint8)]
+    frames = rp.side_by_side([a, b])
+    assert len(frames) == 3 and frames[0].shape == (2, 4, 3)
+    assert [int(f[0, 0, 0]) for f in frames] == [1, 2, 3]
+    assert [int(f[0, 3, 0]) for f in frames] == [9, 9, 9]
+
+
+@needs_gl
+def test_the_rendered_episode_is_the_evaluation_episode():
+    """Rendering does not change the episode: its return and length are those of the same
+    evaluation episode played without a renderer."""
+    import meirl_mujoco as mm
+    import mujoco_demos as md
+
+    cli = rp.Cli(runs=(RUNS / "seed0",), out=Path("unused.gif"), episode=1, every=50, size=16)
+    frames, line = rp.played(RUNS / "seed0", cli)
+    args = rp.vm.stored_args(RUNS / "seed0")
+    env = md.make_env(args.env_id, args.noise_std, args.noise_mode)
+    actor, _ = rp.final_actor(RUNS / "seed0", env)
+    ep = md.policy_episodes(env, actor.act, 2, mm.EVAL_SEED_BASE)[1]
+    assert f"return {ep['return']:.1f} over {len(ep['rew'])} steps" in line
+    assert len(frames) == 1 + len(ep["rew"]) // 50 and frames[0].shape == (16, 16, 3)
+    assert len({f.tobytes() for f in frames}) > 1, "the hopper moves"
+
+
+@needs_gl
+def test_two_runs_make_one_gif_side_by_side(tmp_path, capsys):
+    import imageio.v2 as imageio
+
+    out = tmp_path / "two.gif"
+    argv = [str(RUNS / "seed0"), str(RUNS / "seed5"), "--out", str(out), "--every", "25",
+            "--size", "16", "--max-steps", "100"]
+    assert rp.run_cli(rp.main, rp.Cli, argv) == 0
+    frames = imageio.mimread(out)
+    assert len(frames) == 5 and frames[0].shape[:2] == (16, 32)
+    assert capsys.readouterr().out.count("policy at step 100000") == 2

@@ -1,12 +1,13 @@
 """What an atari_expert.py policy does: one whole game's actions, score and lost lives, and the
 spread of its value and entropy over frames of uniform-random play.
 
-    python scripts/atari_policy_probe.py results/atari/expert_training/battlezone_lifeloss_best/best_agent.pt \
+    python scripts/atari_policy_probe.py \
+        results/atari/expert_training/battlezone_lifeloss_best/best_agent.pt \
         --game BattleZone --seed 1000001
 
 The game is played as atari_expert.py's evaluation plays it (the same env and frame stack, actions
-sampled with torch seeded by --seed) but capped at --max-steps agent steps (ALE's own cap, 27,000, by
-default) instead of the demonstrations' 10,000. The probe frames are --probe-frames steps of
+sampled with torch seeded by --seed) but capped at --max-steps agent steps (ALE's own cap, 27,000,
+by default) instead of the demonstrations' 10,000. The probe frames are --probe-frames steps of
 uniform-random play (reset seed --seed + 1, numpy's generator seeded with --seed): a policy whose
 value barely moves and whose entropy is near 0 on them ignores what it sees.
 """
@@ -34,7 +35,7 @@ class Args:
     game: str = "BattleZone"
     """Atari game, SpaceInvaders or BattleZone"""
     seed: int = 1_000_001
-    """reset seed of the game (atari_expert.py's final episodes use seed + 1e6 + i) and of the action draws"""
+    """reset and action-draw seed (atari_expert.py's final episodes use seed + 1e6 + i)"""
     max_steps: int = 27_000
     """cap on the game in agent steps"""
     probe_frames: int = 400
@@ -42,7 +43,8 @@ class Args:
 
 
 def play_game(agent: atari_expert.Agent, args: Args) -> dict:
-    """One game with sampled actions: score, length, lost lives and how often each action was taken."""
+    """One game with sampled actions: score, length, lost lives and how often each action was
+    taken."""
     torch.manual_seed(args.seed)
     env = atari_expert.StackedEnv(args.game, args.seed, 4)
     obs, counts, lives_lost = env.reset(), np.zeros(agent.actor.out_features, np.int64), 0
@@ -71,13 +73,15 @@ def probe(agent: atari_expert.Agent, args: Args) -> dict:
     with torch.no_grad():
         logits, value = agent(torch.as_tensor(np.stack(frames)))
     entropy = torch.distributions.Categorical(logits=logits).entropy()
-    return dict(probe_frames=len(frames), value_mean=float(value.mean()), value_std=float(value.std()),
-                entropy_mean=float(entropy.mean()), entropy_max=float(np.log(n_actions)))
+    return dict(probe_frames=len(frames), value_mean=float(value.mean()),
+                value_std=float(value.std()), entropy_mean=float(entropy.mean()),
+                entropy_max=float(np.log(n_actions)))
 
 
 def main(args: Args) -> None:
     if args.game not in atari_expert.PAPER_EXPERT_RETURN:
-        raise UsageError(f"unknown game {args.game!r}; choose one of {', '.join(atari_expert.PAPER_EXPERT_RETURN)}")
+        raise UsageError(f"unknown game {args.game!r}; choose one of "
+                         f"{', '.join(atari_expert.PAPER_EXPERT_RETURN)}")
     if args.max_steps < 1 or args.probe_frames < 1:
         raise UsageError("--max-steps and --probe-frames must be >= 1")
     if not Path(args.policy).is_file():
@@ -85,8 +89,8 @@ def main(args: Args) -> None:
     torch.set_num_threads(1)
     n_actions = int(atari_expert.make_env(args.game, args.seed).action_space.n)
     agent = atari_expert.load_agent(Path(args.policy), n_actions, 4)
-    print(json.dumps(dict(policy=args.policy, game=args.game, seed=args.seed, **play_game(agent, args),
-                          **probe(agent, args))))
+    print(json.dumps(dict(policy=args.policy, game=args.game, seed=args.seed,
+                          **play_game(agent, args), **probe(agent, args))))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""Collect the Atari results from run directories into a study's folder (--out-dir, studies/atari/<study>/
-for a study, results/atari/expert_training/ for the expert) and print markdown tables.
+"""Collect the Atari results from run directories into a study's folder (--out-dir,
+studies/atari/<study>/ for a study, results/atari/expert_training/ for the expert) and print
+markdown tables.
 
     python scripts/atari_results.py --throughput RUN_DIR [RUN_DIR ...] \\
         --returns RUN_DIR [RUN_DIR ...]
@@ -84,7 +85,7 @@ class Args:
     random_csv: str = "results/atari/random_play/random_baseline.csv"
     """uniform-random play (scripts/atari_random.py), marked on the --seed-table figure"""
     out_dir: str = "studies/atari"
-    """where the tables are written (a study's folder, studies/atari/<study>, for a committed one)"""
+    """where the tables are written (a study's folder, studies/atari/<study>, for committed ones)"""
 
 
 def fail(msg: str) -> None:

@@ -1,6 +1,8 @@
-"""How much history do meirl_atari.py's training windows miss? The feature gap that --burn-in closes.
+"""How much history do meirl_atari.py's training windows miss? The feature gap that --burn-in
+closes.
 
-    python studies/atari/burn_in_gap/atari_burn_in_gap.py --run-dir runs/meirl_atari/SIpool_meirl_cnn16_small_100k_seed1 \
+    python studies/atari/burn_in_gap/atari_burn_in_gap.py \
+        --run-dir runs/meirl_atari/SIpool_meirl_cnn16_small_100k_seed1 \
         --out studies/atari/burn_in_gap/meirl_cnn16_seed1.csv
 
 Acting filters the RSSM over the whole episode; training filters each sampled window from a zero
@@ -43,7 +45,7 @@ class Args:
     windows: int = 8
     """windows per demonstration episode"""
     positions: int = 48
-    """window positions k measured (a burn-in B is read off positions B .. B + sequence_length - 1)"""
+    """window positions k measured (burn-in B is read off positions B .. B + sequence_length - 1)"""
     seed: int = 0
     """seed of torch and numpy (window offsets and z samples)"""
     force: bool = False
@@ -52,17 +54,20 @@ class Args:
 
 @torch.no_grad()
 def filter_episode(wm, frames: torch.Tensor, prev_actions: torch.Tensor, n_actions: int) -> tuple:
-    """(h, z) of each step of one sequence filtered from a zero state, its first step flagged first."""
+    """(h, z) of each step of one sequence filtered from a zero state, its first step flagged
+    first."""
     is_first = torch.zeros(len(frames), 1, dtype=torch.bool)
     is_first[0] = True
-    h, z, _, _ = ma.filter_sequences(wm, dict(obs=frames[:, None], prev_action=prev_actions[:, None],
+    h, z, _, _ = ma.filter_sequences(wm, dict(obs=frames[:, None],
+                                               prev_action=prev_actions[:, None],
                                                is_first=is_first), n_actions)
     return h[:, 0], z[:, 0]
 
 
 @torch.no_grad()
 def gaps(sac, h_a, z_a, h_b, z_b) -> tuple[np.ndarray, np.ndarray]:
-    """Per-step TV between the policy's action distributions and relative distance of h, a against b."""
+    """Per-step TV between the policy's action distributions and relative distance of h, a
+    against b."""
     p_a = sac.policy(torch.cat([h_a, z_a], -1))[0]
     p_b = sac.policy(torch.cat([h_b, z_b], -1))[0]
     tv = 0.5 * (p_a - p_b).abs().sum(-1)
@@ -81,7 +86,8 @@ def main(args: Args) -> int:
     rng = np.random.default_rng(args.seed)
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
     if wm is None:
-        raise ma.UsageError(f"{args.run_dir} is a {a.method} run; the burn-in gap needs --method meirl")
+        raise ma.UsageError(f"{args.run_dir} is a {a.method} run; the burn-in gap needs "
+                            "--method meirl")
     demo_dir = ma.demo_dir_of(a.demo_dir, a.game)
     trajs = ma.read_demos(ma.demo_files(demo_dir, a.num_expert_trajs), a.game, n_actions)
     K = args.positions
@@ -102,7 +108,8 @@ def main(args: Args) -> int:
     if not tv:
         raise ma.UsageError(f"no demonstration in {demo_dir} is longer than --positions {K}")
     tv, hg = np.mean(tv, 0), np.mean(hg, 0)
-    floor_tv, floor_hg = float(np.concatenate(tv_floor).mean()), float(np.concatenate(hg_floor).mean())
+    floor_tv, floor_hg = (float(np.concatenate(tv_floor).mean()),
+                          float(np.concatenate(hg_floor).mean()))
     rows = [dict(position=k, tv=float(tv[k]), h_gap=float(hg[k])) for k in range(K)]
     rows.append(dict(position="floor", tv=floor_tv, h_gap=floor_hg))
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,19 +1,21 @@
 """Does a meirl_atari.py policy see the game? Two measures from a finished run's checkpoint.
 
-    python studies/atari/frame_information/atari_frame_information.py --run-dir runs/meirl_atari/SIpool_meirl_small_100k_seed1 \
+    python studies/atari/frame_information/atari_frame_information.py \
+        --run-dir runs/meirl_atari/SIpool_meirl_small_100k_seed1 \
         --out studies/atari/frame_information/meirl_seed1.csv
 
 1. The world model's image NLL on the demonstrations (16-step windows, as in training) next to two
-   baselines that use no latent state at all: the mean frame of those demonstrations and the previous
-   frame. A model whose reconstruction is no better than the mean frame has learned nothing about where
-   the sprites are. It also gives the posterior's KL to the prior at each window position: an upper
-   bound, in nats, on what z adds about the frame beyond h.
-2. The policy's dependence on the frames: along episodes played by the sampled policy on real frames,
-   a shadow copy of the agent gets the same action history but a constant frame (the episode's first).
-   The mean total-variation distance between the two action distributions is 0 for a policy that
-   ignores the frames; the score of the shadow playing on its own (sampled, the same episode seeds) is
-   the score of play without sight. ME-IRL runs see the frames through the RSSM; CNN-AIRL runs through
-   their frame stack. With --greedy the greedy policy's scores on real and on frozen frames are added.
+   baselines that use no latent state at all: the mean frame of those demonstrations and the
+   previous frame. A model whose reconstruction is no better than the mean frame has learned nothing
+   about where the sprites are. It also gives the posterior's KL to the prior at each window
+   position: an upper bound, in nats, on what z adds about the frame beyond h.
+2. The policy's dependence on the frames: along episodes played by the sampled policy on real
+   frames, a shadow copy of the agent gets the same action history but a constant frame (the
+   episode's first). The mean total-variation distance between the two action distributions is 0
+   for a policy that ignores the frames; the score of the shadow playing on its own (sampled, the
+   same episode seeds) is the score of play without sight. ME-IRL runs see the frames through the
+   RSSM; CNN-AIRL runs through their frame stack. With --greedy the greedy policy's scores on real
+   and on frozen frames are added.
 
 The checkpoint is only read (checkpoints are not committed: rerun the run's training command first).
 One CSV row per measure; the numbers are seeded (--seed) and reproducible on one machine.
@@ -54,7 +56,7 @@ class Args:
     seed: int = 0
     """seed of torch and numpy; episode seeds are 3_000_000 + seed + i"""
     greedy: bool = False
-    """also play the greedy policy on real frames and on the first frame only (the same episode seeds)"""
+    """also play the greedy policy on real frames and on the first frame only (same seeds)"""
     force: bool = False
     """overwrite --out"""
 
@@ -76,15 +78,18 @@ def mean_frame_nll(frames: np.ndarray) -> float:
 
 
 def previous_frame_nll(episodes: list[np.ndarray]) -> float:
-    """The same NLL when each frame is predicted by the frame before it (episodes' first frames left out)."""
+    """The same NLL when each frame is predicted by the frame before it (episodes' first frames
+    left out)."""
     d = np.concatenate([np.diff(f.astype(np.float64) / 255.0, axis=0) for f in episodes])
     return float(0.5 * (d ** 2).sum((1, 2)).mean())
 
 
 @torch.no_grad()
 def reconstruction(wm, demos, a, n_actions: int, windows: int, rng) -> dict:
-    """World-model image NLL and per-position KL(post || prior) on `windows` demonstration windows."""
-    batch = {k: torch.as_tensor(v) for k, v in demos.sample_sequences(windows, a.sequence_length, rng).items()}
+    """World-model image NLL and per-position KL(post || prior) on `windows` demonstration
+    windows."""
+    batch = {k: torch.as_tensor(v)
+             for k, v in demos.sample_sequences(windows, a.sequence_length, rng).items()}
     h, z, post, prior = ma.filter_sequences(wm, batch, n_actions)
     kl = ma.categorical_kl(post, prior).mean(1)  # (T,)
     return dict(image_nll=float(ma.image_nll_of(wm.decoder, torch.cat([h, z], -1), batch["obs"])),
@@ -92,9 +97,10 @@ def reconstruction(wm, demos, a, n_actions: int, windows: int, rng) -> dict:
 
 
 @torch.no_grad()
-def sight(player: ma.Player, shadow: ma.Player, env, seed: int, max_steps: int) -> tuple[float, float, int]:
-    """One episode of the sampled policy on real frames: (score, mean TV distance to the shadow fed the
-    episode's first frame with the same action history, length)."""
+def sight(player: ma.Player, shadow: ma.Player, env, seed: int,
+          max_steps: int) -> tuple[float, float, int]:
+    """One episode of the sampled policy on real frames: (score, mean TV distance to the shadow fed
+    the episode's first frame with the same action history, length)."""
     frame, _ = env.reset(seed=seed)
     f = ma.preprocess(frame)
     first = f
@@ -112,7 +118,8 @@ def sight(player: ma.Player, shadow: ma.Player, env, seed: int, max_steps: int) 
 
 
 def action_probs(player: ma.Player, frame) -> torch.Tensor:
-    """The policy's action distribution at `frame`, advancing the player's online state (as Player.act)."""
+    """The policy's action distribution at `frame`, advancing the player's online state (as
+    Player.act)."""
     return player.sac.policy(player.observe(frame))[0][0]
 
 
@@ -140,15 +147,20 @@ def main(args: Args) -> int:
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
-    rows = [dict(measure="run", value=a.method, detail=f"{a.game} seed {a.seed}, step {ck['global_step']}")]
+    rows = [dict(measure="run", value=a.method,
+                 detail=f"{a.game} seed {a.seed}, step {ck['global_step']}")]
     if wm is not None:
         demo_dir = ma.demo_dir_of(a.demo_dir, a.game)
         demos = an.load_demos(demo_dir, a.game, n_actions, a.num_expert_trajs)
-        episodes = [np.load(p)["frames"] for p in sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs]]
+        episodes = [np.load(p)["frames"]
+                    for p in sorted(demo_dir.glob("traj_*.npz"))[:a.num_expert_trajs]]
         rec = reconstruction(wm, demos, a, n_actions, args.windows, rng)
-        rows += [dict(measure="image_nll_world_model", value=rec["image_nll"], detail=f"{args.windows} windows"),
-                 dict(measure="image_nll_mean_frame", value=mean_frame_nll(np.concatenate(episodes)), detail="demos"),
-                 dict(measure="image_nll_previous_frame", value=previous_frame_nll(episodes), detail="demos"),
+        rows += [dict(measure="image_nll_world_model", value=rec["image_nll"],
+                      detail=f"{args.windows} windows"),
+                 dict(measure="image_nll_mean_frame",
+                      value=mean_frame_nll(np.concatenate(episodes)), detail="demos"),
+                 dict(measure="image_nll_previous_frame", value=previous_frame_nll(episodes),
+                      detail="demos"),
                  dict(measure="kl_window_first_step", value=rec["kl_first"], detail="nats, h = 0"),
                  dict(measure="kl_window_later_steps", value=rec["kl_rest"], detail="nats")]
     env = ma.make_env(a.game, 0)
@@ -159,13 +171,17 @@ def main(args: Args) -> int:
     blind = [ma.evaluate(make(BlindPlayer), env, s, 1, args.max_steps)[0][0] for s in seeds]
     rows += [dict(measure="score_real_frames", value=float(np.mean([p[0] for p in played])),
                   detail=" ".join(f"{p[0]:g}" for p in played)),
-             dict(measure="score_first_frame_only", value=float(np.mean(blind)), detail=" ".join(f"{b:g}" for b in blind)),
+             dict(measure="score_first_frame_only", value=float(np.mean(blind)),
+                  detail=" ".join(f"{b:g}" for b in blind)),
              dict(measure="tv_real_vs_first_frame", value=float(np.mean([p[1] for p in played])),
                   detail=" ".join(f"{p[1]:.4f}" for p in played))]
     if args.greedy:
-        for measure, cls in (("greedy_score_real_frames", None), ("greedy_score_first_frame_only", BlindPlayer)):
-            scores = [ma.evaluate(make(cls), env, s, 1, args.max_steps, greedy=True)[0][0] for s in seeds]
-            rows.append(dict(measure=measure, value=float(np.mean(scores)), detail=" ".join(f"{x:g}" for x in scores)))
+        for measure, cls in (("greedy_score_real_frames", None),
+                             ("greedy_score_first_frame_only", BlindPlayer)):
+            scores = [ma.evaluate(make(cls), env, s, 1, args.max_steps, greedy=True)[0][0]
+                      for s in seeds]
+            rows.append(dict(measure=measure, value=float(np.mean(scores)),
+                             detail=" ".join(f"{x:g}" for x in scores)))
     env.close()
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:

@@ -1,14 +1,18 @@
-"""Can meirl_atari.py's world model learn the frames at all? A fresh RSSM fitted offline on demonstrations.
+"""Can meirl_atari.py's world model learn the frames at all? A fresh RSSM fitted offline on
+demonstrations.
 
-    python studies/atari/frame_information/atari_world_model_fit.py --updates 3000 --out studies/atari/frame_information/fit_small.csv
-    python studies/atari/frame_information/atari_world_model_fit.py --updates 3000 --cnn-multiplier 16 --out ...
+    python studies/atari/frame_information/atari_world_model_fit.py --updates 3000 \
+        --out studies/atari/frame_information/fit_small.csv
+    python studies/atari/frame_information/atari_world_model_fit.py --updates 3000 \
+        --cnn-multiplier 16 --out ...
 
 The world model is meirl_atari.py's (the sizes of --preset, overridable here), trained with its own
 loss and optimiser (world_model_loss, Adam with its clipping) on 16-step windows of 8 of the shipped
-demonstrations; the other 2 are held out (--num-expert-trajs, --held-out). Every --log-every updates it writes the image NLL on
-held-out windows, next to the NLL of predicting each held-out frame by the mean frame of the
-training demonstrations (a model with no information about the sprites does no better than that),
-and the posterior's KL to the prior (nats; an upper bound on what z adds about the frame beyond h).
+demonstrations; the other 2 are held out (--num-expert-trajs, --held-out). Every --log-every
+updates it writes the image NLL on held-out windows, next to the NLL of predicting each held-out
+frame by the mean frame of the training demonstrations (a model with no information about the
+sprites does no better than that), and the posterior's KL to the prior (nats; an upper bound on
+what z adds about the frame beyond h).
 In a meirl_atari.py run the world model gets one such update every --train-every agent steps, on
 --batch-size agent plus --batch-size expert windows: 6125 updates in 100k steps of the small preset.
 """
@@ -86,9 +90,11 @@ def main(args: Args) -> int:
     if not 1 <= args.held_out < args.num_expert_trajs:
         raise ma.UsageError("need 1 <= --held-out < --num-expert-trajs")
     if args.preset not in ma.PRESETS:
-        raise ma.UsageError(f"unknown --preset {args.preset!r}; choose one of {', '.join(ma.PRESETS)}")
-    over = {k: v for k, v in dict(cnn_multiplier=args.cnn_multiplier, wm_lr=args.wm_lr, free_nats=args.free_nats,
-                                  kl_scale=args.kl_scale).items() if v is not None}
+        raise ma.UsageError(f"unknown --preset {args.preset!r}; choose one of "
+                            f"{', '.join(ma.PRESETS)}")
+    over = {k: v for k, v in dict(cnn_multiplier=args.cnn_multiplier, wm_lr=args.wm_lr,
+                                  free_nats=args.free_nats, kl_scale=args.kl_scale).items()
+            if v is not None}
     a = av.resolve(av.Args(game=args.game, preset=args.preset, **over))
     batch = args.batch_size or 2 * a.batch_size
     torch.set_num_threads(1)
@@ -101,32 +107,41 @@ def main(args: Args) -> int:
     trajs = ma.read_demos(ma.demo_files(demo_dir, args.num_expert_trajs), a.game, n_actions)
     train, test = ma.demo_buffer(trajs[:-args.held_out]), ma.demo_buffer(trajs[-args.held_out:])
     fixed = {k: torch.as_tensor(v) for k, v in
-             test.sample_sequences(args.eval_windows, a.sequence_length, np.random.default_rng(args.seed + 1)).items()}
+             test.sample_sequences(args.eval_windows, a.sequence_length,
+                                   np.random.default_rng(args.seed + 1)).items()}
     mean = (train.obs[:train.size].astype(np.float64) / 255.0 - 0.5).mean(0)
     target = fixed["obs"].numpy().astype(np.float64) / 255.0 - 0.5
     mean_nll = float(0.5 * ((target - mean) ** 2).sum((-1, -2)).mean())
     wm = ma.WorldModel(n_actions, a)
     opt = torch.optim.Adam(wm.parameters(), lr=a.wm_lr, eps=1e-5)
     out.parent.mkdir(parents=True, exist_ok=True)
-    f = open(out, "w", newline="")  # rows are written as they come: a stopped fit keeps its measurements
-    w = csv.DictWriter(f, fieldnames=["update", "held_out_image_nll", "mean_frame_nll", "ratio", "kl", "wall_s"])
+    # rows are written as they come: a stopped fit keeps its measurements
+    f = open(out, "w", newline="")
+    w = csv.DictWriter(f, fieldnames=["update", "held_out_image_nll", "mean_frame_nll", "ratio",
+                                      "kl", "wall_s"])
     w.writeheader()
     t0 = time.time()
     for u in range(1, args.updates + 1):
-        b = {k: torch.as_tensor(v) for k, v in train.sample_sequences(batch, a.sequence_length, rng).items()}
-        loss, _, _, _ = ma.world_model_loss(wm, b, n_actions, kl_loss=lambda p, q: av.kl_balanced_loss(p, q, a.kl_balance, a.free_nats, a.free_nats_per_step,
-                                            a.free_nats_prior), kl_scale=a.kl_scale)
+        b = {k: torch.as_tensor(v)
+             for k, v in train.sample_sequences(batch, a.sequence_length, rng).items()}
+        loss, _, _, _ = ma.world_model_loss(
+            wm, b, n_actions,
+            kl_loss=lambda p, q: av.kl_balanced_loss(p, q, a.kl_balance, a.free_nats,
+                                                     a.free_nats_per_step, a.free_nats_prior),
+            kl_scale=a.kl_scale)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(wm.parameters(), a.wm_grad_clip)
         opt.step()
         if u % args.log_every == 0 or u == args.updates:
             nll, kl = held_out_nll(wm, fixed, n_actions)
-            w.writerow(dict(update=u, held_out_image_nll=round(nll, 4), mean_frame_nll=round(mean_nll, 4),
-                            ratio=round(nll / mean_nll, 4), kl=round(kl, 6), wall_s=round(time.time() - t0, 1)))
+            w.writerow(dict(update=u, held_out_image_nll=round(nll, 4),
+                            mean_frame_nll=round(mean_nll, 4), ratio=round(nll / mean_nll, 4),
+                            kl=round(kl, 6), wall_s=round(time.time() - t0, 1)))
             f.flush()
-            print(f"update {u}/{args.updates}: held-out image NLL {nll:.3f} (mean frame {mean_nll:.3f}, "
-                  f"ratio {nll / mean_nll:.3f}) KL {kl:.4g} ETA {(time.time() - t0) / u * (args.updates - u) / 60:.0f} min",
+            print(f"update {u}/{args.updates}: held-out image NLL {nll:.3f} "
+                  f"(mean frame {mean_nll:.3f}, ratio {nll / mean_nll:.3f}) KL {kl:.4g} "
+                  f"ETA {(time.time() - t0) / u * (args.updates - u) / 60:.0f} min",
                   flush=True)
     f.close()
     return 0

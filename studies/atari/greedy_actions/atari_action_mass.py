@@ -1,16 +1,18 @@
-"""Which actions does a meirl_atari.py policy take, sampled and greedy? From a finished run's checkpoint.
+"""Which actions does a meirl_atari.py policy take, sampled and greedy? From a finished run's
+checkpoint.
 
-    python studies/atari/greedy_actions/atari_action_mass.py --run-dir runs/reproduce_atari_battlezone/atari/BattleZone-v5/n10/Ours/seed1 \
+    python studies/atari/greedy_actions/atari_action_mass.py \
+        --run-dir runs/reproduce_atari_battlezone/atari/BattleZone-v5/n10/Ours/seed1 \
         --out studies/atari/greedy_actions/meirl_seed1.csv --episodes 3 --max-steps 10000 --demos
 
 Plays --episodes games with the sampled policy and the same games with the greedy (arg-max) policy.
-Per action it writes the sampled policy's mean probability, how often that action is the arg-max along
-sampled play, how often sampled play takes it, how often greedy play takes it, and with --demos its share
-of the demonstrations' actions. An action "fires" when its ALE name contains FIRE. It prints one
-markdown row per run (scores and the firing actions' totals), and writes the same numbers to a JSON
-beside the CSV. With --scripted it also plays greedy's most taken action held at every step, and the same
-action with the button released (its twin without FIRE) every k-th step, on the same episode seeds: does
-holding the button fire once only?
+Per action it writes the sampled policy's mean probability, how often that action is the arg-max
+along sampled play, how often sampled play takes it, how often greedy play takes it, and with
+--demos its share of the demonstrations' actions. An action "fires" when its ALE name contains
+FIRE. It prints one markdown row per run (scores and the firing actions' totals), and writes the
+same numbers to a JSON beside the CSV. With --scripted it also plays greedy's most taken action held
+at every step, and the same action with the button released (its twin without FIRE) every k-th
+step, on the same episode seeds: does holding the button fire once only?
 
 The checkpoint is only read (checkpoints are not committed: rerun the run's training command first).
 Seeded (--seed); reproducible on one machine.
@@ -44,7 +46,7 @@ class Args:
     run_dir: str
     """a meirl_atari.py run directory (reads checkpoint.pt only)"""
     out: str = "runs/action_mass.csv"
-    """CSV to write, with a JSON of the totals beside it (refused if either exists, unless --force)"""
+    """CSV to write and a JSON of the totals beside it (refused if either exists, unless --force)"""
     episodes: int = 3
     """games of each policy (sampled, greedy), on the same episode seeds"""
     max_steps: int = 10_000
@@ -54,19 +56,20 @@ class Args:
     demos: bool = False
     """add each action's share of the run's demonstrations"""
     marginal_games: int = 0
-    """with --demos: games of a policy that ignores the state and draws each action from the demonstrations'
-    action shares (episode seeds as above)"""
+    """with --demos: games of a policy that ignores the state and draws each action from the
+    demonstrations' action shares (episode seeds as above)"""
     scripted: bool = False
-    """also play greedy's most taken action held, and released every --release-every steps (same seeds)"""
+    """also play greedy's top action held, and released every --release-every steps (same seeds)"""
     release_every: tuple[int, ...] = (2, 20)
-    """with --scripted: every k steps, one step takes the action's twin without FIRE (NOOP for FIRE itself)"""
+    """with --scripted: every k-th step takes the action's twin without FIRE (NOOP for FIRE)"""
     force: bool = False
     """overwrite --out and its JSON"""
 
 
 @dataclasses.dataclass
 class Play:
-    """One game: the score, the length, and per step the policy's probabilities and the action taken."""
+    """One game: the score, the length, and per step the policy's probabilities and the action
+    taken."""
     score: float
     probs: np.ndarray  # (T, A)
     actions: np.ndarray  # (T,)
@@ -108,12 +111,14 @@ def demo_shares(a: ma.Args, n_actions: int) -> np.ndarray:
 
 
 def released(meanings: list[str], action: int) -> int:
-    """The action's twin with the button up: UPFIRE -> UP, FIRE -> NOOP, a non-firing action itself."""
+    """The action's twin with the button up: UPFIRE -> UP, FIRE -> NOOP, a non-firing action
+    itself."""
     return meanings.index(meanings[action].replace("FIRE", "") or "NOOP")
 
 
 def blind_game(env, seed: int, max_steps: int, action_at) -> tuple[float, int]:
-    """(score, length) of one game whose action at step t = 1, 2, ... is action_at(t), whatever the screen shows."""
+    """(score, length) of one game whose action at step t = 1, 2, ... is action_at(t), whatever the
+    screen shows."""
     env.reset(seed=seed)
     ret, done, t = 0.0, False, 0
     while not done and t < max_steps:
@@ -124,14 +129,16 @@ def blind_game(env, seed: int, max_steps: int, action_at) -> tuple[float, int]:
 
 
 def marginal_game(env, seed: int, max_steps: int, p: np.ndarray) -> tuple[float, int]:
-    """A game whose actions are drawn independently from p (a generator seeded by the episode seed)."""
+    """A game whose actions are drawn independently from p (a generator seeded by the episode
+    seed)."""
     rng = np.random.default_rng(seed)
     return blind_game(env, seed, max_steps, lambda t: int(rng.choice(len(p), p=p)))
 
 
 def scripted_score(env, seed: int, max_steps: int, action: int, twin: int, every: int) -> float:
     """Score of `action` at every step, `twin` at every `every`-th (0: never)."""
-    return blind_game(env, seed, max_steps, lambda t: twin if every and t % every == 0 else action)[0]
+    return blind_game(env, seed, max_steps,
+                      lambda t: twin if every and t % every == 0 else action)[0]
 
 
 def main(args: Args) -> int:
@@ -162,12 +169,14 @@ def main(args: Args) -> int:
     scripted = {}
     if args.scripted:
         twin = released(meanings, top)
-        scripted[f"{meanings[top]} held"] = [scripted_score(env, s, args.max_steps, top, top, 0) for s in seeds]
+        scripted[f"{meanings[top]} held"] = [scripted_score(env, s, args.max_steps, top, top, 0)
+                                             for s in seeds]
         for k in args.release_every:
             scripted[f"{meanings[top]}, {meanings[twin]} every {k} steps"] = [
                 scripted_score(env, s, args.max_steps, top, twin, k) for s in seeds]
     p_demo = demo_shares(a, n_actions) if args.demos else None
-    marginal = [marginal_game(env, episode_seed(i), args.max_steps, p_demo) for i in range(args.marginal_games)]
+    marginal = [marginal_game(env, episode_seed(i), args.max_steps, p_demo)
+                for i in range(args.marginal_games)]
     env.close()
     probs = np.concatenate([p.probs for p in sampled])
     cols = dict(sampled_prob_mean=probs.mean(0),
@@ -178,14 +187,17 @@ def main(args: Args) -> int:
         cols["demo_share"] = p_demo
     totals = {"run": f"{a.method} {a.game} seed {a.seed}, step {ck['global_step']}",
               "episode_seeds": seeds,
-              "sampled_scores": [p.score for p in sampled], "sampled_lengths": [len(p.actions) for p in sampled],
-              "greedy_scores": [p.score for p in greedy], "greedy_lengths": [len(p.actions) for p in greedy],
+              "sampled_scores": [p.score for p in sampled],
+              "sampled_lengths": [len(p.actions) for p in sampled],
+              "greedy_scores": [p.score for p in greedy],
+              "greedy_lengths": [len(p.actions) for p in greedy],
               "greedy_distinct_actions": int(len(np.unique(greedy_actions))),
               "greedy_top_action": meanings[top], "greedy_top_share": float(greedy_share[top]),
               **{f"firing_{k}": float(v[fire].sum()) for k, v in cols.items()},
               "sampled_max_firing_argmax_share": float(cols["sampled_argmax_share"][fire].max()),
               "scripted_scores": scripted,
-              "marginal_scores": [m[0] for m in marginal], "marginal_lengths": [m[1] for m in marginal]}
+              "marginal_scores": [m[0] for m in marginal],
+              "marginal_lengths": [m[1] for m in marginal]}
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:
         w = csv.writer(f)
@@ -202,7 +214,8 @@ def main(args: Args) -> int:
           f"| {t['firing_sampled_taken_share']:.3f} | {t['firing_greedy_taken_share']:.3f} "
           f"| {t['greedy_top_action']} ({t['greedy_top_share']:.3f}) | {demo_cell} |")
     if marginal:
-        print(f"the demonstrations' action shares, state ignored: {np.mean(t['marginal_scores']):.0f} "
+        print(f"the demonstrations' action shares, state ignored: "
+              f"{np.mean(t['marginal_scores']):.0f} "
               f"({' '.join(f'{x:g}' for x in t['marginal_scores'])})")
     for name, scores in scripted.items():
         print(f"scripted, {name}: {np.mean(scores):.0f} ({' '.join(f'{x:g}' for x in scores)})")

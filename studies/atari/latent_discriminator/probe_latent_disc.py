@@ -1,6 +1,7 @@
 """Can the RSSM features of a meirl_atari.py run separate expert from agent transitions at all?
 
-    python studies/atari/latent_discriminator/probe_latent_disc.py --run-dir runs/meirl_atari/SI_meirl_small_100k_seed2 \\
+    python studies/atari/latent_discriminator/probe_latent_disc.py \\
+        --run-dir runs/meirl_atari/SI_meirl_small_100k_seed2 \\
         --extra-wm-updates 0 1000 3000 6000 \\
         --out studies/atari/latent_discriminator/probe_expert256_seed2.csv
 

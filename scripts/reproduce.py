@@ -40,7 +40,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from runfiles import UsageError, check_seed  # noqa: E402
+from runfiles import UsageError, check_seed, hours_minutes  # noqa: E402
 
 PAPER_CSV = ROOT / "results" / "paper" / "results.csv"
 EXPERT_DIR = ROOT / "experts"
@@ -75,6 +75,12 @@ BENCH_NAMES = {"Ours": "ME-IRL", "DAC": "DAC", "mbirl_sac": "no-rollouts"}
 LABELS = {"Ours": "ME-IRL (Ours)"}
 COLOURS = {"Ours": "tab:red", "DAC": "tab:green", "mbirl_sac": "tab:blue", "GAIL": "tab:purple",
            "AIRL": "tab:orange", "CNN-AIRL": "tab:brown"}
+# An ordering verdict needs the paper's budget (its numbers are best returns over that budget; a
+# shorter run asks which method learns faster) and the paper's seed count (below three seeds the
+# bootstrap interval of the IQM takes at most three values)
+MIN_BUDGET, MIN_SEEDS = 1.0, 3
+# A sweep estimated above this many CPU-hours (left to run) starts only with --yes
+ASK_ABOVE_CPU_HOURS = 4.0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -438,13 +444,30 @@ def sweep(runs: list[Run], out_root: Path, engine: str, address: str | None, num
     return 1 if failed else 0
 
 
+def hours_left(run: Run) -> float:
+    """Estimated CPU-hours the run still needs, from the steps its eval.csv shows done."""
+    if plan(Path(run.run_dir), run.steps) == "done":
+        return 0.0
+    return run.cpu_hours * (1 - min(1.0, last_step(Path(run.run_dir)) / run.steps))
+
+
+def check_cost(runs: list[Run], num_cpus: int | None, yes: bool) -> None:
+    """A sweep above ASK_ABOVE_CPU_HOURS starts only when asked with --yes."""
+    total = sum(map(hours_left, runs))
+    if total > ASK_ABOVE_CPU_HOURS and not yes:
+        cpus = num_cpus or os.cpu_count() or 1
+        raise UsageError(f"this sweep is estimated at {total:.1f} CPU-hours (about "
+                         f"{hours_minutes(3600 * total / cpus)} h:mm on {cpus} CPUs), more than "
+                         f"the {ASK_ABOVE_CPU_HOURS:g} that start without asking: add --yes to "
+                         "start it, --dry-run to list its runs, or lower --budget-scale")
+
+
 def dry_run(runs: list[Run], num_cpus: int | None) -> None:
     total = 0.0
     print(f"{'state':8s} {'CPU-h':>6s} {'steps':>9s}  run  |  command")
     for r in runs:
         state = plan(Path(r.run_dir), r.steps)
-        done = min(1.0, last_step(Path(r.run_dir)) / r.steps)
-        left = 0.0 if state == "done" else r.cpu_hours * (1 - done)
+        left = hours_left(r)
         total += left
         cmd = shlex.join(r.argv + (("--resume",) if state == "resume" else ()))
         print(f"{state:8s} {left:6.2f} {r.steps:9d}  {r.name}  |  {cmd}")
@@ -588,9 +611,40 @@ def fmt_ci(m: float, ci: tuple, digits: int = 1) -> str:
     return f"{m:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
-def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path) -> str:
-    experts = read_paper_experts() if table != "ablation_capacity" else {}
-    report_dir.mkdir(parents=True, exist_ok=True)
+def paper_steps(row: Row) -> int:
+    """The paper's budget of a row in the steps its runs count (Atari: agent steps)."""
+    return row.env_steps // 4 if row.kind == "atari" else row.env_steps
+
+
+def verdict_gate(cells: list[tuple[Row, dict]]) -> str | None:
+    """Why the ordering of these cells (ME-IRL's and a baseline's) gets no verdict: a budget below
+    MIN_BUDGET of the paper's or fewer than MIN_SEEDS seeds in either; None when both suffice."""
+    frac = min(st["budget"] / paper_steps(row) for row, st in cells)
+    seeds = min(len(st["seeds"]) for _, st in cells)
+    why = []
+    if frac < MIN_BUDGET:
+        why.append(f"{frac:.2g}x of the paper's budget, {MIN_BUDGET:g}x needed")
+    if seeds < MIN_SEEDS:
+        why.append(f"{seeds} seed{'s' if seeds > 1 else ''}, {MIN_SEEDS} needed")
+    return "no verdict: " + "; ".join(why) if why else None
+
+
+def cell_order(row: Row, st: dict | None, ours: tuple | None) -> str:
+    """The ordering column of a baseline's cell against ME-IRL's cell of the same task."""
+    if row.method == "Ours" or ours is None:
+        return "n/a"
+    if st is None or ours[1] is None:
+        return "missing"
+    if math.isnan(ours[0].mean) or math.isnan(row.mean):
+        return "n/a"
+    return verdict_gate([ours, (row, st)]) or ordering(
+        ours[0].mean, row.mean, (ours[1]["best_iqm"], *ours[1]["best_ci"]),
+        (st["best_iqm"], *st["best_ci"]))
+
+
+def collect_cells(rows: list[Row], seeds, out_root: Path):
+    """Per row: its statistics (None without runs), its runs' folders by seed, and the curves
+    grouped by (setting, task, demo count)."""
     cells, curves, run_dirs = [], {}, {}
     for row in rows:
         dirs = {s: d for s in seeds if (d := find_run(out_root, row, s)) is not None}
@@ -603,63 +657,83 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
         if logs:
             curves.setdefault((row.setting, row.env_id, row.num_expert_trajs),
                               []).append((row, logs, st["budget"]))
+    return cells, curves, run_dirs
+
+
+def report_header(table: str, out_root: Path) -> list[str]:
+    return [f"# {table}: this repository's runs next to the paper's numbers", "",
+            "Budget: column 'steps' = the env steps every seed of the cell reached, then the "
+            "paper's budget for that method and the fraction of it (Atari: agent steps, 4 frames "
+            "each). Best = the best evaluation return during training (the paper's 'best "
+            "performance'), final = the last evaluation. IQM = interquartile mean over seeds with "
+            "its 95% percentile bootstrap CI (2000 resamples); with three seeds the IQM is the "
+            "mean. Paper: mean +- std over its seeds. Demos here: the mean return of the "
+            "demonstrations this cell's runs imitated, as each run recorded it ('-': none "
+            "recorded it; '(k of n runs)': k of its n runs did; two values: files collected on "
+            "different CPUs, docs/mujoco_experts.md). Ordering: is the paper's "
+            "ME-IRL-vs-baseline order of best returns reproduced? Judged only where both cells "
+            f"have at least {MIN_SEEDS} seeds at {MIN_BUDGET:g}x the paper's budget or more "
+            f"('no verdict: ...' says which is short). Logs: {shown(out_root)}.", "",
+            "| setting | env | demos | method | seeds | steps (paper) | best IQM [95% CI] | final "
+            "IQM [95% CI] | paper best | paper expert | demos here | ordering vs ME-IRL |",
+            "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|"]
+
+
+def cell_line(row: Row, st: dict | None, expert: float, order: str) -> str:
+    """One row of the markdown table."""
+    paper = f"{row.mean:.1f} +- {row.std:.1f}" if not math.isnan(row.mean) else "figure only"
+    method = f"mbirl_sac, model width {row.model_hidden}" if row.model_hidden else LABELS.get(
+        row.method, row.method)
+    head = f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} |"
+    if st is None:
+        return (f"{head} - | - ({paper_steps(row)}) | missing | missing | {paper} | "
+                f"{fmt_num(expert)} | - | {order} |")
+    return (f"{head} {' '.join(map(str, st['seeds']))} | {st['budget']} ({paper_steps(row)}, "
+            f"{st['budget'] / paper_steps(row):.2g}x) | {fmt_ci(st['best_iqm'], st['best_ci'])} | "
+            f"{fmt_ci(st['final_iqm'], st['final_ci'])} | {paper} | {fmt_num(expert)} | "
+            f"{st['demos']} | {order} |")
+
+
+def csv_row(table: str, row: Row, st: dict, order: str) -> dict:
+    """One row of <table>.csv."""
+    return {"table": table, "setting": row.setting, "env_id": row.env_id,
+            "num_expert_trajs": row.num_expert_trajs, "method": row.label,
+            "seeds": " ".join(map(str, st["seeds"])), "env_steps": st["budget"],
+            "best_iqm": st["best_iqm"], "best_ci_low": st["best_ci"][0],
+            "best_ci_high": st["best_ci"][1], "final_iqm": st["final_iqm"],
+            "final_ci_low": st["final_ci"][0], "final_ci_high": st["final_ci"][1],
+            "best_per_seed": " ".join(f"{v:.1f}" for v in st["best"]),
+            "paper_mean": row.mean, "paper_std": row.std, "paper_env_steps": paper_steps(row),
+            "demo_return_here": st["demos"], "ordering_vs_ours": order}
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()}
+                    for r in rows)
+
+
+def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path) -> str:
+    """Write <table>.md, <table>.csv and the learning curves into report_dir; return the
+    markdown."""
+    experts = read_paper_experts() if table != "ablation_capacity" else {}
+    report_dir.mkdir(parents=True, exist_ok=True)
+    cells, curves, run_dirs = collect_cells(rows, seeds, out_root)
     ours = {(r.setting, r.env_id, r.num_expert_trajs): (r, st) for r, st in cells
-            if r.method == "Ours"
-            and r.model_hidden is None}
-    lines = [f"# {table}: this repository's runs next to the paper's numbers", "",
-             "Budget: column 'steps' = the env steps every seed of the cell reached, then the "
-             "paper's budget for that method and the fraction of it (Atari: agent steps, 4 frames "
-             "each). Best = the best evaluation return during training (the paper's 'best "
-             "performance'), final = the last evaluation. IQM = interquartile mean over seeds with "
-             "its 95% percentile bootstrap CI (2000 resamples); with three seeds the IQM is the "
-             "mean. Paper: mean +- std over its seeds. Demos here: the mean return of the "
-             "demonstrations this cell's runs imitated, as each run recorded it ('-': none "
-             "recorded it; '(k of n runs)': k of its n runs did; two values: files collected on "
-             "different CPUs, docs/mujoco_experts.md). Ordering: is the paper's "
-             f"ME-IRL-vs-baseline order of best returns reproduced? Logs: {shown(out_root)}.", "",
-             "| setting | env | demos | method | seeds | steps (paper) | best IQM [95% CI] | final "
-             "IQM [95% CI] | paper best | paper expert | demos here | ordering vs ME-IRL |",
-             "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|"]
-    out_csv = []
+            if r.method == "Ours" and r.model_hidden is None}
+    lines, out_csv = report_header(table, out_root), []
     for row, st in cells:
         # a table without an Expert row (the policy ablation) has the main table's for the same task
         # and demo count
         key = (row.setting, row.env_id, row.num_expert_trajs)
         e = experts.get((row.table, *key),
                         experts.get(("stochastic_main", *key), (math.nan, math.nan)))
-        paper = f"{row.mean:.1f} +- {row.std:.1f}" if not math.isnan(row.mean) else "figure only"
-        method = f"mbirl_sac, model width {row.model_hidden}" if row.model_hidden else LABELS.get(
-            row.method, row.method)
-        order = "n/a"
-        o = ours.get((row.setting, row.env_id, row.num_expert_trajs))
-        if row.method != "Ours" and o is not None:
-            if st is None or o[1] is None:
-                order = "missing"
-            else:
-                order = ordering(o[0].mean, row.mean, (o[1]["best_iqm"], *o[1]["best_ci"]),
-                                 (st["best_iqm"], *st["best_ci"]))
-        steps_paper = row.env_steps // 4 if row.kind == "atari" else row.env_steps
-        if st is None:
-            lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | - "
-                         f"| - ({steps_paper}) | missing | missing | {paper} | {fmt_num(e[0])} | - "
-                         f"| {order} |")
-            continue
-        lines.append(f"| {row.setting} | {row.env_id} | {row.num_expert_trajs} | {method} | "
-                     f"{' '.join(map(str, st['seeds']))} | {st['budget']} ({steps_paper}, "
-                     f"{st['budget'] / steps_paper:.2g}x) | "
-                     f"{fmt_ci(st['best_iqm'], st['best_ci'])} | "
-                     f"{fmt_ci(st['final_iqm'], st['final_ci'])} | {paper} | {fmt_num(e[0])} | "
-                     f"{st['demos']} | {order} |")
-        out_csv.append({"table": table, "setting": row.setting, "env_id": row.env_id,
-                        "num_expert_trajs": row.num_expert_trajs, "method": row.label,
-                        "seeds": " ".join(map(str, st["seeds"])), "env_steps": st["budget"],
-                        "best_iqm": st["best_iqm"], "best_ci_low": st["best_ci"][0],
-                        "best_ci_high": st["best_ci"][1], "final_iqm": st["final_iqm"],
-                        "final_ci_low": st["final_ci"][0], "final_ci_high": st["final_ci"][1],
-                        "best_per_seed": " ".join(f"{v:.1f}" for v in st["best"]),
-                        "paper_mean": row.mean, "paper_std": row.std,
-                        "paper_env_steps": steps_paper, "demo_return_here": st["demos"],
-                        "ordering_vs_ours": order})
+        order = cell_order(row, st, ours.get(key))
+        lines.append(cell_line(row, st, e[0], order))
+        if st is not None:
+            out_csv.append(csv_row(table, row, st, order))
     if table == "ablation_capacity":
         lines += ["", "The paper gives this ablation as a figure (return and model error against "
                       "the model width), "
@@ -668,11 +742,7 @@ def report(table: str, rows: list[Row], seeds, out_root: Path, report_dir: Path)
     text = "\n".join(lines) + "\n"
     (report_dir / f"{table}.md").write_text(text)
     if out_csv:
-        with open(report_dir / f"{table}.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(out_csv[0]))
-            w.writeheader()
-            w.writerows({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()}
-                        for r in out_csv)
+        write_csv(report_dir / f"{table}.csv", out_csv)
     for key, entries in curves.items():
         name = f"{table}__{key[0].replace(':', '')}__{short_env(key[1])}__n{key[2]}.png"
         plot_curves(key, entries, report_dir / name)
@@ -812,17 +882,33 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def parse(argv=None) -> argparse.Namespace:
-    p = Parser(description="Reproduce one of the paper's tables on Ray; see docs/reproduce.md.")
+class ShowDefaults(argparse.HelpFormatter):
+    """--help gives every option's default: '(default: X)' where its help does not say it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        value = action.default
+        value = " ".join(map(str, value)) if isinstance(value, (list, tuple)) else value
+        return f"{text} (default: {value})".replace("%", "%%")
+
+
+def build_parser() -> Parser:
+    p = Parser(description="Reproduce one of the paper's tables on Ray; see docs/reproduce.md.",
+               formatter_class=ShowDefaults)
     p.add_argument("--table", required=True, choices=TABLES, help="the paper's table to reproduce")
     p.add_argument("--envs", nargs="+", help="tasks to keep (default: all of the table's)")
     p.add_argument("--methods", nargs="+", help="methods to keep, the paper's names (default: all)")
     p.add_argument("--num-expert-trajs", nargs="+", type=int,
                    help="demo counts to keep (default: all)")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 5, 10],
-                   help="seeds (the paper's: 0 5 10)")
+                   help="seeds (default: 0 5 10, the paper's)")
     p.add_argument("--budget-scale", type=float, default=1.0,
-                   help="fraction of the paper's env steps per run")
+                   help="fraction of the paper's env steps per run (default: 1, the paper's "
+                        f"budget; a sweep above {ASK_ABOVE_CPU_HOURS:g} CPU-hours needs --yes)")
+    p.add_argument("--yes", action="store_true",
+                   help=f"start a sweep estimated above {ASK_ABOVE_CPU_HOURS:g} CPU-hours")
     p.add_argument("--out-root", default="runs/reproduce",
                    help="where runs, logs and demonstrations go")
     p.add_argument("--dry-run", action="store_true",
@@ -835,16 +921,22 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--engine", choices=("ray", "processes"), default="ray",
                    help="ray, or a local process pool (concurrent.futures)")
     p.add_argument("--run-args", default="",
-                   help="extra flags for every MuJoCo learner run (quoted)")
+                   help="extra flags for every MuJoCo learner run, quoted (default: none)")
     p.add_argument("--atari-preset", default="small", choices=("paper", "small", "tiny"),
                    help="meirl_atari --preset")
     p.add_argument("--atari-args", default="",
-                   help="extra flags for every variants/atari_variants.py run (quoted)")
+                   help="extra flags for every variants/atari_variants.py run, quoted (default: "
+                        "none)")
     p.add_argument("--imitation-python", default=str(ROOT / ".venv-imitation" / "bin" / "python"),
-                   help="python of the imitation venv (GAIL, AIRL)")
+                   help="python of the imitation venv for GAIL and AIRL (default: "
+                        ".venv-imitation/bin/python in the repository)")
     p.add_argument("--progress-every", type=float, default=60.0,
                    help="seconds between progress lines")
-    a = p.parse_args(argv)
+    return p
+
+
+def parse(argv=None) -> argparse.Namespace:
+    a = build_parser().parse_args(argv)
     if not (a.budget_scale > 0 and math.isfinite(a.budget_scale)):
         raise UsageError(f"--budget-scale must be a positive number, got {a.budget_scale}")
     for seed in a.seeds:
@@ -881,6 +973,8 @@ def main(argv=None) -> int:
         runs = expand(rows, a.seeds, a.budget_scale, out_root, sys.executable, a.imitation_python,
                       dac, tuple(shlex.split(a.run_args)), a.atari_preset,
                       tuple(shlex.split(a.atari_args)))
+        if not a.dry_run:
+            check_cost(runs, a.num_cpus, a.yes)
     except (UsageError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -2,9 +2,11 @@
 states, the report from logs, and a two-run sweep on a local Ray instance that reruns
 idempotently."""
 
+import argparse
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -401,13 +403,90 @@ def test_report_from_logs_table_csv_and_curves(tmp_path):
     assert ("| 131.3 | 159.5 (2 of 3 runs) | n/a |" in line["ME-IRL (Ours)"]
             and "| 131.3 | - |" in line["DAC"])
     best_dac = np.mean([200, 180, 210])
-    assert f"| {best_dac:.1f} [" in line["DAC"] and "yes (ME-IRL higher, CIs apart)" in line["DAC"]
+    assert (f"| {best_dac:.1f} [" in line["DAC"]
+            and "| no verdict: 0.03x of the paper's budget, 1x needed |" in line["DAC"])
     assert "missing" in line["GAIL"]
     rows_csv = list(csv.DictReader(open(tmp_path / "rep" / "stochastic_main.csv")))
     assert [r["method"] for r in rows_csv] == ["DAC", "Ours"]
     assert float(rows_csv[1]["final_iqm"]) == pytest.approx(980.0)
     assert (tmp_path / "rep"
             / "stochastic_main__stochastic__InvertedDoublePendulum-v4__n10.png").stat().st_size > 0
+
+
+def write_cell(root, method, seeds, budget, best):
+    """A cell's runs in this script's layout: two evaluations each, the second at the budget."""
+    for seed in seeds:
+        write_eval(root / "std0.5/InvertedDoublePendulum-v4/n10" / method / f"seed{seed}",
+                   [(budget // 2, best / 2), (budget, best + seed)])
+
+
+def test_the_ordering_verdict_needs_the_papers_budget_and_three_seeds(tmp_path):
+    rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedDoublePendulum-v4"],
+                          ["Ours", "DAC"], [10])
+
+    def dac_order(root, seeds):
+        text = rp.report("stochastic_main", rows, seeds, root, tmp_path / "rep")
+        return next(ln for ln in text.splitlines() if "| DAC |" in ln).split(" | ")[-1]
+
+    full = tmp_path / "full"
+    write_cell(full, "Ours", (0, 5, 10), 100_000, 1000.0)
+    write_cell(full, "DAC", (0, 5, 10), 100_000, 500.0)
+    # the paper: ME-IRL 193.4 above DAC 100.6; here too, with the three seeds' intervals apart
+    assert dac_order(full, [0, 5, 10]) == "yes (ME-IRL higher, CIs apart) |"
+    assert dac_order(full, [0, 5]) == "no verdict: 2 seeds, 3 needed |"
+    short = tmp_path / "short"
+    write_cell(short, "Ours", (0, 5, 10), 100_000, 1000.0)
+    write_cell(short, "DAC", (0, 5), 30_000, 500.0)
+    assert dac_order(short, [0, 5, 10]) == ("no verdict: 0.3x of the paper's budget, 1x needed; "
+                                            "2 seeds, 3 needed |")
+    assert "at least 3 seeds at 1x the paper's budget" in rp.report_header("x", short)[2]
+
+
+def test_a_costly_sweep_needs_yes_and_writes_nothing_without_it(tmp_path):
+    out = tmp_path / "out"
+    args = ["--table", "stochastic_main", "--envs", "Hopper-v4", "--methods", "Ours", "DAC",
+            "--out-root", str(out), "--num-cpus", "2"]
+    r = cli(*args)
+    hours = 3 * 3 * (1_000_000 / 44 + 1_000_000 / 130) / 3600
+    assert r.returncode == 2 and r.stdout == "" and r.stderr.count("\n") == 1
+    assert r.stderr.startswith(f"error: this sweep is estimated at {hours:.1f} CPU-hours (about "
+                               f"{rp.hours_minutes(3600 * hours / 2)} h:mm on 2 CPUs)")
+    assert "add --yes" in r.stderr and not out.exists()
+    runs = runs_for("stochastic_main", tmp_path, scale=1.0, envs=["Hopper-v4"], methods=["Ours"],
+                    n=[10])
+    rp.check_cost(runs, 2, yes=True)  # asked: it starts
+    # 0.003 of the budget is 0.02 CPU-hours: it starts without asking
+    rp.check_cost(runs_for("stochastic_main", tmp_path, scale=0.003, envs=["Hopper-v4"],
+                           methods=["Ours"], n=[10]), 2, yes=False)
+    with pytest.raises(rp.UsageError, match="estimated at 6.3 CPU-hours"):
+        rp.check_cost(runs, 2, yes=False)
+
+
+def test_help_gives_every_options_default():
+    text = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--help"],
+                          capture_output=True, text=True,
+                          env={**os.environ, "COLUMNS": "100"}, timeout=120).stdout
+    blocks, name = {}, None
+    for line in text.split("options:")[1].splitlines():
+        if line.startswith("  -"):
+            name = line.split()[0].rstrip(",")
+            blocks[name] = line
+        elif name:
+            blocks[name] += " " + line.strip()
+    flags = [a for a in rp.build_parser()._actions if a.default is not False and a.required is False
+             and a.option_strings[0] != "-h"]
+    assert len(flags) >= 15
+    missing = [a.option_strings[0] for a in flags
+               if "(default: " not in blocks[a.option_strings[0]]]
+    assert missing == []
+    assert "(default: 0 5 10, the paper's)" in blocks["--seeds"] and "4 CPU-hours" in text
+    # the planted contrast: argparse's own formatter names no default
+    plain = argparse.ArgumentParser()
+    plain.add_argument("--n", default=3, help="a number")
+    assert "(default" not in plain.format_help()
+    shown = argparse.ArgumentParser(formatter_class=rp.ShowDefaults)
+    shown.add_argument("--n", default=3, help="a number")
+    assert "a number (default: 3)" in shown.format_help()
 
 
 def test_demo_returns_from_run_info(tmp_path):

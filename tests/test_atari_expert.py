@@ -19,9 +19,9 @@ from test_meirl_atari import atari_expert
 
 
 def tiny(tmp_path, **kw):
-    base = dict(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8, update_epochs=1, num_trajectories=2,
-                max_trajectory_steps=20, run_dir=str(tmp_path / "run"), out_dir=str(tmp_path / "experts"),
-                checkpoint_every=1)
+    base = dict(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8, update_epochs=1,
+                num_trajectories=2, max_trajectory_steps=20, run_dir=str(tmp_path / "run"),
+                out_dir=str(tmp_path / "experts"), checkpoint_every=1)
     return atari_expert.Args(**{**base, **kw})
 
 
@@ -37,32 +37,38 @@ def test_nothing_is_shipped_without_ship(tmp_path):
     atari_expert.main(tiny(tmp_path))
     assert not (tmp_path / "experts").exists()
     kept = tmp_path / "run" / "trajectories"
-    assert len(list(kept.glob("traj_*.npz"))) == 2 and an.load_demos(kept, "SpaceInvaders", 6, 2).size > 2
+    assert (len(list(kept.glob("traj_*.npz"))) == 2
+            and an.load_demos(kept, "SpaceInvaders", 6, 2).size > 2)
     assert json.loads((kept / "entry.json").read_text())["num_trajectories"] == 2
 
 
 def fake_trajs(returns):
-    return [dict(frames=np.zeros((2, 64, 64), np.uint8), actions=np.zeros(1, np.int64), rewards=np.float32([r]),
-                 terminated=np.bool_(True), ret=float(r)) for r in returns]
+    return [dict(frames=np.zeros((2, 64, 64), np.uint8), actions=np.zeros(1, np.int64),
+                 rewards=np.float32([r]), terminated=np.bool_(True), ret=float(r))
+            for r in returns]
 
 
 def test_ship_replaces_only_an_expert_it_beats_on_the_same_episodes(tmp_path, monkeypatch):
     args = tiny(tmp_path, ship=True)
     agent = atari_expert.Agent(6)
-    entry = lambda rets: dict(return_mean=float(np.mean(rets)), return_std=0.0, files="traj", agent_steps=1,
-                              observation_pipeline=ma.OBS_PIPELINE)
-    assert atari_expert.ship(fake_trajs([100, 200]), entry([100, 200]), args, 6, agent, None)  # nothing shipped yet
+    entry = lambda rets: dict(return_mean=float(np.mean(rets)), return_std=0.0, files="traj",
+                              agent_steps=1, observation_pipeline=ma.OBS_PIPELINE)
+    # nothing shipped yet
+    assert atari_expert.ship(fake_trajs([100, 200]), entry([100, 200]), args, 6, agent, None)
     manifest = tmp_path / "experts" / "manifest.json"
     before = manifest.read_text()
     replayed = []
-    # the shipped policy replayed on the same episodes scores 150: a 140 expert is refused, a 160 one ships
-    monkeypatch.setattr(atari_expert, "play_trajectories", lambda a, ar: replayed.append(ar) or fake_trajs([150, 150]))
+    # the shipped policy replayed on the same episodes scores 150: a 140 expert is refused,
+    # a 160 one ships
+    monkeypatch.setattr(atari_expert, "play_trajectories",
+                        lambda a, ar: replayed.append(ar) or fake_trajs([150, 150]))
     assert not atari_expert.ship(fake_trajs([140]), entry([140]), args, 6, agent, None)
     assert manifest.read_text() == before and replayed[-1].seed == args.seed
     assert atari_expert.ship(fake_trajs([160]), entry([160]), args, 6, agent, None)
     new = json.loads(manifest.read_text())["SpaceInvaders"]
     assert new["return_mean"] == 160 and new["replaced_return_same_episodes"] == 150
-    assert len(list((tmp_path / "experts" / "SpaceInvaders-v5").glob("traj_*.npz"))) == 1  # no stale file mixes in
+    # no stale file mixes in
+    assert len(list((tmp_path / "experts" / "SpaceInvaders-v5").glob("traj_*.npz"))) == 1
 
 
 def test_an_expert_of_another_pipeline_is_replaced_and_recorded(tmp_path):
@@ -70,7 +76,8 @@ def test_an_expert_of_another_pipeline_is_replaced_and_recorded(tmp_path):
     out = tmp_path / "experts"
     (out / "SpaceInvaders-v5").mkdir(parents=True)
     torch.save(atari_expert.Agent(6).state_dict(), out / "SpaceInvaders-v5" / "ppo_agent.pt")
-    other = dict(agent_steps=5, return_mean=999.0, observation_pipeline="ALE v5 frameskip 4, last frame only")
+    other = dict(agent_steps=5, return_mean=999.0,
+                 observation_pipeline="ALE v5 frameskip 4, last frame only")
     (out / "manifest.json").write_text(json.dumps({"SpaceInvaders": other}))
     entry = dict(return_mean=1.0, return_std=0.0, files="traj")
     assert atari_expert.ship(fake_trajs([1]), entry, args, 6, atari_expert.Agent(6), None)
@@ -78,7 +85,8 @@ def test_an_expert_of_another_pipeline_is_replaced_and_recorded(tmp_path):
     assert rep["return_mean"] == 999.0 and "last frame only" in rep["observation_pipeline"]
 
 
-def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_budget(tmp_path, capsys, monkeypatch):
+def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_budget(
+        tmp_path, capsys, monkeypatch):
     run = tmp_path / "run"
     monkeypatch.setattr(sys, "argv", ["atari_expert.py", "--first"])
     atari_expert.main(tiny(tmp_path))  # 2 updates of 16 steps
@@ -90,7 +98,8 @@ def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_bud
     monkeypatch.setattr(sys, "argv", ["atari_expert.py", "--second"])
     atari_expert.main(tiny(tmp_path, total_timesteps=64, resume=True))
     entry = json.loads((run / "trajectories" / "entry.json").read_text())
-    assert entry["training_command"] == "python atari_expert.py --first; then python atari_expert.py --second"
+    assert entry["training_command"] == ("python atari_expert.py --first; "
+                                         "then python atari_expert.py --second")
     assert entry["command"] == "python atari_expert.py --second"
     steps = [int(r["global_step"]) for r in csv.DictReader(open(run / "progress.csv"))]
     assert 999 not in steps and steps == sorted(steps)
@@ -99,7 +108,8 @@ def test_resume_cuts_progress_back_checks_arguments_and_anneals_over_the_new_bud
     assert ck["update"] == 4
     # the schedule of the resumed run spans its 4 updates: the last one used 2.5e-4 * (1 - 3/4)
     assert ck["optimizer"]["param_groups"][0]["lr"] == pytest.approx(2.5e-4 / 4)
-    assert [atari_expert.learning_rate_at(u, 4, 1.0) for u in (1, 2, 3, 4)] == [1.0, 0.75, 0.5, 0.25]
+    assert ([atari_expert.learning_rate_at(u, 4, 1.0) for u in (1, 2, 3, 4)]
+            == [1.0, 0.75, 0.5, 0.25])
 
 
 def test_damaged_checkpoints_one_line(tmp_path):
@@ -115,7 +125,8 @@ def test_damaged_checkpoints_one_line(tmp_path):
     assert "unreadable" in refused(tiny(tmp_path, total_timesteps=32, resume=True))
     ck.write_bytes(good)
     prev.write_bytes(good_prev)
-    assert "not a file" in refused(tiny(tmp_path, record_only=str(tmp_path / "none.pt"), run_dir=str(tmp_path / "r2")))
+    assert "not a file" in refused(tiny(tmp_path, record_only=str(tmp_path / "none.pt"),
+                                        run_dir=str(tmp_path / "r2")))
     npz = tmp_path / "x.pt"
     npz.write_bytes(b"not a policy")
     assert "policy" in refused(tiny(tmp_path, record_only=str(npz), run_dir=str(tmp_path / "r3")))
@@ -124,7 +135,8 @@ def test_damaged_checkpoints_one_line(tmp_path):
 def test_a_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     atari_expert.main(tiny(tmp_path, total_timesteps=32))  # checkpoints after updates 1 and 2
     run = tmp_path / "run"
-    assert torch.load(run / "checkpoint.prev.pt", weights_only=False)["update"] == 2  # the final save repeats update 2
+    # the final save repeats update 2
+    assert torch.load(run / "checkpoint.prev.pt", weights_only=False)["update"] == 2
     ck = run / "checkpoint.pt"
     ck.write_bytes(ck.read_bytes()[:1000])
     capsys.readouterr()
@@ -138,7 +150,8 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
 def test_life_loss_ends_the_return_only_when_asked():
     assert atari_expert.training_done(False, False, True, True) == 1.0
     assert atari_expert.training_done(False, False, True, False) == 0.0
-    assert atari_expert.training_done(True, False, False, False) == atari_expert.training_done(False, True, False, True) == 1.0
+    assert (atari_expert.training_done(True, False, False, False)
+            == atari_expert.training_done(False, True, False, True) == 1.0)
     assert atari_expert.training_done(False, False, False, True) == 0.0
     env = atari_expert.StackedEnv("SpaceInvaders", 0, 4)
     env.reset()
@@ -163,30 +176,38 @@ def test_a_negative_seed_is_refused_before_anything_is_written(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
-def test_periodic_evaluations_keep_the_best_policy_leave_training_unchanged_and_resume(tmp_path, monkeypatch):
+def test_periodic_evaluations_keep_the_best_policy_leave_training_unchanged_and_resume(
+        tmp_path, monkeypatch):
     # games cut at 60 steps, so a tiny run has games to evaluate and to train on
     make_env = atari_expert.make_env
-    monkeypatch.setattr(atari_expert, "make_env", lambda game, seed: TimeLimit(make_env(game, seed), 60))
+    monkeypatch.setattr(atari_expert, "make_env",
+                        lambda game, seed: TimeLimit(make_env(game, seed), 60))
     kw = dict(total_timesteps=480, num_steps=60, max_trajectory_steps=50, eval_episodes=2)
     atari_expert.main(tiny(tmp_path, run_dir=str(tmp_path / "plain"), **kw))
     atari_expert.main(tiny(tmp_path, eval_every=1, **kw))
     run = tmp_path / "run"
-    # the evaluations fork torch's RNG: the training games and the final weights are those of the run without them
-    games = lambda d: [(r["global_step"], r["episode_return"], r["episode_length"]) for r in csv.DictReader(open(d / "progress.csv"))]
+    # the evaluations fork torch's RNG: the training games and the final weights are those of the
+    # run without them
+    games = lambda d: [(r["global_step"], r["episode_return"], r["episode_length"])
+                       for r in csv.DictReader(open(d / "progress.csv"))]
     assert len(games(run)) > 5 and games(run) == games(tmp_path / "plain")
     last = torch.load(run / "agent.pt", weights_only=True)
-    assert all(torch.equal(last[k], v) for k, v in torch.load(tmp_path / "plain" / "agent.pt", weights_only=True).items())
+    assert all(torch.equal(last[k], v)
+               for k, v in torch.load(tmp_path / "plain" / "agent.pt", weights_only=True).items())
     evals = list(csv.DictReader(open(run / "evaluations.csv")))
     assert [int(r["global_step"]) for r in evals] == [120, 240, 360, 480]
     means = [float(r["return_mean"]) for r in evals]
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     best = ck["best"]
-    assert best["return_mean"] == max(means) and best["global_step"] == int(evals[means.index(max(means))]["global_step"])
+    assert (best["return_mean"] == max(means)
+            and best["global_step"] == int(evals[means.index(max(means))]["global_step"]))
     kept = torch.load(run / "best_agent.pt", weights_only=True)
     assert all(torch.equal(kept[k], best["agent"][k]) for k in kept)
-    assert json.loads((run / "trajectories" / "entry.json").read_text())["evaluated_policy"]["policy"] == "last"
+    assert (json.loads((run / "trajectories" / "entry.json").read_text())
+            ["evaluated_policy"]["policy"] == "last")
     # a validation game replays from its seed: the kept policy scores its logged mean again
-    replay = atari_expert.play_trajectories(atari_expert.load_agent(run / "best_agent.pt", 6, 4), tiny(tmp_path, **kw),
+    replay = atari_expert.play_trajectories(atari_expert.load_agent(run / "best_agent.pt", 6, 4),
+                                            tiny(tmp_path, **kw),
                                             1 + atari_expert.VALIDATION_SEED, 2)
     assert np.mean([t["ret"] for t in replay]) == best["return_mean"]
     # resumed at the same budget: no training, the kept policy survives and plays the final episodes
@@ -194,7 +215,9 @@ def test_periodic_evaluations_keep_the_best_policy_leave_training_unchanged_and_
     players = []
     play = atari_expert.play_trajectories
     monkeypatch.setattr(atari_expert, "play_trajectories",
-                        lambda agent, *a: players.append({k: v.clone() for k, v in agent.state_dict().items()}) or play(agent, *a))
+                        lambda agent, *a: (players.append({k: v.clone() for k, v in
+                                                           agent.state_dict().items()})
+                                           or play(agent, *a)))
     atari_expert.main(tiny(tmp_path, eval_every=1, evaluate_policy="best", resume=True, **kw))
     entry = json.loads((run / "trajectories" / "entry.json").read_text())
     assert entry["evaluated_policy"] == dict(policy="best", global_step=best["global_step"],
@@ -209,16 +232,19 @@ def test_best_policy_without_periodic_evaluations_is_refused(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
-def test_the_policy_probe_plays_one_game_and_probes_value_and_entropy(tmp_path, capsys, monkeypatch):
+def test_the_policy_probe_plays_one_game_and_probes_value_and_entropy(tmp_path, capsys,
+                                                                      monkeypatch):
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
     import atari_policy_probe as probe
 
     weights = tmp_path / "agent.pt"
     torch.save(atari_expert.Agent(6).state_dict(), weights)
-    assert probe.main(probe.Args(str(weights), game="SpaceInvaders", seed=3, max_steps=30, probe_frames=20)) is None
+    assert probe.main(probe.Args(str(weights), game="SpaceInvaders", seed=3, max_steps=30,
+                                 probe_frames=20)) is None
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["steps"] == sum(out["action_counts"]) == 30 and len(out["action_counts"]) == 6
-    assert out["probe_frames"] == 21 and 0 < out["entropy_mean"] <= out["entropy_max"] == pytest.approx(np.log(6))
+    assert (out["probe_frames"] == 21
+            and 0 < out["entropy_mean"] <= out["entropy_max"] == pytest.approx(np.log(6)))
     assert out["most_frequent_share"] == max(out["action_counts"]) / 30
     assert probe.run_cli(probe.main, probe.Args, [str(tmp_path / "none.pt")]) == 2
     assert "not a file" in capsys.readouterr().err

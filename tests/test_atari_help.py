@@ -1,4 +1,5 @@
-"""Flag help of the Atari command lines: one short line per flag, about the project, not its history."""
+"""Flag help of the Atari command lines: one short line per flag, about the project, not its
+history."""
 
 import inspect
 import re
@@ -14,11 +15,13 @@ frame_information = load_script("atari_frame_information", "studies/atari/frame_
 world_model_fit = load_script("atari_world_model_fit", "studies/atari/frame_information")
 
 
-@pytest.mark.parametrize("module", [ma, av, atari_expert, probe, random_play, frame_information, world_model_fit],
+@pytest.mark.parametrize("module", [ma, av, atari_expert, probe, random_play, frame_information,
+                                    world_model_fit],
                          ids=lambda m: m.__name__)
 def test_every_flag_has_one_short_line_of_help_without_history(module):
     classes = [c for c in reversed(module.Args.__mro__) if "__dataclass_fields__" in vars(c)]
-    source = "".join(inspect.getsource(c) for c in classes)  # the engine's Args extends the learner's
+    # the engine's Args extends the learner's
+    source = "".join(inspect.getsource(c) for c in classes)
     fields = [f.name for f in module.Args.__dataclass_fields__.values()]
     helps = re.findall(r'^    (\w+): [^\n]*\n    """(.*?)"""', source, flags=re.M | re.S)
     assert [name for name, _ in helps] == fields  # every field documented right below it

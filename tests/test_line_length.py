@@ -1,7 +1,6 @@
 """No line of tracked Python is over 100 characters, the project's style rule.
 
-The files are `git ls-files '*.py'`; each offender is named as file:line. The files in NOT_YET are
-skipped (reported as skips, not passed) while they still have long lines.
+The files are `git ls-files '*.py'`; each offender is named as file:line.
 """
 
 from __future__ import annotations
@@ -14,23 +13,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMIT = 100
-# owned by work in progress
-NOT_YET = (
-    "scripts/atari_policy_probe.py",
-    "scripts/atari_random.py",
-    "scripts/atari_results.py",
-    "studies/atari/burn_in_gap/atari_burn_in_gap.py",
-    "studies/atari/critic_loss_scale/atari_critic_loss.py",
-    "studies/atari/frame_information/atari_frame_information.py",
-    "studies/atari/frame_information/atari_world_model_fit.py",
-    "studies/atari/greedy_actions/atari_action_mass.py",
-    "studies/atari/latent_discriminator/probe_latent_disc.py",
-    "tests/test_atari_expert.py",
-    "tests/test_atari_frame_scripts.py",
-    "tests/test_atari_help.py",
-    "tests/test_atari_resume.py",
-    "tests/test_meirl_atari.py",
-)
 
 
 def long_lines(path: Path, limit: int = LIMIT) -> list[int]:
@@ -48,16 +30,8 @@ def tracked_python() -> list[str]:
 
 
 def test_no_tracked_python_line_over_100_characters():
-    offenders = [f"{p}:{n}" for p in tracked_python() if p not in NOT_YET
-                 for n in long_lines(ROOT / p)]
+    offenders = [f"{p}:{n}" for p in tracked_python() for n in long_lines(ROOT / p)]
     assert not offenders, f"lines over {LIMIT} characters:\n" + "\n".join(offenders)
-
-
-@pytest.mark.parametrize("path", NOT_YET)
-def test_not_yet_files(path):
-    if (ROOT / path).is_file() and long_lines(ROOT / path):
-        pytest.skip(f"{path}: {len(long_lines(ROOT / path))} lines over {LIMIT} characters, "
-                    "owned by work in progress")
 
 
 def test_checker_finds_a_101_character_line_and_accepts_100(tmp_path):

@@ -21,7 +21,8 @@ import atari_variants as av  # noqa: E402
 
 
 def load_script(name, folder="scripts"):
-    """The script folder/name.py as a module; a study's script lives in its folder, studies/atari/<study>."""
+    """The script folder/name.py as a module; a study's script lives in its folder,
+    studies/atari/<study>."""
     spec = importlib.util.spec_from_file_location(name, ROOT / folder / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module  # dataclasses look the module up while the file runs
@@ -37,15 +38,16 @@ def tiny_args(**kw):
     return av.resolve(av.Args(preset="tiny", **kw))
 
 
-def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0, pipeline=ma.OBS_PIPELINE,
-                reward=0.0):
+def write_demos(path, game="SpaceInvaders", n_actions=6, n=2, T=30, shape=(64, 64), seed=0,
+                pipeline=ma.OBS_PIPELINE, reward=0.0):
     """n demonstration files of T steps; file i scores reward * (i + 1) per step."""
     path.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     extra = {} if pipeline is None else dict(obs_pipeline=np.str_(pipeline))
     for i in range(n):
         np.savez_compressed(
-            path / f"traj_{i:02d}.npz", frames=rng.integers(0, 255, (T + 1, *shape), dtype=np.uint8),
+            path / f"traj_{i:02d}.npz",
+            frames=rng.integers(0, 255, (T + 1, *shape), dtype=np.uint8),
             actions=rng.integers(0, n_actions, T), rewards=np.full(T, reward * (i + 1), np.float32),
             terminated=np.bool_(i == 0), game=np.str_(game), n_actions=np.int64(n_actions), **extra)
     return path
@@ -77,10 +79,12 @@ def test_straight_through_sample_is_one_hot_with_gradient():
     s = an.straight_through_sample(torch.randn(7, 32, 32))
     assert s.shape == (7, 32, 32)
     assert torch.allclose(s.sum(-1), torch.ones(7, 32))
-    assert torch.allclose(s, s.round(), atol=1e-6)  # forward value one-hot (up to p - sg(p) rounding)
+    # forward value one-hot (up to p - sg(p) rounding)
+    assert torch.allclose(s, s.round(), atol=1e-6)
     assert has_grad_through(an.straight_through_sample)
     # planted failure: a plain one-hot sample has no gradient, and the check says so
-    hard = lambda lg: F.one_hot(torch.distributions.Categorical(logits=lg).sample(), lg.shape[-1]).float()
+    hard = lambda lg: F.one_hot(torch.distributions.Categorical(logits=lg).sample(),
+                                lg.shape[-1]).float()
     assert not has_grad_through(hard)
 
 
@@ -101,7 +105,8 @@ def test_rssm_shapes_and_gradients_flow_through_latents():
     assert post.shape == prior.shape == (T, B, 4, 5)
     assert rssm.feature_dim == 8 + 20
     assert torch.allclose(z.view(T, B, 4, 5).sum(-1), torch.ones(T, B, 4))
-    # a loss on the last latent reaches the first embedding: through z_0 (straight-through) and the GRU
+    # a loss on the last latent reaches the first embedding: through z_0 (straight-through) and the
+    # GRU
     (z[-1] * torch.randn(B, 20)).sum().backward()
     assert embed.grad[0].abs().sum() > 0
     assert all(p.grad is not None for p in rssm.gru.parameters())
@@ -161,10 +166,12 @@ def test_kl_balancing_against_hand_computation():
     # d KL(p||q) / d prior-logits = q - p ; the prior gets weight alpha
     np.testing.assert_allclose(prior.grad.numpy(), alpha * (q - p), rtol=1e-6)
     # d KL(p||q) / d post-logits = p * (log p - log q - KL) ; the posterior gets weight 1 - alpha
-    np.testing.assert_allclose(post.grad.numpy(), (1 - alpha) * p * (np.log(p) - np.log(q) - kl), rtol=1e-6)
+    np.testing.assert_allclose(post.grad.numpy(), (1 - alpha) * p * (np.log(p) - np.log(q) - kl),
+                               rtol=1e-6)
     # planted failure: the swapped weighting (0.2 on the prior) is told apart by the same check
     prior2 = torch.tensor(a_prior, requires_grad=True)
-    ma.kl_balanced_loss(torch.tensor(a_post)[None, None], prior2[None, None], 0.2, 0.0)[0].backward()
+    ma.kl_balanced_loss(torch.tensor(a_post)[None, None], prior2[None, None],
+                        0.2, 0.0)[0].backward()
     assert not np.allclose(prior2.grad.numpy(), alpha * (q - p), rtol=1e-3)
 
 
@@ -179,21 +186,25 @@ def test_free_nats_apply_to_the_averaged_kl():
     big = ma.kl_balanced_loss(post, prior, 0.8, free_nats=10.0)[0]
     assert np.isclose(big.item(), 10.0)
     big.backward()
-    assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0  # under free nats: no gradient
+    # under free nats: no gradient
+    assert post.grad.abs().sum() == 0 and prior.grad.abs().sum() == 0
 
 
 def test_free_nats_per_step_clip_each_step():
-    # the batch of test_free_nats_apply_to_the_averaged_kl: one step above 1 nat, one at 0, mean under 1.7
+    # the batch of test_free_nats_apply_to_the_averaged_kl: one step above 1 nat, one at 0, mean
+    # under 1.7
     post = torch.tensor([[[2.0, -1.0]], [[0.0, 0.0]]], requires_grad=True)
     prior = torch.tensor([[[-2.0, 1.0]], [[0.0, 0.0]]], requires_grad=True)
     kls = ma.categorical_kl(post, prior).detach()
     free = float(kls.mean()) + 0.1  # above the batch average, below the first step's KL
     loss, mean = av.kl_balanced_loss(post, prior, 0.8, free_nats=free, per_step=True)
     assert np.isclose(mean.item(), kls.mean().item())
-    assert np.isclose(loss.item(), (kls[0].item() + free) / 2)  # step 0 kept, step 1 clipped to the free nats
+    # step 0 kept, step 1 clipped to the free nats
+    assert np.isclose(loss.item(), (kls[0].item() + free) / 2)
     loss.backward()
-    assert prior.grad[0].abs().sum() > 0 and post.grad[0].abs().sum() > 0  # the step above passes gradient
-    assert prior.grad[1].abs().sum() == 0 and post.grad[1].abs().sum() == 0  # the step under passes none
+    # the step above passes gradient, the step under passes none
+    assert prior.grad[0].abs().sum() > 0 and post.grad[0].abs().sum() > 0
+    assert prior.grad[1].abs().sum() == 0 and post.grad[1].abs().sum() == 0
     # planted failure: clipping the batch average at the same free nats passes no gradient at all
     post.grad, prior.grad = None, None
     av.kl_balanced_loss(post, prior, 0.8, free_nats=free)[0].backward()
@@ -205,15 +216,17 @@ def test_free_nats_on_the_posterior_only_leave_the_prior_its_gradient():
     prior = torch.tensor([[[-2.0, 1.0]], [[0.0, 0.0]]], requires_grad=True)
     kls = ma.categorical_kl(post, prior).detach()
     loss, _ = av.kl_balanced_loss(post, prior, 0.8, free_nats=10.0, clip_prior=False)
-    assert np.isclose(loss.item(), 0.8 * kls.mean().item() + 0.2 * 10.0)  # the prior's term is not clipped
+    # the prior's term is not clipped
+    assert np.isclose(loss.item(), 0.8 * kls.mean().item() + 0.2 * 10.0)
     loss.backward()
     assert prior.grad[0].abs().sum() > 0  # the prior learns under any free nats
-    assert post.grad.abs().sum() == 0  # the posterior's term is under the free nats: no pull to the prior
+    # the posterior's term is under the free nats: no pull to the prior
+    assert post.grad.abs().sum() == 0
 
 
 def test_prior_gets_gradient_on_every_update():
-    # a tiny world model trained on random sequences: with the defaults (Dreamer-v2 Atari: free nats 0,
-    # KL scale 0.1) the prior's gradient is non-zero on every update
+    # a tiny world model trained on random sequences: with the defaults (Dreamer-v2 Atari: free
+    # nats 0, KL scale 0.1) the prior's gradient is non-zero on every update
     def prior_norms(**kw):
         torch.manual_seed(0)
         wm = ma.WorldModel(6, tiny_args())
@@ -221,7 +234,8 @@ def test_prior_gets_gradient_on_every_update():
         rng = np.random.default_rng(0)
         buf = ma.SequenceBuffer(200)
         for t in range(200):
-            buf.add(rng.integers(0, 255, (64, 64), dtype=np.uint8), int(rng.integers(6)), t % 50 == 0, t % 50 == 49)
+            buf.add(rng.integers(0, 255, (64, 64), dtype=np.uint8), int(rng.integers(6)),
+                    t % 50 == 0, t % 50 == 49)
         norms = []
         for _ in range(8):
             b = {k: torch.as_tensor(v) for k, v in buf.sample_sequences(2, 6, rng).items()}
@@ -229,7 +243,8 @@ def test_prior_gets_gradient_on_every_update():
         return norms
 
     assert min(prior_norms()) > 0
-    # planted failure: free nats 1.0 on the averaged KL (the paper table's setting) starves the prior here
+    # planted failure: free nats 1.0 on the averaged KL (the paper table's setting) starves the
+    # prior here
     table = lambda post, prior: ma.kl_balanced_loss(post, prior, 0.8, 1.0)  # noqa: E731
     assert min(prior_norms(kl_loss=table, kl_scale=1.0)) == 0
 
@@ -239,7 +254,8 @@ def test_shaped_reward_and_discriminator_identities():
     R, phi_s, phi_n = torch.tensor([1.0, 0.5]), torch.tensor([0.2, -0.3]), torch.tensor([2.0, 4.0])
     done = torch.tensor([0.0, 1.0])
     f = ma.shaped_reward_f(R, phi_s, phi_n, done, 0.9)
-    assert torch.allclose(f, torch.tensor([1.0 + 0.9 * 2.0 - 0.2, 0.5 + 0.3]))  # terminal drops phi(s')
+    # terminal drops phi(s')
+    assert torch.allclose(f, torch.tensor([1.0 + 0.9 * 2.0 - 0.2, 0.5 + 0.3]))
     pi = torch.tensor([0.3, 0.6])
     logit = ma.airl_logit(f, pi.log())
     D = f.exp() / (f.exp() + pi)
@@ -269,8 +285,8 @@ def test_latent_f_uses_the_rssm_prior_expectation():
     with torch.no_grad():
         h2 = rssm.recurrent_step(h, z, F.one_hot(a, 3).float())
         mean_feat = torch.cat([h2, rssm.prior_logits(h2).softmax(-1).flatten(1)], -1)
-        exact = (lin.R(feat).gather(-1, a[:, None]).squeeze(-1) + ma.GAMMA * lin.phi(mean_feat).squeeze(-1)
-                 - lin.phi(feat).squeeze(-1))
+        exact = (lin.R(feat).gather(-1, a[:, None]).squeeze(-1)
+                 + ma.GAMMA * lin.phi(mean_feat).squeeze(-1) - lin.phi(feat).squeeze(-1))
     assert torch.allclose(f_lin, exact, atol=0.02)
     assert f.shape == (2,)
 
@@ -326,8 +342,8 @@ def test_paper_preset_sizes():
 def test_smoke_run(tmp_path, method):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    rc = av.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos), "--num-expert-trajs", "2",
-                 "--run-dir", str(run), "--eval-max-steps", "30"])
+    rc = av.cli(["--preset", "tiny", "--method", method, "--demo-dir", str(demos),
+                 "--num-expert-trajs", "2", "--run-dir", str(run), "--eval-max-steps", "30"])
     assert rc == 0
     rows = (run / "eval.csv").read_text().splitlines()
     assert rows[0].startswith("global_step") and rows[-1].startswith("48,")
@@ -336,18 +352,21 @@ def test_smoke_run(tmp_path, method):
     assert ("wm" in ck) == (method == "meirl")
     summary = json.loads((run / "summary.json").read_text())
     # first update at step 16 opens the window: 32 steps holding 4 updates
-    assert summary["global_step"] == 48 and summary["learning_steps"] == 32 and summary["learning_updates"] == 4
+    assert (summary["global_step"] == 48 and summary["learning_steps"] == 32
+            and summary["learning_updates"] == 4)
     assert summary["learning_sps_wall"] > 0 and summary["learning_sps_cpu"] > 0
     # the results collector puts the run next to the paper's row
     paper = tmp_path / "paper.csv"
     paper.write_text("table,setting,env_id,num_expert_trajs,method,mean,std,env_steps\n"
                      "atari,stochastic,ALE/SpaceInvaders-v5,10,Ours,323.0,181.5,400000\n"
                      "atari,stochastic,ALE/SpaceInvaders-v5,10,CNN-AIRL,148.0,73.2,400000\n")
-    atari_results.main(atari_results.Args(throughput=[str(run)], returns=[str(run)], paper_csv=str(paper),
-                                          out_dir=str(tmp_path / "res")))
-    ret = [r for r in (tmp_path / "res" / "returns.csv").read_text().splitlines() if "preset tiny" in r]
+    atari_results.main(atari_results.Args(throughput=[str(run)], returns=[str(run)],
+                                          paper_csv=str(paper), out_dir=str(tmp_path / "res")))
+    ret = [r for r in (tmp_path / "res" / "returns.csv").read_text().splitlines()
+           if "preset tiny" in r]
     assert len(ret) == 1 and ret[0].split(",")[3] == "192"  # 48 agent steps = 192 frames
-    assert ("323.0" in ret[0]) == (method == "meirl") and ("148.0" in ret[0]) == (method == "cnn-airl")
+    assert (("323.0" in ret[0]) == (method == "meirl")
+            and ("148.0" in ret[0]) == (method == "cnn-airl"))
     assert "tiny" in (tmp_path / "res" / "throughput.csv").read_text()
 
 
@@ -356,27 +375,32 @@ def test_each_method_has_its_own_policy_reward_unless_one_is_named(tmp_path, met
     assert tiny_args(method=method).policy_reward == default
     assert tiny_args(method=method, policy_reward="logit").policy_reward == "logit"
     run = tmp_path / "run"
-    argv = ["--preset", "tiny", "--method", method, "--demo-dir", str(write_demos(tmp_path / "demos")),
-            "--num-expert-trajs", "2", "--run-dir", str(run), "--eval-max-steps", "10", "--eval-every", "32"]
+    argv = ["--preset", "tiny", "--method", method,
+            "--demo-dir", str(write_demos(tmp_path / "demos")), "--num-expert-trajs", "2",
+            "--run-dir", str(run), "--eval-max-steps", "10", "--eval-every", "32"]
     assert av.cli(argv + ["--total-timesteps", "32"]) == 0
     assert json.loads((run / "args.json").read_text())["policy_reward"] == default
-    assert av.cli(argv + ["--total-timesteps", "48", "--resume"]) == 0  # a run at its default resumes at its default
+    # a run at its default resumes at its default
+    assert av.cli(argv + ["--total-timesteps", "48", "--resume"]) == 0
 
 
-@pytest.mark.parametrize("flags", [["--policy-reward", "logit", "--disc-negatives", "replay"], ["--policy-reward", "f"]])
+@pytest.mark.parametrize("flags", [["--policy-reward", "logit", "--disc-negatives", "replay"],
+                                   ["--policy-reward", "f"]])
 def test_smoke_run_literal_reward_and_replay_negatives(tmp_path, flags):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert av.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
-                   "--eval-max-steps", "10", "--total-timesteps", "32", "--eval-every", "32", *flags]) == 0
+    assert av.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(run), "--eval-max-steps", "10", "--total-timesteps", "32",
+                   "--eval-every", "32", *flags]) == 0
     assert json.loads((run / "args.json").read_text())["policy_reward"] == flags[1]
 
 
 def test_run_info_records_the_score_of_the_demonstrations_used(tmp_path):
     demos = write_demos(tmp_path / "demos", n=3, reward=1.0)  # scores 30, 60, 90
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
-                   "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(run), "--eval-max-steps", "5", "--total-timesteps", "24",
+                   "--eval-every", "24"]) == 0
     info = json.loads((run / "run_info.json").read_text())
     assert info["demo_return_mean"] == 45.0  # the first two files only; all three would give 60
     assert info["command"][0] and info["cpu_capability"]
@@ -384,11 +408,13 @@ def test_run_info_records_the_score_of_the_demonstrations_used(tmp_path):
 
 @pytest.mark.parametrize("wm_updates,disc_updates", [(1, 1), (3, 2)])
 def test_extra_world_model_and_discriminator_steps(tmp_path, wm_updates, disc_updates):
-    # 48 tiny steps hold 5 updates (steps 16, 24, ..., 48); each takes --wm-updates Adam steps of the RSSM and --disc-updates of D
+    # 48 tiny steps hold 5 updates (steps 16, 24, ..., 48); each takes --wm-updates Adam steps of
+    # the RSSM and --disc-updates of D
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert av.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
-                   "--eval-max-steps", "5", "--wm-updates", str(wm_updates), "--disc-updates", str(disc_updates)]) == 0
+    assert av.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(run), "--eval-max-steps", "5", "--wm-updates", str(wm_updates),
+                   "--disc-updates", str(disc_updates)]) == 0
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
 
     def adam_steps(opt_state):
@@ -400,7 +426,8 @@ def test_extra_world_model_and_discriminator_steps(tmp_path, wm_updates, disc_up
 
 
 def test_soft_logit_is_logit_at_one_more_temperature():
-    # the soft value of discrete SAC: reward f - log pi at alpha equals reward f at alpha + 1, for every state
+    # the soft value of discrete SAC: reward f - log pi at alpha equals reward f at alpha + 1, for
+    # every state
     torch.manual_seed(0)
     logp = torch.randn(6, 4).log_softmax(-1)
     f = torch.randn(6, 4)
@@ -409,14 +436,15 @@ def test_soft_logit_is_logit_at_one_more_temperature():
     soft = (logp.exp() * (f - (alpha + 1.0) * logp)).sum(-1)
     once = (logp.exp() * (f - alpha * logp)).sum(-1)
     torch.testing.assert_close(literal, soft)
-    assert (literal - once).abs().min() > 1e-3  # planted: counting the entropy once is a different objective
+    # planted: counting the entropy once is a different objective
+    assert (literal - once).abs().min() > 1e-3
 
 
 def test_resume_continues(tmp_path):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    base = ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
-            "--eval-max-steps", "10"]
+    base = ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+            "--run-dir", str(run), "--eval-max-steps", "10"]
     assert ma.cli(base + ["--total-timesteps", "24", "--eval-every", "24"]) == 0
     assert torch.load(run / "checkpoint.pt", weights_only=False)["global_step"] == 24
     assert ma.cli(base + ["--total-timesteps", "40", "--eval-every", "24", "--resume"]) == 0
@@ -450,38 +478,46 @@ def test_bad_input_one_line(tmp_path, capsys):
         assert flag in err and value in err and "invalid choice" in err, err
     assert "--method" in one_line_error(capsys, ["--method", "cnn-airl"])  # the engine's flag only
     assert "--no-such-flag" in one_line_error(capsys, ["--no-such-flag", "1"])
-    with pytest.raises(ma.UsageError, match="unknown --game 'Pong'"):  # built from Python, past the parser
+    # built from Python, past the parser
+    with pytest.raises(ma.UsageError, match="unknown --game 'Pong'"):
         ma.resolve(ma.Args(game="Pong"))
     with pytest.raises(ma.UsageError, match="unknown --method 'gail'"):
         av.resolve(av.Args(method="gail"))
-    assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"], av.cli)
+    assert "--wm-updates" in one_line_error(capsys, ["--wm-updates", "0", "--preset", "tiny"],
+                                            av.cli)
     bz = write_demos(tmp_path / "bz", game="BattleZone", n_actions=18)
-    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz), "--num-expert-trajs", "2",
-                                  "--run-dir", str(tmp_path / "r1")])
+    err = one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(bz),
+                                  "--num-expert-trajs", "2", "--run-dir", str(tmp_path / "r1")])
     assert "BattleZone" in err and "SpaceInvaders" in err
     odd = write_demos(tmp_path / "odd", shape=(84, 84))
-    assert "64, 64" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(odd), "--num-expert-trajs", "2",
+    assert "64, 64" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(odd),
+                                               "--num-expert-trajs", "2",
                                                "--run-dir", str(tmp_path / "r2")])
     assert "holds 2" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good),
                                                 "--run-dir", str(tmp_path / "r3")])
-    assert "no traj_" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(tmp_path / "none")])
+    assert "no traj_" in one_line_error(capsys, ["--preset", "tiny",
+                                                 "--demo-dir", str(tmp_path / "none")])
     # a non-empty run dir is never overwritten without --resume
     used = tmp_path / "used"
     used.mkdir()
     (used / "eval.csv").write_text("keep\n")
-    assert "already holds a run" in one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
-                                                  "--run-dir", str(used)])
+    assert "already holds a run" in one_line_error(capsys, ["--preset", "tiny",
+                                                            "--demo-dir", str(good),
+                                                            "--num-expert-trajs", "2",
+                                                            "--run-dir", str(used)])
     assert (used / "eval.csv").read_text() == "keep\n"
     # planted failure: a good command passes the same helper's rc check only when it really fails
     with pytest.raises(AssertionError):
-        one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good), "--num-expert-trajs", "2",
-                                "--run-dir", str(tmp_path / "ok"), "--total-timesteps", "16", "--eval-every", "16",
+        one_line_error(capsys, ["--preset", "tiny", "--demo-dir", str(good),
+                                "--num-expert-trajs", "2", "--run-dir", str(tmp_path / "ok"),
+                                "--total-timesteps", "16", "--eval-every", "16",
                                 "--eval-max-steps", "5"])
 
 
 @pytest.mark.parametrize("script", ["meirl_atari.py", "variants/atari_variants.py"])
 def test_bad_game_exit_status_subprocess(script):
-    p = subprocess.run([sys.executable, script, "--game", "Pong"], cwd=ROOT, capture_output=True, text=True)
+    p = subprocess.run([sys.executable, script, "--game", "Pong"], cwd=ROOT, capture_output=True,
+                       text=True)
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and "invalid choice: 'Pong'" in p.stderr, p.stderr
 
@@ -497,9 +533,9 @@ def test_expert_bad_game_one_line(capsys):
 # ---------------------------------------------------------------- expert script
 def test_expert_script_trains_ships_and_demos_load(tmp_path):
     out = tmp_path / "experts"
-    args = atari_expert.Args(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8, update_epochs=1,
-                             num_trajectories=2, max_trajectory_steps=20, run_dir=str(tmp_path / "run"),
-                             out_dir=str(out), ship=True)
+    args = atari_expert.Args(game="SpaceInvaders", total_timesteps=32, num_envs=2, num_steps=8,
+                             update_epochs=1, num_trajectories=2, max_trajectory_steps=20,
+                             run_dir=str(tmp_path / "run"), out_dir=str(out), ship=True)
     atari_expert.main(args)
     man = json.loads((out / "manifest.json").read_text())["SpaceInvaders"]
     assert man["agent_steps"] == 32 and man["num_trajectories"] == 2 and len(man["returns"]) == 2
@@ -530,24 +566,30 @@ def test_probe_classifier_separates_only_separable_inputs():
 def test_probe_runs_on_a_tiny_meirl_run_and_refuses_bad_input(tmp_path, capsys):
     demos = write_demos(tmp_path / "demos")
     run = tmp_path / "run"
-    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2", "--run-dir", str(run),
-                   "--eval-max-steps", "5"]) == 0
+    assert ma.cli(["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+                   "--run-dir", str(run), "--eval-max-steps", "5"]) == 0
     before = (run / "checkpoint.pt").read_bytes()
     out = tmp_path / "probe.csv"
     assert probe.cli(["--run-dir", str(run), "--out", str(out), "--extra-wm-updates", "0", "2",
                       "--probe-batches", "1", "--classifier-steps", "3"]) == 0
-    printed = capsys.readouterr().out  # progress: the updates towards each probe point, then each probe
-    assert "world-model update 2/2, ETA 0 min" in printed and "probe 2/2: 4 classifiers x 3 steps" in printed
+    # progress: the updates towards each probe point, then each probe
+    printed = capsys.readouterr().out
+    assert ("world-model update 2/2, ETA 0 min" in printed
+            and "probe 2/2: 4 classifiers x 3 steps" in printed)
     rows = out.read_text().splitlines()
-    assert rows[0].startswith("extra_wm_updates") and [r.split(",")[0] for r in rows[1:]] == ["0", "2"]
+    assert (rows[0].startswith("extra_wm_updates")
+            and [r.split(",")[0] for r in rows[1:]] == ["0", "2"])
     assert (run / "checkpoint.pt").read_bytes() == before  # the run is only read
-    assert probe.cli(["--run-dir", str(run), "--out", str(out)]) == 2  # never overwrites without --force
+    # never overwrites without --force
+    assert probe.cli(["--run-dir", str(run), "--out", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
-    assert probe.cli(["--run-dir", str(run), "--out", str(tmp_path / "p3.csv"), "--demo-dir", str(tmp_path / "none")]) == 2
+    assert probe.cli(["--run-dir", str(run), "--out", str(tmp_path / "p3.csv"),
+                      "--demo-dir", str(tmp_path / "none")]) == 2
     assert "no traj_" in capsys.readouterr().err  # --demo-dir overrides the run's demonstrations
     cnn = tmp_path / "cnn"
-    assert av.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos), "--num-expert-trajs", "2",
-                   "--run-dir", str(cnn), "--eval-max-steps", "5", "--total-timesteps", "24", "--eval-every", "24"]) == 0
+    assert av.cli(["--preset", "tiny", "--method", "cnn-airl", "--demo-dir", str(demos),
+                   "--num-expert-trajs", "2", "--run-dir", str(cnn), "--eval-max-steps", "5",
+                   "--total-timesteps", "24", "--eval-every", "24"]) == 0
     capsys.readouterr()
     assert probe.cli(["--run-dir", str(cnn), "--out", str(tmp_path / "p2.csv")]) == 2
     assert "cnn-airl run" in capsys.readouterr().err
@@ -559,19 +601,23 @@ def test_probe_trajectory_split_holds_out_whole_demonstrations(tmp_path):
     for t in range(26_000):
         agent.add(np.full((64, 64), t % 251, np.uint8), t % 6, t % 1000 == 0, False)
     a_tr, a_te, e_tr, e_te = probe.split_buffers(agent, demos)
-    assert (e_tr.size, e_te.size) == (4 * 21, 21)  # 4 whole demonstrations train, the fifth is held out
+    # 4 whole demonstrations train, the fifth is held out
+    assert (e_tr.size, e_te.size) == (4 * 21, 21)
     assert e_tr.is_first[: e_tr.size].sum() == 4 and e_te.is_first[0]
     assert (a_tr.size, a_te.size) == (21_000, 5_000)  # block 4 of 0..5 (rows 20k-25k) is held out
-    assert a_te.is_first[0] and (a_te.obs[: a_te.size, 0, 0] == np.arange(20_000, 25_000) % 251).all()
+    assert (a_te.is_first[0]
+            and (a_te.obs[: a_te.size, 0, 0] == np.arange(20_000, 25_000) % 251).all())
 
 
 def test_results_collector_summarises_discriminator_loss(tmp_path):
     log = tmp_path / "progress.csv"
-    log.write_text("global_step,disc_loss,entropy\n100,,\n5000,1.0,1.5\n10000,2.0,1.5\n15000,0.5,1.0\n")
+    log.write_text("global_step,disc_loss,entropy\n100,,\n5000,1.0,1.5\n10000,2.0,1.5\n"
+                   "15000,0.5,1.0\n")
     atari_results.main(atari_results.Args(disc_bce=[str(log)], bce_windows=(0, 10_000, 20_000),
                                           out_dir=str(tmp_path / "res")))
     rows = (tmp_path / "res" / "disc_bce.csv").read_text().splitlines()
-    assert rows[1].split(",")[1:] == ["0-10000", "2", "1.5", "2.0", "1.5"]  # the row without a loss is skipped
+    # the row without a loss is skipped
+    assert rows[1].split(",")[1:] == ["0-10000", "2", "1.5", "2.0", "1.5"]
     assert rows[2].split(",")[1:] == ["10000-20000", "1", "0.5", "0.5", "1.0"]
 
 
@@ -584,9 +630,11 @@ def test_random_baseline_script_is_seeded_and_refuses_bad_input(tmp_path, capsys
     assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
     with pytest.raises(SystemExit) as e:
         rb.main(rb.Args(games=("Pong",), out=str(tmp_path / "c.csv")))
-    assert e.value.code == 2 and "Pong" in capsys.readouterr().err and not (tmp_path / "c.csv").exists()
+    assert (e.value.code == 2 and "Pong" in capsys.readouterr().err
+            and not (tmp_path / "c.csv").exists())
     with pytest.raises(SystemExit) as e:
-        rb.main(rb.Args(out=str(tmp_path / "a.csv"), **args))  # an existing table is kept without --force
+        # an existing table is kept without --force
+        rb.main(rb.Args(out=str(tmp_path / "a.csv"), **args))
     assert e.value.code == 2 and "--force" in capsys.readouterr().err
     assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
     assert rb.main(rb.Args(out=str(tmp_path / "a.csv"), force=True, **args)) == one
@@ -598,7 +646,8 @@ def test_shipped_atari_expert_matches_its_manifest(game, n_actions):
     gdir = ROOT / "experts" / "atari" / f"{game}-v5"
     buf = an.load_demos(gdir, game, n_actions, entry["num_trajectories"])
     assert buf.size == sum(entry["trajectory_lengths"]) + entry["num_trajectories"]
-    returns = [float(np.load(gdir / f"traj_{i:02d}.npz")["rewards"].sum()) for i in range(entry["num_trajectories"])]
+    returns = [float(np.load(gdir / f"traj_{i:02d}.npz")["rewards"].sum())
+               for i in range(entry["num_trajectories"])]
     assert returns == entry["returns"] and np.isclose(np.mean(returns), entry["return_mean"])
     assert (gdir / "ppo_agent.pt").exists() and entry["observation_pipeline"] == ma.OBS_PIPELINE
 
@@ -608,24 +657,28 @@ def test_results_collector_seed_table(tmp_path):
     for i, vals in enumerate([(100, 200, 300, 400), (0, 100, 200, 200)]):
         p = tmp_path / f"e{i}.csv"
         p.write_text("global_step,frames,wall_s,return_mean,return_std,returns\n"
-                     + "".join(f"{(k + 1) * 10},{(k + 1) * 40},1,{v},0,{v}\n" for k, v in enumerate(vals)))
+                     + "".join(f"{(k + 1) * 10},{(k + 1) * 40},1,{v},0,{v}\n"
+                               for k, v in enumerate(vals)))
         paths.append(f"A={p}")
     atari_results.main(atari_results.Args(seed_table=paths, out_dir=str(tmp_path / "res")))
     row = (tmp_path / "res" / "seed_table.csv").read_text().splitlines()[1].split(",")
     # last evaluations 400 and 200; last-three means 300 and 166.7
     assert row[:7] == ["A", "2", "40", "300.0", "100.0", "233.3", "66.7"]
     with pytest.raises(SystemExit):
-        atari_results.main(atari_results.Args(seed_table=[paths[0].partition("=")[2]], out_dir=str(tmp_path / "res")))
+        atari_results.main(atari_results.Args(seed_table=[paths[0].partition("=")[2]],
+                                              out_dir=str(tmp_path / "res")))
 
 
 def test_results_collector_seed_table_gives_the_best_evaluation_at_n_games(tmp_path):
     paths = []
-    for i, evals in enumerate([["100 300 100 100", "200 200 0 0", "0 0 0 0"], ["50 50 50 50", "0 0 10 10", "0 0 0 0"]]):
+    for i, evals in enumerate([["100 300 100 100", "200 200 0 0", "0 0 0 0"],
+                               ["50 50 50 50", "0 0 10 10", "0 0 0 0"]]):
         p = tmp_path / f"b{i}.csv"
         p.write_text("global_step,return_mean,returns\n" + "".join(
             f"{(k + 1) * 10},{sum(map(float, g.split())) / 4},{g}\n" for k, g in enumerate(evals)))
         paths.append(f"A={p}")
-    atari_results.main(atari_results.Args(seed_table=paths, best_at_games=2, out_dir=str(tmp_path / "res")))
+    atari_results.main(atari_results.Args(seed_table=paths, best_at_games=2,
+                                          out_dir=str(tmp_path / "res")))
     row = next(csv.DictReader(open(tmp_path / "res" / "seed_table.csv")))
     # run 0: blocks' bests 200 and 100 -> 150; run 1: 50 and 50 -> 50
     assert row["best_at_2_games_per_run"] == "150.0 50.0"
@@ -647,21 +700,27 @@ def test_results_collector_seed_table_reports_greedy_evaluations_where_logged(tm
     assert rows[0]["greedy_last_per_run"] == "270 90"
     old = tmp_path / "old.csv"  # a log without greedy evaluations: no greedy columns at all
     old.write_text("global_step,return_mean\n10,1\n20,2\n30,3\n")
-    atari_results.main(atari_results.Args(seed_table=[paths[0], f"B={old}"], out_dir=str(tmp_path / "res2")))
+    atari_results.main(atari_results.Args(seed_table=[paths[0], f"B={old}"],
+                                          out_dir=str(tmp_path / "res2")))
     assert "greedy_last_mean" not in (tmp_path / "res2" / "seed_table.csv").read_text()
 
 
 def test_results_collector_training_returns(tmp_path):
     log = tmp_path / "progress.csv"
-    log.write_text("global_step,cpu_s,episode_return,episode_length\n10,1,100,5\n150,2,300,5\n250,3,50,5\n")
-    atari_results.main(atari_results.Args(train_returns=[str(log)], train_window=200, out_dir=str(tmp_path / "res")))
+    log.write_text("global_step,cpu_s,episode_return,episode_length\n10,1,100,5\n150,2,300,5\n"
+                   "250,3,50,5\n")
+    atari_results.main(atari_results.Args(train_returns=[str(log)], train_window=200,
+                                          out_dir=str(tmp_path / "res")))
     rows = (tmp_path / "res" / "train_returns.csv").read_text().splitlines()
-    assert [r.split(",")[1:] for r in rows[1:]] == [["0-200", "2", "200.0", "300.0"], ["200-400", "1", "50.0", "50.0"]]
+    assert [r.split(",")[1:] for r in rows[1:]] == [["0-200", "2", "200.0", "300.0"],
+                                                    ["200-400", "1", "50.0", "50.0"]]
 
 
 @pytest.mark.parametrize("flag", ["train_returns", "disc_bce", "kl_table", "episode_table"])
 def test_results_collector_refuses_a_missing_log(tmp_path, capsys, flag):
     with pytest.raises(SystemExit) as e:
-        atari_results.main(atari_results.Args(**{flag: [str(tmp_path / "nope.csv")]}, out_dir=str(tmp_path / "res")))
-    assert e.value.code == 2 and capsys.readouterr().err == f"error: {tmp_path / 'nope.csv'} does not exist\n"
+        atari_results.main(atari_results.Args(**{flag: [str(tmp_path / "nope.csv")]},
+                                              out_dir=str(tmp_path / "res")))
+    assert (e.value.code == 2
+            and capsys.readouterr().err == f"error: {tmp_path / 'nope.csv'} does not exist\n")
     assert not (tmp_path / "res").exists()

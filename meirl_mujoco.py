@@ -20,7 +20,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
-import json
 import math
 import os
 import sys
@@ -40,8 +39,8 @@ from mujoco_demos import make_env as make_noisy_env
 from mujoco_nets import (SAC, Actor, GaussianEnsemble, Normaliser, ReplayBuffer, actor_loss,
                          critic_loss, make_sac, mlp, real_split, refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_range,
-                      check_seed, done_line, hours_minutes, lock_run_dir, open_run, restore_state,
-                      run_cli, run_info, save_state)
+                      check_same_data, check_seed, done_line, hours_minutes, open_run,
+                      restore_state, run_cli, save_state, start_run)
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
 
@@ -448,8 +447,8 @@ def main(args: Args) -> dict:
     env, eval_env = (make_noisy_env(args.env_id, args.noise_std, NOISE_MODE) for _ in range(2))
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     device = run_device(args)
-    expert = load_expert(args.env_id, args.noise_std, args.num_expert_trajs, args.demo_path)
-    expert = {k: v.to(device) if torch.is_tensor(v) else v for k, v in expert.items()}
+    expert = load_expert(args.env_id, args.noise_std, args.num_expert_trajs, args.demo_path,
+                         device=device)
     np.random.seed(args.seed)  # collecting uncached demonstrations draws from the global RNGs
     torch.manual_seed(args.seed)
     net = make_learners(args, env, expert, device)
@@ -464,7 +463,7 @@ def main(args: Args) -> dict:
     gen_total = args.horizon * args.rollout_batch_size * (args.total_timesteps - args.starting_step)
     gen = ReplayBuffer(max(1, min(GEN_BUFFER_SIZE, gen_total)), obs_dim, act_dim, device)
     ramp = max(1, args.total_timesteps - args.starting_step)
-    state = start_or_resume(ck, args, net, rb, gen, env, rng, run_dir, expert["return_mean"])
+    state = start_or_resume(ck, args, net, rb, gen, env, rng, run_dir, expert)
     log = EvalLog(run_dir, EVAL_FIELDS, state.step, ck is not None)
     timer = Timer(state.step)
 
@@ -554,22 +553,21 @@ class RunState:
     best_return: float = -math.inf
     model_error: float = float("nan")
     last: dict = dataclasses.field(default_factory=dict)
+    demo_sha256: str | None = None  # of D_exp, which a resumed run must imitate too
 
 
-def start_or_resume(ck, args: Args, net: Learners, rb, gen, env, rng, run_dir, demo_return):
-    """A fresh run writes args.json and run_info.json; a resumed one restores every module, buffer,
-    RNG and the episode in progress (its MuJoCo state included), so it continues exactly."""
+def start_or_resume(ck, args: Args, net: Learners, rb, gen, env, rng, run_dir, expert):
+    """A fresh run writes args.json and run_info.json; a resumed one, on the same demonstrations,
+    restores every module, buffer, RNG and the episode in progress (its MuJoCo state included), so
+    it continues exactly."""
     nan = torch.tensor(float("nan"))
     last = {k: nan for k in ("disc_loss", "expert_D", "policy_D", "model_loss", "q_loss",
                              "entropy_real", "entropy_gen")} | {"return": float("nan")}
     if ck is None:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        lock_run_dir(run_dir)
-        (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-        info = json.dumps(run_info(demo_return), indent=2)
-        (run_dir / "run_info.json").write_text(info + "\n")
+        start_run(run_dir, args, expert["return_mean"])
         obs, _ = env.reset(seed=training_episode_seed(args.seed, 0))
-        return RunState(0, Episode(obs), last=last)
+        return RunState(0, Episode(obs), last=last, demo_sha256=expert["sha256"])
+    check_same_data(ck, "demo_sha256", expert["sha256"], "demonstrations")
     env.reset(seed=training_episode_seed(args.seed, 0))  # gymnasium steps only after a reset
     restore_state(ck, net.modules(), {"rb": rb, "gen": gen}, rng)
     with torch.no_grad():
@@ -578,7 +576,7 @@ def start_or_resume(ck, args: Args, net: Learners, rb, gen, env, rng, run_dir, d
     set_env_state(env, saved.pop("env"))
     print(f"resumed {run_dir / 'checkpoint.pt'} at step {ck['step']}", flush=True)
     return RunState(ck["step"], Episode(**saved), ck["best_return"], ck["model_error"],
-                    last | ck["last"])
+                    last | ck["last"], expert["sha256"])
 
 
 def checkpoint_state(net: Learners, rb, gen, env, state: RunState, step, rng, args) -> dict:
@@ -586,7 +584,8 @@ def checkpoint_state(net: Learners, rb, gen, env, state: RunState, step, rng, ar
     episode = {**dataclasses.asdict(state.ep), "env": env_state(env)}
     return save_state(net.modules(), {"rb": rb, "gen": gen}, rng, args, step=step,
                       log_alpha=net.sac.log_alpha.detach().clone(), best_return=state.best_return,
-                      episode=episode, model_error=state.model_error, last=dict(state.last))
+                      episode=episode, model_error=state.model_error, last=dict(state.last),
+                      demo_sha256=state.demo_sha256)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -272,8 +273,10 @@ def shipped_expert(env_id: str, noise_std: float) -> Path:
     return path
 
 
-def load_expert(env_id, noise_std, n, demo_path=None, noise_mode="action", demo_seed=0):
-    """D_exp: the first n episodes of the demonstrations, as tensors (and their start rows)."""
+def load_expert(env_id, noise_std, n, demo_path=None, noise_mode="action", demo_seed=0,
+                device=None):
+    """D_exp: the first n episodes of the demonstrations, as tensors on `device` (and their start
+    rows, mean return and the sha256 of what the run imitates, which a resume must match)."""
     demos = get_demonstrations(env_id, noise_std, n, demo_seed, noise_mode, demo_path)
     starts = demos["episode_starts"]
     if len(starts) < n:
@@ -285,7 +288,19 @@ def load_expert(env_id, noise_std, n, demo_path=None, noise_mode="action", demo_
     out["terminated"] = torch.as_tensor(demos["terminated"][:end], dtype=torch.bool).view(-1, 1)
     out["episode_starts"] = np.asarray(starts[:n])
     out["return_mean"] = float(np.mean(demos["episode_returns"][:n]))
-    return out
+    out["sha256"] = demo_digest(out)
+    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in out.items()}
+
+
+def demo_digest(expert: dict) -> str:
+    """sha256 of D_exp's transitions and episode starts: the data a run learns from, whatever file
+    or cache it was read from."""
+    h = hashlib.sha256()
+    for k in ("obs", "actions", "next_obs", "terminated", "episode_starts"):
+        v = expert[k].numpy() if torch.is_tensor(expert[k]) else np.asarray(expert[k])
+        h.update(f"{k}{v.dtype}{v.shape}".encode())
+        h.update(np.ascontiguousarray(v).tobytes())
+    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ import csv
 import dataclasses
 import errno
 import hashlib
+import json
 import math
 import os
 import sys
@@ -115,8 +116,7 @@ def load_checkpoint(path, **torch_load_kwargs):
     """Load a checkpoint written by atomic_save, verified by its digest.
 
     A missing, unverifiable or unreadable checkpoint falls back to `.prev.pt` with one warning line
-    on stderr; UsageError if neither loads. A checkpoint with no digest on disk at all (written
-    before digests existed) loads unverified, with a warning.
+    on stderr; UsageError if neither loads (a checkpoint without a digest beside it never does).
     """
     import torch
 
@@ -130,8 +130,9 @@ def load_checkpoint(path, **torch_load_kwargs):
         if not candidate.is_file():
             problems.append(f"{candidate.name} is missing")
             continue
-        if digests and sha256_file(candidate) not in digests:
-            problems.append(f"{candidate.name} does not match its sha256 digest")
+        if sha256_file(candidate) not in digests:
+            problems.append(f"{candidate.name} " + ("does not match its sha256 digest" if digests
+                                                    else "has no sha256 digest beside it"))
             continue
         try:
             obj = torch.load(candidate, **torch_load_kwargs)
@@ -140,9 +141,6 @@ def load_checkpoint(path, **torch_load_kwargs):
             continue
         if candidate == prev:
             print(f"warning: {problems[0]}; resuming from the previous checkpoint {prev}",
-                  file=sys.stderr)
-        elif not digests:
-            print(f"warning: {path} has no sha256 digest beside it; loaded unverified",
                   file=sys.stderr)
         return obj
     raise UsageError(f"no usable checkpoint in {path.parent}: {'; '.join(problems)}; start a new "
@@ -228,6 +226,14 @@ def save_state(modules: dict, buffers: dict, rng, args, **extra) -> dict:
     return {**{k: m.state_dict() for k, m in modules.items()},
             **{k: b.state() for k, b in buffers.items()}, **extra, **rng_states(rng),
             "args": dataclasses.asdict(args)}
+
+
+def check_same_data(ck: dict, key: str, digest: str | None, what: str) -> None:
+    """Refuse to resume on data whose sha256 differs from the one the checkpoint stored under key."""
+    if ck.get(key) != digest:
+        raise UsageError(f"--resume with {what} other than those the checkpoint was written with "
+                         f"(sha256 {str(ck.get(key))[:12]}, now {str(digest)[:12]}); resume with "
+                         f"the same {what} or start a new --run-dir")
 
 
 def restore_state(ck: dict, modules: dict, buffers: dict, rng) -> None:
@@ -351,6 +357,14 @@ def check_resume_args(stored: dict, new: dict, may_grow=("total_timesteps",), ig
 
 def flag_names(fields) -> str:
     return ", ".join(f"--{f.replace('_', '-')}" for f in fields)
+
+
+def start_run(run_dir: Path, args, demo_return: float | None) -> None:
+    """A fresh run's folder: created and locked, with its args.json and run_info.json."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock_run_dir(run_dir)
+    (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+    (run_dir / "run_info.json").write_text(json.dumps(run_info(demo_return), indent=2) + "\n")
 
 
 def open_run(args, ignore=(), grow_note: str = "") -> tuple[Path, Path, dict | None]:

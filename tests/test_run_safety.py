@@ -187,3 +187,73 @@ def test_the_done_line_names_best_with_its_n_final_and_where():
                         3 * 3600)
     assert line == ("done: best 12.0 (max over 60 evaluations), final 9.5 on 50 fresh episodes, "
                     "3:00 of wall-clock; results in runs/x")
+
+
+# ---- a resume on other demonstrations ----
+def engine_argv(run, demo, **kw) -> list[str]:
+    """A tiny engine run's command line (the sizes of tests/test_meirl_mujoco_golden.py)."""
+    flags = dict(env_id="InvertedPendulum-v4", num_expert_trajs=2, total_timesteps=40,
+                 starting_step=20, batch_size=16, model_batch_size=16, model_hidden=16,
+                 ensemble_size=3, num_elites=2, policy_hidden=16, critic_hidden=16,
+                 disc_hidden=16, rollout_batch_size=4, elite_every=10, eval_every=20,
+                 eval_episodes=1, checkpoint_every=20, final_eval_episodes=0, run_dir=run)
+    if demo is not None:
+        flags["demo_path"] = demo
+    argv = []
+    for k, v in (flags | kw).items():
+        argv += [f"--{k.replace('_', '-')}", str(v)] if v is not True else [f"--{k}"]
+    return argv
+
+
+def folder_bytes(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def shifted_demo(path: Path) -> None:
+    """Rewrite the demonstration file at path with its first observation moved, meta kept."""
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as f:
+        data = {k: f[k] for k in f.files}
+    data["observations"][0] += 1e-3
+    with open(path, "wb") as f:
+        np.savez(f, **data)
+
+
+def resume_on_changed_demos_is_refused(run: Path, argv: list[str], demo: Path, capsys) -> None:
+    import variants.mujoco_variants as vm
+
+    assert rf.run_cli(vm.main, vm.Args, argv) == 0
+    before, original = folder_bytes(run), demo.read_bytes()
+    shifted_demo(demo)
+    capsys.readouterr()
+    assert rf.run_cli(vm.main, vm.Args, argv + ["--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "demonstrations other than" in err, err
+    assert folder_bytes(run) == before
+    demo.write_bytes(original)  # planted contrast: the same demonstrations resume
+    assert rf.run_cli(vm.main, vm.Args, argv + ["--total-timesteps", "60", "--resume"]) == 0
+    assert folder_bytes(run)["checkpoint.pt"] != before["checkpoint.pt"]
+
+
+def test_resume_on_a_changed_demo_path_is_refused_and_changes_nothing(tmp_path, capsys):
+    demo = tmp_path / "demo.npz"
+    demo.write_bytes((ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz")
+                     .read_bytes())
+    run = tmp_path / "run"
+    resume_on_changed_demos_is_refused(run, engine_argv(run, demo), demo, capsys)
+
+
+def test_resume_on_a_changed_default_demo_file_is_refused(tmp_path, capsys, monkeypatch):
+    """The demonstrations cached under demos/ (no --demo-path), changed while their record still
+    matches the shipped expert, are refused as well."""
+    import mujoco_demos as md
+
+    monkeypatch.setattr(md, "DEMO_DIR", tmp_path / "demos")
+    run = tmp_path / "run"
+    argv = engine_argv(run, None)
+    cached = md.demo_path("InvertedPendulum-v4", 0.5, 2, 0)
+    md.collect_demos("InvertedPendulum-v4", 0.5, 2, 0, out=cached, progress=False)
+    resume_on_changed_demos_is_refused(run, argv, cached, capsys)
+

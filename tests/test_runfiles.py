@@ -48,6 +48,15 @@ def test_no_usable_checkpoint_is_a_usage_error(tmp_path):
         rf.load_checkpoint(p)
 
 
+def test_a_checkpoint_without_a_digest_is_not_loaded(tmp_path):
+    p = tmp_path / "checkpoint.pt"
+    rf.atomic_save({"a": 1}, p)
+    assert rf.load_checkpoint(p) == {"a": 1}  # planted contrast: with its digest it loads
+    rf.digest_path(p).unlink()
+    with pytest.raises(rf.UsageError, match="checkpoint.pt has no sha256 digest beside it"):
+        rf.load_checkpoint(p)
+
+
 def test_every_kill_point_inside_the_write_leaves_a_loadable_checkpoint(tmp_path, monkeypatch):
     """Stop the save after each rename in turn: the loader always finds the old or the new state."""
     real_replace = os.replace
@@ -152,3 +161,4 @@ def test_timer_counts_steps_per_second_overall_and_in_the_learning_phase():
     timer.total, timer.train, timer.train_steps = 4.0, 1.0, 50
     assert timer.sps(500) == 100.0 and timer.train_sps() == 50.0
     assert timer.summary(500) == {"steps": 400, "sps": 100.0, "train_steps": 50, "train_sps": 50.0}
+

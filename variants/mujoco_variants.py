@@ -464,9 +464,7 @@ def main(args: Args) -> dict:
     device = mm.run_device(args)
     expert = None if args.plain_sac else mm.load_expert(
         args.env_id, args.noise_std, args.num_expert_trajs, args.demo_path, args.noise_mode,
-        args.demo_seed)
-    if expert is not None:
-        expert = {k: v.to(device) if torch.is_tensor(v) else v for k, v in expert.items()}
+        args.demo_seed, device)
     np.random.seed(args.seed)  # collecting uncached demonstrations draws from the global RNGs
     torch.manual_seed(args.seed)
     use_disc, use_model = not args.plain_sac, uses_model(args)
@@ -478,7 +476,7 @@ def main(args: Args) -> dict:
     gen = ReplayBuffer(max(1, min(args.gen_buffer_size, gen_total)) if rollouts else 1, obs_dim,
                        act_dim, device)
     state = mm.start_or_resume(ck, args, net, rb, gen, env, rng, run_dir,
-                               None if expert is None else expert["return_mean"])
+                               expert or {"return_mean": None, "sha256": None})
     log = EvalLog(run_dir, mm.EVAL_FIELDS, state.step, ck is not None)
     timer = Timer(state.step)
     train(args, env, eval_env, net, expert, rb, gen, rng, state, log, timer, ckpt_path,

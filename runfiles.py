@@ -402,8 +402,11 @@ class EvalLog:
         from torch.utils.tensorboard import SummaryWriter
 
         self.fields, self.log = fields, CsvLog(run_dir / "eval.csv", fields, start_step, resumed)
+        # events past the checkpoint's step are written again: the resumed run purges them (the
+        # checkpoint's own step was logged before it was saved), on disk before it goes on
         self.writer = SummaryWriter(str(run_dir / "tb"),
                                     purge_step=start_step + 1 if resumed else None)
+        self.writer.flush()
 
     def write(self, row: dict) -> None:
         """One evaluation row (floats to 6 significant digits), each value also as eval/<name>."""
@@ -412,6 +415,7 @@ class EvalLog:
         for k, v in row.items():
             if k != "step":
                 self.writer.add_scalar(f"eval/{k}", v, row["step"])
+        self.writer.flush()  # a kill loses no event from before the next checkpoint
 
     def close(self) -> None:
         self.log.close()

@@ -257,3 +257,43 @@ def test_resume_on_a_changed_default_demo_file_is_refused(tmp_path, capsys, monk
     md.collect_demos("InvertedPendulum-v4", 0.5, 2, 0, out=cached, progress=False)
     resume_on_changed_demos_is_refused(run, argv, cached, capsys)
 
+
+# ---- TensorBoard after a fallback to the previous checkpoint ----
+def tb_steps(run: Path) -> dict:
+    """{tag: [steps]} of the scalars TensorBoard shows for run/tb (purges applied)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [e.step for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def test_tensorboard_holds_no_event_past_a_fallback_resume(tmp_path, monkeypatch):
+    """The checkpoint at step 100 is damaged, the run resumes from step 80 and stops at step 90:
+    TensorBoard keeps nothing past step 90 (the first run's step-100 events are purged), and the
+    finished resume writes each step once."""
+    import meirl_mujoco as mm
+    import variants.mujoco_variants as vm
+
+    run = tmp_path / "run"
+    argv = engine_argv(run, ROOT / "tests" / "golden" / "InvertedPendulum-v4_random_demo.npz",
+                       total_timesteps=100)
+    assert rf.run_cli(vm.main, vm.Args, argv) == 0
+    full = tb_steps(run)
+    assert max(max(s) for s in full.values()) == 100  # planted contrast: the events to purge
+    ck = run / "checkpoint.pt"
+    ck.write_bytes(ck.read_bytes()[: ck.stat().st_size // 2])
+    calls, interact = [], mm.interact
+
+    def stop_at_90(*a, **kw):
+        calls.append(1)
+        if len(calls) > 10:
+            raise KeyboardInterrupt
+        return interact(*a, **kw)
+
+    monkeypatch.setattr(mm, "interact", stop_at_90)
+    assert rf.run_cli(vm.main, vm.Args, argv + ["--resume"]) == 130  # Ctrl-C at step 90
+    assert max(max(s, default=0) for s in tb_steps(run).values()) <= 90
+    monkeypatch.setattr(mm, "interact", interact)
+    assert rf.run_cli(vm.main, vm.Args, argv + ["--resume"]) == 0
+    assert tb_steps(run) == full

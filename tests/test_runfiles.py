@@ -162,3 +162,23 @@ def test_timer_counts_steps_per_second_overall_and_in_the_learning_phase():
     assert timer.sps(500) == 100.0 and timer.train_sps() == 50.0
     assert timer.summary(500) == {"steps": 400, "sps": 100.0, "train_steps": 50, "train_sps": 50.0}
 
+
+def test_a_resumed_eval_log_purges_later_events_on_disk_at_once(tmp_path):
+    """The purge of events past the checkpoint's step is on disk as the log opens, so a resumed
+    run killed before its next write still shows none of them; each evaluation is on disk as it is
+    written."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_run_safety import tb_steps
+
+    first = rf.EvalLog(tmp_path, ["step", "x"], 0, False)
+    for step in (20, 40, 60):
+        first.write({"step": step, "x": 1.0})
+    first.close()
+    assert tb_steps(tmp_path)["eval/x"] == [20, 40, 60]
+    resumed = rf.EvalLog(tmp_path, ["step", "x"], 20, True)  # not closed: the process dies
+    assert tb_steps(tmp_path)["eval/x"] == [20]
+    resumed.write({"step": 40, "x": 2.0})
+    assert tb_steps(tmp_path)["eval/x"] == [20, 40]
+    resumed.close()

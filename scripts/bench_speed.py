@@ -205,25 +205,28 @@ def gpu_name(device: str) -> str:
     return "the CPU"
 
 
-def main(b: Bench) -> int:
+def checked_out_path(b: Bench) -> Path:
+    """The output path of b (without extension), after refusing an unknown variant, a bad number,
+    task or seed, and an existing output without --force (UsageError)."""
     unknown = [v for v in b.variants if v not in VARIANTS]
-    try:
-        if unknown:
-            raise UsageError(f"unknown variants {unknown}; known: {list(VARIANTS)}")
-        if b.steps < 1 or b.starting_step < 1 or b.warmup_steps < 0:
-            raise UsageError("--steps and --starting-step must be positive, --warmup-steps >= 0")
-        md.check_env_id(b.env_id)
-        check_seed(b.seed)
-        out_path = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
-        existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md"))
-                    if p.exists()]
-        if existing and not b.force:
-            raise UsageError(f"{existing[0]} exists: pass --force to replace it or choose another "
-                             "--out")
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    torch.set_num_threads(1)
+    if unknown:
+        raise UsageError(f"unknown variants {unknown}; known: {list(VARIANTS)}")
+    if b.steps < 1 or b.starting_step < 1 or b.warmup_steps < 0:
+        raise UsageError("--steps and --starting-step must be positive, --warmup-steps >= 0")
+    md.check_env_id(b.env_id)
+    check_seed(b.seed)
+    out_path = ROOT / b.out if not Path(b.out).is_absolute() else Path(b.out)
+    existing = [p for p in (out_path.with_suffix(".csv"), out_path.with_suffix(".md"))
+                if p.exists()]
+    if existing and not b.force:
+        raise UsageError(f"{existing[0]} exists: pass --force to replace it or choose another "
+                         "--out")
+    return out_path
+
+
+def run_variants(b: Bench) -> list[dict]:
+    """The row of every variant of b that runs (a baseline one needs --baseline-commit), each in
+    a temporary run folder; the baseline's worktree is removed afterwards."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -253,6 +256,12 @@ def main(b: Bench) -> int:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
                                 str(tmp / "baseline")],
                                capture_output=True)
+    return rows
+
+
+def add_ratios(rows: list[dict]) -> None:
+    """Give each row its time per step against both plain SACs and its speed against its
+    baseline (nan where that variant did not run)."""
     for key, ref in (("cost_vs_expert_sac", EXPERT_SAC), ("cost_vs_small_sac", SMALL_SAC)):
         base = next((r["sps"] for r in rows if r["variant"] == ref), float("nan"))
         for r in rows:
@@ -264,11 +273,10 @@ def main(b: Bench) -> int:
                else BASELINE)
         base = next((x["sps"] for x in rows if x["variant"] == ref), float("nan"))
         r["speedup_vs_baseline"] = round(r["sps"] / base, 2)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(out_path.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+
+
+def markdown_table(b: Bench, rows: list[dict]) -> str:
+    """The .md table of the rows, under a line on the settings and the machine."""
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")),
                platform.processor()) if Path("/proc/cpuinfo").exists() \
@@ -284,7 +292,24 @@ def main(b: Bench) -> int:
               "--plain-sac SAC | speed vs its baseline |", "|---|---:|---:|---:|---:|---:|"]
     lines += [f"| {r['variant']} | {r['warmup_s']} | {r['sps']} | {r['cost_vs_expert_sac']}x | "
               f"{r['cost_vs_small_sac']}x | {r['speedup_vs_baseline']}x |" for r in rows]
-    text = "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n"
+
+
+def main(b: Bench) -> int:
+    try:
+        out_path = checked_out_path(b)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    rows = run_variants(b)
+    add_ratios(rows)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(out_path.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    text = markdown_table(b, rows)
     out_path.with_suffix(".md").write_text(text)
     print(text)
     return 0

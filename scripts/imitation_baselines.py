@@ -186,17 +186,59 @@ def tuned(algo: str, env_id: str) -> dict:
     return settings_from_tuned(json.loads(path.read_text()))
 
 
-def train(a: argparse.Namespace) -> None:
+def ppo_generator(a: argparse.Namespace, s: dict, venv, ck: dict | None, run_dir: Path,
+                  demos: dict):
+    """The PPO generator: the checkpoint's on --resume, else a fresh one at the tuned settings
+    `s`, with the run's args.json and run_info.json written beside it."""
     import torch
+    from imitation.policies.base import NormalizeFeaturesExtractor
+    from imitation.util.networks import RunningNorm
+    from stable_baselines3 import PPO
+
+    if ck is not None:
+        # older runs: a file beside it
+        saved = io.BytesIO(ck["ppo_zip"]) if "ppo_zip" in ck else run_dir / "ppo.zip"
+        return PPO.load(saved, env=venv, device="cpu")
+    batch = a.rl_batch_size or s["rl_batch_size"]
+    learner = PPO("MlpPolicy", venv, n_steps=batch // a.num_envs, seed=a.seed, device="cpu",
+                  verbose=0, policy_kwargs=dict(
+                      activation_fn=getattr(torch.nn, s["activation"]), net_arch=s["net_arch"],
+                      features_extractor_class=NormalizeFeaturesExtractor,
+                      features_extractor_kwargs=dict(normalize_class=RunningNorm)),
+                  **s["ppo"])
+    (run_dir / "args.json").write_text(json.dumps({**vars(a), "tuned": s}, indent=2) + "\n")
+    (run_dir / "run_info.json").write_text(
+        json.dumps(run_info(demos, a.num_expert_trajs), indent=2) + "\n")
+    return learner
+
+
+def adversarial_trainer(a: argparse.Namespace, s: dict, trajs: list, venv, learner,
+                        run_dir: Path):
+    """(GAIL or AIRL trainer of `learner` on `trajs`, its normalised reward net), at the tuned
+    settings `s`, logging to run_dir/imitation_log."""
     from imitation.algorithms.adversarial.airl import AIRL
     from imitation.algorithms.adversarial.gail import GAIL
-    from imitation.data import types
-    from imitation.policies.base import NormalizeFeaturesExtractor
     from imitation.rewards.reward_nets import (BasicRewardNet, BasicShapedRewardNet,
                                                NormalizedRewardNet)
     from imitation.util import logger as imit_logger
     from imitation.util.networks import RunningNorm
-    from stable_baselines3 import PPO
+
+    net_cls = {"BasicRewardNet": BasicRewardNet,
+               "BasicShapedRewardNet": BasicShapedRewardNet}[s["reward_net"]]
+    reward_net = NormalizedRewardNet(net_cls(venv.observation_space, venv.action_space,
+                                             normalize_input_layer=RunningNorm),
+                                     normalize_output_layer=RunningNorm)
+    trainer_cls = GAIL if a.algo == "gail" else AIRL
+    trainer = trainer_cls(demonstrations=trajs, venv=venv, gen_algo=learner, reward_net=reward_net,
+                          allow_variable_horizon=True, init_tensorboard=False,
+                          custom_logger=imit_logger.configure(str(run_dir / "imitation_log"),
+                                                              ["csv"]), **s["algo"])
+    return trainer, reward_net
+
+
+def train(a: argparse.Namespace) -> None:
+    import torch
+    from imitation.data import types
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     torch.set_num_threads(a.threads)
@@ -211,37 +253,13 @@ def train(a: argparse.Namespace) -> None:
     # hold fewer)
     s["algo"]["demo_batch_size"] = min(s["algo"]["demo_batch_size"],
                                        sum(len(t.acts) for t in trajs))
-    batch = a.rl_batch_size or s["rl_batch_size"]
     venv = DummyVecEnv([lambda: md.make_env(a.env_id, a.noise_std) for _ in range(a.num_envs)])
     venv.seed(a.seed)
     ckpt = run_dir / "checkpoint.pt"
     run_dir.mkdir(parents=True, exist_ok=True)
     ck = rf.load_checkpoint(ckpt) if a.resume else None
-    if ck is not None:
-        # older runs: a file beside it
-        saved = io.BytesIO(ck["ppo_zip"]) if "ppo_zip" in ck else run_dir / "ppo.zip"
-        learner = PPO.load(saved, env=venv, device="cpu")
-    else:
-        learner = PPO("MlpPolicy", venv, n_steps=batch // a.num_envs, seed=a.seed, device="cpu",
-                      verbose=0, policy_kwargs=dict(
-                          activation_fn=getattr(torch.nn, s["activation"]), net_arch=s["net_arch"],
-                                         features_extractor_class=NormalizeFeaturesExtractor,
-                                         features_extractor_kwargs=dict(
-                                             normalize_class=RunningNorm)),
-                      **s["ppo"])
-        (run_dir / "args.json").write_text(json.dumps({**vars(a), "tuned": s}, indent=2) + "\n")
-        (run_dir / "run_info.json").write_text(
-            json.dumps(run_info(demos, a.num_expert_trajs), indent=2) + "\n")
-    net_cls = {"BasicRewardNet": BasicRewardNet,
-               "BasicShapedRewardNet": BasicShapedRewardNet}[s["reward_net"]]
-    reward_net = NormalizedRewardNet(net_cls(venv.observation_space, venv.action_space,
-                                             normalize_input_layer=RunningNorm),
-                                     normalize_output_layer=RunningNorm)
-    trainer_cls = GAIL if a.algo == "gail" else AIRL
-    trainer = trainer_cls(demonstrations=trajs, venv=venv, gen_algo=learner, reward_net=reward_net,
-                          allow_variable_horizon=True, init_tensorboard=False,
-                          custom_logger=imit_logger.configure(str(run_dir / "imitation_log"),
-                                                              ["csv"]), **s["algo"])
+    learner = ppo_generator(a, s, venv, ck, run_dir, demos)
+    trainer, reward_net = adversarial_trainer(a, s, trajs, venv, learner, run_dir)
     step, best, wall_before = 0, -math.inf, 0.0
     if ck is not None:
         reward_net.load_state_dict(ck["reward_net"])

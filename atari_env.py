@@ -10,6 +10,7 @@ demonstration files atari_expert.py writes are read here.
 
 from __future__ import annotations
 
+import os
 import zipfile
 import zlib
 from pathlib import Path
@@ -60,6 +61,23 @@ def make_env(game: str, seed: int) -> gym.Env:
     env = MaxPoolFrameSkip(gym.make(f"ALE/{game}-v5", obs_type="grayscale", frameskip=1), 4)
     env.action_space.seed(seed)
     return env
+
+
+def memory_bytes() -> int | None:
+    """This machine's physical memory in bytes (None where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_memory(nbytes: float, what: str) -> None:
+    """A UsageError when `nbytes`, the memory that `what` (flags and values) asks for, exceed
+    this machine's."""
+    total = memory_bytes()
+    if total is not None and nbytes > total:
+        raise UsageError(f"{what} would need about {nbytes / 2**30:.3g} GiB of memory, more than "
+                         f"this machine's {total / 2**30:.3g} GiB; choose a smaller value")
 
 
 def preprocess(frame: np.ndarray) -> np.ndarray:

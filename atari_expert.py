@@ -50,6 +50,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import random
 import shutil
@@ -136,11 +137,11 @@ class Args:
 # the env and the frames are atari_env.py's, the learners' own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from atari_env import OBS_PIPELINE, Game, make_env, preprocess  # noqa: E402
+from atari_env import OBS_PIPELINE, Game, check_memory, make_env, preprocess  # noqa: E402
 from runfiles import run_cli  # noqa: E402
-from runfiles import (UsageError, atomic_save, check_resume_args, check_seed,  # noqa: E402
-                      check_writable_dir, flag_names, load_checkpoint, previous_path,
-                      remove_stale_tmp, truncate_csv)
+from runfiles import (UsageError, atomic_save, check_positive, check_range,  # noqa: E402
+                      check_resume_args, check_seed, check_writable_dir, flag_names,
+                      load_checkpoint, previous_path, remove_stale_tmp, truncate_csv)
 
 
 # ---------------------------------------------------------------- network
@@ -366,22 +367,35 @@ def check_args(args: Args) -> None:
     if args.game not in PAPER_EXPERT_RETURN:
         raise UsageError(f"unknown game {args.game!r}; "
                          f"choose one of {', '.join(PAPER_EXPERT_RETURN)}")
-    if min(args.num_envs, args.num_steps, args.num_trajectories, args.max_trajectory_steps,
-           args.total_timesteps, args.update_epochs, args.num_minibatches, args.checkpoint_every,
-           args.frame_stack, args.threads) < 1:
-        raise UsageError("--num-envs, --num-steps, --num-trajectories, --max-trajectory-steps, "
-                         "--total-timesteps, --update-epochs, --num-minibatches, "
-                         "--checkpoint-every, --frame-stack and --threads must be >= 1")
+    check_positive(args, ("num_envs", "num_steps", "num_trajectories", "max_trajectory_steps",
+                          "total_timesteps", "update_epochs", "num_minibatches",
+                          "checkpoint_every", "frame_stack", "threads", "eval_episodes"))
     check_seed(args.seed)
-    if not (np.isfinite(args.learning_rate) and args.learning_rate > 0 and args.cpu_budget_s > 0):
-        raise UsageError("--learning-rate and --cpu-budget-s must be positive")
+    check_numbers(args)
     if args.record_only is not None and args.resume:
         raise UsageError("--record-only plays a saved policy; it takes no --resume")
-    if args.eval_every < 0 or args.eval_episodes < 1:
-        raise UsageError("--eval-every must be >= 0 and --eval-episodes >= 1")
+    if args.eval_every < 0:
+        raise UsageError(f"--eval-every must be >= 0 (0: never), got {args.eval_every}")
     if args.evaluate_policy == "best" and (args.eval_every == 0 or args.record_only is not None):
         raise UsageError("--evaluate-policy best needs the periodic evaluations of --eval-every N "
                          "(and no --record-only)")
+
+
+def check_numbers(args: Args) -> None:
+    """The float flags within their meaningful ranges, and a rollout that fits in memory."""
+    # a clip of 0 freezes the policy; a vf-coef of 0 leaves GAE an untrained critic
+    check_positive(args, ("learning_rate", "clip_coef", "vf_coef", "max_grad_norm"))
+    for name in ("gamma", "gae_lambda", "clip_coef"):
+        check_range(args, name, 0.0, 1.0)
+    if not (args.ent_coef >= 0 and math.isfinite(args.ent_coef)):
+        raise UsageError(f"--ent-coef must be a finite number >= 0, got {args.ent_coef}")
+    if not args.cpu_budget_s > 0:  # inf: no CPU budget
+        raise UsageError(f"--cpu-budget-s must be > 0 (inf: no limit), got {args.cpu_budget_s}")
+    # the uint8 rollout and one float32 minibatch of it
+    frames = args.num_envs * args.num_steps * args.frame_stack
+    check_memory(frames * 64 * 64 * (1 + 4 / args.num_minibatches),
+                 f"--num-envs {args.num_envs} --num-steps {args.num_steps} "
+                 f"--frame-stack {args.frame_stack}")
 
 
 def record_policy(args: Args, run_dir: Path, cmd: str) -> None:

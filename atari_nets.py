@@ -5,6 +5,7 @@ paper."""
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from atari_env import Demo, demo_files, preprocess, read_demos
+from runfiles import UsageError
 
 
 # ---------------------------------------------------------------- replay
@@ -26,6 +28,11 @@ class SequenceBuffer:
         self.prev_action = np.zeros(capacity, np.int64)
         self.is_first = np.zeros(capacity, np.bool_)
         self.is_terminal = np.zeros(capacity, np.bool_)
+
+    @staticmethod
+    def nbytes(capacity: int) -> int:
+        """Memory of a buffer of `capacity` rows: a 64x64 frame, an int64 action, two flags."""
+        return capacity * (64 * 64 + 8 + 2)
 
     def add(self, obs, prev_action, is_first, is_terminal) -> None:
         i = self.pos
@@ -73,6 +80,24 @@ def demo_buffer(trajs: list[Demo]) -> SequenceBuffer:
 def load_demos(demo_dir: Path, game: str, n_actions: int, num: int) -> SequenceBuffer:
     """The first `num` expert files of demo_dir in one SequenceBuffer (checked as read_demos)."""
     return demo_buffer(read_demos(demo_files(demo_dir, num), game, n_actions))
+
+
+def check_device(name: str) -> None:
+    """A UsageError unless `name` is a torch device this machine has: cpu, cuda[:N] or mps."""
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda", "mps"):
+        raise UsageError(f"--device {name!r} is not a device; choose cpu, cuda, cuda:N or mps")
+    with warnings.catch_warnings():  # a CUDA build without a driver warns here: one line only
+        warnings.simplefilter("ignore")
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if dev.type == "cuda" and (dev.index or 0) >= count:
+        have = f"CUDA devices cuda:0 to cuda:{count - 1}" if count else "no CUDA device"
+        raise UsageError(f"--device {name}: this machine has {have}; choose another --device")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise UsageError(f"--device {name}: this machine has no MPS device; choose --device cpu")
 
 
 # ---------------------------------------------------------------- the RSSM (Dreamer-v2)

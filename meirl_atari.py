@@ -47,10 +47,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from atari_env import (OBS_PIPELINE, Game, demo_dir_of, demo_files, make_env, preprocess,
-                       read_demos)
+from atari_env import (OBS_PIPELINE, Game, check_memory, demo_dir_of, demo_files, make_env,
+                       preprocess, read_demos)
 from atari_nets import (RSSM, Decoder, DiscreteSAC, Encoder, Player, SequenceBuffer, categorical_kl,
-                        demo_buffer, evaluate, mlp, sac_losses, sac_optimisers, taken)
+                        check_device, demo_buffer, evaluate, mlp, sac_losses, sac_optimisers, taken)
 from runfiles import (CsvLog, UsageError, atomic_save, check_positive, check_seed, load_checkpoint,
                       lock_run_dir, open_run, restore_state, run_cli, run_info, save_state)
 
@@ -208,7 +208,14 @@ def resolve(args: Args) -> Args:
     if not args.sequence_length <= args.learning_starts <= args.buffer_size:
         raise UsageError("need --sequence-length <= --learning-starts <= --buffer-size")
     check_positive(args, ("total_timesteps", "train_every", "eval_every", "checkpoint_every",
-                          "eval_episodes", "eval_max_steps", "threads"))
+                          "eval_episodes", "eval_max_steps", "threads", "cnn_multiplier",
+                          "dense_units", "recurrent_size", "hidden_size", "stochastic_size",
+                          "discrete_size"))
+    if args.mlp_layers < 0:
+        raise UsageError(f"--mlp-layers must be >= 0, got {args.mlp_layers}")
+    check_device(args.device)
+    # the replay, and its copy while a checkpoint is written or read
+    check_memory(2 * SequenceBuffer.nbytes(args.buffer_size), f"--buffer-size {args.buffer_size}")
     return args
 
 
@@ -223,7 +230,6 @@ def kl_balanced_loss(post_logits, prior_logits, alpha: float = KL_BALANCE,
     free = torch.tensor(free_nats, dtype=lhs.dtype, device=lhs.device)
     loss = alpha * torch.maximum(lhs, free) + (1 - alpha) * torch.maximum(rhs, free)
     return loss, lhs.detach()
-
 
 
 class WorldModel(nn.Module):
@@ -359,7 +365,6 @@ def sac_step(sac, opts: dict, s, actions, reward, s_next, done, target_entropy,
     q_loss, actor_loss, _, entropy = losses
     return dict(q_loss=q_loss.item(), actor_loss=actor_loss.item(), entropy=entropy.item(),
                 alpha=sac.log_alpha.exp().item())
-
 
 
 # ---------------------------------------------------------------- the run folder

@@ -30,7 +30,7 @@ import torch.nn.functional as F  # noqa: E402
 
 import meirl_atari as ma  # noqa: E402
 from meirl_atari import UsageError, taken  # noqa: E402
-from runfiles import run_cli  # noqa: E402
+from runfiles import check_positive, check_range, run_cli  # noqa: E402
 
 Method = Literal["meirl", "cnn-airl"]
 PolicyReward = Literal["soft-logit", "logit", "f"]
@@ -108,14 +108,10 @@ def resolve(args: Args) -> Args:
     for name in ("wm_updates", "disc_updates", "num_prior_samples", "frame_stack"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("wm_lr", "disc_lr", "policy_lr", "q_lr", "wm_grad_clip"):
-        if not np.isfinite(getattr(args, name)) or getattr(args, name) <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be a positive number, "
-                             f"got {getattr(args, name)}")
+    # a tau of 0 would never move the critics' targets
+    check_positive(args, ("wm_lr", "disc_lr", "policy_lr", "q_lr", "wm_grad_clip", "tau"))
     for name in ("gamma", "tau", "kl_balance", "target_entropy_scale"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1], "
-                             f"got {getattr(args, name)}")
+        check_range(args, name, 0.0, 1.0)
     if not (args.free_nats >= 0 and args.kl_scale >= 0
             and np.isfinite(args.free_nats + args.kl_scale)):
         raise UsageError("--free-nats and --kl-scale must be finite and >= 0")

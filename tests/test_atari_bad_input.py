@@ -1,0 +1,132 @@
+"""Meaningless numbers and devices on the Atari command lines (meirl_atari.py, its engine and
+atari_expert.py): one line on stderr, exit status 2, nothing written; a sensible value of the same
+flag passes the same checks."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import meirl_atari as ma
+from conftest import ROOT
+from runfiles import parse_cli
+from test_meirl_atari import atari_expert, av, write_demos
+
+# a CUDA device this machine lacks: any on a CPU machine, one past the last on a GPU machine
+NO_CUDA = f"cuda:{torch.cuda.device_count()}" if torch.cuda.is_available() else "cuda"
+MEMORY = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+# the replay's rows and their checkpoint copy exceed this machine's memory
+HUGE_BUFFER = str(MEMORY // (64 * 64) + 1)
+
+MEIRL_CASES = [  # flag, a refused value, an accepted value
+    ("--mlp-layers", "-1", "0"), ("--cnn-multiplier", "0", "1"), ("--dense-units", "-1", "8"),
+    ("--stochastic-size", "0", "2"), ("--discrete-size", "0", "2"), ("--recurrent-size", "0", "8"),
+    ("--hidden-size", "-3", "8"), ("--buffer-size", HUGE_BUFFER, "64"),
+    ("--device", NO_CUDA, "cpu"), ("--device", "bogus", "cpu"), ("--device", "meta", "cpu:0"),
+    ("--total-timesteps", "0", "16"),
+    ("--train-every", "0", "1"), ("--eval-every", "-5", "7"), ("--checkpoint-every", "0", "5"),
+    ("--eval-episodes", "0", "2"), ("--eval-max-steps", "0", "3"), ("--threads", "0", "2"),
+    ("--seed", "-1", "3"), ("--seed", str(2**31), str(2**31 - 1)), ("--batch-size", "0", "1"),
+    ("--sequence-length", "1", "2"), ("--learning-starts", "65", "64"),
+    ("--num-expert-trajs", "0", "1"),
+]
+ENGINE_CASES = [
+    ("--tau", "0", "1"), ("--tau", "nan", "0.01"), ("--tau", "1.5", "0.5"), ("--gamma", "nan", "0"),
+    ("--gamma", "inf", "1"), ("--gamma", "-0.1", "0.9"), ("--kl-balance", "nan", "1"),
+    ("--kl-balance", "1.5", "0"), ("--free-nats", "inf", "1"), ("--free-nats", "-1", "0"),
+    ("--kl-scale", "nan", "0"), ("--kl-scale", "-inf", "2"), ("--wm-lr", "inf", "1e-3"),
+    ("--wm-lr", "0", "1e-5"), ("--disc-lr", "nan", "1e-3"), ("--policy-lr", "-1", "1e-3"),
+    ("--q-lr", "inf", "1e-3"), ("--wm-grad-clip", "nan", "10"), ("--wm-grad-clip", "0", "1"),
+    ("--target-entropy-scale", "inf", "0.5"), ("--target-entropy-scale", "-0.1", "0"),
+    ("--burn-in", "-1", "4"), ("--num-prior-samples", "0", "1"), ("--wm-updates", "0", "2"),
+    ("--disc-updates", "0", "2"), ("--frame-stack", "0", "2"),
+]
+# num_envs 2, frame_stack 4, num_minibatches 4: 2 * 4 * 4096 * 2 bytes per rollout step
+HUGE_ROLLOUT = str(MEMORY // (2 * 4 * 64 * 64 * 2) + 1)
+EXPERT_CASES = [
+    ("--clip-coef", "-0.1", "0.2"), ("--clip-coef", "0", "1"), ("--clip-coef", "nan", "0.1"),
+    ("--gae-lambda", "1.5", "1"), ("--gae-lambda", "nan", "0"), ("--gamma", "nan", "0.9"),
+    ("--gamma", "inf", "1"), ("--gamma", "-1", "0"), ("--max-grad-norm", "nan", "1"),
+    ("--max-grad-norm", "0", "10"), ("--max-grad-norm", "inf", "100"), ("--ent-coef", "inf", "0"),
+    ("--ent-coef", "-0.01", "0.1"), ("--ent-coef", "nan", "0.01"), ("--vf-coef", "nan", "1"),
+    ("--vf-coef", "0", "0.25"), ("--learning-rate", "inf", "1e-4"),
+    ("--learning-rate", "nan", "1e-3"), ("--learning-rate", "0", "1"),
+    ("--cpu-budget-s", "nan", "inf"), ("--cpu-budget-s", "0", "1"),
+    ("--num-steps", HUGE_ROLLOUT, "8"), ("--num-envs", "0", "1"), ("--eval-every", "-1", "0"),
+    ("--eval-episodes", "0", "1"), ("--seed", "-1", "0"), ("--threads", "0", "1"),
+    ("--frame-stack", "0", "2"), ("--num-minibatches", "0", "1"), ("--update-epochs", "0", "2"),
+    ("--checkpoint-every", "0", "2"), ("--total-timesteps", "0", "16"),
+    ("--num-trajectories", "0", "1"), ("--max-trajectory-steps", "0", "5"),
+]
+
+
+def case_id(case):
+    return f"{case[0][2:]}={case[1]}"
+
+
+def tree(folder):
+    """Every file and folder under `folder` with its bytes: what a refused command must not
+    touch."""
+    return {str(p.relative_to(folder)): p.read_bytes() if p.is_file() else None
+            for p in sorted(folder.rglob("*"))}
+
+
+def refused_in_one_line(capsys, tmp_path, cli, argv, flag):
+    before = tree(tmp_path)
+    rc = cli(argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and err.startswith("error:"), (rc, err)
+    assert flag in err, err
+    assert tree(tmp_path) == before
+
+
+def accepted(args, flag, good):
+    value = getattr(args, flag[2:].replace("-", "_"))
+    assert str(value) == good or float(value) == float(good), (flag, value)
+
+
+def meirl_argv(tmp_path):
+    demos = write_demos(tmp_path / "demos")
+    return ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+            "--run-dir", str(tmp_path / "run")]
+
+
+@pytest.mark.parametrize("case", MEIRL_CASES, ids=case_id)
+def test_meirl_atari_refuses_meaningless_numbers(tmp_path, capsys, case):
+    flag, bad, good = case
+    argv = meirl_argv(tmp_path)
+    refused_in_one_line(capsys, tmp_path, ma.cli, argv + [flag, bad], flag)
+    accepted(ma.resolve(parse_cli(ma.Args, argv + [flag, good])), flag, good)
+
+
+@pytest.mark.parametrize("case", ENGINE_CASES, ids=case_id)
+def test_the_engine_refuses_meaningless_numbers(tmp_path, capsys, case):
+    flag, bad, good = case
+    argv = meirl_argv(tmp_path)
+    refused_in_one_line(capsys, tmp_path, av.cli, argv + [flag, bad], flag)
+    accepted(av.resolve(parse_cli(av.Args, argv + [flag, good])), flag, good)
+
+
+@pytest.mark.parametrize("case", EXPERT_CASES, ids=case_id)
+def test_atari_expert_refuses_meaningless_numbers(tmp_path, capsys, case):
+    flag, bad, good = case
+    argv = ["--num-envs", "2", "--num-steps", "8", "--total-timesteps", "32",
+            "--run-dir", str(tmp_path / "run"), "--out-dir", str(tmp_path / "experts")]
+    refused_in_one_line(capsys, tmp_path, atari_expert.cli, argv + [flag, bad], flag)
+    args = parse_cli(atari_expert.Args, argv + [flag, good])
+    atari_expert.check_args(args)
+    accepted(args, flag, good)
+
+
+@pytest.mark.parametrize("script, argv", [
+    ("meirl_atari.py", ["--device", NO_CUDA]), ("variants/atari_variants.py", ["--tau", "0"]),
+    ("atari_expert.py", ["--gamma", "nan"])])
+def test_a_refused_number_is_one_line_from_the_shell(tmp_path, script, argv):
+    """The real exit status, and no warning of torch or CUDA beside the error line."""
+    cmd = [sys.executable, str(ROOT / script), *argv, "--run-dir", str(tmp_path / "r")]
+    p = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and argv[0] in p.stderr, p.stderr
+    assert not list(tmp_path.iterdir())
+

@@ -33,8 +33,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from gradient_steps import compiled_steps, gradient_step, make_adam, run_device
-from mujoco_demos import (check_env_id, env_state, final_episodes, load_expert, policy_episodes,
-                          set_env_state, terminal_fn, training_episode_seed)
+from mujoco_demos import (check_env_id, env_state, final_episodes, load_expert, mean_length,
+                          policy_episodes, set_env_state, terminal_fn, training_episode_seed)
 from mujoco_demos import make_env as make_noisy_env
 from mujoco_nets import (SAC, Actor, GaussianEnsemble, Normaliser, ReplayBuffer, actor_loss,
                          critic_loss, make_sac, mlp, real_split, refresh_model)
@@ -429,7 +429,8 @@ def update_sac(sac: SAC, obs, act, next_obs, term, real, reward, v_abs, gamma: f
         torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()],
                              [*sac.qf1.parameters(), *sac.qf2.parameters()], TAU)
         neg_log_pi = -log_pi.detach().squeeze(-1)  # is the temperature driven by D_gen's states?
-        return {"q_loss": q_loss.detach(), "entropy_real": masked_mean(neg_log_pi, real),
+        return {"q_loss": q_loss.detach(), "actor_loss": loss.detach(), "alpha": alpha,
+                "entropy_real": masked_mean(neg_log_pi, real),
                 "entropy_gen": masked_mean(neg_log_pi, ~real)}
 
 
@@ -446,14 +447,13 @@ def main(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)
     env, eval_env = (make_noisy_env(args.env_id, args.noise_std, NOISE_MODE) for _ in range(2))
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    device = run_device(args)
+    device, is_terminal = run_device(args), terminal_fn(args.env_id)
     expert = load_expert(args.env_id, args.noise_std, args.num_expert_trajs, args.demo_path,
                          device=device)
     np.random.seed(args.seed)  # collecting uncached demonstrations draws from the global RNGs
     torch.manual_seed(args.seed)
     net = make_learners(args, env, expert, device)
     actor, shaped, model = net.sac.actor, net.shaped, net.model
-    is_terminal = terminal_fn(args.env_id)
     steps = compiled_steps(args.compile, rollout=rollout_steps, disc_inputs=discriminator_inputs,
                            discriminator=update_discriminator, reward=learned_reward,
                            sac=update_sac)
@@ -464,7 +464,7 @@ def main(args: Args) -> dict:
     gen = ReplayBuffer(max(1, min(GEN_BUFFER_SIZE, gen_total)), obs_dim, act_dim, device)
     ramp = max(1, args.total_timesteps - args.starting_step)
     state = start_or_resume(ck, args, net, rb, gen, env, rng, run_dir, expert)
-    log = EvalLog(run_dir, EVAL_FIELDS, state.step, ck is not None)
+    log = EvalLog(run_dir, EVAL_FIELDS, state.step, ck is not None, args)  # and TensorBoard
     timer = Timer(state.step)
 
     # ---- Algorithm 1 ----
@@ -493,7 +493,8 @@ def main(args: Args) -> dict:
                                         rows < 2 * args.batch_size, reward, v_abs, args.gamma))
         timer.stop(training)
 
-        # ---- evaluation, progress, checkpoints ----
+        # ---- logs, evaluation, progress, checkpoints ----
+        log.train(step, state.last, timer.sps(step), env.pop_finished())  # finished episodes too
         if step % args.eval_every == 0 or step == args.total_timesteps:
             ratio = args.max_synthetic_ratio * frac if training else 0.0
             log.write(evaluation_row(eval_env, net, is_terminal, state, step, ratio, timer, args))
@@ -621,7 +622,7 @@ def evaluation_row(eval_env, net: Learners, is_terminal, state: RunState, step, 
                                               "entropy_gen")}
     return {"step": step, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
             "best_return": state.best_return, "reward_corr": corr, "R_corr": r_corr,
-            "model_error": state.model_error, **last,
+            "model_error": state.model_error, "length": mean_length(episodes), **last,
             "absorbing_logit": float(net.shaped.absorbing.logit.detach()),
             "alpha": float(net.sac.log_alpha.detach().exp()), "synthetic_ratio": ratio,
             "sps": timer.sps(step), "wall_s": time.time() - timer.wall0}

@@ -14,6 +14,7 @@ From Python (what meirl_mujoco.py uses):
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import hashlib
@@ -68,7 +69,9 @@ class GaussianDynamicsNoise(gym.Wrapper):
         is recomputed. Offered because the paper's sentence reads as naturally this way.
 
     The generator is seeded from the seed given to reset(), so a seeded run is reproducible;
-    std = 0 returns the wrapped env's transitions unchanged and draws no random numbers.
+    std = 0 returns the wrapped env's transitions unchanged and draws no random numbers. Like
+    gymnasium's RecordEpisodeStatistics it counts each episode's return and length, and keeps
+    (return, length) of the episodes that ended until pop_finished() takes them (for the logs).
     """
 
     def __init__(self, env: gym.Env, std: float, mode: NoiseMode = "action"):
@@ -80,14 +83,32 @@ class GaussianDynamicsNoise(gym.Wrapper):
         self.std, self.mode = float(std), mode
         self.noise_rng = np.random.default_rng()
         self.last_noise = None
+        self.episode_return, self.episode_length = 0.0, 0
+        self.finished = collections.deque(maxlen=1000)  # bounded where nobody takes them
 
     def reset(self, *, seed=None, options=None):
         if seed is not None:
             # an independent stream: the noise must not be correlated with the env's own RNG
             self.noise_rng = np.random.default_rng([seed, 0x5EED])
+        self.episode_return, self.episode_length = 0.0, 0
         return self.env.reset(seed=seed, options=options)
 
     def step(self, action):
+        out = self.noisy_step(action)
+        self.episode_return += float(out[1])
+        self.episode_length += 1
+        if out[2] or out[3]:
+            self.finished.append((self.episode_return, self.episode_length))
+            self.episode_return, self.episode_length = 0.0, 0
+        return out
+
+    def pop_finished(self) -> list[tuple[float, int]]:
+        """(return, length) of each episode that ended since the last call."""
+        out = list(self.finished)
+        self.finished.clear()
+        return out
+
+    def noisy_step(self, action):
         action = np.asarray(action, dtype=np.float64)
         if self.std == 0.0:
             return self.env.step(action)
@@ -125,11 +146,13 @@ MJ_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 def env_state(env) -> dict:
-    """MuJoCo integration state, time-limit counter and every RNG of the noisy env."""
+    """MuJoCo integration state, time-limit counter, the episode's counts and every RNG of the
+    noisy env."""
     sim = env.unwrapped
     mj = np.empty(mujoco.mj_stateSize(sim.model, MJ_STATE))
     mujoco.mj_getState(sim.model, sim.data, mj, MJ_STATE)
     return {"mujoco": mj, "elapsed_steps": env.env._elapsed_steps,
+            "episode": (env.episode_return, env.episode_length),
             "noise_rng": copy.deepcopy(env.noise_rng.bit_generator.state),
             "env_rng": copy.deepcopy(sim.np_random.bit_generator.state),
             "action_space_rng": copy.deepcopy(env.action_space.np_random.bit_generator.state)}
@@ -140,6 +163,7 @@ def set_env_state(env, s: dict) -> None:
     sim = env.unwrapped
     mujoco.mj_setState(sim.model, sim.data, s["mujoco"], MJ_STATE)
     env.env._elapsed_steps = s["elapsed_steps"]
+    env.episode_return, env.episode_length = s["episode"]
     env.noise_rng.bit_generator.state = s["noise_rng"]
     sim.np_random.bit_generator.state = s["env_rng"]
     env.action_space.np_random.bit_generator.state = s["action_space_rng"]
@@ -359,6 +383,11 @@ def policy_episodes(env, act, episodes: int, seed_base: int) -> list[dict]:
         out.append({**{k: np.asarray(v) for k, v in ep.items()}, "return": ret,
                     "x_distance": float(env.unwrapped.data.qpos[0]) - x0})
     return out
+
+
+def mean_length(episodes: list[dict]) -> float:
+    """The mean number of steps of policy_episodes' episodes."""
+    return float(np.mean([len(e["rew"]) for e in episodes]))
 
 
 def final_episodes(env, act, run_dir: Path, total_timesteps: int, episodes: int,

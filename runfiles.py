@@ -7,6 +7,8 @@
 - `truncate_csv`: on resume, log rows written after the checkpoint's step are cut away.
 - `check_writable_dir`, `check_resume_args`: refuse bad output dirs and run-altering resume changes
   before any long computation starts.
+- `EvalLog` and `tb_*`: eval.csv and TensorBoard under CleanRL's tags (docs/logging.md), the
+  same functions for every learner.
 - `run_info`: what made a run (command, git commit, CPU, the demonstrations' mean return), the
   run_info.json that the reproduction report reads.
 """
@@ -229,7 +231,7 @@ def save_state(modules: dict, buffers: dict, rng, args, **extra) -> dict:
 
 
 def check_same_data(ck: dict, key: str, digest: str | None, what: str) -> None:
-    """Refuse to resume on data whose sha256 differs from the one the checkpoint stored under key."""
+    """Refuse to resume on data whose sha256 differs from the one the checkpoint holds at key."""
     if ck.get(key) != digest:
         raise UsageError(f"--resume with {what} other than those the checkpoint was written with "
                          f"(sha256 {str(ck.get(key))[:12]}, now {str(digest)[:12]}); resume with "
@@ -396,26 +398,29 @@ def open_run(args, ignore=(), grow_note: str = "") -> tuple[Path, Path, dict | N
 
 class EvalLog:
     """A run's eval.csv (on resume, cut back to the checkpoint's step first) and its TensorBoard
-    scalars under run_dir/tb."""
+    events under run_dir/tb, in CleanRL's tags: evaluations, training episodes, losses, SPS."""
 
-    def __init__(self, run_dir: Path, fields: list[str], start_step: int, resumed: bool):
-        from torch.utils.tensorboard import SummaryWriter
-
+    def __init__(self, run_dir: Path, fields: list[str], start_step: int, resumed: bool, args):
         self.fields, self.log = fields, CsvLog(run_dir / "eval.csv", fields, start_step, resumed)
-        # events past the checkpoint's step are written again: the resumed run purges them (the
-        # checkpoint's own step was logged before it was saved), on disk before it goes on
-        self.writer = SummaryWriter(str(run_dir / "tb"),
-                                    purge_step=start_step + 1 if resumed else None)
-        self.writer.flush()
+        self.writer = tb_writer(run_dir, start_step, resumed, args)
 
     def write(self, row: dict) -> None:
-        """One evaluation row (floats to 6 significant digits), each value also as eval/<name>."""
+        """One evaluation row (floats to 6 significant digits); in TensorBoard, every entry."""
         self.log.write({k: f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]
                         for k in self.fields})
-        for k, v in row.items():
-            if k != "step":
-                self.writer.add_scalar(f"eval/{k}", v, row["step"])
+        tb_eval(self.writer, row)
         self.writer.flush()  # a kill loses no event from before the next checkpoint
+
+    def train(self, step: int, losses: dict, sps: float, episodes=()) -> None:
+        """After an env step: the training episodes (return, length) that ended at it; every
+        SCALARS_EVERY steps, the latest losses and SPS (a 'return' entry, the latest evaluation's,
+        is eval/return)."""
+        for ret, length in episodes:
+            tb_episode(self.writer, step, ret, length)
+        if step % SCALARS_EVERY == 0:
+            tb_losses(self.writer, step, {k: v for k, v in losses.items() if k != "return"}, sps)
+        if episodes or step % SCALARS_EVERY == 0:
+            self.writer.flush()
 
     def close(self) -> None:
         self.log.close()
@@ -468,6 +473,54 @@ class Timer:
         return {"steps": step - self.start_step, "sps": self.sps(step),
                 "train_steps": self.train_steps,
                 "train_sps": self.train_steps / max(self.train, 1e-9)}
+
+
+# ----------------------------------------------------------------------------------------------
+# TensorBoard under CleanRL's tags (docs/logging.md)
+# ----------------------------------------------------------------------------------------------
+SCALARS_EVERY = 200  # env steps between the points of losses/* and charts/SPS
+
+
+def hyperparameters(args) -> str:
+    """CleanRL's hyper-parameter table, a Markdown table of every argument."""
+    rows = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+    return "|param|value|\n|-|-|\n" + rows
+
+
+def tb_writer(run_dir: Path, start_step: int, resumed: bool, args):
+    """The run's SummaryWriter on run_dir/tb. A fresh run starts with the hyper-parameter table; a
+    resumed one purges the events past the checkpoint's step, which it writes again (the
+    checkpoint's own step was logged before it was saved)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1 if resumed else None)
+    if not resumed:
+        writer.add_text("hyperparameters", hyperparameters(args))
+    writer.flush()  # the purge is on disk before the run goes on
+    return writer
+
+
+def tb_episode(writer, step: int, ret: float, length: int) -> None:
+    """A finished training episode: its return (the env's reward) and length."""
+    writer.add_scalar("charts/episodic_return", ret, step)
+    writer.add_scalar("charts/episodic_length", length, step)
+
+
+def tb_losses(writer, step: int, losses: dict, sps: float) -> None:
+    """The latest value of every loss (and statistic) the learner's steps computed, and SPS."""
+    for name, value in losses.items():
+        writer.add_scalar(f"losses/{name}", float(value), step)
+    writer.add_scalar("charts/SPS", sps, step)
+
+
+EVAL_TAGS = {"return_mean": "eval/return", "length": "eval/length"}
+
+
+def tb_eval(writer, row: dict) -> None:
+    """An evaluation row: eval/return and eval/length (the episodes' means), eval/<name> else."""
+    for k, v in row.items():
+        if k != "step":
+            writer.add_scalar(EVAL_TAGS.get(k, f"eval/{k}"), v, row["step"])
 
 
 # ----------------------------------------------------------------------------------------------

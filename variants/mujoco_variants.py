@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import meirl_mujoco as mm  # noqa: E402
 from gradient_steps import compiled_steps, gradient_step, make_adam  # noqa: E402
 from mujoco_demos import make_env as make_noisy_env  # noqa: E402
-from mujoco_demos import final_episodes, policy_episodes, terminal_fn  # noqa: E402
+from mujoco_demos import final_episodes, mean_length, policy_episodes, terminal_fn  # noqa: E402
 from mujoco_nets import (GaussianEnsemble, ReplayBuffer, make_sac, real_split,  # noqa: E402
                         refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive,  # noqa: E402
@@ -367,7 +367,8 @@ def update_sac(sac, obs, act, next_obs, term, real, reward, extra_alpha: float, 
         torch._foreach_lerp_([*sac.qf1_t.parameters(), *sac.qf2_t.parameters()],
                              [*sac.qf1.parameters(), *sac.qf2.parameters()], args.tau)
         neg_log_pi = -log_pi.detach().squeeze(-1)
-        return {"q_loss": q_loss.detach(), "entropy_real": mm.masked_mean(neg_log_pi, real),
+        return {"q_loss": q_loss.detach(), "actor_loss": loss.detach(), "alpha": alpha,
+                "entropy_real": mm.masked_mean(neg_log_pi, real),
                 "entropy_gen": mm.masked_mean(neg_log_pi, ~real)}
 
 
@@ -377,11 +378,11 @@ def update_sac(sac, obs, act, next_obs, term, real, reward, extra_alpha: float, 
 # ----------------------------------------------------------------------------------------------
 def evaluate(eval_env, actor, shaped, model, is_terminal, args: Args):
     """The deterministic policy on the true (noisy) env, the same episodes every time; with a
-    discriminator, the correlation of the SAC reward, and of R alone, with the true reward."""
+    discriminator, the correlation of the SAC reward, and of R alone, with the true reward.
+    Returns (episodes, the two correlations)."""
     episodes = policy_episodes(eval_env, actor.act, args.eval_episodes, mm.EVAL_SEED_BASE)
-    rets = np.asarray([e["return"] for e in episodes])
     if shaped is None:
-        return rets, float("nan"), float("nan")
+        return episodes, float("nan"), float("nan")
     traj = {k: np.concatenate([e[k] for e in episodes]) for k in ("obs", "act", "next_obs", "term",
                                                                   "rew")}
     device = actor.action_scale.device
@@ -392,14 +393,15 @@ def evaluate(eval_env, actor, shaped, model, is_terminal, args: Args):
         f = shaped(o, a, *next_states_for_f(args.reward_shaping, model, is_terminal, o, a, o2, d,
                                             args.num_next_state_samples))
         learned = sac_reward(f, actor.log_prob(*actor(o), a), args)
-        return (rets, mm.pearson(learned.squeeze(-1).cpu().numpy(), traj["rew"]),
+        return (episodes, mm.pearson(learned.squeeze(-1).cpu().numpy(), traj["rew"]),
                 mm.pearson(shaped.R(o, a).squeeze(-1).cpu().numpy(), traj["rew"]))
 
 
 def evaluation_row(eval_env, net: mm.Learners, is_terminal, state: mm.RunState, step, ratio,
                    timer, use_disc, use_absorbing, args: Args) -> dict:
-    rets, corr, r_corr = evaluate(eval_env, net.sac.actor, net.shaped if use_disc else None,
-                                  net.model, is_terminal, args)
+    episodes, corr, r_corr = evaluate(eval_env, net.sac.actor, net.shaped if use_disc else None,
+                                      net.model, is_terminal, args)
+    rets = np.asarray([e["return"] for e in episodes])
     state.best_return = max(state.best_return, float(rets.mean()))
     state.last["return"] = float(rets.mean())
     last = {k: float(state.last[k]) for k in ("disc_loss", "expert_D", "policy_D", "entropy_real",
@@ -407,9 +409,9 @@ def evaluation_row(eval_env, net: mm.Learners, is_terminal, state: mm.RunState, 
     logit = float(net.shaped.absorbing.logit.detach()) if use_absorbing else float("nan")
     return {"step": step, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
             "best_return": state.best_return, "reward_corr": corr, "R_corr": r_corr,
-            "model_error": state.model_error, **last, "absorbing_logit": logit,
-            "alpha": float(net.sac.log_alpha.detach().exp()), "synthetic_ratio": ratio,
-            "sps": timer.sps(step), "wall_s": time.time() - timer.wall0}
+            "model_error": state.model_error, "length": mean_length(episodes), **last,
+            "absorbing_logit": logit, "alpha": float(net.sac.log_alpha.detach().exp()),
+            "synthetic_ratio": ratio, "sps": timer.sps(step), "wall_s": time.time() - timer.wall0}
 
 
 def progress_line(args: Args, step: int, state: mm.RunState, timer: Timer) -> str:
@@ -477,7 +479,7 @@ def main(args: Args) -> dict:
                        act_dim, device)
     state = mm.start_or_resume(ck, args, net, rb, gen, env, rng, run_dir,
                                expert or {"return_mean": None, "sha256": None})
-    log = EvalLog(run_dir, mm.EVAL_FIELDS, state.step, ck is not None)
+    log = EvalLog(run_dir, mm.EVAL_FIELDS, state.step, ck is not None, args)
     timer = Timer(state.step)
     train(args, env, eval_env, net, expert, rb, gen, rng, state, log, timer, ckpt_path,
           (use_disc, use_model, use_absorbing))
@@ -545,6 +547,7 @@ def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, time
                                         batch.next_obs[rows], batch.terminated[rows], real, reward,
                                         extra_alpha, v_abs, args))
         timer.stop(training)
+        log.train(step, state.last, timer.sps(step), env.pop_finished())
         if step % args.eval_every == 0 or step == args.total_timesteps:
             ratio = args.max_synthetic_ratio * frac if rollouts and training else 0.0
             log.write(evaluation_row(eval_env, net, is_terminal, state, step, ratio, timer,

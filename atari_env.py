@@ -11,6 +11,7 @@ demonstration files atari_expert.py writes are read here.
 from __future__ import annotations
 
 import os
+import pickle
 import zipfile
 import zlib
 from pathlib import Path
@@ -61,6 +62,17 @@ def make_env(game: str, seed: int) -> gym.Env:
     env = MaxPoolFrameSkip(gym.make(f"ALE/{game}-v5", obs_type="grayscale", frameskip=1), 4)
     env.action_space.seed(seed)
     return env
+
+
+def env_state(env: gym.Env) -> bytes:
+    """make_env's env as bytes: the emulator with its random generator (the sticky actions)."""
+    return pickle.dumps(env.unwrapped.ale.cloneState(include_rng=True))
+
+
+def restore_env(env: gym.Env, state: bytes) -> None:
+    """Continue `env` from env_state's bytes, the next step as it would have been."""
+    env.reset()  # gymnasium steps an env only after a reset
+    env.unwrapped.ale.restoreState(pickle.loads(state))
 
 
 def memory_bytes() -> int | None:

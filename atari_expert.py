@@ -27,9 +27,11 @@ Design notes:
   seconds of CPU time, whichever first; the steps reached go into the manifest.
 - the learning rate decays linearly to 0 over --total-timesteps of the run as resumed, so a run
   resumed to a longer budget anneals over the whole of it.
-- checkpoints (network, optimiser, counters, RNG states, CPU time used, arguments) are written
-  atomically; --resume continues from one, starting fresh episodes, after checking that only the
-  budget grew; progress.csv is cut back to the checkpoint's step.
+- checkpoints (network, optimiser, counters, RNG states, the games under way with their
+  emulators' states, CPU time used, arguments) are written atomically; --resume continues from
+  one after checking that only the budget grew, with the logs cut back to the checkpoint's step,
+  and trains as the run would have without the interruption (with a longer budget, the learning
+  rate anneals over that one).
 - at the end the stochastic policy plays --num-trajectories episodes (seeds seed + 1e6 + i); these
   are both the evaluation and the demonstrations, kept in <run-dir>/trajectories. With --ship they
   replace experts/atari/<Game>-v5 (traj_XX.npz, ppo_agent.pt, the manifest entry) only if they beat
@@ -137,7 +139,8 @@ class Args:
 # the env and the frames are atari_env.py's, the learners' own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from atari_env import OBS_PIPELINE, Game, check_memory, make_env, preprocess  # noqa: E402
+from atari_env import (OBS_PIPELINE, Game, check_memory, env_state, make_env,  # noqa: E402
+                       preprocess, restore_env)
 from runfiles import run_cli  # noqa: E402
 from runfiles import (UsageError, atomic_save, check_positive, check_range,  # noqa: E402
                       check_resume_args, check_seed, check_writable_dir, flag_names,
@@ -165,18 +168,23 @@ class Agent(nn.Module):
 
 
 class StackedEnv:
-    """One env plus its last `k` preprocessed frames; resets by hand, keeps the episode record."""
+    """One env plus its last `k` preprocessed frames; resets by hand, keeps the episode record
+    (its frames only with keep_frames: a training game needs its actions and rewards alone)."""
 
-    def __init__(self, game: str, seed: int, k: int):
+    # with the emulator's state, what the next step depends on (StackedEnv.state)
+    FIELDS = ("n_resets", "stack", "frames", "actions", "rewards", "ret", "lives", "life_lost")
+
+    def __init__(self, game: str, seed: int, k: int, keep_frames: bool = True):
         self.env, self.k, self.seed = make_env(game, seed), k, seed
-        self.n_resets = 0
+        self.n_resets, self.keep_frames = 0, keep_frames
 
     def reset(self) -> np.ndarray:
         frame, _ = self.env.reset(seed=self.seed + 10_000 * self.n_resets)
         self.n_resets += 1
         f = preprocess(frame)
         self.stack = [f] * self.k
-        self.frames, self.actions, self.rewards, self.ret = [f], [], [], 0.0
+        self.frames = [f] if self.keep_frames else []
+        self.actions, self.rewards, self.ret = [], [], 0.0
         self.lives, self.life_lost = self.env.unwrapped.ale.lives(), False
         return np.stack(self.stack)
 
@@ -185,11 +193,22 @@ class StackedEnv:
         self.life_lost, self.lives = info["lives"] < self.lives, info["lives"]
         f = preprocess(frame)
         self.stack = self.stack[1:] + [f]
-        self.frames.append(f)
+        if self.keep_frames:
+            self.frames.append(f)
         self.actions.append(action)
         self.rewards.append(r)
         self.ret += r
         return np.stack(self.stack), float(r), bool(term), bool(trunc)
+
+    def state(self) -> dict:
+        """The game under way, the emulator and its sticky-action draws included."""
+        return dict({k: getattr(self, k) for k in self.FIELDS}, ale=env_state(self.env))
+
+    def load(self, state: dict) -> None:
+        """Continue the game that `state` saved: the next step is the one it would have been."""
+        for k in self.FIELDS:
+            setattr(self, k, state[k])
+        restore_env(self.env, state["ale"])
 
 
 def training_done(term: bool, trunc: bool, life_lost: bool, life_loss_done: bool) -> float:
@@ -214,8 +233,9 @@ WINDOW = 20  # training games in the moving mean of the progress line
 def read_run_checkpoint(path: Path) -> dict:
     """runfiles.load_checkpoint plus the check that it is an atari_expert.py run."""
     ck = load_checkpoint(path)
-    if not isinstance(ck, dict) or "agent" not in ck or "update" not in ck:
-        raise UsageError(f"{path} is not an atari_expert.py checkpoint")
+    if not isinstance(ck, dict) or any(k not in ck for k in ("agent", "update", "envs")):
+        raise UsageError(f"{path} is not an atari_expert.py checkpoint with its games' state; "
+                         "start a new --run-dir")
     return ck
 
 
@@ -314,7 +334,7 @@ def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agen
     out = ROOT / args.out_dir  # an absolute out_dir replaces ROOT
     gdir = out / f"{args.game}-v5"
     manifest_path = out / "manifest.json"
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    manifest = read_manifest(manifest_path)
     current = manifest.get(args.game)
     if current is not None and (gdir / "ppo_agent.pt").exists():
         if current.get("observation_pipeline") == OBS_PIPELINE:
@@ -344,6 +364,29 @@ def ship(trajs: list[dict], entry: dict, args: Args, n_actions: int, agent: Agen
     return True
 
 
+def read_manifest(path: Path) -> dict:
+    """The shipped experts' manifest.json ({} where there is none yet); a UsageError when it is
+    no JSON object of entries."""
+    if not path.exists():
+        return {}
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UsageError(f"{path} is not a readable manifest ({type(e).__name__}); repair it or "
+                         "choose another --out-dir") from None
+    if not isinstance(manifest, dict):
+        raise UsageError(f"{path} holds no manifest entries; repair it or choose another "
+                         "--out-dir")
+    return manifest
+
+
+def check_ship_target(args: Args) -> None:
+    """Before any training: --ship can write its files under --out-dir."""
+    out = ROOT / args.out_dir
+    check_writable_dir(out / f"{args.game}-v5", "--out-dir")
+    read_manifest(out / "manifest.json")
+
+
 def training_of_shipped_weights(weights: Path, args: Args) -> dict:
     """The training record of the shipped expert when `weights` are its ppo_agent.pt (same bytes),
     else unknown training fields."""
@@ -355,7 +398,7 @@ def training_of_shipped_weights(weights: Path, args: Args) -> dict:
     if (not (shipped.exists() and manifest_path.exists())
             or shipped.read_bytes() != weights.read_bytes()):
         return unknown
-    record = json.loads(manifest_path.read_text()).get(args.game, {})
+    record = read_manifest(manifest_path).get(args.game, {})
     keep = ("agent_steps", "frames", "train_cpu_seconds", "learning_rate_schedule", "seed")
     return dict(unknown, **{k: record[k] for k in keep if k in record},
                 training_command=record.get("training_command", record.get("command")))
@@ -423,6 +466,9 @@ def checkpoint_to_resume(args: Args, run_dir: Path, ckpt_path: Path) -> dict | N
     if not args.resume and has_checkpoint:
         raise UsageError(f"{ckpt_path} exists; pass --resume to continue it or choose another "
                          "--run-dir")
+    if not args.resume and run_dir.is_dir() and any(run_dir.iterdir()):
+        raise UsageError(f"{run_dir} already holds another run's files (and no checkpoint to "
+                         "resume); choose another --run-dir")
     if not args.resume:
         return None
     remove_stale_tmp(run_dir)
@@ -459,6 +505,8 @@ class Learner:
     commands: list[str]  # the start and each resume, in order: the training command
     recent: list[float]  # the last WINDOW training games' returns
     best: dict  # the best periodic evaluation so far
+    next_obs: torch.Tensor | None = None  # where the next rollout starts; None before the first
+    next_done: torch.Tensor | None = None
 
 
 def start_training(args: Args, cmd: str, ck: dict | None, run_dir: Path) -> Learner:
@@ -466,7 +514,8 @@ def start_training(args: Args, cmd: str, ck: dict | None, run_dir: Path) -> Lear
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    envs = [StackedEnv(args.game, args.seed + i, args.frame_stack) for i in range(args.num_envs)]
+    envs = [StackedEnv(args.game, args.seed + i, args.frame_stack, keep_frames=False)
+            for i in range(args.num_envs)]
     n_actions = int(envs[0].env.action_space.n)
     agent = Agent(n_actions, args.frame_stack)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -486,8 +535,9 @@ def resume_training(run: Learner, ck: dict, args: Args, run_dir: Path) -> None:
     random.setstate(ck["py_rng"])
     np.random.set_state(ck["np_rng"])
     torch.set_rng_state(ck["torch_rng"])
-    for e in run.envs:
-        e.n_resets = ck["n_resets"]
+    for e, state in zip(run.envs, ck["envs"]):
+        e.load(state)
+    run.next_obs, run.next_done = ck["next_obs"], ck["next_done"]
     run.recent = ck.get("recent", [])
     run.best = ck.get("best", run.best)
     run.commands = ck.get("commands", ["(the first command was not recorded)"]) + run.commands
@@ -504,7 +554,8 @@ def save_checkpoint(run: Learner, args: Args, cpu_now: float, path: Path) -> Non
     atomic_save(dict(agent=run.agent.state_dict(), optimizer=run.optimizer.state_dict(),
                      global_step=run.global_step, update=run.update, cpu_used=cpu_now,
                      py_rng=random.getstate(), np_rng=np.random.get_state(),
-                     torch_rng=torch.get_rng_state(), n_resets=max(e.n_resets for e in run.envs),
+                     torch_rng=torch.get_rng_state(), envs=[e.state() for e in run.envs],
+                     next_obs=run.next_obs, next_done=run.next_done,
                      args=dataclasses.asdict(args), obs_pipeline=OBS_PIPELINE, recent=run.recent,
                      best=run.best, commands=run.commands), path)
 
@@ -611,16 +662,17 @@ def train(run: Learner, args: Args, run_dir: Path, ckpt_path: Path) -> float:
         if new_csv:
             writer.writerow(["global_step", "cpu_s", "episode_return", "episode_length"])
         buf = rollout_buffers(args)
-        next_obs = torch.as_tensor(np.stack([e.reset() for e in run.envs]))
-        next_done = torch.zeros(args.num_envs)
+        if run.next_obs is None:  # a resumed run goes on with the games under way
+            run.next_obs = torch.as_tensor(np.stack([e.reset() for e in run.envs]))
+            run.next_done = torch.zeros(args.num_envs)
         t0, step0, cpu_start_run = time.time(), run.global_step, time.process_time()
         while run.update < num_updates and time.process_time() - cpu_start < args.cpu_budget_s:
             run.update += 1
             run.optimizer.param_groups[0]["lr"] = learning_rate_at(run.update, num_updates,
                                                                    args.learning_rate)
-            next_obs, next_done = collect_rollout(run, args, buf, next_obs, next_done, writer,
-                                                  cpu_start)
-            adv, ret = advantages(run.agent, args, buf, next_obs, next_done)
+            run.next_obs, run.next_done = collect_rollout(run, args, buf, run.next_obs,
+                                                          run.next_done, writer, cpu_start)
+            adv, ret = advantages(run.agent, args, buf, run.next_obs, run.next_done)
             ppo_update(run, args, buf, adv, ret)
             csv_file.flush()
             cpu_now = time.process_time() - cpu_start
@@ -658,6 +710,8 @@ def main(args: Args) -> None:
     run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / name))
     ckpt_path = run_dir / "checkpoint.pt"
     cmd = "python atari_expert.py " + " ".join(sys.argv[1:])
+    if args.ship:
+        check_ship_target(args)
     if args.record_only is not None:
         record_policy(args, run_dir, cmd)
         return

@@ -130,3 +130,82 @@ def test_a_refused_number_is_one_line_from_the_shell(tmp_path, script, argv):
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and argv[0] in p.stderr, p.stderr
     assert not list(tmp_path.iterdir())
 
+
+# ---------------------------------------------------------------- atari_expert.py: its folders
+def expert_argv(tmp_path, *extra):
+    return ["--num-envs", "2", "--num-steps", "8", "--total-timesteps", "16", "--num-trajectories",
+            "1", "--max-trajectory-steps", "5", "--run-dir", str(tmp_path / "run"), *extra]
+
+
+def test_atari_expert_refuses_another_runs_folder_without_a_checkpoint(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("args.json", "progress.csv", "evaluations.csv"):
+        (run / name).write_text("another run's\n")
+    refused_in_one_line(capsys, tmp_path, atari_expert.cli, expert_argv(tmp_path), "--run-dir")
+    # an empty folder takes a fresh run, and a folder with a checkpoint takes --resume only
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    args = parse_cli(atari_expert.Args, expert_argv(tmp_path))
+    assert atari_expert.checkpoint_to_resume(args, empty, empty / "checkpoint.pt") is None
+    (run / "checkpoint.pt").write_bytes(b"")
+    refused_in_one_line(capsys, tmp_path, atari_expert.cli, expert_argv(tmp_path), "--resume")
+
+
+def file_in_the_way(out):
+    out.write_text("a file\n")
+
+
+def game_dir_a_file(out):
+    out.mkdir()
+    (out / "SpaceInvaders-v5").write_text("a file\n")
+
+
+def manifest_a_folder(out):
+    (out / "manifest.json").mkdir(parents=True)
+
+
+def manifest_damaged(out):
+    out.mkdir()
+    (out / "manifest.json").write_text('{"SpaceInvaders": ')
+
+
+def manifest_a_list(out):
+    out.mkdir()
+    (out / "manifest.json").write_text("[1, 2]\n")
+
+
+@pytest.mark.parametrize("plant", [file_in_the_way, game_dir_a_file, manifest_a_folder,
+                                   manifest_damaged, manifest_a_list])
+@pytest.mark.parametrize("record_only", [False, True])
+def test_atari_expert_refuses_a_ship_target_it_cannot_write_before_training(
+        tmp_path, capsys, plant, record_only):
+    out = tmp_path / "out"
+    plant(out)
+    policy = tmp_path / "policy.pt"
+    torch.save(atari_expert.Agent(6).state_dict(), policy)
+    extra = ["--ship", "--out-dir", str(out)] + (["--record-only", str(policy)] * record_only)
+    refused_in_one_line(capsys, tmp_path, atari_expert.cli, expert_argv(tmp_path, *extra),
+                        str(out))
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_ship_target_that_can_take_the_files_passes(tmp_path):
+    kept = tmp_path / "kept"
+    (kept / "SpaceInvaders-v5").mkdir(parents=True)
+    (kept / "manifest.json").write_text('{"BattleZone": {}}\n')
+    for out in (tmp_path / "new" / "deeper", kept):
+        atari_expert.check_ship_target(parse_cli(atari_expert.Args, ["--out-dir", str(out)]))
+    assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only folder")
+def test_atari_expert_refuses_a_read_only_ship_target(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    out.chmod(0o500)
+    try:
+        refused_in_one_line(capsys, tmp_path, atari_expert.cli,
+                            expert_argv(tmp_path, "--ship", "--out-dir", str(out)), "not writable")
+    finally:
+        out.chmod(0o700)

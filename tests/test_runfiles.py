@@ -172,12 +172,15 @@ def test_a_resumed_eval_log_purges_later_events_on_disk_at_once(tmp_path):
     sys.path.insert(0, str(Path(__file__).parent))
     from test_run_safety import tb_steps
 
-    first = rf.EvalLog(tmp_path, ["step", "x"], 0, False)
+    import dataclasses
+
+    args = dataclasses.make_dataclass("Args", [("seed", int, 0)])()
+    first = rf.EvalLog(tmp_path, ["step", "x"], 0, False, args)
     for step in (20, 40, 60):
         first.write({"step": step, "x": 1.0})
     first.close()
     assert tb_steps(tmp_path)["eval/x"] == [20, 40, 60]
-    resumed = rf.EvalLog(tmp_path, ["step", "x"], 20, True)  # not closed: the process dies
+    resumed = rf.EvalLog(tmp_path, ["step", "x"], 20, True, args)  # not closed: the process dies
     assert tb_steps(tmp_path)["eval/x"] == [20]
     resumed.write({"step": 40, "x": 2.0})
     assert tb_steps(tmp_path)["eval/x"] == [20, 40]

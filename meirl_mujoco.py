@@ -82,6 +82,7 @@ class Args:
     threads: int = 1  # torch CPU threads (0: every core)
     device: Literal["auto", "cpu", "cuda"] = "cpu"  # where networks live (auto: cuda if any)
     compile: bool = False  # each rollout, discriminator and SAC step as one compiled graph
+    track: bool = False  # also log to Weights & Biases (pip install wandb; docs/logging.md)
 
 
 # The rest of the hyper-parameter table (variants/mujoco_variants.py makes each one a flag)

@@ -372,7 +372,10 @@ def start_run(run_dir: Path, args, demo_return: float | None) -> None:
 def open_run(args, ignore=(), grow_note: str = "") -> tuple[Path, Path, dict | None]:
     """The run folder of a dataclass `args` (run_dir, resume): refuse to overwrite a run, or load
     its checkpoint for --resume with the arguments checked against the stored ones (fields in
-    `ignore` may differ). Returns (run_dir, checkpoint path, the checkpoint or None)."""
+    `ignore` and TRACKING_FIELDS may differ); --track without wandb is refused. Returns (run_dir,
+    checkpoint path, the checkpoint or None)."""
+    check_tracking(args)
+    ignore = (*ignore, *TRACKING_FIELDS)
     run_dir = check_writable_dir(args.run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     if not args.resume:
@@ -425,6 +428,7 @@ class EvalLog:
     def close(self) -> None:
         self.log.close()
         self.writer.close()
+        finish_tracking()
 
 
 class CsvLog:
@@ -476,9 +480,34 @@ class Timer:
 
 
 # ----------------------------------------------------------------------------------------------
-# TensorBoard under CleanRL's tags (docs/logging.md)
+# TensorBoard under CleanRL's tags (docs/logging.md), and Weights & Biases with --track
 # ----------------------------------------------------------------------------------------------
 SCALARS_EVERY = 200  # env steps between the points of losses/* and charts/SPS
+# fields that change what is logged, never what a run computes: a resume may change them
+TRACKING_FIELDS = ("track", "capture_video", "wandb_project_name", "wandb_entity")
+WANDB_PROJECT = "meirl"  # the project without --wandb-project-name or WANDB_PROJECT
+
+
+def check_tracking(args) -> None:
+    """--track needs wandb, an optional dependency: refused where it is not installed."""
+    if not getattr(args, "track", False):
+        return
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise UsageError("--track needs wandb, which is not installed: pip install wandb, or drop "
+                         "--track") from None
+
+
+def start_tracking(args, run_dir: Path) -> None:
+    """wandb.init as CleanRL calls it: the run's TensorBoard events synced, its arguments as the
+    config, named after its folder, wandb's files under run_dir/wandb."""
+    import wandb
+
+    project = getattr(args, "wandb_project_name", None) or os.environ.get("WANDB_PROJECT")
+    entity = getattr(args, "wandb_entity", None) or os.environ.get("WANDB_ENTITY")
+    wandb.init(project=project or WANDB_PROJECT, entity=entity, sync_tensorboard=True,
+               config=dataclasses.asdict(args), name=Path(run_dir).name, dir=str(run_dir))
 
 
 def hyperparameters(args) -> str:
@@ -488,11 +517,13 @@ def hyperparameters(args) -> str:
 
 
 def tb_writer(run_dir: Path, start_step: int, resumed: bool, args):
-    """The run's SummaryWriter on run_dir/tb. A fresh run starts with the hyper-parameter table; a
-    resumed one purges the events past the checkpoint's step, which it writes again (the
-    checkpoint's own step was logged before it was saved)."""
+    """The run's SummaryWriter on run_dir/tb (synced to wandb with --track). A fresh run starts
+    with the hyper-parameter table; a resumed one purges the events past the checkpoint's step,
+    which it writes again (the checkpoint's own step was logged before it was saved)."""
     from torch.utils.tensorboard import SummaryWriter
 
+    if getattr(args, "track", False):
+        start_tracking(args, run_dir)  # before the writer: wandb patches TensorBoard's
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1 if resumed else None)
     if not resumed:
         writer.add_text("hyperparameters", hyperparameters(args))
@@ -521,6 +552,13 @@ def tb_eval(writer, row: dict) -> None:
     for k, v in row.items():
         if k != "step":
             writer.add_scalar(EVAL_TAGS.get(k, f"eval/{k}"), v, row["step"])
+
+
+def finish_tracking() -> None:
+    """Close the wandb run that start_tracking opened, if any."""
+    wandb = sys.modules.get("wandb")
+    if wandb is not None and wandb.run is not None:
+        wandb.finish()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -5,30 +5,26 @@
 Each RUN_DIR holds args.json and checkpoint.pt (or the actor.pt of scripts/policy_gait.py
 --extract). The episode is eval.csv's episode number --episode: the same env, noise and seed, the
 policy deterministic, so the return printed is that episode's. A run whose episode ends first
-holds its last frame. Rendering needs OpenGL; on a machine
-without a display MuJoCo's software renderer is used (Debian: `apt install libosmesa6`).
+holds its last frame. Rendering needs OpenGL; on a machine without a display MuJoCo's software
+renderer is used (Debian: `apt install libosmesa6`; video.py, whose frame recorder this uses).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 from pathlib import Path
 
-if not os.environ.get("DISPLAY"):  # MuJoCo reads these when it first renders
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import tyro  # noqa: E402
+import numpy as np
+import torch
+import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
+# first: video picks MuJoCo's OpenGL backend (osmesa without a display) before anything renders
+from video import FrameRecorder, render_env, rendering_failed, save_gif  # noqa: E402
 import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402
 import variants.mujoco_variants as vm  # noqa: E402
@@ -56,33 +52,6 @@ class Cli:
     """stop the episode after this many steps"""
 
 
-class FrameRecorder(gym.Wrapper):
-    """Renders every `every`-th step of the env it wraps; ends the episode after max_steps."""
-
-    def __init__(self, env: gym.Env, every: int, max_steps: int):
-        super().__init__(env)
-        self.every, self.max_steps, self.frames, self.steps = every, max_steps, [], 0
-
-    def reset(self, **kw):
-        out = super().reset(**kw)
-        self.frames, self.steps = [self.env.render()], 0
-        return out
-
-    def step(self, action):
-        o, r, term, trunc, info = super().step(action)
-        self.steps += 1
-        if self.steps % self.every == 0:
-            self.frames.append(self.env.render())
-        return o, r, term, trunc or self.steps >= self.max_steps, info
-
-
-def render_env(args, size: int) -> gym.Env:
-    """The run's stochastic task (md.make_env's), rendering size x size RGB frames."""
-    md.check_env_id(args.env_id)
-    base = gym.make(args.env_id, render_mode="rgb_array", width=size, height=size)
-    return md.GaussianDynamicsNoise(base, args.noise_std, args.noise_mode)
-
-
 def check(cli: Cli) -> None:
     missing = [str(r) for r in cli.runs if not (r / "args.json").is_file() or actor_file(r) is None]
     if missing:
@@ -107,8 +76,7 @@ def played(run: Path, cli: Cli) -> tuple[list, str]:
     try:
         ep = md.policy_episodes(env, actor.act, 1, mm.EVAL_SEED_BASE + cli.episode)[0]
     except Exception as e:  # no OpenGL: MuJoCo's renderer fails on its first frame
-        raise UsageError(f"rendering failed ({type(e).__name__}: {e}); MuJoCo needs OpenGL, e.g. "
-                         "MUJOCO_GL=osmesa with libosmesa6 installed") from None
+        raise rendering_failed(e) from None
     finally:
         env.close()
     return env.frames, (f"{run}: {args.env_id} noise std {args.noise_std}, policy at step {step}, "
@@ -124,12 +92,10 @@ def side_by_side(clips: list[list]) -> list:
 
 def main(cli: Cli) -> int:
     check(cli)
-    import imageio.v2 as imageio
-
     torch.set_num_threads(1)
     clips, lines = zip(*(played(run, cli) for run in cli.runs))
     frames = side_by_side(list(clips))
-    imageio.mimsave(cli.out, frames, duration=1000 / cli.fps, loop=0)
+    save_gif(cli.out, frames, cli.fps)
     print(f"{cli.out}: {len(frames)} frames of {cli.size * len(clips)} x {cli.size} pixels")
     print("\n".join(lines))
     return 0

@@ -98,3 +98,130 @@ def test_tensorboard_logging_changes_no_number(tmp_path, monkeypatch):
     monkeypatch.setattr(rf, "SCALARS_EVERY", 1)
     assert run_digest("every_step") == quiet
 
+
+# ---- --track (wandb) and --capture-video ----
+def opengl() -> bool:
+    """Whether MuJoCo renders a frame here (video.py picks osmesa without a display)."""
+    import video
+
+    try:
+        video.check_rendering("InvertedPendulum-v4")
+        return True
+    except rf.UsageError:
+        return False
+
+
+def wandb_missing() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("wandb") is None
+
+
+def engine_cli(run, *flags) -> list[str]:
+    """The command line of a tiny engine run (test_meirl_mujoco_golden's sizes)."""
+    from test_meirl_mujoco_resume import cli_flags
+
+    args = tiny_args(run, total_timesteps=40, checkpoint_every=20, final_eval_episodes=0)
+    return [sys.executable, str(ROOT / "variants" / "mujoco_variants.py"), *cli_flags(args),
+            *flags]
+
+
+@pytest.mark.skipif(wandb_missing(), reason="wandb is an optional dependency: pip install wandb")
+def test_track_writes_an_offline_wandb_run_in_the_run_folder(tmp_path):
+    """--track with WANDB_MODE=offline: wandb's run sits in run_dir/wandb, its config the run's
+    arguments, the TensorBoard events synced into it; the numbers are those of the run without
+    --track."""
+    import os
+    import subprocess
+
+    env = os.environ | {"WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    for name, flags in (("plain", ()), ("tracked", ("--track", "--wandb-project-name", "t"))):
+        out = subprocess.run(engine_cli(tmp_path / name, *flags), capture_output=True, text=True,
+                             cwd=ROOT, env=env, timeout=600)
+        assert out.returncode == 0, out.stderr
+    (offline,) = (tmp_path / "tracked" / "wandb").glob("offline-run-*")
+    (record,) = offline.glob("run-*.wandb")  # wandb's log of the run: config, history, ...
+    data = record.read_bytes()
+    for text in (b"InvertedPendulum-v4", b"total_timesteps", b"eval/return",
+                 b"charts/episodic_return"):
+        assert text in data, text
+    assert not (tmp_path / "plain" / "wandb").exists()  # planted contrast: no --track, no wandb
+    ck = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=False) for n in ("plain",
+                                                                                   "tracked")]
+    for key in ("actor", "qf1", "reward_net", "model"):
+        assert all(torch.equal(a, b) for a, b in zip(ck[0][key].values(), ck[1][key].values()))
+
+
+@pytest.mark.parametrize("module", [mm, vm], ids=["meirl_mujoco", "engine"])
+def test_track_without_wandb_is_one_line_and_writes_nothing(module, tmp_path, capsys,
+                                                            monkeypatch):
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb fails as if not installed
+    argv = ["--env-id", "InvertedPendulum-v4", "--demo-path", str(DEMO), "--run-dir",
+            str(tmp_path / "run"), "--track"]
+    assert rf.run_cli(module.main, module.Args, argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--track needs wandb" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not opengl(), reason="no OpenGL for MuJoCo (apt install libosmesa6)")
+def test_capture_video_writes_gifs_and_changes_no_number(tmp_path):
+    """Each evaluation's first episode as a GIF; eval.csv is the run's without --capture-video
+    (the recorded episode is the unrecorded one), and a resume may drop the flag."""
+    import csv
+
+    import imageio.v2 as imageio
+
+    def rows(run):
+        with open(run / "eval.csv", newline="") as f:
+            return [{k: v for k, v in r.items() if k not in ("sps", "wall_s")}
+                    for r in csv.DictReader(f)]
+
+    vm.main(tiny_args(tmp_path / "plain", total_timesteps=40, checkpoint_every=20,
+                      final_eval_episodes=0))
+    vm.main(tiny_args(tmp_path / "video", total_timesteps=40, checkpoint_every=20,
+                      final_eval_episodes=0, capture_video=True))
+    gifs = sorted(p.name for p in (tmp_path / "video" / "videos").iterdir())
+    assert gifs == ["step_20.gif", "step_40.gif"]
+    frames = imageio.mimread(tmp_path / "video" / "videos" / "step_40.gif")
+    assert len(frames) >= 1 and frames[0].shape[:2] == (160, 160)
+    assert rows(tmp_path / "video") == rows(tmp_path / "plain")
+    vm.main(tiny_args(tmp_path / "video", total_timesteps=60, checkpoint_every=20,
+                      final_eval_episodes=0, resume=True))
+    assert len(list((tmp_path / "video" / "videos").iterdir())) == 2
+
+
+@pytest.mark.skipif(not opengl(), reason="no OpenGL for MuJoCo (apt install libosmesa6)")
+def test_a_recorded_episode_has_the_unrecorded_return(tmp_path):
+    """Rendering reads the simulation and never steps it: the same seed gives the same episode on
+    the noisy task, recorded or not; another seed gives another (planted contrast)."""
+    import numpy as np
+
+    import mujoco_demos as md
+    import video
+
+    env = md.make_env("Hopper-v4", 0.5)
+    torch.manual_seed(0)
+    actor = md.Actor(env.observation_space.shape[0], env.action_space.shape[0],
+                     env.action_space.low, env.action_space.high, hidden=8)
+    args = vm.Args(env_id="Hopper-v4")
+    rec = video.recorded_episode(args, actor.act, 7, tmp_path / "v.gif")
+    (plain,) = md.policy_episodes(env, actor.act, 1, 7)
+    (other,) = md.policy_episodes(env, actor.act, 1, 8)
+    assert rec["return"] == plain["return"] and np.array_equal(rec["obs"], plain["obs"])
+    assert other["return"] != plain["return"]
+    assert (tmp_path / "v.gif").stat().st_size > 0
+
+
+def test_capture_video_where_rendering_fails_is_one_line_before_training(tmp_path):
+    """A display that no X server answers, and no MUJOCO_GL: no backend renders."""
+    import os
+    import subprocess
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    env["DISPLAY"] = ":99"
+    out = subprocess.run(engine_cli(tmp_path / "run", "--capture-video"), capture_output=True,
+                         text=True, cwd=ROOT, env=env, timeout=300)
+    err = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert out.returncode == 2 and len(err) == 1 and "rendering failed" in err[0], out.stderr
+    assert not (tmp_path / "run").exists()

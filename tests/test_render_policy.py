@@ -11,22 +11,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
-import render_policy as rp  # noqa: E402  (sets MUJOCO_GL before MuJoCo renders)
+import render_policy as rp  # noqa: E402
+import video  # noqa: E402  (picks OSMesa without a display before MuJoCo renders)
 
 RUNS = ROOT / "results/reproduce/deterministic_main/runs/std0/Hopper-v4/n1000/Ours"
 
 
 def opengl() -> bool:
     """Whether MuJoCo can render one frame here."""
-    import gymnasium as gym
-
     try:
-        env = gym.make("Hopper-v4", render_mode="rgb_array", width=8, height=8)
-        env.reset(seed=0)
-        ok = env.render().shape == (8, 8, 3)
-        env.close()
-        return ok
-    except Exception:
+        video.check_rendering("Hopper-v4")
+        return True
+    except rp.UsageError:
         return False
 
 
@@ -48,6 +44,12 @@ def test_refusals_leave_everything_as_it_was(tmp_path, capsys):
         assert err.count("\n") == 1 and err.startswith("error"), (argv, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.gif"]
     assert kept.read_bytes() == b"kept"
+
+
+def test_the_frame_recorder_is_the_one_of_video_py():
+    """render_policy and the engine's --capture-video record frames with the same code."""
+    assert rp.FrameRecorder is video.FrameRecorder and rp.render_env is video.render_env
+    assert rp.save_gif is video.save_gif
 
 
 def test_side_by_side_holds_a_finished_clip_on_its_last_frame():

@@ -34,6 +34,7 @@ from mujoco_nets import (GaussianEnsemble, ReplayBuffer, make_sac, real_split,  
                         refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive,  # noqa: E402
                       check_seed, done_line, hours_minutes, open_run, run_cli)
+from video import check_rendering, recorded_episode  # noqa: E402
 
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
 
@@ -88,6 +89,10 @@ class Args(mm.Args):
     log_every: int = mm.LOG_EVERY  # steps between progress lines
     # bfloat16 autocast for the model's MLE step (fast only with AMX; changes the numbers)
     model_bf16: bool = False
+    # ---- CleanRL's tracking (docs/logging.md) ----
+    capture_video: bool = False  # each evaluation's first episode as videos/step_<N>.gif
+    wandb_project_name: str | None = None  # --track's project (default: $WANDB_PROJECT or meirl)
+    wandb_entity: str | None = None  # --track's entity, a team or user (default: $WANDB_ENTITY)
 
 
 # --method presets: the fields each one sets (a flag given with another value is refused)
@@ -154,6 +159,8 @@ def validate(args: Args) -> None:
     if args.policy_reward == "soft-logit" and args.disc_form != "airl":
         raise UsageError("--policy-reward soft-logit folds -log pi into the temperature: it needs "
                          "--disc-form airl")
+    if args.capture_video:
+        check_rendering(args.env_id)
 
 
 def check_memory(args: Args, obs_dim: int, act_dim: int) -> None:
@@ -376,11 +383,22 @@ def update_sac(sac, obs, act, next_obs, term, real, reward, extra_alpha: float, 
 # ----------------------------------------------------------------------------------------------
 # Evaluation and progress
 # ----------------------------------------------------------------------------------------------
-def evaluate(eval_env, actor, shaped, model, is_terminal, args: Args):
+def evaluation_episodes(eval_env, actor, step: int, args: Args) -> list[dict]:
+    """The evaluation's episodes; with --capture-video the first one is played on a rendering copy
+    of the task (the same episode) and saved as run_dir/videos/step_<step>.gif."""
+    if not args.capture_video:
+        return policy_episodes(eval_env, actor.act, args.eval_episodes, mm.EVAL_SEED_BASE)
+    gif = Path(args.run_dir) / "videos" / f"step_{step}.gif"
+    first = recorded_episode(args, actor.act, mm.EVAL_SEED_BASE, gif)
+    return [first, *policy_episodes(eval_env, actor.act, args.eval_episodes - 1,
+                                    mm.EVAL_SEED_BASE + 1)]
+
+
+def evaluate(eval_env, actor, shaped, model, is_terminal, step: int, args: Args):
     """The deterministic policy on the true (noisy) env, the same episodes every time; with a
     discriminator, the correlation of the SAC reward, and of R alone, with the true reward.
     Returns (episodes, the two correlations)."""
-    episodes = policy_episodes(eval_env, actor.act, args.eval_episodes, mm.EVAL_SEED_BASE)
+    episodes = evaluation_episodes(eval_env, actor, step, args)
     if shaped is None:
         return episodes, float("nan"), float("nan")
     traj = {k: np.concatenate([e[k] for e in episodes]) for k in ("obs", "act", "next_obs", "term",
@@ -400,7 +418,7 @@ def evaluate(eval_env, actor, shaped, model, is_terminal, args: Args):
 def evaluation_row(eval_env, net: mm.Learners, is_terminal, state: mm.RunState, step, ratio,
                    timer, use_disc, use_absorbing, args: Args) -> dict:
     episodes, corr, r_corr = evaluate(eval_env, net.sac.actor, net.shaped if use_disc else None,
-                                      net.model, is_terminal, args)
+                                      net.model, is_terminal, step, args)
     rets = np.asarray([e["return"] for e in episodes])
     state.best_return = max(state.best_return, float(rets.mean()))
     state.last["return"] = float(rets.mean())

@@ -3,17 +3,19 @@
     python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 \
         --budget-scale 0.3 --dry-run
     python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --seeds 0 5 10 \
-        --budget-scale 0.3
+        --budget-scale 0.3 --yes  # above 4 estimated CPU-hours: --yes
     python scripts/reproduce.py --table stochastic_main --envs Hopper-v4 --report
-    python scripts/reproduce.py --table ablation_policy --address auto  # join a running Ray cluster
+    python scripts/reproduce.py --table ablation_policy --budget-scale 0.1 --address auto --yes
 
 The rows come from results/paper/results.csv (the model-capacity ablation, which the paper gives as
 a figure only, from CAPACITY below). Every (row, seed) is one run of variants/mujoco_variants.py
 (the engine with meirl_mujoco.py's ME-IRL and its baselines and ablations as flags),
 variants/atari_variants.py or scripts/imitation_baselines.py (GAIL, AIRL) in its own process,
-launched by a Ray task holding one CPU. Rerunning the same command skips finished runs, resumes
-unfinished ones from their checkpoints, and reports failed ones with the last line of their log; the
-sweep goes on past a failure.
+launched by a Ray task holding one CPU and the run's memory. Rerunning the same command skips
+finished runs, resumes unfinished ones from their checkpoints, and reports failed ones with the last
+line of their log; the sweep goes on past a failure. On a cluster (--address) the code reaches the
+nodes as Ray's working_dir, each run stays on its node with its checkpoints, and the task returns
+the run's small files, which the driver writes under its --out-root (scripts/cluster_runs.py).
 --report rebuilds the statistics (interquartile mean and 95% stratified bootstrap confidence
 intervals), learning curves and a markdown table next to the paper's numbers from the eval.csv logs
 alone. docs/reproduce.md explains the statistics and the layout of --out-root.
@@ -22,6 +24,7 @@ alone. docs/reproduce.md explains the statistics and the layout of --out-root.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -30,6 +33,7 @@ import os
 import shlex
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -40,6 +44,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import cluster_runs as cr  # noqa: E402
 from runfiles import UsageError, check_seed, hours_minutes  # noqa: E402
 
 PAPER_CSV = ROOT / "results" / "paper" / "results.csv"
@@ -70,6 +75,19 @@ STEPS_PER_CPU_S = {("mujoco", "Ours"): 44.0, ("mujoco", "mbirl_sac"): 47.0,
                    ("mujoco", "DAC"): 130.0, ("imitation", "GAIL"): 1250.0,
                    ("imitation", "AIRL"): 1100.0, ("atari", "Ours"): 28.6,
                    ("atari", "CNN-AIRL"): 31.2}
+# Memory a run holds, for Ray's scheduling (bytes). MuJoCo learners: the engine's own estimate
+# (variants/mujoco_variants.check_memory: float32 s, a, s', r and a bool per row of D_env and of
+# D_gen, each at most 1M rows), doubled for the copy a checkpoint write makes. Atari: a 64x64 uint8
+# frame, an int64 action and two bools per step of atari_nets.SequenceBuffer, doubled alike. Plus
+# the process itself: 0.36 GiB peak RSS of a 300-step variants/mujoco_variants.py run here, rounded
+# up; the Atari and GAIL/AIRL processes (torch with gymnasium's ALE or stable-baselines3) are not
+# measured here, 1 GiB is a round guess above the MuJoCo one.
+OBS_ACT = {"InvertedPendulum-v4": (4, 1), "InvertedDoublePendulum-v4": (11, 1),
+           "Hopper-v4": (11, 3), "Walker2d-v4": (17, 6), "HalfCheetah-v4": (17, 6)}
+PROCESS_BYTES = {"mujoco": 2**29, "imitation": 2**30, "atari": 2**30}
+MUJOCO_BUFFER_ROWS, MUJOCO_SYNTHETIC_PER_STEP = 1_000_000, 4 * 32  # horizon x rollout batch
+ATARI_BUFFER = {"paper": 100_000, "small": 100_000, "tiny": 64}  # meirl_atari.PRESETS
+MAX_RETRIES = 2  # Ray retries a task whose worker or node was lost; on the same node it resumes
 # scripts/bench_learning.py layout
 BENCH_NAMES = {"Ours": "ME-IRL", "DAC": "DAC", "mbirl_sac": "no-rollouts"}
 LABELS = {"Ours": "ME-IRL (Ours)"}
@@ -144,6 +162,30 @@ class Run:
         return self.steps / STEPS_PER_CPU_S[(
             self.row.kind,
             self.row.method if self.row.model_hidden is None else "mbirl_sac")] / 3600
+
+    @property
+    def gpus(self) -> int:
+        """1 for a run on a CUDA device (the Atari paper preset), else 0."""
+        a = self.argv
+        return int(any(x.startswith("--device=cuda") or (x == "--device" and i + 1 < len(a)
+                                                          and a[i + 1].startswith("cuda"))
+                       for i, x in enumerate(a)))
+
+    @property
+    def memory_bytes(self) -> int:
+        """The memory the run holds at most, by the estimate in the comment above OBS_ACT."""
+        kind = self.row.kind
+        if kind == "atari":
+            preset = self.argv[self.argv.index("--preset") + 1]
+            buffers = (64 * 64 + 8 + 2) * min(ATARI_BUFFER[preset], self.steps)
+        elif kind == "mujoco":
+            obs, act = OBS_ACT[self.row.env_id]
+            rows = (min(MUJOCO_BUFFER_ROWS, self.steps)
+                    + min(MUJOCO_BUFFER_ROWS, MUJOCO_SYNTHETIC_PER_STEP * self.steps))
+            buffers = (4 * (2 * obs + act + 1) + 1) * rows
+        else:
+            buffers = 0
+        return PROCESS_BYTES[kind] + 2 * buffers
 
 
 def shown(path: Path) -> str:
@@ -237,6 +279,9 @@ def expand(rows: list[Row], seeds, budget_scale: float, out_root: Path, python: 
                         "--method", ATARI_METHODS[row.method], "--preset", atari_preset, "--seed",
                         str(seed), "--num-expert-trajs", str(row.num_expert_trajs),
                         "--total-timesteps", str(steps), "--run-dir", in_repo(run_dir), *atari_args)
+                if atari_preset == "paper" and not any(a.split("=")[0] == "--device"
+                                                       for a in atari_args):
+                    argv += ("--device", "cuda")  # the paper's networks are for a GPU
             else:
                 common = ("--env-id", row.env_id, "--noise-std", f"{row.noise_std:g}", "--seed",
                           str(seed), "--num-expert-trajs", str(row.num_expert_trajs),
@@ -315,40 +360,114 @@ def last_line(path: Path) -> str:
     return lines[-1][-300:] if lines else "(empty log)"
 
 
+def log_name(name: str) -> str:
+    return name.replace("/", "__") + ".log"
+
+
 def log_path(run: Run, out_root: Path) -> Path:
-    return out_root / "logs" / (run.name.replace("/", "__") + ".log")
+    return out_root / "logs" / log_name(run.name)
 
 
-def execute(spec: dict) -> dict:
-    """Train one run to its budget in a child process (the body of a Ray task); never raises."""
-    t0 = time.time()
-    run_dir, log = Path(spec["run_dir"]), Path(spec["log"])
+def task_spec(run: Run, out_root: Path, code_root: Path | None, poll_s: float = 10.0) -> dict:
+    """What a task needs to train a run on any node. code_root: the folder the trainers start in
+    (None: the task's own working folder, Ray's copy of the code)."""
+    return {"name": run.name, "steps": run.steps, "argv": list(run.argv),
+            "demo": [list(run.demo[0]), run.demo[1]] if run.demo else None,
+            "out_root": str(out_root), "out_args": [in_repo(out_root), str(out_root)],
+            "python": sys.executable, "code_root": None if code_root is None else str(code_root),
+            "poll_s": poll_s, "steps_to": None}
+
+
+def node_commands(spec: dict, root: Path, cwd: Path, state: str) -> list[list[str]]:
+    """The run's commands with this node's paths: its node root for the driver's out-root, its
+    python for the driver's."""
+    def here(cmd):
+        cmd = cr.localize(cmd, spec["out_args"], cr.path_arg(root, cwd))
+        return [sys.executable if c == spec["python"] else c for c in cmd[:1]] + cmd[1:]
+
+    commands = []
+    if spec["demo"]:
+        demo_file = Path(cr.localize([spec["demo"][1]], spec["out_args"], str(root))[0])
+        if not demo_file.is_file():
+            commands.append(here(spec["demo"][0]))
+    commands.append(here([*spec["argv"], *(["--resume"] if state == "resume" else [])]))
+    return commands
+
+
+def run_logged(commands: list[list[str]], cwd: Path, log: Path, poll_s: float, on_poll) -> int:
+    """Run the commands one after another into the log until one fails; on_poll() every poll_s
+    seconds while they run. Returns the last exit status."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    rc = 0
+    with open(log, "a") as f:
+        for cmd in commands:
+            f.write(f"$ {shlex.join(cmd)}\n")
+            f.flush()
+            proc = subprocess.Popen(with_parent_death_signal(cmd), cwd=cwd, stdout=f,
+                                    stderr=subprocess.STDOUT, env=env)
+            try:
+                while True:
+                    try:
+                        rc = proc.wait(timeout=poll_s)
+                        break
+                    except subprocess.TimeoutExpired:
+                        on_poll()
+            finally:
+                if proc.poll() is None:  # the task itself was stopped
+                    proc.terminate()
+            if rc != 0:
+                break
+    return rc
+
+
+def train_here(spec: dict, root: Path, run_dir: Path, log: Path, where: dict) -> tuple[str, int]:
+    """Train the run on this node to its budget: (done | finished | failed, exit status). Tells
+    the driver's Steps actor, where there is one, where it trains and how far it got."""
     log.parent.mkdir(parents=True, exist_ok=True)
     state = plan(run_dir, spec["steps"])
     if state == "done":
-        return {"name": spec["name"], "status": "done", "rc": 0, "last_line": "", "wall_s": 0.0}
+        return "done", 0
     # killed before its first checkpoint: keep the old files beside, start again
     if state == "restart":
         aside = run_dir.with_name(run_dir.name + ".restarted")
         shutil.rmtree(aside, ignore_errors=True)
         run_dir.rename(aside)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    with open(log, "a") as f:
-        commands = []
-        if spec["demo"] and not Path(spec["demo"][1]).is_file():
-            commands.append(spec["demo"][0])
-        commands.append([*spec["argv"], *(["--resume"] if state == "resume" else [])])
-        rc = 0
-        for cmd in commands:
-            f.write(f"$ {shlex.join(cmd)}\n")
-            f.flush()
-            rc = subprocess.run(with_parent_death_signal(cmd), cwd=ROOT, stdout=f,
-                                stderr=subprocess.STDOUT, env=env).returncode
-            if rc != 0:
-                break
-    finished = rc == 0 and last_step(run_dir) >= spec["steps"]
-    return {"name": spec["name"], "status": "finished" if finished else "failed", "rc": rc,
-            "last_line": "" if finished else last_line(log), "wall_s": time.time() - t0}
+    cwd = Path(spec["code_root"] or os.getcwd())
+    actor = spec.get("steps_to")
+
+    def report_steps():
+        if actor is not None:
+            actor.report.remote(spec["name"], last_step(run_dir), where)
+
+    report_steps()
+    rc = run_logged(node_commands(spec, root, cwd, state), cwd, log, spec["poll_s"], report_steps)
+    return ("finished" if rc == 0 and last_step(run_dir) >= spec["steps"] else "failed"), rc
+
+
+def execute(spec: dict) -> dict:
+    """Train one run to its budget on this node in a child process (the body of a Ray task) and
+    return its small files (cluster_runs.small_files) and log; never raises."""
+    t0 = time.time()
+    root = cr.node_root(spec["out_root"])
+    run_dir, log = root / spec["name"], root / "logs" / log_name(spec["name"])
+    ray = sys.modules.get("ray")
+    where = {"host": socket.gethostname(), "node_root": str(root),
+             "node_id": ray.get_runtime_context().get_node_id()
+             if ray is not None and ray.is_initialized() else None}
+    try:
+        status, rc = train_here(spec, root, run_dir, log, where)
+        last = "" if status != "failed" else last_line(log)
+    except OSError as e:
+        status, rc = "failed", None
+        last = (f"on {where['host']}: {e} (start this node's Ray with {cr.NODE_ROOT_ENV} set to a "
+                "writable folder)")
+    files, kept = cr.small_files(run_dir)
+    try:
+        text = log.read_bytes()[-cr.MAX_FILE_BYTES:].decode(errors="replace")
+    except OSError:
+        text = ""
+    return {"name": spec["name"], "status": status, "rc": rc, "last_line": last,
+            "wall_s": time.time() - t0, "files": files, "kept": kept, "log": text, **where}
 
 
 def with_parent_death_signal(cmd: list[str]) -> list[str]:
@@ -368,79 +487,198 @@ def fmt_duration(s: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
-def progress(runs: list[Run]) -> float:
-    """Share of the estimated CPU time of these runs that their logs show done."""
+def progress(runs: list[Run], seen: dict | None = None) -> float:
+    """Share of the estimated CPU time of these runs done: the steps of the driver's eval.csv or,
+    larger, the last steps the nodes reported (seen: run name -> step)."""
+    seen = seen or {}
     total = sum(r.cpu_hours for r in runs)
-    done = sum(r.cpu_hours * min(1.0, last_step(Path(r.run_dir)) / r.steps) for r in runs)
+    done = sum(r.cpu_hours * min(1.0, max(last_step(Path(r.run_dir)), seen.get(r.name, 0))
+                                 / r.steps) for r in runs)
     return done / total if total else 1.0
 
 
+def progress_line(frac: float, ended: int, runs: int, failed: int, elapsed: float,
+                  rate: float) -> str:
+    """[#####---------------]  25% of the estimated work, ..., ETA h:mm (rate: work per second)."""
+    bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
+    eta = hours_minutes((1 - frac) / rate) if rate > 0 else "?"
+    return (f"[{bar}] {100 * frac:3.0f}% of the estimated work, {ended}/{runs} runs ended, "
+            f"{failed} failed, elapsed {hours_minutes(elapsed)}, ETA {eta}")
+
+
+def take_result(res: dict, run: Run, out_root: Path) -> str:
+    """Write what a task returned under the driver's out-root, note where the run lives, and say
+    it in one line."""
+    back = cr.store_files(Path(run.run_dir), res.get("files", {}))
+    if res.get("log"):
+        cr.merge_log(log_path(run, out_root), res["log"])
+    if res.get("node_id"):
+        cr.record_placement(out_root, run.name, {k: res[k] for k in ("node_id", "host",
+                                                                     "node_root")})
+    host = f" on {res['host']}" if res.get("host") else ""
+    if res["status"] == "done":
+        return (f"returned: {run.name}, finished earlier{host}: {len(res.get('files', {}))} files "
+                f"({back} written here), no training")
+    extra = f" (exit {res['rc']}): {res['last_line']}" if res["status"] == "failed" else ""
+    return f"{res['status']}: {run.name} in {fmt_duration(res['wall_s'])}{host}{extra}"
+
+
+def task_options(run: Run, resources: dict | None, node_id: str | None) -> dict:
+    """Ray's options for a run's task: a CPU, the run's memory estimate, a GPU for GPU runs, the
+    custom resources asked for, retries on a lost worker or node, and the node that holds the
+    run's files where one is known (soft: any node when that one is gone)."""
+    opts = {"num_cpus": 1, "num_gpus": run.gpus, "memory": run.memory_bytes,
+            "max_retries": MAX_RETRIES}
+    if resources:
+        opts["resources"] = dict(resources)
+    if node_id:
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        opts["scheduling_strategy"] = NodeAffinitySchedulingStrategy(node_id, soft=True)
+    return opts
+
+
+def runtime_env(runs: list[Run], out_root: Path) -> dict:
+    """The code every node runs: the repository without what .gitignore leaves out (virtual
+    environments, runs, demonstration caches) or the trainers do not read."""
+    # gitignore patterns, anchored at the repository by the leading /
+    excludes = ["/.git", "/results", "/studies", "/notebooks", "/docs", "/tests"]
+    if not any(r.row.kind == "atari" for r in runs):
+        excludes.append("/experts/atari")
+    if out_root.is_relative_to(ROOT):
+        excludes.append("/" + in_repo(out_root))
+    return {"working_dir": str(ROOT), "excludes": excludes}
+
+
+def check_cluster(ray, runs: list[Run], resources: dict | None) -> None:
+    """Tasks that no node can hold would wait for ever: say so before submitting any."""
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    need = {"GPU": max(r.gpus for r in runs), "memory": max(r.memory_bytes for r in runs),
+            **(resources or {})}
+    for key, amount in need.items():
+        have = max((n.get(key, 0) for n in nodes), default=0)
+        if amount and have < amount:
+            what = {"GPU": "a GPU (--atari-preset paper runs with --device cuda)",
+                    "memory": f"{amount / 2**30:.1f} GiB of memory"}.get(key,
+                                                                      f"{amount:g} of {key}")
+            raise UsageError(f"each run asks for {what} and no node of this Ray cluster has it "
+                             f"(the most a node has: {have:g})")
+
+
+@contextlib.contextmanager
+def ray_cluster(runs: list[Run], out_root: Path, address: str | None, num_cpus: int | None,
+                resources: dict | None):
+    """Ray, joined (--address, the code shipped as a working_dir) or started on this machine."""
+    import ray
+
+    # imported (tests) or not: ship the task's code by value to the workers
+    for module in (sys.modules[execute.__module__], cr):
+        if module.__name__ != "__main__":
+            ray.cloudpickle.register_pickle_by_value(module)
+    if address:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 runtime_env=runtime_env(runs, out_root))
+    else:
+        # "local": a fresh instance, even where a `ray start` of this machine left its address
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    try:
+        check_cluster(ray, runs, resources)
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def note_steps(got: dict, seen: dict, placed: dict, out_root: Path) -> None:
+    """What the Steps actor holds (run name -> (step, where it trains)): the steps into seen, and
+    each run's node into placement.json as soon as it starts there."""
+    for name, (step, where) in got.items():
+        seen[name] = step
+        if where.get("node_id") and placed.get(name, {}).get("node_id") != where["node_id"]:
+            placed[name] = where
+            cr.record_placement(out_root, name, where)
+
+
+def ray_results(specs: dict, runs: dict, out_root: Path, ray, resources: dict | None,
+                progress_every: float, seen: dict):
+    """Each task's result as it ends, and None every progress_every seconds without one (seen then
+    holds the steps the nodes reported)."""
+    @ray.remote(num_cpus=0)
+    class Steps:
+        def __init__(self):
+            self.steps = {}
+
+        def report(self, name, step, where):
+            self.steps[name] = (step, where)
+
+        def get(self):
+            return self.steps
+
+    steps = Steps.remote()
+    task = ray.remote(execute)
+    placed = cr.read_placement(out_root)
+    names = {task.options(**task_options(runs[n], resources,
+                                         placed.get(n, {}).get("node_id"))).remote(
+        {**s, "steps_to": steps}): n for n, s in specs.items()}
+    pending = list(names)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1, timeout=progress_every)
+        if not ready:
+            with contextlib.suppress(ray.exceptions.RayError):
+                note_steps(ray.get(steps.get.remote(), timeout=60), seen, placed, out_root)
+            yield None
+        for ref in ready:
+            try:
+                yield ray.get(ref)
+            except ray.exceptions.RayError as e:  # lost past its retries, or killed for memory
+                yield {"name": names[ref], "status": "failed", "rc": None, "wall_s": 0.0,
+                       "last_line": f"Ray: {type(e).__name__}: {str(e).strip().splitlines()[0]}"}
+
+
+def pool_results(specs: dict, num_cpus: int | None, progress_every: float):
+    """ray_results for a local process pool."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    with ProcessPoolExecutor(max_workers=num_cpus or os.cpu_count()) as pool:
+        pending = {pool.submit(execute, s) for s in specs.values()}
+        while pending:
+            ready, pending = wait(pending, timeout=progress_every, return_when=FIRST_COMPLETED)
+            if not ready:
+                yield None
+            for fut in ready:
+                yield fut.result()
+
+
 def sweep(runs: list[Run], out_root: Path, engine: str, address: str | None, num_cpus: int | None,
-          progress_every: float = 60.0) -> int:
-    """Run what is not finished; 0 if every run finished, 1 if any failed."""
+          progress_every: float = 60.0, resources: dict | None = None) -> int:
+    """Run what the driver's copy does not show finished; 0 if every run finished, 1 if any
+    failed."""
     todo = [r for r in runs if plan(Path(r.run_dir), r.steps) != "done"]
     print(f"{len(runs)} runs: {len(runs) - len(todo)} finished already (skipped), {len(todo)} to "
           f"run ({sum(r.cpu_hours for r in todo):.2f} estimated CPU-hours)", flush=True)
     if not todo:
         return 0
-    specs = {r.name: {"name": r.name, "run_dir": r.run_dir, "steps": r.steps, "argv": list(r.argv),
-                      "demo": [list(r.demo[0]), r.demo[1]] if r.demo else None,
-                      "log": str(log_path(r, out_root))}
-             for r in todo}
+    by_name = {r.name: r for r in todo}
+    code_root = None if engine == "ray" and address else ROOT
+    specs = {r.name: task_spec(r, out_root, code_root, min(10.0, progress_every)) for r in todo}
     for r in todo:
         print(f"  {plan(Path(r.run_dir), r.steps):7s} {r.name}", flush=True)
-    t0, f0 = time.time(), progress(todo)
-    results = []
-
-    def report_progress(n_done):
-        f = progress(todo)
-        rate = (f - f0) / max(1e-9, time.time() - t0)
-        eta = fmt_duration((1 - f) / rate) if rate > 0 else "?"
-        failed = sum(x["status"] == "failed" for x in results)
-        print(f"[{n_done}/{len(todo)} runs ended, {failed} failed] {100 * f:.0f}% of the estimated "
-              f"work, elapsed {fmt_duration(time.time() - t0)}, ETA {eta}", flush=True)
-
-    def on_result(res):
-        results.append(res)
-        extra = f" (exit {res['rc']}): {res['last_line']}" if res["status"] == "failed" else ""
-        print(f"{res['status']}: {res['name']} in {fmt_duration(res['wall_s'])}{extra}", flush=True)
-        report_progress(len(results))
-
-    if engine == "ray":
-        import ray
-
-        # imported (tests): ship the function by value to the workers
-        if execute.__module__ != "__main__":
-            ray.cloudpickle.register_pickle_by_value(sys.modules[execute.__module__])
-        if address:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
-        try:
-            task = ray.remote(num_cpus=1, max_retries=0)(execute)
-            pending = [task.remote(s) for s in specs.values()]
-            while pending:
-                ready, pending = ray.wait(pending, num_returns=1, timeout=progress_every)
-                if not ready:
-                    report_progress(len(results))
-                for ref in ready:
-                    on_result(ray.get(ref))
-        finally:
-            ray.shutdown()
-    else:
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-        with ProcessPoolExecutor(max_workers=num_cpus or os.cpu_count()) as pool:
-            pending = {pool.submit(execute, s) for s in specs.values()}
-            while pending:
-                ready, pending = wait(pending, timeout=progress_every, return_when=FIRST_COMPLETED)
-                if not ready:
-                    report_progress(len(results))
-                for fut in ready:
-                    on_result(fut.result())
+    t0, f0, seen, results = time.time(), progress(todo), {}, []
+    with (ray_cluster(todo, out_root, address, num_cpus, resources) if engine == "ray"
+          else contextlib.nullcontext()) as ray:
+        stream = (ray_results(specs, by_name, out_root, ray, resources, progress_every, seen)
+                  if engine == "ray" else pool_results(specs, num_cpus, progress_every))
+        for res in stream:
+            if res is not None:
+                results.append(res)
+                print(take_result(res, by_name[res["name"]], out_root), flush=True)
+            f = progress(todo, seen)
+            print(progress_line(f, len(results), len(todo),
+                                sum(x["status"] == "failed" for x in results), time.time() - t0,
+                                (f - f0) / max(1e-9, time.time() - t0)), flush=True)
     failed = [x for x in results if x["status"] == "failed"]
     for x in failed:
-        print(f"FAILED {x['name']}: {x['last_line']} (log: {specs[x['name']]['log']})", flush=True)
+        log = log_path(by_name[x["name"]], out_root)
+        print(f"FAILED {x['name']}: {x['last_line']} (log: {log})", flush=True)
     return 1 if failed else 0
 
 
@@ -894,6 +1132,20 @@ class ShowDefaults(argparse.HelpFormatter):
         return f"{text} (default: {value})".replace("%", "%%")
 
 
+def resources_arg(text: str) -> dict:
+    """--ray-resources: a JSON object of resource names to positive amounts."""
+    try:
+        res = json.loads(text)
+    except ValueError:
+        res = None
+    if not (isinstance(res, dict) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            for v in res.values())):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object of resource names to "
+                                         """positive amounts, e.g. '{"node2": 1}'""")
+    return res
+
+
 def build_parser() -> Parser:
     p = Parser(description="Reproduce one of the paper's tables on Ray; see docs/reproduce.md.",
                formatter_class=ShowDefaults)
@@ -918,6 +1170,10 @@ def build_parser() -> Parser:
     p.add_argument("--report-dir", help="where --report writes (default: <out-root>/report)")
     p.add_argument("--address", help="Ray cluster to join (default: start a local one)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
+    p.add_argument("--ray-resources", type=resources_arg, default=None,
+                   help="custom Ray resources every task asks for, as JSON, e.g. '{\"node2\": 1}' "
+                        "to place the runs on the nodes started with --resources "
+                        "'{\"node2\": 1}' (default: none)")
     p.add_argument("--engine", choices=("ray", "processes"), default="ray",
                    help="ray, or a local process pool (concurrent.futures)")
     p.add_argument("--run-args", default="",
@@ -950,6 +1206,8 @@ def parse(argv=None) -> argparse.Namespace:
         raise UsageError("--dry-run and --report exclude each other")
     if a.num_cpus is not None and a.num_cpus < 1:
         raise UsageError(f"--num-cpus must be >= 1, got {a.num_cpus}")
+    if a.ray_resources and a.engine != "ray":
+        raise UsageError("--ray-resources needs --engine ray")
     return a
 
 
@@ -984,7 +1242,11 @@ def main(argv=None) -> int:
     # a killed sweep still shuts Ray down and ends its runs
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        return sweep(runs, out_root, a.engine, a.address, a.num_cpus, a.progress_every)
+        return sweep(runs, out_root, a.engine, a.address, a.num_cpus, a.progress_every,
+                     a.ray_resources)
+    except UsageError as e:  # the cluster cannot hold the runs: nothing was submitted
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted: the same command resumes the sweep", file=sys.stderr)
         return 130

@@ -9,6 +9,7 @@ import math
 import os
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,11 @@ import reproduce as rp  # noqa: E402
 
 PY, IPY = "py", "ipy"
 DAC = rp.DAC_AS_FLAGS
+
+
+@pytest.fixture(autouse=True)
+def _runs_under_the_drivers_out_root(monkeypatch):
+    monkeypatch.delenv(rp.cr.NODE_ROOT_ENV, raising=False)
 
 
 def runs_for(table, tmp_path, scale=0.3, seeds=(0,), **select):
@@ -177,11 +183,12 @@ def test_select_rows_rejects_what_the_table_lacks():
 
 
 # ---- command line ------------------------------------------------------------------------------
-def cli(*args, timeout=120):
+def cli(*args, timeout=120, env=None):
     """The command as a user runs it; past the timeout it gets SIGTERM, so Ray shuts down before the
     test fails."""
     p = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *args],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                         env=env)
     try:
         out, err = p.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -298,57 +305,179 @@ d = pathlib.Path(sys.argv[sys.argv.index('--run-dir') + 1]); d.mkdir(parents=Tru
 print('argv', ' '.join(sys.argv[1:]))
 if '--fail' in sys.argv:
     print('error: the planted failure'); sys.exit(3)
+(d / 'checkpoint.pt').write_bytes(b'weights'); (d / 'tb').mkdir(exist_ok=True)
+(d / 'tb' / 'events').write_bytes(b'tb'); (d / 'args.json').write_text('{}')
 (d / 'eval.csv').write_text('step,return_mean\\n300,1.0\\n')
 """
 
 
-def spec(tmp_path, *flags):
+def fake_run(tmp_path, out, seed=0, *flags):
+    """A run of the fake trainer in this script's layout under out."""
     script = tmp_path / "fake_trainer.py"
     script.write_text(FAKE_TRAINER)
-    d = tmp_path / "run"
-    return {"name": "x/seed0", "run_dir": str(d), "steps": 300, "demo": None,
-            "log": str(tmp_path / "x.log"),
-            "argv": [sys.executable, str(script), "--run-dir", str(d), *flags]}
+    row = rp.read_paper_rows("ablation_policy")[0]
+    d = out / row.group / row.label / f"seed{seed}"
+    return rp.Run(row, seed, 300, str(d), (sys.executable, str(script), "--run-dir", str(d),
+                                           *flags))
+
+
+def spec(tmp_path, *flags):
+    run = fake_run(tmp_path, tmp_path / "out", 0, *flags)
+    return rp.task_spec(run, tmp_path / "out", ROOT), Path(run.run_dir), rp.log_path(
+        run, tmp_path / "out")
 
 
 def test_execute_resumes_from_a_checkpoint(tmp_path):
-    s = spec(tmp_path)
-    write_eval(Path(s["run_dir"]), [(150, 1.0)])
-    (Path(s["run_dir"]) / "checkpoint.pt").write_bytes(b"")
+    s, d, log = spec(tmp_path)
+    write_eval(d, [(150, 1.0)])
+    (d / "checkpoint.pt").write_bytes(b"")
     res = rp.execute(s)
-    assert res["status"] == "finished" and "--resume" in Path(s["log"]).read_text()
+    assert res["status"] == "finished" and "--resume" in log.read_text()
     assert rp.execute(s)["status"] == "done"  # finished: not started again
 
 
 def test_execute_restarts_a_run_without_checkpoint_and_keeps_its_old_files(tmp_path):
-    s = spec(tmp_path)
-    write_eval(Path(s["run_dir"]), [(150, 1.0)])
-    assert rp.execute(s)["status"] == "finished" and "--resume" not in Path(s["log"]).read_text()
-    assert (tmp_path / "run.restarted" / "eval.csv").read_text().startswith("step")
+    s, d, log = spec(tmp_path)
+    write_eval(d, [(150, 1.0)])
+    assert rp.execute(s)["status"] == "finished" and "--resume" not in log.read_text()
+    assert (d.with_name("seed0.restarted") / "eval.csv").read_text().startswith("step")
 
 
 def test_execute_reports_a_failure_with_the_last_log_line(tmp_path):
-    res = rp.execute(spec(tmp_path, "--fail"))
+    res = rp.execute(spec(tmp_path, "--fail")[0])
     assert res == {**res, "status": "failed", "rc": 3, "last_line": "error: the planted failure"}
 
 
+def test_execute_returns_the_small_files_and_keeps_checkpoints_on_the_node(tmp_path, monkeypatch):
+    """A node with its own root ($REPRODUCE_NODE_ROOT): the run trains there, the commands name
+    the node's folder, and the result carries every file but the checkpoint."""
+    s, d, log = spec(tmp_path)
+    node = tmp_path / "node"
+    monkeypatch.setenv(rp.cr.NODE_ROOT_ENV, str(node))
+    res = rp.execute(s)
+    here = node / s["name"]
+    assert res["status"] == "finished" and res["node_root"] == str(node) and not d.exists()
+    assert sorted(res["files"]) == ["args.json", "eval.csv", "tb/events"]
+    assert res["kept"] == ["checkpoint.pt"] and (here / "checkpoint.pt").is_file()
+    assert f"--run-dir {here}" in res["log"] and res["host"]
+    # the driver writes them under its own out-root
+    run = fake_run(tmp_path, tmp_path / "out")
+    line = rp.take_result(res, run, tmp_path / "out")
+    assert line.startswith(f"finished: {run.name} in 0:00:")
+    assert (d / "eval.csv").read_bytes() == (here / "eval.csv").read_bytes()
+    assert not (d / "checkpoint.pt").exists() and log.read_text() == res["log"]
+    # a node that has the finished run returns it without training it again
+    again = rp.execute(s)
+    assert again["status"] == "done" and again["files"] == res["files"]
+    assert again["log"] == res["log"]  # nothing ran: no command added to the log
+
+
+def test_execute_says_which_node_cannot_write_its_root(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv(rp.cr.NODE_ROOT_ENV, str(blocker / "runs"))
+    res = rp.execute(spec(tmp_path)[0])
+    assert res["status"] == "failed" and res["files"] == {}
+    assert rp.cr.NODE_ROOT_ENV in res["last_line"] and res["last_line"].startswith("on ")
+
+
 def test_sweep_goes_on_past_a_failure_and_retries_it_next_time(tmp_path, capsys):
-    script = tmp_path / "fake_trainer.py"
-    script.write_text(FAKE_TRAINER)
-    row = rp.read_paper_rows("ablation_policy")[0]
-    runs = [rp.Run(row, seed, 300, str(tmp_path / f"seed{seed}"),
-                   (sys.executable, str(script), "--run-dir", str(tmp_path / f"seed{seed}"),
-                    *flags))
-            for seed, flags in ((0, ("--fail",)), (5, ()))]
-    assert rp.sweep(runs, tmp_path, "processes", None, 2, progress_every=5) == 1
+    out_root = tmp_path / "out"
+    runs = [fake_run(tmp_path, out_root, 0, "--fail"), fake_run(tmp_path, out_root, 5)]
+    assert rp.sweep(runs, out_root, "processes", None, 2, progress_every=5) == 1
     out = capsys.readouterr().out
     assert "finished: " + runs[1].name in out and "failed: " + runs[0].name + " in " in out
     assert f"FAILED {runs[0].name}: error: the planted failure" in out
-    assert rp.sweep(runs, tmp_path, "processes", None, 2, progress_every=5) == 1
+    # the failed run did no work: half of the estimate is done
+    assert "[##########----------]  50% of the estimated work, 2/2 runs ended, 1 failed" in out
+    assert rp.sweep(runs, out_root, "processes", None, 2, progress_every=5) == 1
     out = capsys.readouterr().out
     # retried
     assert ("2 runs: 1 finished already (skipped), 1 to run" in out
             and "  fresh   " + runs[0].name in out)
+
+
+def test_progress_line_has_a_bar_and_an_eta_in_hours_and_minutes():
+    line = rp.progress_line(0.25, 3, 36, 1, 3900, 0.25 / 3900)
+    assert line == ("[#####---------------]  25% of the estimated work, 3/36 runs ended, 1 failed, "
+                    "elapsed 1:05, ETA 3:15")
+    assert rp.progress_line(0.0, 0, 2, 0, 10, 0.0).endswith("ETA ?")
+
+
+def test_progress_counts_the_steps_the_nodes_report(tmp_path):
+    runs = [fake_run(tmp_path, tmp_path / "out", s) for s in (0, 5)]
+    assert rp.progress(runs) == 0.0
+    assert rp.progress(runs, {runs[0].name: 150}) == pytest.approx(0.25)
+    write_eval(Path(runs[1].run_dir), [(300, 1.0)])  # the driver's copy, when larger, counts
+    assert rp.progress(runs, {runs[1].name: 30}) == pytest.approx(0.5)
+
+
+def test_the_node_a_run_starts_on_is_recorded_at_once(tmp_path):
+    seen, placed = {}, {}
+    where = {"node_id": "n1", "host": "h", "node_root": "/r"}
+    rp.note_steps({"a/seed0": (150, where), "b/seed0": (0, {**where, "node_id": None})}, seen,
+                  placed, tmp_path)
+    assert seen == {"a/seed0": 150, "b/seed0": 0}
+    # b has no Ray node (a process pool): nothing to go back to
+    assert rp.cr.read_placement(tmp_path) == {"a/seed0": where} == placed
+
+
+def test_ray_task_options_from_the_run(tmp_path):
+    hop = runs_for("stochastic_main", tmp_path, scale=1.0, envs=["Hopper-v4"], methods=["Ours"],
+                   n=[10])[0]
+    opts = rp.task_options(hop, {"node2": 1}, None)
+    # Hopper at 1M steps: 1M real and 1M synthetic rows of 105 bytes, twice, and the process
+    assert opts == {"num_cpus": 1, "num_gpus": 0, "memory": 2**29 + 2 * 105 * 2_000_000,
+                    "max_retries": rp.MAX_RETRIES, "resources": {"node2": 1}}
+    assert rp.MAX_RETRIES > 0
+    rows = rp.select_rows(rp.read_paper_rows("atari"), ["SpaceInvaders"], ["Ours"], None)
+    paper = rp.expand(rows, (1,), 1.0, tmp_path, PY, IPY, DAC, atari_preset="paper")[0]
+    small = rp.expand(rows, (1,), 1.0, tmp_path, PY, IPY, DAC)[0]
+    assert paper.argv[-2:] == ("--device", "cuda") and paper.gpus == 1
+    assert "--device" not in small.argv and small.gpus == 0
+    assert paper.memory_bytes == 2**30 + 2 * 4106 * 100_000
+    own = rp.expand(rows, (1,), 1.0, tmp_path, PY, IPY, DAC, atari_preset="paper",
+                    atari_args=("--device", "cuda:1"))[0]
+    assert own.argv.count("--device") == 1 and own.gpus == 1
+    cpu = rp.expand(rows, (1,), 1.0, tmp_path, PY, IPY, DAC, atari_preset="paper",
+                    atari_args=("--device=cpu",))[0]
+    assert cpu.argv[-1] == "--device=cpu" and cpu.gpus == 0
+
+
+class FakeRay:
+    """ray.nodes() of a cluster of two CPU nodes, one with the custom resource node2."""
+
+    @staticmethod
+    def nodes():
+        return [{"Alive": True, "Resources": {"CPU": 1.0, "memory": 8 * 2**30}},
+                {"Alive": True, "Resources": {"CPU": 1.0, "memory": 4 * 2**30, "node2": 1.0}},
+                {"Alive": False, "Resources": {"CPU": 8.0, "GPU": 1.0, "memory": 64 * 2**30}}]
+
+
+def test_runs_no_node_can_hold_stop_before_anything_is_submitted(tmp_path):
+    hop = runs_for("stochastic_main", tmp_path, scale=1.0, envs=["Hopper-v4"], methods=["Ours"],
+                   n=[10])
+    rp.check_cluster(FakeRay, hop, {"node2": 1})  # fits
+    with pytest.raises(rp.UsageError, match="asks for 1 of node3 and no node"):
+        rp.check_cluster(FakeRay, hop, {"node3": 1})
+    rows = rp.select_rows(rp.read_paper_rows("atari"), ["SpaceInvaders"], ["Ours"], None)
+    gpu = rp.expand(rows, (1,), 1.0, tmp_path, PY, IPY, DAC, atari_preset="paper")
+    # the dead node's GPU does not count
+    with pytest.raises(rp.UsageError, match="asks for a GPU"):
+        rp.check_cluster(FakeRay, gpu, None)
+    small = types.SimpleNamespace(nodes=lambda: [{"Alive": True,
+                                                  "Resources": {"CPU": 4.0, "memory": 2**29}}])
+    with pytest.raises(rp.UsageError, match=r"asks for 0.9 GiB of memory and no node"):
+        rp.check_cluster(small, hop, None)
+
+
+def test_runtime_env_ships_the_code_without_the_big_folders(tmp_path):
+    runs = runs_for("ablation_policy", tmp_path)
+    env = rp.runtime_env(runs, ROOT / "runs" / "x")
+    assert env["working_dir"] == str(ROOT)
+    assert {"/.git", "/results", "/studies", "/experts/atari", "/runs/x"} <= set(env["excludes"])
+    atari = runs_for("atari", tmp_path, envs=["SpaceInvaders"])
+    assert "/experts/atari" not in rp.runtime_env(atari, tmp_path)["excludes"]
 
 
 # ---- report ------------------------------------------------------------------------------------
@@ -520,11 +649,14 @@ def test_two_run_sweep_on_ray_then_rerun_skips_both(tmp_path):
             "--num-expert-trajs", "10", "--seeds", "0", "5", "--budget-scale", "0.003",
             "--out-root", str(tmp_path), "--num-cpus", "2", "--run-args", TINY, "--progress-every",
             "10"]
-    r = cli(*args, timeout=900)  # 30 s with free cores, 550 s at nice 15 behind two training runs
+    # a cluster's address left in the environment (or by a `ray start` stopped without `ray stop`)
+    # does not stop the sweep from starting its own instance
+    dead = {**os.environ, "RAY_ADDRESS": "127.0.0.1:9"}
+    r = cli(*args, timeout=900, env=dead)  # 30 s with free cores, 550 s at nice 15 behind two runs
     assert r.returncode == 0, r.stdout + r.stderr
     assert "2 runs: 0 finished already (skipped), 2 to run" in r.stdout
     assert r.stdout.count("finished: std0.5/InvertedPendulum-v4/n10/Ours/seed") == 2
-    assert "[2/2 runs ended, 0 failed] 100% of the estimated work" in r.stdout
+    assert "[####################] 100% of the estimated work, 2/2 runs ended, 0 failed" in r.stdout
     evals = [tmp_path / f"std0.5/InvertedPendulum-v4/n10/Ours/seed{s}/eval.csv" for s in (0, 5)]
     assert [rp.read_eval(e)[-1][0] for e in evals] == [300, 300]
     before = [e.stat().st_mtime_ns for e in evals]

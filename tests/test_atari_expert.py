@@ -120,9 +120,9 @@ def test_damaged_checkpoints_one_line(tmp_path):
     for path in (ck, prev):
         path.write_bytes(path.read_bytes()[:1000])
     assert "no usable checkpoint" in refused(tiny(tmp_path, total_timesteps=32, resume=True))
-    for path in run.glob("*.sha256"):  # without digests: torch's own check still applies
+    for path in run.glob("*.sha256"):  # a checkpoint without its digest is never loaded
         path.unlink()
-    assert "unreadable" in refused(tiny(tmp_path, total_timesteps=32, resume=True))
+    assert "no sha256 digest" in refused(tiny(tmp_path, total_timesteps=32, resume=True))
     ck.write_bytes(good)
     prev.write_bytes(good_prev)
     assert "not a file" in refused(tiny(tmp_path, record_only=str(tmp_path / "none.pt"),

@@ -298,8 +298,19 @@ def sac_losses(sac: DiscreteSAC, s, actions, reward, s_next, done, target_entrop
 class Player:
     """Plays one env with the current policy, filtering the RSSM posterior online."""
 
+    FIELDS = ("h", "z", "prev_action", "first")  # the game under way, as state() saves it
+
     def __init__(self, wm, sac, n_actions: int, device):
         self.wm, self.sac, self.n_actions, self.device = wm, sac, n_actions, device
+
+    def state(self) -> dict:
+        """What the next action depends on besides the frame and the networks."""
+        return {k: getattr(self, k) for k in self.FIELDS}
+
+    def load(self, state: dict) -> None:
+        """Go on from what state() saved."""
+        for k in self.FIELDS:
+            setattr(self, k, state[k])
 
     def reset(self, frame):
         self.prev_action, self.first = 0, True

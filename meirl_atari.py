@@ -47,8 +47,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from atari_env import (OBS_PIPELINE, Game, check_memory, demo_dir_of, demo_files, make_env,
-                       preprocess, read_demos)
+from atari_env import (OBS_PIPELINE, Game, check_memory, demo_dir_of, demo_files, env_state,
+                       make_env, preprocess, read_demos, restore_env)
 from atari_nets import (RSSM, Decoder, DiscreteSAC, Encoder, Player, SequenceBuffer, categorical_kl,
                         check_device, demo_buffer, evaluate, mlp, sac_losses, sac_optimisers, taken)
 from runfiles import (CsvLog, UsageError, atomic_save, check_positive, check_seed, load_checkpoint,
@@ -442,15 +442,18 @@ class Run:
                      for buf in (self.buffer, self.demos))
 
     def start(self, modules: dict, make_player) -> None:
-        """Restore the checkpoint into modules when resuming (or record a new run's arguments),
-        open the logs, reset the env."""
+        """Restore the checkpoint into modules, the replay and the game under way when resuming
+        (or record a new run's arguments and reset the env), open the logs."""
         from torch.utils.tensorboard import SummaryWriter
 
         a, ck, resumed = self.args, self.ck, self.ck is not None
-        self.modules, self.make_player = modules, make_player
+        self.modules, self.make_player, self.player = modules, make_player, make_player()
         if resumed:
             try:
-                restore_state(ck, modules, dict(buffer=self.buffer), self.rng)
+                restore_state(ck, modules, dict(buffer=self.buffer, player=self.player), self.rng)
+                restore_env(self.env, ck["env"])
+                (self.frame, self.ep_ret, self.ep_len, self.last_ret, self.last_len,
+                 self.metrics) = ck["live"]
             except (KeyError, RuntimeError, ValueError, TypeError) as e:
                 raise UsageError(f"{self.ckpt_path} does not fit this run "
                                  f"({type(e).__name__}); start a new --run-dir") from None
@@ -469,12 +472,13 @@ class Run:
                                     purge_step=self.step + 1 if resumed else None)
         self.eval_log = CsvLog(self.dir / "eval.csv", EVAL_COLUMNS, self.step, resumed)
         self.progress_log = CsvLog(self.dir / "progress.csv", PROGRESS_COLUMNS, self.step, resumed)
-        self.t0, self.step0, self.metrics = time.time(), self.step, {}
+        self.t0, self.step0 = time.time(), self.step
         self.learn_t0 = self.learn_cpu0 = self.learn_step0 = None
         self.eval_s = self.eval_cpu = 0.0
-        self.player = make_player()
-        self.new_episode()
-        self.ep_ret, self.ep_len, self.last_ret, self.last_len = 0.0, 0, float("nan"), ""
+        if not resumed:
+            self.new_episode()
+            self.ep_ret, self.ep_len, self.last_ret, self.last_len, self.metrics = (
+                0.0, 0, float("nan"), "", {})
 
     def new_episode(self) -> None:
         frame, _ = self.env.reset(seed=self.args.seed + 7919 * self.episodes)
@@ -558,10 +562,14 @@ class Run:
             self.eval_cpu += time.process_time() - c0
 
     def checkpoint(self) -> None:
-        atomic_save(save_state(self.modules, dict(buffer=self.buffer), self.rng, self.args,
-                               global_step=self.step, episodes=self.episodes,
-                               elapsed=self.elapsed_before + time.time() - self.t0,
-                               obs_pipeline=OBS_PIPELINE), self.ckpt_path)
+        """Everything the run goes on from, the game under way included; the TensorBoard events
+        so far are flushed first (a resume purges the later ones)."""
+        self.writer.flush()
+        live = (self.frame, self.ep_ret, self.ep_len, self.last_ret, self.last_len, self.metrics)
+        atomic_save(save_state(self.modules, dict(buffer=self.buffer, player=self.player),
+                               self.rng, self.args, global_step=self.step, episodes=self.episodes,
+                               elapsed=self.elapsed_before + time.time() - self.t0, live=live,
+                               env=env_state(self.env), obs_pipeline=OBS_PIPELINE), self.ckpt_path)
 
     def finish(self) -> None:
         """summary.json: agent steps per wall and per CPU second while learning, evaluation

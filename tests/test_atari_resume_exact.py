@@ -1,8 +1,9 @@
-"""A kill -9 and --resume leave what an uninterrupted run leaves: atari_expert.py, its logs and
-every checkpoint entry.
+"""A kill -9 and --resume leave what an uninterrupted run leaves: atari_expert.py and
+meirl_atari.py, their logs, every checkpoint entry and (meirl_atari) the TensorBoard scalars.
 
-Each killed run is a forked child process that sends itself SIGKILL at a chosen point, so the
-point is the same on every machine.
+Each killed run is a forked child process that sends itself SIGKILL at a chosen point (after an
+evaluation, between checkpoints, inside a checkpoint write), so the point is the same on every
+machine.
 """
 
 import csv
@@ -11,9 +12,12 @@ import pickle
 import signal
 
 import numpy as np
+import pytest
 import torch
 
-from test_meirl_atari import atari_expert
+import meirl_atari as ma
+import runfiles
+from test_meirl_atari import atari_expert, write_demos
 
 # entries that record the process, not the run: CPU and wall time, the commands, --resume itself
 PROCESS_ENTRIES = {"cpu_used", "elapsed", "commands", "args"}
@@ -89,6 +93,19 @@ def die_after(owner, name, when):
     return patch
 
 
+def die_writing_the_second_digest(die):
+    """A patch: the second checkpoint is half written (the first moved to .prev.pt, the new one
+    still a temporary file) when the process dies."""
+    write, calls = runfiles._write_text_atomic, []
+
+    def digest(path, text):
+        calls.append(path)
+        if len(calls) == 2:
+            die()
+        write(path, text)
+    runfiles._write_text_atomic = digest
+
+
 # ---------------------------------------------------------------- atari_expert.py
 EXPERT = ["--num-envs", "2", "--num-steps", "8", "--update-epochs", "1", "--total-timesteps",
           "80", "--checkpoint-every", "2", "--eval-every", "1", "--eval-episodes", "1",
@@ -132,3 +149,60 @@ def test_a_game_resumes_from_its_emulator_state():
         setattr(other, k, state[k])
     assert not all((x == other.step(int(a))[0]).all() for x, a in zip(ahead, actions[60:]))
 
+
+# ---------------------------------------------------------------- meirl_atari.py
+def meirl_argv(demos, run_dir):
+    """104 steps: evaluations at 40, 80 and 104, checkpoints at 50, 100 and 104, updates every
+    16 steps (none between the checkpoint at 100 and the last progress row)."""
+    return ["--preset", "tiny", "--demo-dir", str(demos), "--num-expert-trajs", "2",
+            "--total-timesteps", "104", "--train-every", "16", "--checkpoint-every", "50",
+            "--eval-every", "40", "--eval-max-steps", "5", "--run-dir", str(run_dir)]
+
+
+MEIRL_KILLS = {  # where the kill lands: (the patch, the step the resume starts from)
+    "after_an_evaluation": (die_after(ma.Run, "evaluation", lambda run: run.step == 80), 50),
+    "between_checkpoints": (die_after(ma.Run, "act", lambda run: run.step == 102), 100),
+    # the checkpoint of step 100 half written: resumed from the step-50 one, in .prev.pt
+    "inside_a_checkpoint_write": (die_writing_the_second_digest, 50),
+}
+
+
+def scalars(run_dir):
+    """TensorBoard's view of the run's scalars, as its reader applies the resumes' purges:
+    (step, value) per tag, steps alone for the timing tag."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, None if tag == "charts/SPS" else e.value) for e in acc.Scalars(tag)]
+            for tag in acc.Tags()["scalars"]}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("meirl")
+    demos = write_demos(root / "demos")
+    assert ma.cli(meirl_argv(demos, root / "whole")) == 0
+    return demos, root / "whole"
+
+
+@pytest.mark.parametrize("kill", MEIRL_KILLS)
+def test_meirl_atari_killed_and_resumed_equals_an_uninterrupted_run(tmp_path, uninterrupted,
+                                                                    capsys, kill):
+    demos, whole = uninterrupted
+    patch, resumed_from = MEIRL_KILLS[kill]
+    cut = tmp_path / "cut"
+    killed(lambda: ma.cli(meirl_argv(demos, cut)), patch)
+    capsys.readouterr()
+    assert ma.cli(meirl_argv(demos, cut) + ["--resume"]) == 0
+    assert f"at step {resumed_from}" in capsys.readouterr().out
+    assert [r["global_step"] for r in rows(whole / "eval.csv")] == ["40", "80", "104"]
+    assert [r["global_step"] for r in rows(whole / "progress.csv")] == ["100", "104"]
+    for name in ("eval.csv", "progress.csv"):
+        assert rows(cut / name) == rows(whole / name), name
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        assert checkpoint_differences(whole, cut, name) == [], name
+    tb = scalars(whole)
+    assert [s for s, _ in tb["eval/return_sampled"]] == [40, 80, 104]
+    assert [s for s, _ in tb["losses/q_loss"]] == [100, 104]
+    assert scalars(cut) == tb

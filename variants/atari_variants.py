@@ -222,6 +222,8 @@ class FrameSAC(VariantSAC):
 class FramePlayer(ma.Player):
     """Plays with the last `k` frames as the policy's input (CNN-AIRL)."""
 
+    FIELDS = ("stack", "prev_action", "first")
+
     def __init__(self, sac, n_actions: int, k: int, device):
         super().__init__(None, sac, n_actions, device)
         self.k = k

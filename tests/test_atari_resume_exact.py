@@ -17,7 +17,7 @@ import torch
 
 import meirl_atari as ma
 import runfiles
-from test_meirl_atari import atari_expert, write_demos
+from test_meirl_atari import atari_expert, av, write_demos
 
 # entries that record the process, not the run: CPU and wall time, the commands, --resume itself
 PROCESS_ENTRIES = {"cpu_used", "elapsed", "commands", "args"}
@@ -206,3 +206,18 @@ def test_meirl_atari_killed_and_resumed_equals_an_uninterrupted_run(tmp_path, un
     assert [s for s, _ in tb["eval/return_sampled"]] == [40, 80, 104]
     assert [s for s, _ in tb["losses/q_loss"]] == [100, 104]
     assert scalars(cut) == tb
+
+
+def test_the_cnn_airl_baseline_killed_and_resumed_equals_an_uninterrupted_run(tmp_path,
+                                                                              uninterrupted):
+    """The engine's frame-stack player goes on from its checkpoint as the RSSM player does."""
+    demos = uninterrupted[0]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    engine = ["--method", "cnn-airl"]
+    assert av.cli(meirl_argv(demos, whole) + engine) == 0
+    killed(lambda: av.cli(meirl_argv(demos, cut) + engine), MEIRL_KILLS["between_checkpoints"][0])
+    assert av.cli(meirl_argv(demos, cut) + engine + ["--resume"]) == 0
+    for name in ("eval.csv", "progress.csv"):
+        assert rows(cut / name) == rows(whole / name), name
+    assert checkpoint_differences(whole, cut) == []
+    assert "stack" in torch.load(cut / "checkpoint.pt", weights_only=False)["player"]

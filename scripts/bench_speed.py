@@ -194,7 +194,7 @@ def run_variant(name: str, module, b: Bench, demo: Path, run_dir: Path) -> dict:
     stamps.append(time.perf_counter())  # the end of the last step
     warm_s = stamps[window] - stamps[start]
     return {"variant": name, "env_id": b.env_id, "warmup_steps": b.warmup_steps,
-            "warmup_s": round(warm_s, 1), "timed_steps": b.steps,
+            "warmup_s": round(warm_s, 3), "timed_steps": b.steps,
             "sps": round(b.steps / (stamps[total] - stamps[window]), 1)}
 
 

@@ -10,16 +10,15 @@ method names are given where a run came from `scripts/bench_learning.py --method
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
-sys.path.insert(0, str(ROOT / "studies" / "mujoco" / "estimator_ablation"))
-from ablation_table import summaries  # noqa: E402  (the estimator ablation table's loop over RUNS)
 from bench_learning import read_eval  # noqa: E402  (the learning benchmark's eval.csv reader)
+from studies.mujoco import tables  # noqa: E402
 
 DIR = Path(__file__).resolve().parent
 # file stem -> (what differs from the defaults, flags)
@@ -49,20 +48,23 @@ def summarise(path: Path) -> dict:
             "alpha_max": max(finite), "ent": rows[-1]["entropy_real"]}
 
 
+HEADER = ["| env | run | flags | steps | best (at step) | return at 10k | last | max alpha | "
+          "last entropy (real s) |",
+          "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+
+
+def row(stem: str, entry: tuple[str, str], s: dict) -> str:
+    """One run's row: its environment, RUNS entry (what differs, flags) and summary."""
+    what, flags = entry
+    env = stem.split("_")[0].replace("-v4", "")
+    return (f"| {env} | {what} | `{flags}` | {s['steps']} | {s['best']:.1f} "
+            f"({s['best_step']}) | {s['r10k']:.1f} | {s['last']:.1f} | "
+            f"{s['alpha_max']:.2f} | {s['ent']:.2f} |")
+
+
 def main() -> int:
-    lines = ["| env | run | flags | steps | best (at step) | return at 10k | last | max alpha | "
-             "last entropy (real s) |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
-    for stem, (what, flags), s in summaries(DIR, RUNS, summarise):
-        env = stem.split("_")[0].replace("-v4", "")
-        lines.append(f"| {env} | {what} | `{flags}` | {s['steps']} | {s['best']:.1f} "
-                     f"({s['best_step']}) | {s['r10k']:.1f} | {s['last']:.1f} | "
-                     f"{s['alpha_max']:.2f} | {s['ent']:.2f} |")
-    print("\n".join(lines))
-    return 0
+    return tables.print_table(DIR, RUNS, summarise, HEADER, row)
 
 
 if __name__ == "__main__":
-    argparse.ArgumentParser(description=__doc__,
-                            formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
-    sys.exit(main())
+    sys.exit(tables.cli(__doc__, main))

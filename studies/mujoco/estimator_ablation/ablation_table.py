@@ -10,13 +10,14 @@ listed in RUNS (copied from runs/ablate/).
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 from bench_learning import read_eval  # noqa: E402  (the learning benchmark's eval.csv reader)
+from studies.mujoco import tables  # noqa: E402
 
 DIAG = Path(__file__).resolve().parent
 # file stem -> (--disc-negatives, --absorbing-lr, --grad-penalty, --policy-reward)
@@ -46,30 +47,21 @@ def summarise(path: Path) -> dict:
             "abs": rows[-1]["absorbing_logit"]}
 
 
-def summaries(directory: Path, runs: dict, summarise):
-    """(stem, RUNS entry, summary) for each run whose directory/<stem>.csv exists; a missing one is
-    reported."""
-    for stem, entry in runs.items():
-        path = directory / f"{stem}.csv"
-        if not path.is_file():
-            print(f"missing {path.relative_to(ROOT)}", file=sys.stderr)
-            continue
-        yield stem, entry, summarise(path)
+HEADER = ["| --disc-negatives | --absorbing-lr | --grad-penalty | --policy-reward | steps | "
+          "best (at step) | last | first step at 1000 | last policy D | last absorbing logit |",
+          "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+
+
+def row(stem: str, flags: tuple[str, ...], s: dict) -> str:
+    """One run's row: its RUNS entry (the four flags) and summary."""
+    return (f"| {' | '.join(flags)} | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | "
+            f"{s['last']:.1f} | {s['first_1000'] or 'never'} | {s['policy_D']:.3g} | "
+            f"{s['abs']:.2f} |")
 
 
 def main() -> int:
-    lines = ["| --disc-negatives | --absorbing-lr | --grad-penalty | --policy-reward | steps | "
-             "best (at step) | last | first step at 1000 | last policy D | last absorbing logit |",
-             "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
-    for _, flags, s in summaries(DIAG, RUNS, summarise):
-        lines.append(f"| {' | '.join(flags)} | {s['steps']} | {s['best']:.1f} ({s['best_step']}) | "
-                     f"{s['last']:.1f} | {s['first_1000'] or 'never'} | {s['policy_D']:.3g} | "
-                     f"{s['abs']:.2f} |")
-    print("\n".join(lines))
-    return 0
+    return tables.print_table(DIAG, RUNS, summarise, HEADER, row)
 
 
 if __name__ == "__main__":
-    argparse.ArgumentParser(description=__doc__,
-                            formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
-    sys.exit(main())
+    sys.exit(tables.cli(__doc__, main))

@@ -29,11 +29,9 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[3]
-sys.path.insert(0, str(ROOT / "studies" / "atari" / "frame_information"))
 sys.path.insert(0, str(ROOT))
-import meirl_atari as ma  # noqa: E402
-from atari_frame_information import load_run  # noqa: E402
 from runfiles import run_cli  # noqa: E402
+from studies.atari.common import load_run, ma, refuse_existing, seeded  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -77,13 +75,10 @@ def gaps(sac, h_a, z_a, h_b, z_b) -> tuple[np.ndarray, np.ndarray]:
 
 def main(args: Args) -> int:
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise ma.UsageError(f"{out} exists; pass --force to replace it")
+    refuse_existing([out], args.force)
     if args.windows < 1 or args.positions < 1:
         raise ma.UsageError("--windows and --positions must be >= 1")
-    torch.set_num_threads(1)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
+    rng = seeded(args.seed)
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
     if wm is None:
         raise ma.UsageError(f"{args.run_dir} is a {a.method} run; the burn-in gap needs "

@@ -34,11 +34,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 import atari_nets as an  # noqa: E402
-import meirl_atari as ma  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "variants"))
-import atari_variants as av  # noqa: E402
 from runfiles import run_cli  # noqa: E402
+from studies.atari.common import (action_probs, av, load_run, ma, refuse_existing,  # noqa: E402
+                                  seeded)
 
 
 @dataclasses.dataclass
@@ -59,15 +57,6 @@ class Args:
     """also play the greedy policy on real frames and on the first frame only (same seeds)"""
     force: bool = False
     """overwrite --out"""
-
-
-def load_run(run_dir: Path):
-    """(resolved Args, world model or None, SAC, n_actions, checkpoint) of a run's checkpoint.pt."""
-    ck_path = run_dir / "checkpoint.pt"
-    if not ck_path.exists():
-        raise ma.UsageError(f"{ck_path} does not exist")
-    a, nets, n_actions, ck = av.load_run(run_dir)
-    return a, nets.wm, nets.sac.eval(), n_actions, ck
 
 
 def mean_frame_nll(frames: np.ndarray) -> float:
@@ -117,12 +106,6 @@ def sight(player: ma.Player, shadow: ma.Player, env, seed: int,
     return ret, float(np.mean(tv)), t
 
 
-def action_probs(player: ma.Player, frame) -> torch.Tensor:
-    """The policy's action distribution at `frame`, advancing the player's online state (as
-    Player.act)."""
-    return player.sac.policy(player.observe(frame))[0][0]
-
-
 class BlindPlayer:
     """A player that always receives the episode's first frame."""
 
@@ -139,13 +122,10 @@ class BlindPlayer:
 
 def main(args: Args) -> int:
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise ma.UsageError(f"{out} exists; pass --force to replace it")
+    refuse_existing([out], args.force)
     if args.episodes < 1 or args.windows < 1 or args.max_steps < 1:
         raise ma.UsageError("--episodes, --windows and --max-steps must be >= 1")
-    torch.set_num_threads(1)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
+    rng = seeded(args.seed)
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
     rows = [dict(measure="run", value=a.method,
                  detail=f"{a.game} seed {a.seed}, step {ck['global_step']}")]

@@ -30,11 +30,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
-import meirl_atari as ma  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "variants"))
-import atari_variants as av  # noqa: E402
 from runfiles import run_cli  # noqa: E402
+from studies.atari.common import av, ma, refuse_existing, seeded  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -83,8 +80,7 @@ def held_out_nll(wm, batch: dict, n_actions: int) -> tuple[float, float]:
 
 def main(args: Args) -> int:
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise ma.UsageError(f"{out} exists; pass --force to replace it")
+    refuse_existing([out], args.force)
     if args.updates < 1 or args.log_every < 1 or args.eval_windows < 1:
         raise ma.UsageError("--updates, --log-every and --eval-windows must be >= 1")
     if not 1 <= args.held_out < args.num_expert_trajs:
@@ -97,9 +93,7 @@ def main(args: Args) -> int:
             if v is not None}
     a = av.resolve(av.Args(game=args.game, preset=args.preset, **over))
     batch = args.batch_size or 2 * a.batch_size
-    torch.set_num_threads(1)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
+    rng = seeded(args.seed)
     env = ma.make_env(a.game, 0)
     n_actions = int(env.action_space.n)
     env.close()

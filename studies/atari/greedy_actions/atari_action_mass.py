@@ -31,14 +31,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
-import meirl_atari as ma  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "variants"))
-import atari_variants as av  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "studies" / "atari" / "frame_information"))
-from atari_frame_information import action_probs, load_run  # noqa: E402
 from runfiles import run_cli  # noqa: E402
+from studies.atari.common import (action_probs, av, load_run, ma, refuse_existing,  # noqa: E402
+                                  seeded)
 
 
 @dataclasses.dataclass
@@ -144,16 +139,14 @@ def scripted_score(env, seed: int, max_steps: int, action: int, twin: int, every
 def main(args: Args) -> int:
     out = Path(args.out)
     side = out.with_suffix(".json")
-    if not args.force and (out.exists() or side.exists()):
-        raise ma.UsageError(f"{out if out.exists() else side} exists; pass --force to replace it")
+    refuse_existing([out, side], args.force)
     if args.episodes < 1 or args.max_steps < 1:
         raise ma.UsageError("--episodes and --max-steps must be >= 1")
     if args.marginal_games < 0 or (args.marginal_games and not args.demos):
         raise ma.UsageError("--marginal-games needs --demos and must be >= 0")
     if any(k < 2 for k in args.release_every):
         raise ma.UsageError("--release-every values must be >= 2")
-    torch.set_num_threads(1)
-    torch.manual_seed(args.seed)
+    seeded(args.seed)
     a, wm, sac, n_actions, ck = load_run(Path(args.run_dir))
     env = ma.make_env(a.game, 0)
     meanings = env.unwrapped.get_action_meanings()

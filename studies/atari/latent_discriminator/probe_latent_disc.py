@@ -40,11 +40,8 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 import atari_nets as an  # noqa: E402
-import meirl_atari as ma  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "variants"))
-import atari_variants as av  # noqa: E402
 from runfiles import run_cli  # noqa: E402
+from studies.atari.common import av, ma, refuse_existing, seeded  # noqa: E402
 
 CHANCE = 2 * float(np.log(2))
 
@@ -172,8 +169,7 @@ def held_out_bce(x_agent, x_expert, width, layers, steps, lr, seed, n_p=None, n_
 
 def check_args(args: Args, out: Path, ck_path: Path) -> None:
     """Refuse bad arguments before the checkpoint is read."""
-    if out.exists() and not args.force:
-        raise ma.UsageError(f"{out} exists; pass --force to replace it")
+    refuse_existing([out], args.force)
     if not ck_path.exists():
         raise ma.UsageError(f"{ck_path} does not exist")
     if args.split not in ("trajectories", "transitions"):
@@ -205,8 +201,7 @@ def load_run(args: Args, ck_path: Path) -> Run:
                             "run's world model")
     fields = {f.name for f in dataclasses.fields(av.Args)}
     a = av.resolve(av.Args(**{k: v for k, v in ck["args"].items() if k in fields}))
-    torch.set_num_threads(1)
-    torch.manual_seed(args.seed)
+    seeded(args.seed)
     demo_dir = Path(args.demo_dir or a.demo_dir or ROOT / "experts" / "atari" / f"{a.game}-v5")
     env = ma.make_env(a.game, 0)
     n_actions = int(env.action_space.n)

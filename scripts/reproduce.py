@@ -94,9 +94,9 @@ LABELS = {"Ours": "ME-IRL (Ours)"}
 COLOURS = {"Ours": "tab:red", "DAC": "tab:green", "mbirl_sac": "tab:blue", "GAIL": "tab:purple",
            "AIRL": "tab:orange", "CNN-AIRL": "tab:brown"}
 # An ordering verdict needs the paper's budget (its numbers are best returns over that budget; a
-# shorter run asks which method learns faster) and the paper's seed count (below three seeds the
-# bootstrap interval of the IQM takes at most three values)
-MIN_BUDGET, MIN_SEEDS = 1.0, 3
+# shorter run asks which method learns faster) and five seeds (with three the IQM trims nothing and
+# its bootstrap interval is about the seeds' range)
+MIN_BUDGET, MIN_SEEDS = 1.0, 5
 # A sweep estimated above this many CPU-hours (left to run) starts only with --yes
 ASK_ABOVE_CPU_HOURS = 4.0
 

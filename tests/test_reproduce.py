@@ -533,7 +533,8 @@ def test_report_from_logs_table_csv_and_curves(tmp_path):
             and "| 131.3 | - |" in line["DAC"])
     best_dac = np.mean([200, 180, 210])
     assert (f"| {best_dac:.1f} [" in line["DAC"]
-            and "| no verdict: 0.03x of the paper's budget, 1x needed |" in line["DAC"])
+            and ("| no verdict: 0.03x of the paper's budget, 1x needed; 3 seeds, 5 needed |"
+                 in line["DAC"]))
     assert "missing" in line["GAIL"]
     rows_csv = list(csv.DictReader(open(tmp_path / "rep" / "stochastic_main.csv")))
     assert [r["method"] for r in rows_csv] == ["DAC", "Ours"]
@@ -549,7 +550,7 @@ def write_cell(root, method, seeds, budget, best):
                    [(budget // 2, best / 2), (budget, best + seed)])
 
 
-def test_the_ordering_verdict_needs_the_papers_budget_and_three_seeds(tmp_path):
+def test_the_ordering_verdict_needs_the_papers_budget_and_five_seeds(tmp_path):
     rows = rp.select_rows(rp.read_paper_rows("stochastic_main"), ["InvertedDoublePendulum-v4"],
                           ["Ours", "DAC"], [10])
 
@@ -558,17 +559,18 @@ def test_the_ordering_verdict_needs_the_papers_budget_and_three_seeds(tmp_path):
         return next(ln for ln in text.splitlines() if "| DAC |" in ln).split(" | ")[-1]
 
     full = tmp_path / "full"
-    write_cell(full, "Ours", (0, 5, 10), 100_000, 1000.0)
-    write_cell(full, "DAC", (0, 5, 10), 100_000, 500.0)
-    # the paper: ME-IRL 193.4 above DAC 100.6; here too, with the three seeds' intervals apart
-    assert dac_order(full, [0, 5, 10]) == "yes (ME-IRL higher, CIs apart) |"
-    assert dac_order(full, [0, 5]) == "no verdict: 2 seeds, 3 needed |"
+    five = (0, 5, 10, 15, 20)
+    write_cell(full, "Ours", five, 100_000, 1000.0)
+    write_cell(full, "DAC", five, 100_000, 500.0)
+    # the paper: ME-IRL 193.4 above DAC 100.6; here too, with the five seeds' intervals apart
+    assert dac_order(full, list(five)) == "yes (ME-IRL higher, CIs apart) |"
+    assert dac_order(full, [0, 5, 10]) == "no verdict: 3 seeds, 5 needed |"
     short = tmp_path / "short"
-    write_cell(short, "Ours", (0, 5, 10), 100_000, 1000.0)
+    write_cell(short, "Ours", five, 100_000, 1000.0)
     write_cell(short, "DAC", (0, 5), 30_000, 500.0)
-    assert dac_order(short, [0, 5, 10]) == ("no verdict: 0.3x of the paper's budget, 1x needed; "
-                                            "2 seeds, 3 needed |")
-    assert "at least 3 seeds at 1x the paper's budget" in rp.report_header("x", short)[2]
+    assert dac_order(short, list(five)) == ("no verdict: 0.3x of the paper's budget, 1x needed; "
+                                            "2 seeds, 5 needed |")
+    assert "at least 5 seeds at 1x the paper's budget" in rp.report_header("x", short)[2]
 
 
 def test_a_costly_sweep_needs_yes_and_writes_nothing_without_it(tmp_path):
@@ -789,3 +791,30 @@ def test_imitation_run_resumes_from_one_checkpoint_file_and_survives_a_damaged_o
     assert r.returncode == 0, r.stderr
     assert "resumed" in r.stdout and "at step 1024" in r.stdout and "does not match" in r.stderr
     assert [row["step"] for row in ib.read_rows(run / "eval.csv")] == ["1024", "2048", "3072"]
+    # TensorBoard: one eval/return per evaluation (the events past the checkpoint purged on
+    # resume and written again), SPS beside it, and the hyper-parameter table of the first start
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"), size_guidance={"scalars": 0, "tensors": 0}).Reload()
+    assert [e.step for e in acc.Scalars("eval/return")] == [1024, 2048, 3072]
+    assert [e.step for e in acc.Scalars("charts/SPS")] == [1024, 2048, 3072]
+    assert {"eval/return", "eval/return_std", "eval/best_return"} <= set(acc.Tags()["scalars"])
+    (text,) = acc.Tensors("hyperparameters/text_summary")
+    assert "|algo|gail|" in text.tensor_proto.string_val[0].decode()
+
+
+@pytest.mark.skipif(not IMITATION_PY.is_file(),
+                    reason="the imitation venv (.venv-imitation) is not installed")
+def test_imitation_run_refuses_a_checkpoint_of_another_script(tmp_path):
+    import runfiles
+
+    run = tmp_path / "run"
+    run.mkdir()
+    runfiles.atomic_save({"step": 1024, "actor": {}}, run / "checkpoint.pt")
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    r = subprocess.run([str(IMITATION_PY), str(ROOT / "scripts" / "imitation_baselines.py"),
+                        "--algo", "gail", "--env-id", "InvertedPendulum-v4", "--run-dir", str(run),
+                        "--resume"], timeout=600, capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "is not a checkpoint of this script" in r.stderr
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before

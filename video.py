@@ -37,6 +37,17 @@ def rendering_env(env_id: str, size: int) -> gym.Env:
         return gym.make(env_id, render_mode="rgb_array", width=size, height=size)
 
 
+def close_rendering(env: gym.Env) -> None:
+    """env.close(), which frees MuJoCo's OpenGL contexts, and their later frees made no-ops:
+    the objects outlive the env (tracebacks hold them), and OSMesa's free at the interpreter's
+    exit runs after its library is unloaded and prints a traceback."""
+    renderer = getattr(env.unwrapped, "mujoco_renderer", None)
+    viewers = list(renderer._viewers.values()) if renderer is not None else []
+    env.close()
+    for viewer in viewers:
+        viewer.opengl_context.free = lambda: None
+
+
 class FrameRecorder(gym.Wrapper):
     """Renders every `every`-th step of the env it wraps; ends the episode after max_steps."""
 
@@ -82,7 +93,7 @@ def check_rendering(env_id: str) -> None:
     except Exception as e:  # no OpenGL: MuJoCo's renderer fails on its first frame
         raise rendering_failed(e) from None
     finally:
-        env.close()
+        close_rendering(env)
 
 
 def save_gif(path: Path, frames: list, fps: int) -> None:
@@ -102,6 +113,6 @@ def recorded_episode(args, act, seed: int, path: Path) -> dict:
     try:
         (episode,) = md.policy_episodes(env, act, 1, seed)
     finally:
-        env.close()
+        close_rendering(env)
     save_gif(path, env.frames, VIDEO_FPS)
     return episode

@@ -24,7 +24,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 # first: video picks MuJoCo's OpenGL backend (osmesa without a display) before anything renders
-from video import FrameRecorder, render_env, rendering_failed, save_gif  # noqa: E402
+from video import (FrameRecorder, close_rendering, render_env, rendering_failed,  # noqa: E402
+                   save_gif)
 import meirl_mujoco as mm  # noqa: E402
 import mujoco_demos as md  # noqa: E402
 import variants.mujoco_variants as vm  # noqa: E402
@@ -78,7 +79,7 @@ def played(run: Path, cli: Cli) -> tuple[list, str]:
     except Exception as e:  # no OpenGL: MuJoCo's renderer fails on its first frame
         raise rendering_failed(e) from None
     finally:
-        env.close()
+        close_rendering(env)
     return env.frames, (f"{run}: {args.env_id} noise std {args.noise_std}, policy at step {step}, "
                         f"evaluation episode {cli.episode}: return {ep['return']:.1f} over "
                         f"{len(ep['rew'])} steps, x distance {ep['x_distance']:.2f}")

@@ -90,3 +90,30 @@ def test_two_runs_make_one_gif_side_by_side(tmp_path, capsys):
     frames = imageio.mimread(out)
     assert len(frames) == 5 and frames[0].shape[:2] == (16, 32)
     assert capsys.readouterr().out.count("policy at step 100000") == 2
+
+
+EXIT_SCRIPT = """import sys; sys.path.insert(0, sys.argv[1])
+import video
+env = video.rendering_env("Hopper-v4", 8)
+env.reset(seed=0); env.render()
+video.close_rendering(env) if sys.argv[2] == "close_rendering" else env.close()
+"""
+
+
+@needs_gl
+def test_a_process_that_rendered_exits_without_a_traceback(tmp_path):
+    """close_rendering frees MuJoCo's OpenGL context before the interpreter's exit; env.close()
+    alone (the planted contrast) leaves it to a __del__ that prints a traceback at exit."""
+    import subprocess
+
+    script = tmp_path / "render_once.py"
+    script.write_text(EXIT_SCRIPT)
+
+    def stderr(how):
+        r = subprocess.run([sys.executable, str(script), str(ROOT), how], capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        return r.stderr
+
+    assert "Exception ignored" not in stderr("close_rendering")
+    assert "Exception ignored" in stderr("close")

@@ -102,7 +102,7 @@ def resolve_defaults(args: Args, name: str = "transition-aware") -> Args:
     per_task = (100_000, 1_000, 1_000) if args.env_id in PENDULUMS else (1_000_000, 10_000, 10_000)
     fill = {k: v for k, v in zip(("total_timesteps", "starting_step", "eval_every"), per_task)
             if getattr(args, k) is None}
-    if args.max_synthetic_ratio is None:  # docs/mujoco_learning.md, hypothesis 16
+    if args.max_synthetic_ratio is None:  # studies/mujoco/hopper_estimators, hypothesis 16
         fill["max_synthetic_ratio"] = 0.25 if args.env_id == "InvertedPendulum-v4" else 0.5
     if args.run_dir is None:
         fill["run_dir"] = (f"runs/meirl/{args.env_id}__{name}__std{args.noise_std:g}"

@@ -41,8 +41,9 @@ sys.path.insert(0, str(ROOT))
 # the same noise wrapper and demonstrations as meirl_mujoco.py
 import mujoco_demos as md  # noqa: E402
 import runfiles as rf  # noqa: E402
-import runfiles  # noqa: E402
 from runfiles import UsageError  # noqa: E402
+
+CHECKPOINT_KEYS = ("ppo_zip", "reward_net", "disc_opt", "step", "best_return", "wall_s")
 
 ALGOS = ("gail", "airl")
 TUNED_TASK = {"Hopper-v4": "hopper", "HalfCheetah-v4": "half_cheetah", "Walker2d-v4": "walker",
@@ -56,9 +57,9 @@ EVAL_FIELDS = ["step", "return_mean", "return_std", "best_return", "sps", "wall_
 # Pure parts (no imitation import): demonstrations, settings, schedule, log
 # ----------------------------------------------------------------------------------------------
 def run_info(demos: dict, num_trajs: int) -> dict:
-    """runfiles.run_info with the mean return of the first num_trajs demonstrations, as
+    """rf.run_info with the mean return of the first num_trajs demonstrations, as
     meirl_mujoco.py records it."""
-    return runfiles.run_info(float(np.mean(demos["episode_returns"][:num_trajs])))
+    return rf.run_info(float(np.mean(demos["episode_returns"][:num_trajs])))
 
 
 def episodes_from_demos(demos: dict, num_trajs: int) -> list[dict]:
@@ -196,9 +197,7 @@ def ppo_generator(a: argparse.Namespace, s: dict, venv, ck: dict | None, run_dir
     from stable_baselines3 import PPO
 
     if ck is not None:
-        # older runs: a file beside it
-        saved = io.BytesIO(ck["ppo_zip"]) if "ppo_zip" in ck else run_dir / "ppo.zip"
-        return PPO.load(saved, env=venv, device="cpu")
+        return PPO.load(io.BytesIO(ck["ppo_zip"]), env=venv, device="cpu")
     batch = a.rl_batch_size or s["rl_batch_size"]
     learner = PPO("MlpPolicy", venv, n_steps=batch // a.num_envs, seed=a.seed, device="cpu",
                   verbose=0, policy_kwargs=dict(
@@ -258,6 +257,8 @@ def train(a: argparse.Namespace) -> None:
     ckpt = run_dir / "checkpoint.pt"
     run_dir.mkdir(parents=True, exist_ok=True)
     ck = rf.load_checkpoint(ckpt) if a.resume else None
+    if ck is not None and not set(CHECKPOINT_KEYS) <= set(ck):
+        raise UsageError(f"{ckpt} is not a checkpoint of this script: it cannot be resumed")
     learner = ppo_generator(a, s, venv, ck, run_dir, demos)
     trainer, reward_net = adversarial_trainer(a, s, trajs, venv, learner, run_dir)
     step, best, wall_before = 0, -math.inf, 0.0
@@ -267,6 +268,7 @@ def train(a: argparse.Namespace) -> None:
         step, best, wall_before = ck["step"], ck["best_return"], ck["wall_s"]
         keep_rows_until(run_dir / "eval.csv", step)
         print(f"resumed {ckpt} at step {step}", flush=True)
+    writer = tb_writer(run_dir, a, step, resumed=ck is not None)
     eval_env = md.make_env(a.env_id, a.noise_std)
     round_steps = learner.n_steps * a.num_envs
     rows = read_rows(run_dir / "eval.csv")
@@ -287,6 +289,10 @@ def train(a: argparse.Namespace) -> None:
         # checkpoint whose policy and reward net belong to the same step, and a resume cuts the log
         # back to that step
         write_rows(run_dir / "eval.csv", rows)
+        rf.tb_eval(writer, {"step": step, "return_mean": float(np.mean(rets)),
+                            "return_std": float(np.std(rets)), "best_return": best})
+        writer.add_scalar("charts/SPS", sps, step)
+        writer.flush()  # on disk before the checkpoint, which a resume purges back to
         ppo_zip = io.BytesIO()
         learner.save(ppo_zip)
         rf.atomic_save({"ppo_zip": ppo_zip.getvalue(), "reward_net": reward_net.state_dict(),
@@ -296,8 +302,22 @@ def train(a: argparse.Namespace) -> None:
         print(f"step {step}/{a.total_timesteps}: return {np.mean(rets):.1f} +- {np.std(rets):.1f} "
               f"(best {best:.1f}), {sps:.0f} sps, ETA "
               f"{(a.total_timesteps - step) / max(sps, 1e-9) / 60:.0f} min", flush=True)
+    writer.close()
     eval_env.close()
     venv.close()
+
+
+def tb_writer(run_dir: Path, a: argparse.Namespace, step: int, resumed: bool):
+    """TensorBoard under run_dir/tb with the MuJoCo learners' tags (docs/logging.md): eval/* per
+    evaluation, charts/SPS, and the hyper-parameter table; a resume purges events past `step`."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=step + 1 if resumed else None)
+    if not resumed:
+        rows = "\n".join(f"|{k}|{v}|" for k, v in vars(a).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + rows)
+    writer.flush()
+    return writer
 
 
 def episode_return(learner, env, seed: int) -> float:

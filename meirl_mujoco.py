@@ -33,13 +33,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from gradient_steps import compiled_steps, gradient_step, make_adam, run_device
-from mujoco_demos import (check_env_id, env_state, final_episodes, load_expert, mean_length,
+from mujoco_demos import (check_env_id, env_state, finish_run, load_expert, mean_length,
                           policy_episodes, set_env_state, terminal_fn, training_episode_seed)
 from mujoco_demos import make_env as make_noisy_env
 from mujoco_nets import (SAC, Actor, GaussianEnsemble, Normaliser, ReplayBuffer, actor_loss,
                          critic_loss, make_sac, mlp, real_split, refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive, check_range,
-                      check_same_data, check_seed, done_line, hours_minutes, open_run,
+                      check_same_data, check_seed, hours_minutes, open_run,
                       restore_state, run_cli, save_state, start_run)
 
 PENDULUMS = ("InvertedPendulum-v4", "InvertedDoublePendulum-v4")
@@ -504,15 +504,7 @@ def main(args: Args) -> dict:
         if step % args.checkpoint_every == 0 or step == args.total_timesteps:
             atomic_save(checkpoint_state(net, rb, gen, env, state, step, rng, args), ckpt_path)
     log.close()
-    final = final_episodes(eval_env, actor.act, run_dir, args.total_timesteps,
-                           args.final_eval_episodes, FINAL_EVAL_SEED_BASE)  # fresh episodes
-    env.close()
-    eval_env.close()
-    out = {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
-           **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
-    print(done_line(out, -(-args.total_timesteps // args.eval_every), args.final_eval_episodes,
-                    time.time() - timer.wall0))
-    return out
+    return finish_run(env, eval_env, actor.act, run_dir, args, state, timer, FINAL_EVAL_SEED_BASE)
 
 
 @dataclasses.dataclass

@@ -23,6 +23,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Literal
 
@@ -32,7 +33,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from runfiles import UsageError, atomic_save, check_writable_dir, parse_cli, sha256_file
+from runfiles import (UsageError, atomic_save, check_writable_dir, done_line, parse_cli,
+                      sha256_file)
 
 ROOT = Path(__file__).resolve().parent
 EXPERT_DIR = ROOT / "experts"
@@ -406,6 +408,20 @@ def final_episodes(env, act, run_dir: Path, total_timesteps: int, episodes: int,
            "returns": [float(r) for r in rets]}
     path.write_text(json.dumps(out, indent=1) + "\n")
     return out["return_mean"]
+
+
+def finish_run(env, eval_env, act, run_dir: Path, args, state, timer, seed_base: int) -> dict:
+    """A learner's end: the final policy on fresh episodes (final_episodes, seeds from seed_base),
+    both envs closed, and the run's summary returned and printed as its last line."""
+    final = final_episodes(eval_env, act, run_dir, args.total_timesteps, args.final_eval_episodes,
+                           seed_base)
+    env.close()
+    eval_env.close()
+    out = {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
+           **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
+    print(done_line(out, -(-args.total_timesteps // args.eval_every), args.final_eval_episodes,
+                    time.time() - timer.wall0))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

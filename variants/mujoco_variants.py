@@ -29,11 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import meirl_mujoco as mm  # noqa: E402
 from gradient_steps import compiled_steps, gradient_step, make_adam  # noqa: E402
 from mujoco_demos import make_env as make_noisy_env  # noqa: E402
-from mujoco_demos import final_episodes, mean_length, policy_episodes, terminal_fn  # noqa: E402
+from mujoco_demos import finish_run, mean_length, policy_episodes, terminal_fn  # noqa: E402
 from mujoco_nets import (GaussianEnsemble, ReplayBuffer, make_sac, real_split,  # noqa: E402
                         refresh_model)
 from runfiles import (EvalLog, Timer, UsageError, atomic_save, check_positive,  # noqa: E402
-                      check_seed, done_line, hours_minutes, open_run, run_cli)
+                      check_seed, hours_minutes, open_run, run_cli)
 from video import check_rendering, recorded_episode  # noqa: E402
 
 Shaping = Literal["transition-aware", "none", "state-only", "sampled-next-state"]
@@ -502,15 +502,8 @@ def main(args: Args) -> dict:
     train(args, env, eval_env, net, expert, rb, gen, rng, state, log, timer, ckpt_path,
           (use_disc, use_model, use_absorbing))
     log.close()
-    final = final_episodes(eval_env, net.sac.actor.act, run_dir, args.total_timesteps,
-                           args.final_eval_episodes, mm.FINAL_EVAL_SEED_BASE)
-    env.close()
-    eval_env.close()
-    out = {"run_dir": str(run_dir), "best_return": state.best_return, "final_return": final,
-           **timer.summary(args.total_timesteps), "last_return": state.last["return"]}
-    print(done_line(out, -(-args.total_timesteps // args.eval_every), args.final_eval_episodes,
-                    time.time() - timer.wall0))
-    return out
+    return finish_run(env, eval_env, net.sac.actor.act, run_dir, args, state, timer,
+                      mm.FINAL_EVAL_SEED_BASE)
 
 
 def train(args: Args, env, eval_env, net, expert, rb, gen, rng, state, log, timer, ckpt_path,

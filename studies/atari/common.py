@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import meirl_atari as ma  # the repository is on sys.path: this module is studies.atari.common
-
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # also when this file is run or imported by its own path
+import meirl_atari as ma  # noqa: E402
+
 sys.path.insert(0, str(ROOT / "variants"))
 import atari_variants as av  # noqa: E402
 

@@ -92,6 +92,20 @@ def check_memory(nbytes: float, what: str) -> None:
                          f"this machine's {total / 2**30:.3g} GiB; choose a smaller value")
 
 
+def check_threads(threads: int) -> None:
+    """A UsageError unless --threads is 0 (every core, as in meirl_mujoco.py) up to this
+    machine's core count: more threads than cores only contend for them."""
+    cores = os.cpu_count() or 1
+    if not 0 <= threads <= cores:
+        raise UsageError(f"--threads must be in [0, {cores}] on this machine of {cores} CPU cores "
+                         f"(0: every core), got {threads}")
+
+
+def set_threads(threads: int) -> None:
+    """torch's CPU threads: --threads, every core for 0."""
+    torch.set_num_threads(threads or os.cpu_count() or 1)
+
+
 def preprocess(frame: np.ndarray) -> np.ndarray:
     """210x160 grayscale -> 64x64 uint8 by area interpolation (Dreamer's cv2.INTER_AREA)."""
     x = torch.as_tensor(frame, dtype=torch.float32)[None, None]

@@ -132,15 +132,16 @@ class Args:
     record_only: str | None = None
     """policy weights (ppo_agent.pt) to play the episodes with, skipping training"""
     threads: int = 1
-    """torch CPU threads"""
+    """torch CPU threads (0: every core)"""
 
 
 # ---------------------------------------------------------------- env
 # the env and the frames are atari_env.py's, the learners' own, so the shipped demonstrations are
 # exactly what the IRL agent sees
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from atari_env import (OBS_PIPELINE, Game, check_memory, env_state, make_env,  # noqa: E402
-                       preprocess, restore_env)
+from atari_env import (OBS_PIPELINE, Game, check_memory, check_threads, env_state,  # noqa: E402
+                       make_env, preprocess, restore_env, set_threads)
+from atari_nets import BYTES_PER_PARAMETER, MAX_ACTIONS, linear_parameters  # noqa: E402
 from runfiles import run_cli  # noqa: E402
 from runfiles import (UsageError, atomic_save, check_positive, check_range,  # noqa: E402
                       check_resume_args, check_seed, check_writable_dir, flag_names,
@@ -161,6 +162,13 @@ class Agent(nn.Module):
         )
         self.actor = nn.Linear(256, n_actions)
         self.critic = nn.Linear(256, 1)
+
+    @staticmethod
+    def parameter_count(n_actions: int, frame_stack: int) -> int:
+        """The parameters of Agent(n_actions, frame_stack)."""
+        convs = ((frame_stack, 32, 8), (32, 64, 4), (64, 64, 3))
+        return (sum(i * o * k * k + o for i, o, k in convs) + linear_parameters(64 * 4 * 4, 256)
+                + linear_parameters(256, n_actions) + linear_parameters(256, 1))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.body(obs.float() / 255.0)
@@ -412,7 +420,8 @@ def check_args(args: Args) -> None:
                          f"choose one of {', '.join(PAPER_EXPERT_RETURN)}")
     check_positive(args, ("num_envs", "num_steps", "num_trajectories", "max_trajectory_steps",
                           "total_timesteps", "update_epochs", "num_minibatches",
-                          "checkpoint_every", "frame_stack", "threads", "eval_episodes"))
+                          "checkpoint_every", "frame_stack", "eval_episodes"))
+    check_threads(args.threads)
     check_seed(args.seed)
     check_numbers(args)
     if args.record_only is not None and args.resume:
@@ -434,9 +443,11 @@ def check_numbers(args: Args) -> None:
         raise UsageError(f"--ent-coef must be a finite number >= 0, got {args.ent_coef}")
     if not args.cpu_budget_s > 0:  # inf: no CPU budget
         raise UsageError(f"--cpu-budget-s must be > 0 (inf: no limit), got {args.cpu_budget_s}")
-    # the uint8 rollout and one float32 minibatch of it
+    # the uint8 rollout, one float32 minibatch of it, and the network with its gradients and
+    # Adam's moments (its first layer grows with --frame-stack)
     frames = args.num_envs * args.num_steps * args.frame_stack
-    check_memory(frames * 64 * 64 * (1 + 4 / args.num_minibatches),
+    network = BYTES_PER_PARAMETER * Agent.parameter_count(MAX_ACTIONS, args.frame_stack)
+    check_memory(frames * 64 * 64 * (1 + 4 / args.num_minibatches) + network,
                  f"--num-envs {args.num_envs} --num-steps {args.num_steps} "
                  f"--frame-stack {args.frame_stack}")
 
@@ -705,7 +716,7 @@ def final_policy(run: Learner, args: Args) -> dict:
 
 def main(args: Args) -> None:
     check_args(args)
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     name = f"{args.game}__seed{args.seed}"
     run_dir = check_writable_dir(Path(args.run_dir or ROOT / "runs" / "atari_expert" / name))
     ckpt_path = run_dir / "checkpoint.pt"

@@ -5,6 +5,7 @@ paper."""
 
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from atari_env import Demo, demo_files, preprocess, read_demos
+from atari_env import Demo, demo_files, memory_bytes, preprocess, read_demos
 from runfiles import UsageError
 
 
@@ -100,6 +101,44 @@ def check_device(name: str) -> None:
         raise UsageError(f"--device {name}: this machine has no MPS device; choose --device cpu")
 
 
+# ---------------------------------------------------------------- network sizes
+MAX_ACTIONS = 18  # ALE's full action set: a parameter count that holds for every game
+BYTES_PER_PARAMETER = 16  # float32 weights, their gradients and Adam's two moments
+
+
+def device_memory(name: str) -> int | None:
+    """Bytes of memory behind torch device `name`: the GPU's own for cuda, this machine's for cpu
+    and mps (None where the OS does not say)."""
+    dev = torch.device(name)
+    if dev.type == "cuda":
+        return torch.cuda.get_device_properties(dev.index or 0).total_memory
+    return memory_bytes()
+
+
+def check_network_memory(parameters: int, device: str, flags: str) -> None:
+    """A UsageError when networks of `parameters` parameters, sized by `flags`, need more than
+    the memory of `device` at BYTES_PER_PARAMETER (activations come on top: a refused size could
+    never train)."""
+    n = float(parameters) if parameters < 1e300 else math.inf
+    need, have = BYTES_PER_PARAMETER * n, device_memory(device)
+    if have is not None and need > have:
+        raise UsageError(f"{flags} make networks of {n:.3g} parameters, about {need / 2**30:.3g} "
+                         f"GiB with their gradients and Adam's moments, more than the "
+                         f"{have / 2**30:.3g} GiB of --device {device}; choose smaller sizes")
+
+
+def linear_parameters(inp: int, out: int, bias: bool = True) -> int:
+    return inp * out + (out if bias else 0)
+
+
+def mlp_parameters(inp: int, out: int, width: int, layers: int) -> int:
+    """The parameters of mlp(inp, out, width, layers), in closed form for any depth."""
+    if layers == 0:
+        return linear_parameters(inp, out)
+    return (linear_parameters(inp, width) + (layers - 1) * linear_parameters(width, width)
+            + linear_parameters(width, out))
+
+
 # ---------------------------------------------------------------- the RSSM (Dreamer-v2)
 def mlp(inp: int, out: int, width: int, layers: int) -> nn.Sequential:
     mods, d = [], inp
@@ -156,6 +195,15 @@ class RSSM(nn.Module):
         self.post_net = nn.Sequential(nn.Linear(recurrent + embed_dim, hidden), nn.ELU(),
                                       nn.Linear(hidden, latent))
 
+    @staticmethod
+    def parameter_count(n_actions, embed_dim, stoch, discrete, recurrent, dense, hidden) -> int:
+        """The parameters of RSSM(...) with these arguments."""
+        latent = stoch * discrete
+        gru = linear_parameters(dense + recurrent, 3 * recurrent, bias=False) + 6 * recurrent
+        heads = sum(linear_parameters(inp, hidden) + linear_parameters(hidden, latent)
+                    for inp in (recurrent, recurrent + embed_dim))
+        return linear_parameters(latent + n_actions, dense) + gru + heads
+
     @property
     def feature_dim(self) -> int:
         return self.recurrent + self.stoch * self.discrete
@@ -199,6 +247,12 @@ class Encoder(nn.Module):
         self.net = nn.Sequential(*layers, nn.Flatten())
         self.out_dim = 8 * m * 2 * 2
 
+    @staticmethod
+    def parameter_count(m: int, in_ch: int = 1) -> int:
+        """The parameters of Encoder(m, in_ch)."""
+        chans = (in_ch, m, 2 * m, 4 * m, 8 * m)
+        return sum(16 * i * o + o for i, o in zip(chans, chans[1:]))
+
     def forward(self, obs_u8: torch.Tensor) -> torch.Tensor:
         x = obs_u8.float() / 255.0 - 0.5
         return self.net(x if x.dim() == 4 else x[:, None])
@@ -218,6 +272,12 @@ class Decoder(nn.Module):
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.net(self.fc(feat).view(-1, 32 * self.m, 1, 1))[:, 0]
+
+    @staticmethod
+    def parameter_count(feat: int, m: int) -> int:
+        """The parameters of Decoder(feat, m)."""
+        convs = ((32 * m, 4 * m, 5), (4 * m, 2 * m, 5), (2 * m, m, 6), (m, 1, 6))
+        return linear_parameters(feat, 32 * m) + sum(i * o * k * k + o for i, o, k in convs)
 
 
 class WorldModel(nn.Module):
@@ -242,6 +302,11 @@ class DiscreteSAC(nn.Module):
         self.q1_t.load_state_dict(self.q1.state_dict())
         self.q2_t.load_state_dict(self.q2.state_dict())
         self.log_alpha = nn.Parameter(torch.zeros(()))
+
+    @staticmethod
+    def parameter_count(feat_dim: int, n_actions: int, width: int, layers: int) -> int:
+        """The parameters of DiscreteSAC(...): actor, twin critics, their targets, log alpha."""
+        return 5 * mlp_parameters(feat_dim, n_actions, width, layers) + 1
 
     def policy(self, x):
         """(probs, log_probs) of the categorical actor."""

@@ -47,12 +47,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from atari_env import (OBS_PIPELINE, Game, check_memory, demo_dir_of, demo_files, env_state,
-                       make_env, preprocess, read_demos, restore_env)
-from atari_nets import (RSSM, Decoder, DiscreteSAC, Encoder, Player, SequenceBuffer, categorical_kl,
-                        check_device, demo_buffer, evaluate, mlp, sac_losses, sac_optimisers, taken)
+from atari_env import (OBS_PIPELINE, Game, check_memory, check_threads, demo_dir_of, demo_files,
+                       env_state, make_env, preprocess, read_demos, restore_env, set_threads)
+from atari_nets import (MAX_ACTIONS, RSSM, Decoder, DiscreteSAC, Encoder, Player, SequenceBuffer,
+                        categorical_kl, check_device, check_network_memory, demo_buffer, evaluate,
+                        mlp, mlp_parameters, sac_losses, sac_optimisers, taken)
 from runfiles import (CsvLog, UsageError, atomic_save, check_positive, check_seed, load_checkpoint,
-                      lock_run_dir, open_run, restore_state, run_cli, run_info, save_state)
+                      lock_run_dir, open_run, restore_state, run_cli, run_info, save_state,
+                      tb_episode, tb_eval, tb_losses, tb_writer)
 
 ROOT = Path(__file__).resolve().parent
 Preset = Literal["paper", "small", "tiny"]
@@ -75,10 +77,7 @@ def main(args: Args) -> None:
     n_actions, dev, B = run.n_actions, run.dev, args.batch_size
     target_entropy = TARGET_ENTROPY_SCALE * float(np.log(n_actions))
     # l. 3: the transition model (RSSM), D's R_theta and phi_theta, the policy
-    wm = WorldModel(n_actions, args).to(dev)
-    feat = wm.rssm.feature_dim
-    disc = LatentShaping(feat, n_actions, args.dense_units, args.mlp_layers).to(dev)
-    sac = DiscreteSAC(feat, n_actions, args.dense_units, args.mlp_layers).to(dev)
+    wm, disc, sac = (net.to(dev) for net in networks(args, n_actions))
     wm_opt = torch.optim.Adam(wm.parameters(), lr=WM_LR, eps=1e-5)
     disc_opt = torch.optim.Adam(disc.parameters(), lr=DISC_LR)
     sac_opts = sac_optimisers(sac, POLICY_LR, Q_LR)
@@ -155,7 +154,7 @@ class Args:
     resume: bool = False
     """continue from run_dir/checkpoint.pt"""
     threads: int = 1
-    """torch CPU threads"""
+    """torch CPU threads (0: every core)"""
     device: str = "cpu"
     """torch device (cuda for the paper preset on a GPU)"""
     cnn_multiplier: int | None = None
@@ -195,6 +194,13 @@ class Args:
 
 
 def resolve(args: Args) -> Args:
+    """fill_and_check, then a UsageError where Algorithm 1's networks exceed the device's memory."""
+    args = fill_and_check(args)
+    check_network_memory(parameter_count(args), args.device, size_flags(args, SIZE_FIELDS))
+    return args
+
+
+def fill_and_check(args: Args) -> Args:
     """The preset's sizes in every field left unset; a UsageError for a meaningless value."""
     for name, kind in (("game", Game), ("preset", Preset)):
         if getattr(args, name) not in get_args(kind):  # reachable from Python only: tyro refuses
@@ -208,15 +214,40 @@ def resolve(args: Args) -> Args:
     if not args.sequence_length <= args.learning_starts <= args.buffer_size:
         raise UsageError("need --sequence-length <= --learning-starts <= --buffer-size")
     check_positive(args, ("total_timesteps", "train_every", "eval_every", "checkpoint_every",
-                          "eval_episodes", "eval_max_steps", "threads", "cnn_multiplier",
-                          "dense_units", "recurrent_size", "hidden_size", "stochastic_size",
-                          "discrete_size"))
+                          "eval_episodes", "eval_max_steps", "cnn_multiplier", "dense_units",
+                          "recurrent_size", "hidden_size", "stochastic_size", "discrete_size"))
+    check_threads(args.threads)
     if args.mlp_layers < 0:
         raise UsageError(f"--mlp-layers must be >= 0, got {args.mlp_layers}")
     check_device(args.device)
     # the replay, and its copy while a checkpoint is written or read
     check_memory(2 * SequenceBuffer.nbytes(args.buffer_size), f"--buffer-size {args.buffer_size}")
     return args
+
+
+SIZE_FIELDS = ("cnn_multiplier", "dense_units", "recurrent_size", "hidden_size", "stochastic_size",
+               "discrete_size", "mlp_layers")
+
+
+def size_flags(args, fields) -> str:
+    """The flags and values of `fields`, as a command line has them."""
+    return " ".join(f"--{name.replace('_', '-')} {getattr(args, name)}" for name in fields)
+
+
+def networks(args: Args, n_actions: int) -> tuple:
+    """Algorithm 1's networks: the world model, D's R_theta and phi_theta, discrete SAC."""
+    wm = WorldModel(n_actions, args)
+    feat = wm.rssm.feature_dim
+    return (wm, LatentShaping(feat, n_actions, args.dense_units, args.mlp_layers),
+            DiscreteSAC(feat, n_actions, args.dense_units, args.mlp_layers))
+
+
+def parameter_count(a: Args, n_actions: int = MAX_ACTIONS) -> int:
+    """The parameters of networks(a, n_actions), from the sizes alone (nothing is allocated)."""
+    feat = a.recurrent_size + a.stochastic_size * a.discrete_size
+    return (WorldModel.parameter_count(n_actions, a)
+            + LatentShaping.parameter_count(feat, n_actions, a.dense_units, a.mlp_layers)
+            + DiscreteSAC.parameter_count(feat, n_actions, a.dense_units, a.mlp_layers))
 
 
 # ---------------------------------------------------------------- l. 11: the world model
@@ -240,6 +271,15 @@ class WorldModel(nn.Module):
                          a.recurrent_size, a.dense_units, a.hidden_size)
         self.decoder = Decoder(self.rssm.feature_dim, a.cnn_multiplier)
         self.continue_head = mlp(self.rssm.feature_dim, 1, a.dense_units, a.mlp_layers)
+
+    @staticmethod
+    def parameter_count(n_actions: int, a: Args) -> int:
+        """The parameters of WorldModel(n_actions, a): encoder, RSSM, decoder, continue head."""
+        m, feat = a.cnn_multiplier, a.recurrent_size + a.stochastic_size * a.discrete_size
+        return (Encoder.parameter_count(m) + Decoder.parameter_count(feat, m)
+                + RSSM.parameter_count(n_actions, 32 * m, a.stochastic_size, a.discrete_size,
+                                       a.recurrent_size, a.dense_units, a.hidden_size)
+                + mlp_parameters(feat, 1, a.dense_units, a.mlp_layers))
 
 
 def filter_sequences(wm: WorldModel, batch: dict, n_actions: int):
@@ -322,6 +362,11 @@ class LatentShaping(nn.Module):
         self.R = mlp(feat, n_actions, width, layers)
         self.phi = mlp(feat, 1, width, layers)
 
+    @staticmethod
+    def parameter_count(feat: int, n_actions: int, width: int, layers: int) -> int:
+        """The parameters of LatentShaping(...): R with one output per action, phi with one."""
+        return sum(mlp_parameters(feat, out, width, layers) for out in (n_actions, 1))
+
 
 @torch.no_grad()
 def prior_next_features(rssm: RSSM, h, z, a_onehot, k: int):
@@ -387,6 +432,15 @@ def read_run_checkpoint(path: Path, device) -> dict:
     return ck
 
 
+def eval_scalars(row: dict) -> dict:
+    """An evaluation row as runfiles.tb_eval takes it: the sampled policy's return_mean and length
+    (eval/return, eval/length), every other number under its name; the step counters and the
+    lists of returns and lengths stay in eval.csv."""
+    numbers = {k: v for k, v in row.items() if isinstance(v, (int, float))
+               and k not in ("global_step", "frames", "length_mean")}
+    return dict(numbers, step=row["global_step"], length=row["length_mean"])
+
+
 def eta_text(step: int, total: int, learn_step0, learn_t0, now: float | None = None) -> str:
     """The time left at the wall-clock rate since the first update; none before it."""
     if learn_step0 is None or step <= learn_step0:
@@ -409,7 +463,7 @@ class Run:
     demonstrations, the logs, the checkpoint and the learning-phase timing."""
 
     def __init__(self, args, method: str, window: int):
-        torch.set_num_threads(args.threads)
+        set_threads(args.threads)
         self.args, self.method, self.dev = args, method, torch.device(args.device)
         name = f"{args.game}__{method}__{args.preset}__seed{args.seed}"
         run_dir = args.run_dir or str(ROOT / "runs" / "meirl_atari" / name)
@@ -444,8 +498,6 @@ class Run:
     def start(self, modules: dict, make_player) -> None:
         """Restore the checkpoint into modules, the replay and the game under way when resuming
         (or record a new run's arguments and reset the env), open the logs."""
-        from torch.utils.tensorboard import SummaryWriter
-
         a, ck, resumed = self.args, self.ck, self.ck is not None
         self.modules, self.make_player, self.player = modules, make_player, make_player()
         if resumed:
@@ -468,8 +520,8 @@ class Run:
             info = run_info(float(np.mean([g.score for g in self.demo_games])))
             (self.dir / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
         # rows after the checkpoint's step are cut from the logs: the resumed run writes them again
-        self.writer = SummaryWriter(str(self.dir / "tb"),
-                                    purge_step=self.step + 1 if resumed else None)
+        self.writer = tb_writer(self.dir, self.step, resumed,
+                                dataclasses.replace(a, run_dir=str(self.dir)))
         self.eval_log = CsvLog(self.dir / "eval.csv", EVAL_COLUMNS, self.step, resumed)
         self.progress_log = CsvLog(self.dir / "progress.csv", PROGRESS_COLUMNS, self.step, resumed)
         self.t0, self.step0 = time.time(), self.step
@@ -497,8 +549,7 @@ class Run:
         if term or trunc:
             self.episodes += 1
             self.last_ret, self.last_len = self.ep_ret, self.ep_len
-            self.writer.add_scalar("charts/episodic_return", self.ep_ret, self.step)
-            self.writer.add_scalar("charts/episodic_length", self.ep_len, self.step)
+            tb_episode(self.writer, self.step, self.ep_ret, self.ep_len)
             self.new_episode()
             self.ep_ret, self.ep_len = 0.0, 0
 
@@ -527,9 +578,7 @@ class Run:
     def log_progress(self) -> None:
         a, m, step = self.args, self.metrics, self.step
         sps = (step - self.step0) / max(time.time() - self.t0, 1e-9)
-        self.writer.add_scalar("charts/SPS", sps, step)
-        for k, v in m.items():
-            self.writer.add_scalar(f"losses/{k}", v, step)
+        tb_losses(self.writer, step, m, sps)
         self.progress_log.write(dict(m, global_step=step, wall_s=self.wall(), sps=round(sps, 2),
                                      episode_return=self.last_ret, episode_length=self.last_len))
         if step % 1000 == 0 or step == a.total_timesteps:
@@ -552,11 +601,11 @@ class Run:
                         pre + "returns": " ".join(f"{x:g}" for x in rets),
                         pre + "length_mean": float(np.mean(lens)),
                         pre + "lengths": " ".join(map(str, lens))})
-            self.writer.add_scalar(f"eval/return_{name}", float(np.mean(rets)), step)
-            self.writer.add_scalar(f"eval/length_{name}", float(np.mean(lens)), step)
             print(f"eval step {step} {name}: return {np.mean(rets):.1f} +- {np.std(rets):.1f}, "
                   f"length {np.mean(lens):.0f}", flush=True)
-        self.eval_log.write(dict(row, wall_s=self.wall()))
+        row["wall_s"] = self.wall()
+        self.eval_log.write(row)
+        tb_eval(self.writer, eval_scalars(row))
         if self.learn_t0 is not None:
             self.eval_s += time.time() - t0
             self.eval_cpu += time.process_time() - c0
@@ -583,7 +632,8 @@ class Run:
                        learning_updates=n // a.train_every,
                        learning_sps_wall=n / max(wall, 1e-9) if n else None,
                        learning_sps_cpu=n / max(cpu, 1e-9) if n else None,
-                       threads=a.threads, device=a.device, preset=a.preset, method=self.method)
+                       threads=torch.get_num_threads(), device=a.device, preset=a.preset,
+                       method=self.method)
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         print(done_line(summary))
         for log in (self.writer, self.eval_log, self.progress_log, self.env, self.eval_env):

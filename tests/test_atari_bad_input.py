@@ -27,10 +27,10 @@ MEIRL_CASES = [  # flag, a refused value, an accepted value
     ("--device", NO_CUDA, "cpu"), ("--device", "bogus", "cpu"), ("--device", "meta", "cpu:0"),
     ("--total-timesteps", "0", "16"),
     ("--train-every", "0", "1"), ("--eval-every", "-5", "7"), ("--checkpoint-every", "0", "5"),
-    ("--eval-episodes", "0", "2"), ("--eval-max-steps", "0", "3"), ("--threads", "0", "2"),
+    ("--eval-episodes", "0", "2"), ("--eval-max-steps", "0", "3"), ("--threads", "-1", "0"),
     ("--seed", "-1", "3"), ("--seed", str(2**31), str(2**31 - 1)), ("--batch-size", "0", "1"),
     ("--sequence-length", "1", "2"), ("--learning-starts", "65", "64"),
-    ("--num-expert-trajs", "0", "1"),
+    ("--num-expert-trajs", "0", "1"), ("--dense-units", "1000000000", "64"),
 ]
 ENGINE_CASES = [
     ("--tau", "0", "1"), ("--tau", "nan", "0.01"), ("--tau", "1.5", "0.5"), ("--gamma", "nan", "0"),
@@ -55,7 +55,7 @@ EXPERT_CASES = [
     ("--learning-rate", "nan", "1e-3"), ("--learning-rate", "0", "1"),
     ("--cpu-budget-s", "nan", "inf"), ("--cpu-budget-s", "0", "1"),
     ("--num-steps", HUGE_ROLLOUT, "8"), ("--num-envs", "0", "1"), ("--eval-every", "-1", "0"),
-    ("--eval-episodes", "0", "1"), ("--seed", "-1", "0"), ("--threads", "0", "1"),
+    ("--eval-episodes", "0", "1"), ("--seed", "-1", "0"), ("--threads", "-1", "0"),
     ("--frame-stack", "0", "2"), ("--num-minibatches", "0", "1"), ("--update-epochs", "0", "2"),
     ("--checkpoint-every", "0", "2"), ("--total-timesteps", "0", "16"),
     ("--num-trajectories", "0", "1"), ("--max-trajectory-steps", "0", "5"),
@@ -93,36 +93,37 @@ def meirl_argv(tmp_path):
             "--run-dir", str(tmp_path / "run")]
 
 
-@pytest.mark.parametrize("case", MEIRL_CASES, ids=case_id)
-def test_meirl_atari_refuses_meaningless_numbers(tmp_path, capsys, case):
-    flag, bad, good = case
-    argv = meirl_argv(tmp_path)
-    refused_in_one_line(capsys, tmp_path, ma.cli, argv + [flag, bad], flag)
-    accepted(ma.resolve(parse_cli(ma.Args, argv + [flag, good])), flag, good)
-
-
-@pytest.mark.parametrize("case", ENGINE_CASES, ids=case_id)
-def test_the_engine_refuses_meaningless_numbers(tmp_path, capsys, case):
-    flag, bad, good = case
-    argv = meirl_argv(tmp_path)
-    refused_in_one_line(capsys, tmp_path, av.cli, argv + [flag, bad], flag)
-    accepted(av.resolve(parse_cli(av.Args, argv + [flag, good])), flag, good)
-
-
-@pytest.mark.parametrize("case", EXPERT_CASES, ids=case_id)
-def test_atari_expert_refuses_meaningless_numbers(tmp_path, capsys, case):
-    flag, bad, good = case
-    argv = ["--num-envs", "2", "--num-steps", "8", "--total-timesteps", "32",
+def expert_number_argv(tmp_path):
+    return ["--num-envs", "2", "--num-steps", "8", "--total-timesteps", "32",
             "--run-dir", str(tmp_path / "run"), "--out-dir", str(tmp_path / "experts")]
-    refused_in_one_line(capsys, tmp_path, atari_expert.cli, argv + [flag, bad], flag)
-    args = parse_cli(atari_expert.Args, argv + [flag, good])
+
+
+def expert_checks(args):
     atari_expert.check_args(args)
-    accepted(args, flag, good)
+    return args
+
+
+# each command line: its module (cli, Args), a valid argv and the checks a parsed one goes through
+SCRIPTS = {"meirl_atari": (ma, meirl_argv, ma.resolve), "engine": (av, meirl_argv, av.resolve),
+           "atari_expert": (atari_expert, expert_number_argv, expert_checks)}
+CASES = [(script, case) for script, cases in (("meirl_atari", MEIRL_CASES),
+                                              ("engine", ENGINE_CASES),
+                                              ("atari_expert", EXPERT_CASES)) for case in cases]
+
+
+@pytest.mark.parametrize("script, case", CASES, ids=[f"{s}-{case_id(c)}" for s, c in CASES])
+def test_a_meaningless_number_is_refused_and_a_sensible_one_passes(tmp_path, capsys, script,
+                                                                   case):
+    flag, bad, good = case
+    module, argv_of, checks = SCRIPTS[script]
+    argv = argv_of(tmp_path)
+    refused_in_one_line(capsys, tmp_path, module.cli, argv + [flag, bad], flag)
+    accepted(checks(parse_cli(module.Args, argv + [flag, good])), flag, good)
 
 
 @pytest.mark.parametrize("script, argv", [
     ("meirl_atari.py", ["--device", NO_CUDA]), ("variants/atari_variants.py", ["--tau", "0"]),
-    ("atari_expert.py", ["--gamma", "nan"])])
+    ("atari_expert.py", ["--gamma", "nan"]), ("meirl_atari.py", ["--dense-units", "1000000000"])])
 def test_a_refused_number_is_one_line_from_the_shell(tmp_path, script, argv):
     """The real exit status, and no warning of torch or CUDA beside the error line."""
     cmd = [sys.executable, str(ROOT / script), *argv, "--run-dir", str(tmp_path / "r")]

@@ -167,14 +167,17 @@ MEIRL_KILLS = {  # where the kill lands: (the patch, the step the resume starts 
 }
 
 
+TIMING_TAGS = ("charts/SPS", "eval/wall_s")  # seconds of the machine, not numbers of the run
+
+
 def scalars(run_dir):
     """TensorBoard's view of the run's scalars, as its reader applies the resumes' purges:
-    (step, value) per tag, steps alone for the timing tag."""
+    (step, value) per tag, steps alone for the timing tags."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0})
     acc.Reload()
-    return {tag: [(e.step, None if tag == "charts/SPS" else e.value) for e in acc.Scalars(tag)]
+    return {tag: [(e.step, None if tag in TIMING_TAGS else e.value) for e in acc.Scalars(tag)]
             for tag in acc.Tags()["scalars"]}
 
 
@@ -203,7 +206,7 @@ def test_meirl_atari_killed_and_resumed_equals_an_uninterrupted_run(tmp_path, un
     for name in ("checkpoint.pt", "checkpoint.prev.pt"):
         assert checkpoint_differences(whole, cut, name) == [], name
     tb = scalars(whole)
-    assert [s for s, _ in tb["eval/return_sampled"]] == [40, 80, 104]
+    assert [s for s, _ in tb["eval/return"]] == [40, 80, 104]
     assert [s for s, _ in tb["losses/q_loss"]] == [100, 104]
     assert scalars(cut) == tb
 

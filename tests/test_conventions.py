@@ -1,5 +1,6 @@
-"""CleanRL's conventions on the MuJoCo learners: TensorBoard's tags are one set (docs/logging.md)
-with the hyper-parameter table, finished training episodes logged with their return and length."""
+"""CleanRL's conventions on every learner, MuJoCo and Atari: TensorBoard's tags are one set
+(docs/logging.md) with the hyper-parameter table, finished training episodes logged with their
+return and length."""
 
 import sys
 from pathlib import Path
@@ -70,6 +71,62 @@ def test_tags_are_cleanrls_set_with_the_hyperparameter_table(learner, tmp_path, 
     assert len(returns) == ck["episode"]["count"] > 0
     assert returns[-1].value == pytest.approx(ck["episode"]["last_return"])
     assert [e.step for e in returns][-1] == sum(lengths) == 40 - ck["episode"]["env"]["episode"][1]
+
+
+# ---- the Atari learners ----
+ATARI_EVAL = {"eval/return", "eval/length", "eval/return_std", "eval/greedy_return_mean",
+              "eval/greedy_return_std", "eval/greedy_length_mean", "eval/wall_s"}
+ATARI_LOSSES = {"cnn-airl": {"disc_loss", "reward_mean", "q_loss", "actor_loss", "entropy",
+                             "alpha"}}
+ATARI_LOSSES["meirl"] = ATARI_LOSSES["cnn-airl"] | {"wm_loss", "image_nll", "cont_nll", "kl",
+                                                    "prior_grad_norm"}
+GAME_STEPS = 20  # each training game ends here (a TimeLimit): the tiny run's 48 steps hold two
+
+
+def atari_run(run: Path, learner: str, method: str, monkeypatch) -> None:
+    """The tiny preset (48 steps, updates from step 16, one evaluation at the end) of the teaching
+    file or the engine, on games cut at GAME_STEPS."""
+    import gymnasium
+
+    import atari_env
+    import meirl_atari as ma
+    from test_meirl_atari import av, write_demos
+
+    monkeypatch.setattr(ma, "make_env", lambda game, seed: gymnasium.wrappers.TimeLimit(
+        atari_env.make_env(game, seed), GAME_STEPS))
+    argv = ["--preset", "tiny", "--demo-dir", str(write_demos(run.parent / "demos")),
+            "--num-expert-trajs", "2", "--run-dir", str(run)]
+    if learner == "engine":
+        assert av.cli(argv + ["--method", method]) == 0
+    else:
+        assert ma.cli(argv) == 0
+
+
+@pytest.mark.parametrize("learner, method", [("meirl_atari", "meirl"), ("engine", "cnn-airl")])
+def test_atari_tags_are_the_same_set(learner, method, tmp_path, monkeypatch):
+    import csv
+
+    run = tmp_path / "run"
+    atari_run(run, learner, method, monkeypatch)
+    acc = events(run)
+    losses = {f"losses/{name}" for name in ATARI_LOSSES[method]}
+    assert set(acc.Tags()["scalars"]) == CHARTS | ATARI_EVAL | losses
+    for tag in ("losses/q_loss", "charts/SPS", "eval/return"):
+        assert [e.step for e in acc.Scalars(tag)] == [48], tag
+    with open(run / "eval.csv", newline="") as f:
+        (row,) = csv.DictReader(f)
+    assert acc.Scalars("eval/return")[0].value == pytest.approx(float(row["return_mean"]))
+    assert acc.Scalars("eval/length")[0].value == pytest.approx(float(row["length_mean"]))
+    # every finished training game at the step it ended, with the game's score
+    returns = acc.Scalars("charts/episodic_return")
+    assert [e.step for e in returns] == [GAME_STEPS, 2 * GAME_STEPS]
+    assert [e.value for e in acc.Scalars("charts/episodic_length")] == [GAME_STEPS] * 2
+    with open(run / "progress.csv", newline="") as f:
+        last = list(csv.DictReader(f))[-1]
+    assert returns[-1].value == pytest.approx(float(last["episode_return"]))
+    text = hyperparameter_text(acc)
+    assert text.startswith("|param|value|\n|-|-|\n") and "|game|SpaceInvaders|" in text
+    assert f"|run_dir|{run}|" in text and (learner != "engine" or "|method|cnn-airl|" in text)
 
 
 def test_a_tag_outside_the_set_is_caught():

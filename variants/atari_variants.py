@@ -92,7 +92,8 @@ class Args(ma.Args):
 
 
 def resolve(args: Args) -> Args:
-    """meirl_atari.resolve, the method's own policy reward, and the engine's checks."""
+    """meirl_atari.resolve with the method's own policy reward, the engine's checks and the
+    method's networks in the device's memory."""
     for name, kind in CHOICES.items():
         value = getattr(args, name)
         if value not in get_args(kind) and not (name == "policy_reward" and value is None):
@@ -100,7 +101,7 @@ def resolve(args: Args) -> Args:
                              f"choose one of {', '.join(get_args(kind))}")
     if args.policy_reward is None:
         args = dataclasses.replace(args, policy_reward=DEFAULT_POLICY_REWARD[args.method])
-    args = ma.resolve(args)
+    args = ma.fill_and_check(args)
     if args.burn_in < 0:
         raise UsageError(f"--burn-in must be >= 0, got {args.burn_in}")
     if args.sequence_length + args.burn_in > args.learning_starts:
@@ -115,7 +116,21 @@ def resolve(args: Args) -> Args:
     if not (args.free_nats >= 0 and args.kl_scale >= 0
             and np.isfinite(args.free_nats + args.kl_scale)):
         raise UsageError("--free-nats and --kl-scale must be finite and >= 0")
+    ma.check_network_memory(parameter_count(args), args.device,
+                            ma.size_flags(args, METHOD_SIZES[args.method]))
     return args
+
+
+# the size flags of each method's networks
+METHOD_SIZES = {"meirl": ma.SIZE_FIELDS,
+                "cnn-airl": ("cnn_multiplier", "dense_units", "mlp_layers", "frame_stack")}
+
+
+def parameter_count(a: Args, n_actions: int = ma.MAX_ACTIONS) -> int:
+    """The parameters of build(a, n_actions, ...)'s networks, from the sizes alone."""
+    if a.method == "meirl":
+        return ma.parameter_count(a, n_actions)
+    return CNNAIRLDisc.parameter_count(n_actions, a) + FrameSAC.parameter_count(n_actions, a)
 
 
 # ---------------------------------------------------------------- world-model variants
@@ -175,6 +190,13 @@ class CNNAIRLDisc(nn.Module):
         self.g = ma.mlp(self.enc.out_dim, n_actions, a.dense_units, a.mlp_layers)
         self.h = ma.mlp(self.enc.out_dim, 1, a.dense_units, a.mlp_layers)
 
+    @staticmethod
+    def parameter_count(n_actions: int, a: Args) -> int:
+        """The parameters of CNNAIRLDisc(n_actions, a): the encoder, g and h."""
+        return (ma.Encoder.parameter_count(a.cnn_multiplier, a.frame_stack)
+                + ma.LatentShaping.parameter_count(32 * a.cnn_multiplier, n_actions, a.dense_units,
+                                                   a.mlp_layers))
+
     def f(self, s, actions, s_next, done, gamma):
         e, e_next = self.enc(s), self.enc(s_next)
         return ma.shaped_reward_f(taken(self.g(e), actions), self.h(e).squeeze(-1),
@@ -199,6 +221,13 @@ class FrameSAC(VariantSAC):
         super().__init__(width, n_actions, a.dense_units, a.mlp_layers)
         self.actor_enc, self.critic_enc, self.target_enc = encoders
         self.target_enc.load_state_dict(self.critic_enc.state_dict())
+
+    @staticmethod
+    def parameter_count(n_actions: int, a: Args) -> int:
+        """The parameters of FrameSAC(n_actions, a): three encoders and discrete SAC's heads."""
+        m = a.cnn_multiplier
+        return (3 * ma.Encoder.parameter_count(m, a.frame_stack)
+                + ma.DiscreteSAC.parameter_count(32 * m, n_actions, a.dense_units, a.mlp_layers))
 
     def policy(self, x):
         return super().policy(self.actor_enc(x))

@@ -281,9 +281,26 @@ class Decoder(nn.Module):
 
 
 class WorldModel(nn.Module):
-    def __init__(self, n_actions: int, a: Args):
+    """Dreamer-v2's world model: encoder, RSSM, image decoder and continue head, sized by the
+    learner's Args a."""
+
+    def __init__(self, n_actions: int, a):
         super().__init__()
         self.encoder = Encoder(a.cnn_multiplier)
+        self.rssm = RSSM(n_actions, self.encoder.out_dim, a.stochastic_size, a.discrete_size,
+                         a.recurrent_size, a.dense_units, a.hidden_size)
+        self.decoder = Decoder(self.rssm.feature_dim, a.cnn_multiplier)
+        self.continue_head = mlp(self.rssm.feature_dim, 1, a.dense_units, a.mlp_layers)
+
+    @staticmethod
+    def parameter_count(n_actions: int, a) -> int:
+        """The parameters of WorldModel(n_actions, a): encoder, RSSM, decoder, continue head."""
+        m, feat = a.cnn_multiplier, a.recurrent_size + a.stochastic_size * a.discrete_size
+        return (Encoder.parameter_count(m) + Decoder.parameter_count(feat, m)
+                + RSSM.parameter_count(n_actions, 32 * m, a.stochastic_size, a.discrete_size,
+                                       a.recurrent_size, a.dense_units, a.hidden_size)
+                + mlp_parameters(feat, 1, a.dense_units, a.mlp_layers))
+
 
 # ---------------------------------------------------------------- discrete SAC
 def taken(values, actions):

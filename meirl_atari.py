@@ -49,7 +49,7 @@ import torch.nn.functional as F
 
 from atari_env import (OBS_PIPELINE, Game, check_memory, check_threads, demo_dir_of, demo_files,
                        env_state, make_env, preprocess, read_demos, restore_env, set_threads)
-from atari_nets import (MAX_ACTIONS, RSSM, Decoder, DiscreteSAC, Encoder, Player, SequenceBuffer,
+from atari_nets import (MAX_ACTIONS, RSSM, DiscreteSAC, Player, SequenceBuffer, WorldModel,
                         categorical_kl, check_device, check_network_memory, demo_buffer, evaluate,
                         mlp, mlp_parameters, sac_losses, sac_optimisers, taken)
 from runfiles import (CsvLog, UsageError, atomic_save, check_positive, check_seed, load_checkpoint,
@@ -261,25 +261,6 @@ def kl_balanced_loss(post_logits, prior_logits, alpha: float = KL_BALANCE,
     free = torch.tensor(free_nats, dtype=lhs.dtype, device=lhs.device)
     loss = alpha * torch.maximum(lhs, free) + (1 - alpha) * torch.maximum(rhs, free)
     return loss, lhs.detach()
-
-
-class WorldModel(nn.Module):
-    def __init__(self, n_actions: int, a: Args):
-        super().__init__()
-        self.encoder = Encoder(a.cnn_multiplier)
-        self.rssm = RSSM(n_actions, self.encoder.out_dim, a.stochastic_size, a.discrete_size,
-                         a.recurrent_size, a.dense_units, a.hidden_size)
-        self.decoder = Decoder(self.rssm.feature_dim, a.cnn_multiplier)
-        self.continue_head = mlp(self.rssm.feature_dim, 1, a.dense_units, a.mlp_layers)
-
-    @staticmethod
-    def parameter_count(n_actions: int, a: Args) -> int:
-        """The parameters of WorldModel(n_actions, a): encoder, RSSM, decoder, continue head."""
-        m, feat = a.cnn_multiplier, a.recurrent_size + a.stochastic_size * a.discrete_size
-        return (Encoder.parameter_count(m) + Decoder.parameter_count(feat, m)
-                + RSSM.parameter_count(n_actions, 32 * m, a.stochastic_size, a.discrete_size,
-                                       a.recurrent_size, a.dense_units, a.hidden_size)
-                + mlp_parameters(feat, 1, a.dense_units, a.mlp_layers))
 
 
 def filter_sequences(wm: WorldModel, batch: dict, n_actions: int):

@@ -75,7 +75,7 @@ def test_a_miscounted_network_is_caught(tmp_path):
     """Planted failure: a count that forgets the decoder differs from torch's."""
     a = engine_args(tmp_path, "meirl", {})
     feat = a.recurrent_size + a.stochastic_size * a.discrete_size
-    short = ma.parameter_count(a, 6) - ma.Decoder.parameter_count(feat, a.cnn_multiplier)
+    short = ma.parameter_count(a, 6) - atari_nets.Decoder.parameter_count(feat, a.cnn_multiplier)
     assert short != built(ma.networks(a, 6))
 
 

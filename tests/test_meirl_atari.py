@@ -90,7 +90,7 @@ def test_straight_through_sample_is_one_hot_with_gradient():
 
 def make_rssm(n_actions=3, embed=10, stoch=4, discrete=5, rec=8, dense=6, hidden=7):
     torch.manual_seed(0)
-    return ma.RSSM(n_actions, embed, stoch, discrete, rec, dense, hidden)
+    return an.RSSM(n_actions, embed, stoch, discrete, rec, dense, hidden)
 
 
 def test_rssm_shapes_and_gradients_flow_through_latents():

@@ -28,6 +28,7 @@ import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
+import atari_nets as an  # noqa: E402
 import meirl_atari as ma  # noqa: E402
 from meirl_atari import UsageError, taken  # noqa: E402
 from runfiles import check_positive, check_range, run_cli  # noqa: E402
@@ -186,14 +187,14 @@ class CNNAIRLDisc(nn.Module):
 
     def __init__(self, n_actions: int, a: Args):
         super().__init__()
-        self.enc = ma.Encoder(a.cnn_multiplier, a.frame_stack)
+        self.enc = an.Encoder(a.cnn_multiplier, a.frame_stack)
         self.g = ma.mlp(self.enc.out_dim, n_actions, a.dense_units, a.mlp_layers)
         self.h = ma.mlp(self.enc.out_dim, 1, a.dense_units, a.mlp_layers)
 
     @staticmethod
     def parameter_count(n_actions: int, a: Args) -> int:
         """The parameters of CNNAIRLDisc(n_actions, a): the encoder, g and h."""
-        return (ma.Encoder.parameter_count(a.cnn_multiplier, a.frame_stack)
+        return (an.Encoder.parameter_count(a.cnn_multiplier, a.frame_stack)
                 + ma.LatentShaping.parameter_count(32 * a.cnn_multiplier, n_actions, a.dense_units,
                                                    a.mlp_layers))
 
@@ -216,8 +217,8 @@ class FrameSAC(VariantSAC):
     """Discrete SAC with a CNN encoder per network on frame stacks (CleanRL sac_atari)."""
 
     def __init__(self, n_actions: int, a: Args):
-        width = ma.Encoder(a.cnn_multiplier, a.frame_stack).out_dim
-        encoders = [ma.Encoder(a.cnn_multiplier, a.frame_stack) for _ in range(3)]
+        width = an.Encoder(a.cnn_multiplier, a.frame_stack).out_dim
+        encoders = [an.Encoder(a.cnn_multiplier, a.frame_stack) for _ in range(3)]
         super().__init__(width, n_actions, a.dense_units, a.mlp_layers)
         self.actor_enc, self.critic_enc, self.target_enc = encoders
         self.target_enc.load_state_dict(self.critic_enc.state_dict())
@@ -226,7 +227,7 @@ class FrameSAC(VariantSAC):
     def parameter_count(n_actions: int, a: Args) -> int:
         """The parameters of FrameSAC(n_actions, a): three encoders and discrete SAC's heads."""
         m = a.cnn_multiplier
-        return (3 * ma.Encoder.parameter_count(m, a.frame_stack)
+        return (3 * an.Encoder.parameter_count(m, a.frame_stack)
                 + ma.DiscreteSAC.parameter_count(32 * m, n_actions, a.dense_units, a.mlp_layers))
 
     def policy(self, x):

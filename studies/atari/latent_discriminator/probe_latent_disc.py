@@ -110,7 +110,7 @@ def held_out_bce_frames(train_a, test_a, train_e, test_e, a, steps, lr, seed):
     """CNN-AIRL-sized state classifier (Encoder on --frame-stack frames + MLP), trained and tested
     like held_out_bce (2000 transitions per side for each BCE)."""
     torch.manual_seed(seed)
-    enc = ma.Encoder(a.cnn_multiplier, a.frame_stack)
+    enc = an.Encoder(a.cnn_multiplier, a.frame_stack)
     net = torch.nn.Sequential(enc, ma.mlp(enc.out_dim, 1, a.dense_units, a.mlp_layers))
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     rng = np.random.default_rng(seed)

@@ -23,7 +23,7 @@ Per agent step (main, below): act with pi into the replay (l. 5-6); every --trai
 once the replay holds --learning-starts steps: one maximum-likelihood step of the RSSM on agent
 and expert sequences (l. 11), one step of D on their latent transitions (l. 14-15), one SAC step
 under f (l. 18-19). Its parts (RSSM, replay, discrete SAC, player) are atari_nets.py, the frames
-atari_env.py, the run folder runfiles.py and `Run` below.
+atari_env.py, the run folder runfiles.py, atari_logs.py and `Run` below.
 
 Choices where the paper is silent (docs/meirl_atari.md): free nats 0 and KL scale 0.1 (Dreamer-v2's
 Atari setting; the table's 1.0 starves the prior of gradient); one update of each part every
@@ -49,12 +49,14 @@ import torch.nn.functional as F
 
 from atari_env import (OBS_PIPELINE, Game, check_memory, check_threads, demo_dir_of, demo_files,
                        env_state, make_env, preprocess, read_demos, restore_env, set_threads)
+from atari_logs import (EVAL_COLUMNS, GROW_NOTE, PROGRESS_COLUMNS, RESUME_IGNORES, done_line,
+                        eta_text, eval_scalars, read_run_checkpoint)
 from atari_nets import (MAX_ACTIONS, RSSM, DiscreteSAC, Player, SequenceBuffer, WorldModel,
                         categorical_kl, check_device, check_network_memory, demo_buffer, evaluate,
                         mlp, mlp_parameters, sac_losses, sac_optimisers, taken)
-from runfiles import (CsvLog, UsageError, atomic_save, check_positive, check_seed, load_checkpoint,
-                      lock_run_dir, open_run, restore_state, run_cli, run_info, save_state,
-                      tb_episode, tb_eval, tb_losses, tb_writer)
+from runfiles import (CsvLog, UsageError, atomic_save, check_positive, check_seed, lock_run_dir,
+                      open_run, restore_state, run_cli, run_info, save_state, tb_episode, tb_eval,
+                      tb_losses, tb_writer)
 
 ROOT = Path(__file__).resolve().parent
 Preset = Literal["paper", "small", "tiny"]
@@ -394,51 +396,6 @@ def sac_step(sac, opts: dict, s, actions, reward, s_next, done, target_entropy,
 
 
 # ---------------------------------------------------------------- the run folder
-EVAL_COLUMNS = ["global_step", "frames", "wall_s", "return_mean", "return_std", "returns",
-                "length_mean", "lengths", "greedy_return_mean", "greedy_return_std",
-                "greedy_returns", "greedy_lengths"]
-PROGRESS_COLUMNS = ["global_step", "wall_s", "sps", "episode_return", "disc_loss", "q_loss",
-                    "actor_loss", "entropy", "alpha", "reward_mean", "wm_loss", "kl",
-                    "episode_length", "prior_grad_norm"]
-# fields a resumed run may change: they do not alter what the run computes up to its budget
-RESUME_IGNORES = ("resume", "run_dir", "threads", "checkpoint_every")
-GROW_NOTE = " (args.json keeps the original; resumes.jsonl records this)"
-
-
-def read_run_checkpoint(path: Path, device) -> dict:
-    """runfiles.load_checkpoint plus the check that it is a checkpoint of this learner."""
-    ck = load_checkpoint(path, map_location=device)
-    if not isinstance(ck, dict) or any(k not in ck for k in ("args", "global_step", "buffer")):
-        raise UsageError(f"{path} is not a meirl_atari.py checkpoint")
-    return ck
-
-
-def eval_scalars(row: dict) -> dict:
-    """An evaluation row as runfiles.tb_eval takes it: the sampled policy's return_mean and length
-    (eval/return, eval/length), every other number under its name; the step counters and the
-    lists of returns and lengths stay in eval.csv."""
-    numbers = {k: v for k, v in row.items() if isinstance(v, (int, float))
-               and k not in ("global_step", "frames", "length_mean")}
-    return dict(numbers, step=row["global_step"], length=row["length_mean"])
-
-
-def eta_text(step: int, total: int, learn_step0, learn_t0, now: float | None = None) -> str:
-    """The time left at the wall-clock rate since the first update; none before it."""
-    if learn_step0 is None or step <= learn_step0:
-        return "ETA after the first update"
-    rate = (step - learn_step0) / max((time.time() if now is None else now) - learn_t0, 1e-9)
-    return f"ETA {(total - step) / rate / 60:.0f} min"
-
-
-def done_line(summary: dict) -> str:
-    """The last line of a run: its steps and the learning-phase speed of summary.json."""
-    if not summary["learning_steps"]:
-        return f"done: {summary['global_step']} steps, no learning steps timed"
-    return (f"done: {summary['global_step']} steps, learning-phase SPS "
-            f"{summary['learning_sps_wall']:.3g} (wall), "
-            f"{summary['learning_sps_cpu']:.3g} (per CPU second)")
-
-
 class Run:
     """One run: its folder checked (runfiles.open_run) before any work, the envs, replay and
     demonstrations, the logs, the checkpoint and the learning-phase timing."""

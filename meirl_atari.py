@@ -55,8 +55,8 @@ from atari_nets import (MAX_ACTIONS, RSSM, DiscreteSAC, Player, SequenceBuffer, 
                         categorical_kl, check_device, check_network_memory, demo_buffer, evaluate,
                         mlp, mlp_parameters, sac_losses, sac_optimisers, taken)
 from runfiles import (CsvLog, UsageError, atomic_save, check_positive, check_seed, lock_run_dir,
-                      open_run, restore_state, run_cli, run_info, save_state, tb_episode, tb_eval,
-                      tb_losses, tb_writer)
+                      finish_tracking, open_run, restore_state, run_cli, run_info, save_state,
+                      tb_episode, tb_eval, tb_losses, tb_writer)
 
 ROOT = Path(__file__).resolve().parent
 Preset = Literal["paper", "small", "tiny"]
@@ -159,6 +159,8 @@ class Args:
     """torch CPU threads (0: every core)"""
     device: str = "cpu"
     """torch device (cuda for the paper preset on a GPU)"""
+    track: bool = False
+    """also log to Weights & Biases (pip install wandb; docs/logging.md)"""
     cnn_multiplier: int | None = None
     """CNN channel multiplier m (channels m, 2m, 4m, 8m; paper 48)"""
     dense_units: int | None = None
@@ -576,6 +578,7 @@ class Run:
         print(done_line(summary))
         for log in (self.writer, self.eval_log, self.progress_log, self.env, self.eval_env):
             log.close()
+        finish_tracking()
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -83,7 +83,7 @@ ATARI_LOSSES["meirl"] = ATARI_LOSSES["cnn-airl"] | {"wm_loss", "image_nll", "con
 GAME_STEPS = 20  # each training game ends here (a TimeLimit): the tiny run's 48 steps hold two
 
 
-def atari_run(run: Path, learner: str, method: str, monkeypatch) -> None:
+def atari_run(run: Path, learner: str, method: str, monkeypatch, *flags) -> None:
     """The tiny preset (48 steps, updates from step 16, one evaluation at the end) of the teaching
     file or the engine, on games cut at GAME_STEPS."""
     import gymnasium
@@ -95,7 +95,7 @@ def atari_run(run: Path, learner: str, method: str, monkeypatch) -> None:
     monkeypatch.setattr(ma, "make_env", lambda game, seed: gymnasium.wrappers.TimeLimit(
         atari_env.make_env(game, seed), GAME_STEPS))
     argv = ["--preset", "tiny", "--demo-dir", str(write_demos(run.parent / "demos")),
-            "--num-expert-trajs", "2", "--run-dir", str(run)]
+            "--num-expert-trajs", "2", "--run-dir", str(run), *flags]
     if learner == "engine":
         assert av.cli(argv + ["--method", method]) == 0
     else:
@@ -282,3 +282,31 @@ def test_capture_video_where_rendering_fails_is_one_line_before_training(tmp_pat
     err = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert out.returncode == 2 and len(err) == 1 and "rendering failed" in err[0], out.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.skipif(wandb_missing(), reason="wandb is not installed (pip install wandb)")
+@pytest.mark.parametrize("learner, method", [("meirl_atari", "meirl"), ("engine", "cnn-airl")])
+def test_atari_track_writes_an_offline_wandb_run(learner, method, tmp_path, monkeypatch):
+    """--track on the Atari learners: wandb's offline run in run_dir/wandb holds the run's
+    arguments and the TensorBoard tags; without --track there is none (the planted contrast)."""
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    atari_run(tmp_path / "tracked", learner, method, monkeypatch, "--track")
+    atari_run(tmp_path / "plain", learner, method, monkeypatch)
+    (offline,) = (tmp_path / "tracked" / "wandb").glob("offline-run-*")
+    (record,) = offline.glob("run-*.wandb")
+    data = record.read_bytes()
+    for text in (b"total_timesteps", b"eval/return", b"charts/SPS"):
+        assert text in data, text
+    assert not (tmp_path / "plain" / "wandb").exists()
+
+
+def test_atari_track_without_wandb_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import meirl_atari as ma
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb fails as if not installed
+    assert ma.cli(["--preset", "tiny", "--run-dir", str(tmp_path / "run"), "--track"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--track needs wandb" in err
+    assert list(tmp_path.iterdir()) == []
+

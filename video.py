@@ -96,6 +96,16 @@ def check_rendering(env_id: str) -> None:
         close_rendering(env)
 
 
+def can_render(env_id: str) -> bool:
+    """Whether MuJoCo renders a frame of env_id here (check_rendering, answered instead of
+    refused)."""
+    try:
+        check_rendering(env_id)
+        return True
+    except UsageError:
+        return False
+
+
 def save_gif(path: Path, frames: list, fps: int) -> None:
     """frames as an endlessly looping GIF at path (its folder created)."""
     import imageio.v2 as imageio

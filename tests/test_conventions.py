@@ -161,11 +161,7 @@ def opengl() -> bool:
     """Whether MuJoCo renders a frame here (video.py picks osmesa without a display)."""
     import video
 
-    try:
-        video.check_rendering("InvertedPendulum-v4")
-        return True
-    except rf.UsageError:
-        return False
+    return video.can_render("InvertedPendulum-v4")
 
 
 def wandb_missing() -> bool:

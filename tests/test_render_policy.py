@@ -17,16 +17,8 @@ import video  # noqa: E402  (picks OSMesa without a display before MuJoCo render
 RUNS = ROOT / "results/reproduce/deterministic_main/runs/std0/Hopper-v4/n1000/Ours"
 
 
-def opengl() -> bool:
-    """Whether MuJoCo can render one frame here."""
-    try:
-        video.check_rendering("Hopper-v4")
-        return True
-    except rp.UsageError:
-        return False
-
-
-needs_gl = pytest.mark.skipif(not opengl(), reason="no OpenGL for MuJoCo (apt install libosmesa6)")
+needs_gl = pytest.mark.skipif(not video.can_render("Hopper-v4"),
+                              reason="no OpenGL for MuJoCo (apt install libosmesa6)")
 
 
 def test_refusals_leave_everything_as_it_was(tmp_path, capsys):

@@ -511,8 +511,10 @@ def start_tracking(args, run_dir: Path) -> None:
 
 
 def hyperparameters(args) -> str:
-    """CleanRL's hyper-parameter table, a Markdown table of every argument."""
-    rows = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+    """CleanRL's hyper-parameter table, a Markdown table of every argument (a dataclass's fields
+    or an argparse.Namespace's)."""
+    fields = dataclasses.asdict(args) if dataclasses.is_dataclass(args) else vars(args)
+    rows = "\n".join(f"|{k}|{v}|" for k, v in fields.items())
     return "|param|value|\n|-|-|\n" + rows
 
 

@@ -268,7 +268,7 @@ def train(a: argparse.Namespace) -> None:
         step, best, wall_before = ck["step"], ck["best_return"], ck["wall_s"]
         keep_rows_until(run_dir / "eval.csv", step)
         print(f"resumed {ckpt} at step {step}", flush=True)
-    writer = tb_writer(run_dir, a, step, resumed=ck is not None)
+    writer = rf.tb_writer(run_dir, step, ck is not None, a)  # a Namespace: no --track here
     eval_env = md.make_env(a.env_id, a.noise_std)
     round_steps = learner.n_steps * a.num_envs
     rows = read_rows(run_dir / "eval.csv")
@@ -305,19 +305,6 @@ def train(a: argparse.Namespace) -> None:
     writer.close()
     eval_env.close()
     venv.close()
-
-
-def tb_writer(run_dir: Path, a: argparse.Namespace, step: int, resumed: bool):
-    """TensorBoard under run_dir/tb with the MuJoCo learners' tags (docs/logging.md): eval/* per
-    evaluation, charts/SPS, and the hyper-parameter table; a resume purges events past `step`."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    writer = SummaryWriter(str(run_dir / "tb"), purge_step=step + 1 if resumed else None)
-    if not resumed:
-        rows = "\n".join(f"|{k}|{v}|" for k, v in vars(a).items())
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + rows)
-    writer.flush()
-    return writer
 
 
 def episode_return(learner, env, seed: int) -> float:

@@ -87,15 +87,21 @@ def test_the_paper_preset_counts_its_networks():
 
 
 # ---------------------------------------------------------------- networks in memory
-def test_networks_at_the_memory_edge_pass_and_one_unit_more_is_refused(tmp_path, capsys,
-                                                                       monkeypatch):
-    argv = meirl_argv(tmp_path)
-    edge = ma.resolve(parse_cli(ma.Args, argv + ["--dense-units", "40"]))
-    limit = atari_nets.BYTES_PER_PARAMETER * ma.parameter_count(edge)
+@pytest.mark.parametrize("learner, extra, flag, edge_value", [
+    ("meirl_atari", [], "dense_units", 40), ("engine", ["--method", "cnn-airl"], "frame_stack", 3)])
+def test_networks_at_the_memory_edge_pass_and_one_unit_more_is_refused(
+        learner, extra, flag, edge_value, tmp_path, capsys, monkeypatch):
+    """Memory set to exactly what the edge size needs: that size passes, one unit more is refused
+    (the teaching file on its widths, the engine's CNN-AIRL on its frame stack)."""
+    module = ma if learner == "meirl_atari" else av
+    argv, option = meirl_argv(tmp_path) + extra, "--" + flag.replace("_", "-")
+    edge = module.resolve(parse_cli(module.Args, argv + [option, str(edge_value)]))
+    limit = atari_nets.BYTES_PER_PARAMETER * module.parameter_count(edge)
     monkeypatch.setattr(atari_nets, "device_memory", lambda device: limit)
-    assert ma.resolve(parse_cli(ma.Args, argv + ["--dense-units", "40"])).dense_units == 40
-    refused_in_one_line(capsys, tmp_path, ma.cli, argv + ["--dense-units", "41"],
-                        "--dense-units 41")
+    resolved = module.resolve(parse_cli(module.Args, argv + [option, str(edge_value)]))
+    assert getattr(resolved, flag) == edge_value
+    refused_in_one_line(capsys, tmp_path, module.cli, argv + [option, str(edge_value + 1)],
+                        f"{option} {edge_value + 1}")
 
 
 @pytest.mark.parametrize("method, refused", [("cnn-airl", True), ("meirl", False)])
@@ -106,16 +112,6 @@ def test_the_engine_counts_its_methods_own_networks(tmp_path, capsys, method, re
         refused_in_one_line(capsys, tmp_path, av.cli, argv, "--frame-stack 1000000000000")
     else:
         assert av.resolve(parse_cli(av.Args, argv)).frame_stack == 10**12
-
-
-def test_the_engine_at_the_memory_edge(tmp_path, capsys, monkeypatch):
-    argv = meirl_argv(tmp_path) + ["--method", "cnn-airl"]
-    edge = av.resolve(parse_cli(av.Args, argv + ["--frame-stack", "3"]))
-    limit = atari_nets.BYTES_PER_PARAMETER * av.parameter_count(edge)
-    monkeypatch.setattr(atari_nets, "device_memory", lambda device: limit)
-    assert av.resolve(parse_cli(av.Args, argv + ["--frame-stack", "3"])).frame_stack == 3
-    refused_in_one_line(capsys, tmp_path, av.cli, argv + ["--frame-stack", "4"],
-                        "--frame-stack 4")
 
 
 def expert_bytes(frame_stack: int) -> float:
